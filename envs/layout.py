@@ -1,0 +1,108 @@
+"""Flat array layout shared by the kernel and its Python callers.
+
+The kernel takes plain float64 arrays (struct of arrays over vehicles):
+
+- ``P[N, NP]``: per-vehicle parameters (vehicle, run, contamination, effect flags),
+- ``AX[N, n_axles, NAX]``: per-axle parameters,
+- ``SEG[N, MAX_SEGMENTS, 3]`` and ``FOU[N, N_FOURIER, 2]``: the contamination profile,
+- ``SV[N, NSV]``: per-vehicle state, ``SA[NSA, N, n_axles]``: per-axle state
+  (field first, so one vehicle's axles are contiguous and the axle loop vectorises),
+- ``RE, RT, RC[N, RING]``: the rail-energy ring buffer (energy, time of last
+  update, cell id),
+- ``OV[N, NOV]`` and ``OA[NOA, N, n_axles]``: per-cycle outputs.
+
+The indices are module constants (structure, frozen into the compiled kernel);
+every *value* travels in the arrays, so randomising a vehicle never recompiles.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .effects import EFFECTS
+from .params import G_ACC, KMH, ModelConfig
+from .rail import MAX_SEGMENTS, N_FOURIER, Contamination
+
+# --- per-vehicle parameters P ------------------------------------------------
+(P_M, P_R, P_J, P_ND, P_RB, P_AK, P_FF, P_ETA, P_IP, P_MUP, P_PMAX, P_TAU_IN, P_TF, P_TV,
+ P_VC, P_C0, P_C1, P_C2, P_TWD, P_WDREL, P_GRAD, P_V0, P_DRAG, P_DRAG_T, P_CEPS, P_VEPS,
+ P_APOL, P_TREST, P_EMIN, P_ELIM, P_DXC, P_ADEC, P_AACC, P_MUDEF, P_MUMAX, P_NAMP, P_NSEG,
+ P_DT, P_NS, P_NV, P_NC) = range(41)
+P_FX0 = 41  # first effect flag; flag of EFFECTS[j] is P[P_FX0 + j]
+NP = P_FX0 + len(EFFECTS)
+FX = {name: P_FX0 + j for j, name in enumerate(EFFECTS)}
+
+# --- per-axle parameters AX ---------------------------------------------------
+AX_D, AX_Q = range(2)  # offset behind axle 1 [m], vertical load [N]
+NAX = 2
+
+# --- per-vehicle state SV -----------------------------------------------------
+(SV_STEP, SV_X, SV_V, SV_PIN, SV_VREF, SV_DONE, SV_TSTOP, SV_XSTOP, SV_SSTEP) = range(9)
+NSV = 9  # SV_STEP: physics steps since onset; SV_SSTEP: steps into the current sample
+
+# --- per-axle state SA --------------------------------------------------------
+(SA_OM, SA_P, SA_N, SA_EOWN, SA_EOTH, SA_DEP, SA_ARC, SA_VS, SA_VPREV, SA_TNOF, SA_WD,
+ SA_LEVEL, SA_PHASE, SA_SLOT, SA_CELL, SA_MUC, SA_VALVE, SA_ACC) = range(18)
+NSA = 18  # SA_VS: latest sensor sample [m/s]; SA_VALVE: commanded valve state (1 F, 0 H, -1 V)
+
+# --- per-cycle outputs ------------------------------------------------------------
+(OV_DX, OV_ERES, OV_EGRAD, OV_NTR) = range(4)  # distance [m], resistance and gradient work [J],
+NOV = 4  #                                       trace rows written this cycle
+(OA_SLIDE, OA_PSI, OA_MU, OA_AIR, OA_ESLIDE, OA_EBRAKE, OA_TLOCK, OA_TLOCK30, OA_NVENT,
+ OA_WDON, OA_DVMAX) = range(11)
+NOA = 11  # slide s [-], psi [-], mu [-], air [NL], slip work [J], brake work [J],
+#           lock time [s], lock time above 30 km/h [s], vent slots [-], watchdog forced F [0/1],
+#           largest slide speed v - omega r this cycle [m/s]
+
+RING = 128  # rail cells held per vehicle: 64 m at dx_c = 0.5 m
+LOCK_SPEED = 2.0 * KMH  # [m/s] an axle is locked below this circumferential speed (suite.md §3)
+LOCK_VEH_SPEED = 30.0 * KMH  # [m/s] lock split speed (suite.md §3)
+STOP_SPEED = 0.5 * KMH  # [m/s] a stop test ends below this vehicle speed (model.md §8)
+
+# --- trace (optional, per sensor sample) ------------------------------------------
+TR_V, TR_X = 0, 1  # then n_axles circumferential speeds, then n_axles pressures
+TR_FIXED = 2
+
+
+def pack_vehicle(cfg: ModelConfig, v0_kmh: float, mode: str, gradient_permille: float,
+                 contamination: Contamination, drag_s: float | None = None):
+    """Flatten one vehicle's configuration into ``(P, AX, SEG, FOU)`` rows."""
+    veh, tm, ad, rc = cfg.vehicle, cfg.time, cfg.adhesion, cfg.recovery
+    veh.validate()
+    contamination.validate()
+    n_s, n_v, n_c = tm.steps()
+    v0 = float(v0_kmh) * KMH
+    if not (np.isfinite(v0) and 0 < v0 <= 250.0 * KMH):
+        raise ValueError(f"v0_kmh={v0_kmh} must lie in (0, 250] km/h")
+    if not (np.isfinite(gradient_permille) and abs(gradient_permille) <= 50.0):
+        raise ValueError(f"gradient_permille={gradient_permille} must lie within +-50")
+    if v0 * 1.2 * tm.dt >= rc.dx_c:
+        raise ValueError(f"dt={tm.dt} s is too long for rail cells of {rc.dx_c} m at {v0_kmh} km/h")
+    if veh.axle_offsets[-1] >= (RING - 8) * rc.dx_c:
+        raise ValueError(f"vehicle {veh.name}: axles span {veh.axle_offsets[-1]} m, the rail ring holds "
+                         f"{(RING - 8) * rc.dx_c} m")
+    P = np.zeros(NP)
+    P[P_M], P[P_R], P[P_J], P[P_ND], P[P_RB] = veh.m, veh.r, veh.J, veh.n_d, veh.r_b
+    P[P_AK], P[P_FF], P[P_ETA], P[P_IP], P[P_MUP] = veh.A_k, veh.F_f, veh.eta, veh.i_p, veh.mu_p
+    P[P_PMAX], P[P_TAU_IN], P[P_TF], P[P_TV] = veh.p_max(mode), veh.tau_in, veh.T_F, veh.T_V
+    P[P_VC], P[P_C0], P[P_C1], P[P_C2] = veh.V_c, veh.c0, veh.c1, veh.c2
+    P[P_TWD], P[P_WDREL] = veh.T_wd, veh.wd_release
+    P[P_GRAD], P[P_V0] = gradient_permille / 1000.0, v0
+    P[P_DRAG], P[P_DRAG_T] = (1.0, float(drag_s)) if drag_s is not None else (0.0, 0.0)
+    P[P_CEPS], P[P_VEPS], P[P_APOL] = ad.c_eps, ad.v_eps, ad.A
+    P[P_TREST], P[P_EMIN], P[P_ELIM], P[P_DXC] = rc.t_rest, rc.E_min, rc.E_lim, rc.dx_c
+    P[P_ADEC], P[P_AACC] = cfg.ecu.a_dec, cfg.ecu.a_acc
+    P[P_MUDEF], P[P_MUMAX], P[P_NAMP] = contamination.mu_min, contamination.mu_max, contamination.noise_amp
+    P[P_NSEG] = len(contamination.segments)
+    P[P_DT], P[P_NS], P[P_NV], P[P_NC] = tm.dt, n_s, n_v, n_c
+    for name in cfg.effects:
+        P[FX[name]] = 1.0
+    n = veh.n_axles
+    AX = np.zeros((n, NAX))
+    AX[:, AX_D] = veh.axle_offsets
+    AX[:, AX_Q] = veh.m * G_ACC / n  # static loads, model.md §8
+    SEG = np.zeros((MAX_SEGMENTS, 3))
+    for j, seg in enumerate(contamination.segments):
+        SEG[j] = seg
+    FOU = contamination.fourier() if contamination.noise_std > 0 else np.zeros((N_FOURIER, 2))
+    return P, AX, SEG, FOU
