@@ -1,0 +1,170 @@
+"""Fuzzy PI WSP: a Mamdani controller per axle (seeds 001 §2.5, 002 §4 and §6.3), via a control surface.
+
+How we read the sources (controllers.md §3):
+
+- triggered every ECU cycle (seed 002 §4: a triggered subsystem every 100 ms);
+  inputs per axle: the slide error ``e = sigma_target(v_ref) - sigma`` [km/h]
+  and its first difference ``de = e(k) - e(k-1)`` [km/h per cycle] (seed 001
+  §2.5: "wheels slide estimate and first order difference of wheel speeds";
+  ``de`` equals ``T_c`` times the axle's acceleration relative to the
+  reference speed's, plus the target's own change);
+- the inputs are scaled, ``x = clip(e / e_scale, -1, 1)``,
+  ``y = clip(de / de_scale, -1, 1)``, and fuzzified with seven triangular
+  terms NB NM NS ZE PS PM PB centred at ``-1, -2/3, ..., 1`` (half-width 1/3;
+  clipping makes the outer terms shoulders);
+- rule base: Mac Vicar-Whelan (seed 002 §6.3; Yager & Filev 1995), output
+  term ``clip(i + j - 3, 0, 6)`` for input terms ``i, j``; min for AND and for
+  the implication, max for the aggregation (Mamdani);
+- output: seven triangular terms centred at the levels ``-3..3`` (half-width
+  1) on the universe ``[-3, 3]``, centroid defuzzification, rounded to the
+  nearest level (seed 002 §4: "an integer in the range from -3 to 3"); the
+  level is a pressure *change*, so the controller is a PI on pressure.
+
+Run time: :func:`surface` evaluates that Mamdani system once on a
+``GRID x GRID`` grid of the scaled inputs; :class:`Fuzzy` looks the nearest
+grid point up (numpy fancy indexing over the whole batch).  ``tests/test_fuzzy.py``
+checks the surface against an independent slow Mamdani implementation.
+
+Constants that are ours (the sources give none): the grid, ``e_scale``,
+``de_scale``, the slide target ``sigma_target(v) = max(c_t, q_t * v)`` and the
+reference-speed slopes; all are tuned by :mod:`baselines.tune`
+(``baselines/data/tuned.json``).
+
+>>> lv = surface()
+>>> lv.shape, int(lv[0, 0]), int(lv[-1, -1]), int(lv[GRID // 2, GRID // 2])
+((121, 121), -3, 3, 0)
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from .base import Controller, EcuObs
+from .ecu import KMH, RefSpeed, column
+
+GRID = 100  # grid points per scaled input on [-1, 1] (even: no grid point lies on a rounding tie)
+N_OUT = 1201  # points of the output universe [-3, 3] for the centroid (step 0.005)
+TERMS = ("NB", "NM", "NS", "ZE", "PS", "PM", "PB")
+IN_CENTRES = np.linspace(-1.0, 1.0, 7)  # scaled-input term centres, half-width 1/3
+OUT_CENTRES = np.arange(-3.0, 4.0)  # output term centres (levels), half-width 1
+
+
+def rule_table() -> np.ndarray:
+    """Mac Vicar-Whelan rule base: output term index ``clip(i + j - 3, 0, 6)``, shape ``(7, 7)``."""
+    i, j = np.meshgrid(np.arange(7), np.arange(7), indexing="ij")
+    return np.clip(i + j - 3, 0, 6)
+
+
+def memberships(x: np.ndarray, centres: np.ndarray, half_width: float) -> np.ndarray:
+    """Triangular membership degrees of ``x`` in each term, shape ``x.shape + (7,)``."""
+    return np.clip(1.0 - np.abs(np.asarray(x)[..., None] - centres) / half_width, 0.0, 1.0)
+
+
+def centroid(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Centre of gravity (trapezoidal) of the membership functions ``y[..., :]`` over the grid ``x``."""
+    w = np.full(x.shape, x[1] - x[0])
+    w[0] = w[-1] = 0.5 * (x[1] - x[0])
+    area = (y * w).sum(axis=-1)
+    return (y * (w * x)).sum(axis=-1) / np.maximum(area, 1e-300)
+
+
+def mamdani(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Crisp (unrounded) output in ``[-3, 3]`` of the fuzzy system at scaled inputs ``x, y`` (same shape)."""
+    x, y = np.broadcast_arrays(np.clip(np.asarray(x, float), -1, 1), np.clip(np.asarray(y, float), -1, 1))
+    mx = memberships(x, IN_CENTRES, 1.0 / 3.0)  # (..., 7)
+    my = memberships(y, IN_CENTRES, 1.0 / 3.0)
+    fire = np.minimum(mx[..., :, None], my[..., None, :])  # (..., 7, 7) rule strengths
+    rules = rule_table()
+    alpha = np.stack([np.where(rules == o, fire, 0.0).max(axis=(-2, -1)) for o in range(7)], axis=-1)
+    u = np.linspace(-3.0, 3.0, N_OUT)
+    mu_out = memberships(u, OUT_CENTRES, 1.0)  # (N_OUT, 7)
+    agg = np.zeros(x.shape + (N_OUT,))
+    for o in range(7):  # min implication, max aggregation
+        np.maximum(agg, np.minimum(alpha[..., o, None], mu_out[:, o]), out=agg)
+    return centroid(u, agg)
+
+
+@lru_cache(maxsize=1)
+def _surface() -> np.ndarray:
+    g = np.linspace(-1.0, 1.0, GRID)
+    x, y = np.meshgrid(g, g, indexing="ij")
+    out = np.empty((GRID, GRID))
+    for r in range(0, GRID, 20):  # rows in chunks keep the (.., N_OUT) array small
+        out[r:r + 20] = mamdani(x[r:r + 20], y[r:r + 20])
+    lv = np.clip(np.rint(out), -3, 3).astype(np.int64)
+    lv.setflags(write=False)
+    return lv
+
+
+def surface() -> np.ndarray:
+    """Levels on the grid: ``surface()[i, j]`` at ``x = -1 + 2 i / (GRID-1)``, ``y`` likewise (read-only)."""
+    return _surface()
+
+
+def lookup(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Level at scaled inputs ``x, y`` from the nearest grid point of :func:`surface`."""
+    h = 0.5 * (GRID - 1)
+    i = np.rint((np.clip(x, -1.0, 1.0) + 1.0) * h).astype(np.int64)
+    j = np.rint((np.clip(y, -1.0, 1.0) + 1.0) * h).astype(np.int64)
+    return _surface()[i, j]
+
+
+@dataclass(frozen=True)
+class FuzzyParams:
+    """Free constants of the fuzzy PI (all ours, all tuned).  Fields may be per-row arrays."""
+
+    e_scale: float = 6.0  # [km/h] slide error mapped to +-1 (NB/PB)
+    de_scale: float = 1.5  # [km/h per cycle] error difference mapped to +-1
+    c_t: float = 3.0  # [km/h] floor of the slide target
+    q_t: float = 0.06  # [-] slide target slope: sigma_target = max(c_t, q_t * v_ref)
+    a_dec: float = 2.0  # [m/s^2] reference-speed estimator, model.md §10
+    a_acc: float = 0.5  # [m/s^2]
+
+    def to_dict(self) -> dict:
+        """Plain dict (JSON)."""
+        return {k: float(v) for k, v in asdict(self).items()}
+
+
+class Fuzzy(Controller):
+    """Mamdani fuzzy PI WSP per axle, run time by the precomputed control surface.
+
+    Attributes after :meth:`act`: ``e`` and ``de`` [km/h, km/h per cycle].
+    """
+
+    name = "fuzzy"
+
+    def __init__(self, params: FuzzyParams | None = None):
+        self.params = params or FuzzyParams()
+        _surface()
+
+    def reset(self, n: int, n_axles: int, seed: int | None = None) -> None:
+        """Start ``n`` new runs."""
+        super().reset(n, n_axles, seed)
+        p = self.params
+        self.ref = RefSpeed(p.a_dec, p.a_acc)
+        self.ref.reset(n)
+        self._k = [column(v, n) for v in (p.e_scale, p.de_scale, p.c_t, p.q_t)]
+        self.e = np.zeros((n, n_axles))
+        self.de = np.zeros((n, n_axles))
+        self.fresh = np.ones(n, dtype=bool)
+
+    def reset_some(self, mask: np.ndarray) -> None:
+        """Restart the runs in ``mask``."""
+        m = np.asarray(mask, dtype=bool)
+        self.ref.reset_some(m)
+        self.fresh |= m
+
+    def act(self, obs: EcuObs) -> np.ndarray:
+        """Levels from the control surface at the scaled slide error and its difference."""
+        e_scale, de_scale, c_t, q_t = self._k
+        v_ref = self.ref.update(obs)
+        sigma = (v_ref[:, None] - obs.v_meas) / KMH
+        target = np.maximum(c_t, q_t * (v_ref[:, None] / KMH))
+        e = target - sigma
+        de = np.where(self.fresh[:, None], 0.0, e - self.e)
+        self.e, self.de = e, de
+        self.fresh[:] = False
+        return lookup(e / e_scale, de / de_scale)

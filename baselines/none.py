@@ -1,0 +1,19 @@
+"""No WSP (controllers.md §1): level +3 on every axle at every cycle.
+
+The lower bound; shows what the wheels do unprotected (seed 002 §2: locking,
+longer stops).  It reads nothing and has no constants; the class lives in
+:mod:`baselines.base` as :class:`~baselines.base.NoWsp`.
+
+>>> import numpy as np
+>>> from envs.plant import RunSpec
+>>> from envs.simulate import simulate
+>>> tr = simulate(RunSpec(v0_kmh=120, condition="low"), controller=NoWsp())[0]
+>>> bool(tr.lock_time_30_s.max() > 1.0)
+True
+"""
+
+from __future__ import annotations
+
+from .base import NoWsp
+
+__all__ = ["NoWsp"]

@@ -1,0 +1,68 @@
+"""The named baselines and their tuned constants (controllers.md §1-4).
+
+:data:`CONTROLLERS` maps ``"none"``, ``"msg1"``, ``"fuzzy"`` and ``"oracle"``
+to factories; each factory builds its controller with the constants that
+:mod:`baselines.tune` recorded in ``baselines/data/tuned.json`` (the initial
+constants of controllers.md where that file has none).
+``python -m envs.simulate --controller msg1`` looks the name up here.
+
+>>> sorted(CONTROLLERS)
+['fuzzy', 'msg1', 'none', 'oracle']
+>>> CONTROLLERS["msg1"]().name
+'msg1'
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import fields
+from pathlib import Path
+
+from .base import Controller, NoWsp
+from .fuzzy import Fuzzy, FuzzyParams
+from .msg1 import Msg1, Msg1Params
+from .oracle import Oracle, OracleParams
+
+TUNED_PATH = Path(__file__).with_name("data") / "tuned.json"
+
+#: Parameter dataclass of each tunable baseline.
+PARAMS = {"msg1": Msg1Params, "fuzzy": FuzzyParams, "oracle": OracleParams}
+
+
+def load_tuned(path: Path | str | None = None) -> dict:
+    """Return the contents of ``tuned.json`` (empty dict when there is none)."""
+    p = Path(path) if path is not None else TUNED_PATH
+    if not p.exists():
+        return {}
+    return json.loads(p.read_text())
+
+
+def load_params(name: str, path: Path | str | None = None):
+    """Return the tuned parameter dataclass of baseline ``name`` (defaults where untuned)."""
+    cls = PARAMS[name]
+    entry = load_tuned(path).get("controllers", {}).get(name, {})
+    values = entry.get("params", {})
+    names = {f.name for f in fields(cls)}
+    bad = sorted(set(values) - names)
+    if bad:
+        raise ValueError(f"{TUNED_PATH.name}: {name} has unknown constant(s) {bad}; expected some of {sorted(names)}")
+    return cls(**values)
+
+
+def make(name: str, path: Path | str | None = None) -> Controller:
+    """Build baseline ``name`` with its tuned constants."""
+    if name == "none":
+        return NoWsp()
+    if name == "msg1":
+        return Msg1(load_params("msg1", path))
+    if name == "fuzzy":
+        return Fuzzy(load_params("fuzzy", path))
+    if name == "oracle":
+        return Oracle(load_params("oracle", path))
+    raise ValueError(f"unknown baseline {name!r}; expected one of {sorted(CONTROLLERS)}")
+
+
+CONTROLLERS: dict[str, Callable[[], Controller]] = {
+    name: (lambda name=name: make(name)) for name in ("none", "msg1", "fuzzy", "oracle")
+}

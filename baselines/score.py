@@ -1,0 +1,137 @@
+"""The tuning score of the baselines and the lean batched rollout it is computed from.
+
+:func:`rollout` runs a :class:`baselines.base.Controller` over one
+:class:`envs.plant.Plant` (many rows) to the end and keeps only totals (no
+per-cycle trace), so that a whole CMA population times the tuning set fits in
+one plant.  Its totals equal those of :func:`envs.simulate.simulate`
+(``tests/test_baselines.py`` checks it).
+
+:func:`score` is the one definition of what tuning minimises (lower is
+better), per run ``k`` of the tuning set, against no WSP on the same run::
+
+    J = mean_stop( s_k / s_none_k )                       distance, stop runs only
+      + W_LOCK  * mean( sum_i lock_i )                     [axle-s] lock above 30 km/h
+                                                           (drag runs: any lock)
+      + W_SLIDE * mean( sum_i t(v - omega_i r > SLIDE_LIMIT_KMH) )   [axle-s] wheel protection
+      + W_AIR   * mean( air_k / air_none_k )               relative air (model.md §11)
+      + W_UNFINISHED * share of stop runs not at standstill within the time limit
+
+The weights are ours: one axle-second of lock above 30 km/h costs as much
+as a stop 100 % longer (locks are what the suite fails on, suite.md §2); a
+slide speed above 30 km/h (tread damage risk, suite.md §3) costs a tenth of
+that; air is a tie-breaker (relative air 3 costs as much as 1.5 % distance).
+
+>>> from envs.plant import Plant, RunSpec
+>>> from baselines.base import NoWsp
+>>> tot = rollout(Plant.build([RunSpec(v0_kmh=50, condition="dry")]), NoWsp())
+>>> 60 < float(tot.stop_m[0]) < 90 and bool(tot.finished[0])
+True
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .base import Controller, EcuObs
+
+KMH = 1.0 / 3.6
+W_LOCK = 1.0  # [1 / axle-s] lock above 30 km/h
+W_SLIDE = 0.1  # [1 / axle-s] slide speed above SLIDE_LIMIT_KMH
+W_AIR = 0.005  # [-] per unit of relative air
+W_UNFINISHED = 2.0  # [-] per unfinished stop (share)
+SLIDE_LIMIT_KMH = 30.0  # [km/h] wheel-protection limit on the slide speed v - omega r (suite.md §3)
+GM_SPEED_KMH = 60.0  # [km/h] GM counts from brake onset down to this speed (suite.md §3, seed 004 eq. 6)
+GM_SLIDE = 0.10  # [-] GM counts time with slide above this
+MAX_TIME_S = 200.0  # [s] a run still going then is cut and counted unfinished
+
+
+@dataclass
+class Totals:
+    """Whole-run totals of every row of a plant (all per-axle arrays ``(n, n_axles)``)."""
+
+    stop_m: np.ndarray  # [m] stopping distance (distance run when unfinished)
+    time_s: np.ndarray  # [s] braking time
+    finished: np.ndarray  # bool
+    drag: np.ndarray  # bool: drag test
+    lock_s: np.ndarray  # [s] any lock
+    lock30_s: np.ndarray  # [s] lock with the vehicle above 30 km/h
+    slide_hi_s: np.ndarray  # [s] slide speed above SLIDE_LIMIT_KMH (cycle-sampled)
+    gm_hi_s: np.ndarray  # [s] slide above GM_SLIDE while v > GM_SPEED_KMH (cycle-sampled)
+    gm_t_s: np.ndarray  # [s] (n,) time with v > GM_SPEED_KMH
+    air_nl: np.ndarray  # [NL] (n,) whole vehicle
+    vent_slots: np.ndarray  # valve slots in V
+
+    @property
+    def gm_pct(self) -> np.ndarray:
+        """GM per row [%]: mean over axles of the share of time above 60 km/h with slide > 10 %."""
+        return 100.0 * (self.gm_hi_s / np.maximum(self.gm_t_s, 1e-9)[:, None]).mean(axis=1)
+
+
+def rollout(plant, controller: Controller, max_time_s: float = MAX_TIME_S, seed: int | None = None) -> Totals:
+    """Reset ``plant`` and ``controller``, run every row to its end, return the totals.
+
+    Slide-speed and GM times are sampled once per ECU cycle (end-of-cycle
+    values times ``T_c``).
+    """
+    plant.reset()
+    n, nax = plant.n, plant.n_axles
+    controller.reset(n, nax, seed)
+    z = lambda: np.zeros((n, nax))
+    lock, lock30, hi, gm_hi, nvent = z(), z(), z(), z(), z()
+    gm_t, air = np.zeros(n), np.zeros(n)
+    Tc = plant.T_c
+    for _ in range(int(np.ceil(max_time_s / Tc))):
+        if plant.done.all():
+            break
+        active = ~plant.done
+        lv = controller.act(EcuObs.from_plant(plant, privileged=controller.privileged))
+        plant.step(np.asarray(lv, dtype=np.int64))
+        lock += plant.d_lock_time
+        lock30 += plant.d_lock_time_30
+        nvent += plant.d_vent_slots
+        air += plant.d_air.sum(axis=1)
+        v = plant.v[:, None]
+        act = active[:, None]
+        hi += Tc * (act & (v - plant.wheel_speed > SLIDE_LIMIT_KMH * KMH))
+        fast = active & (plant.v > GM_SPEED_KMH * KMH)
+        gm_t += Tc * fast
+        gm_hi += Tc * (fast[:, None] & (plant.slide > GM_SLIDE))
+    done = plant.done.copy()
+    drag = np.array([r.kind == "drag" for r in plant.runs])
+    return Totals(stop_m=np.where(done, plant.stop_distance, plant.x), time_s=np.where(done, plant.stop_time, plant.t),
+                  finished=done, drag=drag, lock_s=lock, lock30_s=lock30, slide_hi_s=hi, gm_hi_s=gm_hi,
+                  gm_t_s=gm_t, air_nl=air, vent_slots=nvent)
+
+
+def score_parts(tot: Totals, ref: Totals) -> dict[str, np.ndarray]:
+    """Per-run terms of :func:`score` (before the weights), each ``(n,)``; ``ref`` is no WSP on the same runs."""
+    stop = ~tot.drag
+    dist = np.where(stop, tot.stop_m / np.maximum(ref.stop_m, 1e-9), np.nan)
+    lock = np.where(stop, tot.lock30_s.sum(axis=1), tot.lock_s.sum(axis=1))
+    return {"distance": dist, "lock": lock, "slide": tot.slide_hi_s.sum(axis=1),
+            "air": tot.air_nl / np.maximum(ref.air_nl, 1e-9),
+            "unfinished": np.where(stop, (~tot.finished).astype(float), np.nan)}
+
+
+def score(tot: Totals, ref: Totals) -> dict[str, float]:
+    """Return the tuning score ``J`` (key ``"score"``, lower is better) and its weighted terms."""
+    p = score_parts(tot, ref)
+    terms = {"distance": float(np.nanmean(p["distance"])),
+             "lock": W_LOCK * float(p["lock"].mean()),
+             "slide": W_SLIDE * float(p["slide"].mean()),
+             "air": W_AIR * float(p["air"].mean()),
+             "unfinished": W_UNFINISHED * float(np.nanmean(p["unfinished"]))}
+    return {"score": sum(terms.values()), **terms}
+
+
+def block_scores(tot: Totals, ref: Totals, blocks: int) -> list[dict[str, float]]:
+    """:func:`score` of each of ``blocks`` equal consecutive blocks of rows (one candidate each)."""
+    n = len(tot.stop_m) // blocks
+    out = []
+    for b in range(blocks):
+        sl = slice(b * n, (b + 1) * n)
+        part = Totals(**{k: getattr(tot, k)[sl] for k in tot.__dataclass_fields__})
+        out.append(score(part, ref))
+    return out
