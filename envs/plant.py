@@ -28,6 +28,8 @@ from .layout import (NOA, NOV, NSA, NSV, OA_AIR, OA_DVMAX, OA_EBRAKE, OA_ESLIDE,
 from .params import KMH, ModelConfig
 from .rail import Contamination, condition
 
+SERIAL_MAX = 64  # batches up to this size step in the calling thread
+
 
 @dataclass(frozen=True)
 class RunSpec:
@@ -69,6 +71,8 @@ class Plant:
         self.T_s = ns * self.dt
         self.TR = np.zeros((N, nc // ns if trace else 1, TR_FIXED + 2 * nax))
         self._levels = np.zeros((N, nax), dtype=np.int64)
+        # Small batches stay in the calling thread: waking threads costs more than they save.
+        self._step = kernel.step_cycle if N > SERIAL_MAX else kernel.step_cycle_serial
 
     @classmethod
     def build(cls, runs: Sequence[RunSpec], configs: Sequence[ModelConfig] | ModelConfig | None = None,
@@ -109,8 +113,8 @@ class Plant:
         if lv.size and (lv.min() < -3 or lv.max() > 3):
             raise ValueError(f"levels must lie in -3..3, got {int(lv.min())}..{int(lv.max())}")
         self._levels[...] = lv
-        kernel.step_cycle(self.P, self.AX, self.SEG, self.FOU, self.SV, self.SA, self.RE,
-                          self.RT, self.RC, self._levels, self.OV, self.OA, self.TR, self.trace)
+        self._step(self.P, self.AX, self.SEG, self.FOU, self.SV, self.SA, self.RE,
+                   self.RT, self.RC, self._levels, self.OV, self.OA, self.TR, self.trace)
 
     # --- what the ECU sees (model.md §10) ---------------------------------------
     @property

@@ -1,0 +1,72 @@
+"""Kernel throughput: env-steps per second at N = 1, 64, 4096, against CartPole in the same run.
+
+One env-step = one 100 ms ECU cycle of one vehicle (100 physics steps of 1 ms),
+base model with ``adhesion_recovery`` on, coach on ``low`` with smooth noise,
+no WSP.  Gymnasium's ``CartPole-v1`` ``step()`` time is printed alongside so
+that the figures can be compared as ratios on a noisy machine.
+
+    python bench/bench_kernel.py [--cycles 40] [--sizes 1,64,4096]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gymnasium as gym
+import numpy as np
+
+from envs.params import ModelConfig
+from envs.plant import Plant, RunSpec
+from envs.rail import condition
+
+
+def cartpole_step_us(n: int = 20_000) -> float:
+    """Mean time of one ``CartPole-v1`` step [us] (reset when done)."""
+    env = gym.make("CartPole-v1")
+    env.reset(seed=0)
+    a = env.action_space.sample()
+    t0 = time.perf_counter()
+    for _ in range(n):
+        _, _, term, trunc, _ = env.step(a)
+        if term or trunc:
+            env.reset()
+    return (time.perf_counter() - t0) / n * 1e6
+
+
+def kernel_rate(N: int, cycles: int) -> float:
+    """Env-steps per second of the bare kernel for N vehicles (all running)."""
+    cond = condition("low").with_noise(0.05, 10.0, seed=1)
+    cfg = ModelConfig(effects=frozenset({"adhesion_recovery"}))
+    plant = Plant.build([RunSpec(v0_kmh=160.0, condition=cond)] * N, cfg)
+    lv = np.full((N, plant.n_axles), 3, dtype=np.int64)
+    plant.reset()
+    plant.step(lv)  # compile / warm
+    best = 0.0
+    for _ in range(3):
+        plant.reset()
+        t0 = time.perf_counter()
+        for _ in range(cycles):
+            plant.step(lv)
+        el = time.perf_counter() - t0
+        assert not plant.done.any(), "benchmark runs must not end inside the timed window"
+        best = max(best, N * cycles / el)
+    return best
+
+
+def main() -> None:
+    """Print the figures."""
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--cycles", type=int, default=40)
+    ap.add_argument("--sizes", default="1,64,4096")
+    a = ap.parse_args()
+    cp = cartpole_step_us()
+    print(f"CartPole-v1 step: {cp:.2f} us  ({1e6 / cp / 1e6:.3f} M steps/s)")
+    for N in (int(s) for s in a.sizes.split(",")):
+        r = kernel_rate(N, a.cycles)
+        print(f"kernel N={N:5d}: {r / 1e6:7.3f} M env-steps/s  ({1e6 / r:8.3f} us per env-step, "
+              f"{r * cp / 1e6:6.1f}x CartPole steps/s)")
+
+
+if __name__ == "__main__":
+    main()
