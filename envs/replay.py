@@ -1,0 +1,192 @@
+"""Replay a recorded run open loop on the model and print the EN 15595 validation metrics.
+
+``python -m envs.replay RUN.csv [--effects a,b|none] [--effect-params FILE] [--json]``
+
+The recorded test (sidecar: preset and ``vehicle_overrides``, ``v0_kmh``,
+brake mode, gradient, condition, kind ``stop`` or ``drag``) is simulated with
+the recorded ``cmd`` levels applied open loop: ECU cycle ``k`` gets the
+command in force at ``t = k T_c``, i.e. that of the last recorded sample with
+``t <= k T_c + CMD_TOL_S``; before the first sample and without ``cmd``
+columns every axle gets +3 (no WSP); past the recording the last command is
+held.  The simulation is traced at the sensor rate and compared with the
+recording by :func:`envs.validation.validate`.
+
+Choices:
+
+- ``--effects`` names exactly the effects that are on (default: the nominal
+  model of model.md §9; ``none``: the base model);
+- a recording with ``condition: null`` (adhesion not known) is replayed on
+  :data:`DEFAULT_CONDITION` (``low``, the suite's wet-rail condition), and the
+  output says so (``condition_assumed: true`` and a ``note``);
+- ``--effect-params FILE`` (YAML or JSON mapping): for now only
+  ``adhesion_recovery: {t_rest, E_min, E_lim}`` (model.md §7) may be set; the
+  other effects' parameters arrive with their effects;
+- exit status 0 whenever the replay ran (``validated`` says whether it
+  passed), 2 for a bad file or bad arguments (message on stderr).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Iterable, Sequence
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from .effects import parse_effects
+from .params import ModelConfig, RecoveryParams
+from .plant import Plant
+from .recorded import RecordedRun, RecordedRunError, from_trace, read_run
+from .simulate import DEFAULT_MAX_TIME_S, run_plant
+
+DEFAULT_CONDITION = "low"  # suite.md §1: what an unknown adhesion is replayed on
+CMD_TOL_S = 1e-4  # [s] a sample this close after k T_c still counts as "at" k T_c
+RECOVERY_KEYS = ("t_rest", "E_min", "E_lim")  # RecoveryParams fields --effect-params may set
+
+
+def cmd_schedule(run: RecordedRun, T_c: float, n_cycles: int) -> np.ndarray:
+    """Levels ``(n_cycles, n_axles)`` per ECU cycle: the recorded cmd in force at ``k T_c``."""
+    if run.cmd is None:
+        return np.full((n_cycles, run.n_axles), 3, dtype=np.int64)
+    tk = np.arange(n_cycles) * T_c  # [s]
+    idx = np.searchsorted(run.t, tk + CMD_TOL_S, side="right") - 1
+    out = run.cmd[np.clip(idx, 0, len(run.t) - 1)].astype(np.int64)
+    out[idx < 0] = 3
+    return out
+
+
+def load_effect_params(path: str | Path | None) -> dict:
+    """Read an ``--effect-params`` file (YAML or JSON mapping); ``None`` gives ``{}``."""
+    if path is None:
+        return {}
+    import yaml
+
+    try:
+        d = yaml.safe_load(Path(path).read_text())
+    except (OSError, yaml.YAMLError) as e:
+        raise ValueError(f"--effect-params {path}: {e}") from None
+    if d is None:
+        return {}
+    if not isinstance(d, dict):
+        raise ValueError(f"--effect-params {path}: expected a mapping of effect name to parameters")
+    return d
+
+
+def recovery_params(effect_params: dict, effects: Iterable[str], base: RecoveryParams) -> RecoveryParams:
+    """Return ``base`` with the ``adhesion_recovery`` entries of ``effect_params``; refuse any other key."""
+    other = sorted(set(effect_params) - {"adhesion_recovery"})
+    if other:
+        raise ValueError(f"--effect-params: parameters for {other} are not accepted yet: effect parameters "
+                         f"arrive with the effects issue; only adhesion_recovery {list(RECOVERY_KEYS)} can be set")
+    rp = effect_params.get("adhesion_recovery")
+    if not rp:
+        return base
+    if "adhesion_recovery" not in effects:
+        raise ValueError("--effect-params: adhesion_recovery parameters given but the effect is off")
+    if not isinstance(rp, dict) or set(rp) - set(RECOVERY_KEYS):
+        raise ValueError(f"--effect-params: adhesion_recovery takes some of {list(RECOVERY_KEYS)}, got {rp!r}")
+    for k, val in rp.items():
+        if isinstance(val, bool) or not isinstance(val, (int, float)) or not (math.isfinite(val) and val > 0):
+            raise ValueError(f"--effect-params: adhesion_recovery.{k}={val!r} must be a positive number")
+    out = replace(base, **{k: float(v) for k, v in rp.items()})
+    if out.E_lim <= out.E_min:
+        raise ValueError(f"--effect-params: adhesion_recovery E_lim={out.E_lim} must exceed E_min={out.E_min}")
+    return out
+
+
+def config_for(run: RecordedRun, effects=None, effect_params: dict | None = None) -> ModelConfig:
+    """Build the model configuration a replay of ``run`` uses (its vehicle, the chosen effects)."""
+    eff = parse_effects(effects)
+    base = ModelConfig(vehicle=run.meta.vehicle_params(), effects=eff)
+    return replace(base, recovery=recovery_params(effect_params or {}, eff, base.recovery))
+
+
+def simulate_recorded(run: RecordedRun, cfg: ModelConfig, condition_default: str = DEFAULT_CONDITION,
+                      max_time_s: float = DEFAULT_MAX_TIME_S) -> RecordedRun:
+    """Simulate ``run``'s test with its cmd open loop; the result as a :class:`RecordedRun`."""
+    plant = Plant.build([run.run_spec(condition_default)], cfg, trace=True)
+    sched = cmd_schedule(run, plant.T_c, int(np.ceil(max_time_s / plant.T_c)) + 1)
+
+    def levels(_plant: Plant, cycle: int) -> np.ndarray:
+        return sched[min(cycle, len(sched) - 1)][None, :]
+
+    trace = run_plant(plant, levels, max_time_s=max_time_s)[0]
+    return from_trace(trace, run.meta)
+
+
+def _clean(x):
+    """JSON-safe copy: non-finite floats become ``None``, numpy scalars plain Python."""
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+def replay(run: RecordedRun, effects=None, effect_params: dict | None = None,
+           condition_default: str = DEFAULT_CONDITION) -> dict:
+    """Replay ``run`` open loop with ``effects`` (``None`` = nominal) and return the validation metrics.
+
+    The dict has the keys of :func:`envs.validation.validate` plus ``file``,
+    ``test``, ``vehicle``, ``effects``, ``condition``, ``condition_assumed``
+    and ``note`` (null unless the condition was assumed).
+    """
+    from .validation import validate
+
+    cfg = config_for(run, effects, effect_params)
+    sim = simulate_recorded(run, cfg, condition_default)
+    assumed = run.meta.condition is None
+    cond = condition_default if assumed else run.meta.condition
+    head = {"file": str(run.path) if run.path else None, "test": run.meta.test, "vehicle": run.meta.vehicle,
+            "effects": sorted(cfg.effects), "condition": cond, "condition_assumed": assumed,
+            "note": (f"adhesion condition unknown (null in the sidecar): replayed on {cond!r}" if assumed else None),
+            "cmd_recorded": run.cmd is not None}
+    return _clean({**head, **validate(run, sim)})
+
+
+SUMMARY_KEYS = ("file", "test", "effects", "condition", "note", "distance_real_m", "distance_sim_m",
+                "distance_error_pct", "speed_error_max_kmh", "as_error_pct", "as_error_checked_pct",
+                "distance_theory_m", "dry_error_pct", "validated")
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    if isinstance(v, list):
+        return "[" + ", ".join("-" if x is None else _fmt(x) for x in v) + "]"
+    return str(v)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command line: replay one recorded run, print its validation metrics (text or ``--json``)."""
+    ap = argparse.ArgumentParser(prog="python -m envs.replay", description=__doc__.split("\n\n")[0])
+    ap.add_argument("run", help="recorded run: NAME.csv or NAME.parquet with NAME.json beside it")
+    ap.add_argument("--effects", default=None, help="effects on, comma-separated, or 'none' (default: nominal)")
+    ap.add_argument("--effect-params", default=None, help="YAML/JSON file of effect parameters")
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    a = ap.parse_args(argv)
+    try:
+        run = read_run(a.run)
+        out = replay(run, a.effects, load_effect_params(a.effect_params))
+    except (RecordedRunError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if a.json:
+        print(json.dumps(out))
+    else:
+        for k in SUMMARY_KEYS:
+            if out.get(k) is not None:
+                print(f"{k:>22}: {_fmt(out[k])}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
