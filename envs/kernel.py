@@ -9,7 +9,8 @@ layout and indices: :mod:`envs.layout`.
 Integration (why it is stable down to standstill at dt = 1 ms):
 
 - pressures: the exact exponential update over ``dt`` with ``p_in`` held
-  (model.md §3);
+  at its mid-step value (model.md §3; the mid-step value makes the fill
+  second-order accurate in ``dt``);
 - wheels: semi-implicit Euler, the adhesion force linearised in ``omega``
   (only its stabilising slope ``max(dF/dw, 0)`` enters, so the unstable side
   of the creep curve is integrated explicitly and cannot blow up); the
@@ -24,7 +25,7 @@ of a cycle a block's state is copied into axle-major scratch arrays so that
 every physics step runs branch-free loops over the block's vehicles, which
 LLVM vectorises.  ``exp`` and ``atan`` in those loops are the polynomial
 :func:`exp_neg` and :func:`atan_pos` (libm calls do not vectorise); their
-errors are below 2e-12 (relative) and 1e-15 (absolute).  Results of a vehicle
+errors are below 3e-12 (relative) and 1e-14 (absolute).  Results of a vehicle
 do not depend on the block it is in: every operation is element-wise.
 """
 
@@ -56,7 +57,7 @@ TWO_OVER_PI = 2.0 / math.pi
 NO_CELL = -1.0e18  # ring-buffer id of a slot that holds no cell yet
 BLOCK = 64  # vehicles per block of the vectorised loops
 
-_JIT = dict(cache=True, error_model="numpy", fastmath={"nsz", "arcp", "contract", "reassoc"})
+_JIT = dict(cache=True, error_model="numpy")  # no fastmath: vector and scalar paths must agree bit for bit
 
 # Taylor coefficients 1/n! and (-1)^n/(2n+1) of the polynomial exp and atan.
 _E = (1.0, 1.0, 0.5, 0.16666666666666666, 0.041666666666666664, 0.008333333333333333,
@@ -180,6 +181,20 @@ def cleaned_mu(mu_min, mu_max, E, E_min, inv_dE):
 
 
 @njit(inline="always", **_JIT)
+def clamp_force(N_prev, p, A_k, F_f, n_apply, n_release, hysteresis):
+    """Clamping force [N] after pressure ``p`` [Pa] (model.md §5, seed 002 eqs. 5-6).
+
+    Piston force ``F_c = max(0, p A_k - F_f)``; with ``hysteresis`` the force
+    moves only when pushed by the apply ray ``F_c * n_apply`` or the release
+    ray ``F_c * n_release`` (play operator), else it is the apply ray.
+    """
+    Fc = max(0.0, p * A_k - F_f)
+    n_app = Fc * n_apply
+    n_hyst = min(max(N_prev, n_app), Fc * n_release)
+    return n_hyst if hysteresis > 0.0 else n_app
+
+
+@njit(inline="always", **_JIT)
 def valve_state(level, phase):
     """Valve state (1 F, 0 H, -1 V) of ``level``'s pattern at slot ``phase`` (model.md §4).
 
@@ -239,8 +254,10 @@ NWB = NW * BLOCK  # scratch floats per axle
 (U_X, U_V, U_PIN, U_ACT, U_SUMF, U_VNEW, U_M, U_R, U_J, U_AF, U_AV, U_AIN, U_DEC, U_OWNG,
  U_PMAX, U_AK, U_FF, U_NAPP, U_NREL, U_TQ, U_AIRG, U_CEPS, U_VEPS, U_A, U_EMIN, U_ELIM, U_DXC,
  U_MUMAX, U_C0, U_C1, U_C2, U_FGRAD, U_TWD, U_WDREL, U_REC, U_HYST, U_DRAG, U_DRAGN, U_TREST,
- U_ERES, U_EGRAD, U_DX, U_NTR, U_STEP, U_IM, U_JDT, U_IVV, U_IDE, U_IDX) = (f * BLOCK for f in range(49))
-NU = 49  # U_IM 1/m, U_JDT J/dt, U_IVV 1/max(v, v_eps), U_IDE 1/(E_lim - E_min), U_IDX 1/dx_c
+ U_ERES, U_EGRAD, U_DX, U_NTR, U_STEP, U_IM, U_JDT, U_IVV, U_IDE, U_IDX, U_AINH) = (
+    f * BLOCK for f in range(50))
+NU = 50  # U_IM 1/m, U_JDT J/dt, U_IVV 1/max(v, v_eps), U_IDE 1/(E_lim - E_min), U_IDX 1/dx_c,
+#          U_AINH exp(-dt / (2 tau_in))
 
 _SA_TO_W = ((SA_OM, W_OM), (SA_P, W_P), (SA_N, W_N), (SA_EOWN, W_EOWN), (SA_EOTH, W_EOTH),
             (SA_DEP, W_DEP), (SA_ARC, W_ARC), (SA_TNOF, W_TNOF), (SA_WD, W_WD), (SA_LEVEL, W_LEVEL),
@@ -265,6 +282,7 @@ def _load_block(k0, nb, P, AX, SV, SA, levels, W, U):
         U[U_AF + j] = math.exp(-dt / Pk[P_TF])
         U[U_AV + j] = math.exp(-dt / Pk[P_TV])
         U[U_AIN + j] = math.exp(-dt / Pk[P_TAU_IN])
+        U[U_AINH + j] = math.exp(-0.5 * dt / Pk[P_TAU_IN])
         dec = math.exp(-dt / Pk[P_TREST])
         U[U_DEC + j] = dec
         U[U_OWNG + j] = Pk[P_TREST] * (1.0 - dec)  # [s] E_own's response to e held over dt
@@ -342,7 +360,7 @@ def _physics_step(nb, nax, dt, nv, W, U):
             wd = 1.0 if (W[o + W_TNOF + j] > U[U_TWD + j] or W[o + W_WD + j] > 0.0) else 0.0  # EN 15595 §5.1.4
             state = 1.0 if wd > 0.0 else valve
             p_old = W[o + W_P + j]
-            p_in = U[U_PIN + j]
+            p_in = U[U_PMAX + j] - (U[U_PMAX + j] - U[U_PIN + j]) * U[U_AINH + j]  # held at mid-step
             p_new = (p_in + (p_old - p_in) * U[U_AF + j]) if state > 0.0 else (
                 p_old * U[U_AV + j] if state < 0.0 else p_old)
             p_new = p_new if act else p_old
@@ -351,10 +369,8 @@ def _physics_step(nb, nax, dt, nv, W, U):
             W[o + W_WD + j] = 0.0 if p_new >= U[U_WDREL + j] * p_in else wd
             W[o + W_AIR + j] += max(p_new - p_old, 0.0) * U[U_AIRG + j]
             W[o + W_P + j] = p_new
-            Fc = max(0.0, p_new * U[U_AK + j] - U[U_FF + j])
-            n_app = Fc * U[U_NAPP + j]
-            n_hyst = min(max(W[o + W_N + j], n_app), Fc * U[U_NREL + j])  # play operator, seed 002 eqs. 5-6
-            Ncl = n_hyst if U[U_HYST + j] > 0.0 else n_app
+            Ncl = clamp_force(W[o + W_N + j], p_new, U[U_AK + j], U[U_FF + j], U[U_NAPP + j],
+                              U[U_NREL + j], U[U_HYST + j])
             W[o + W_N + j] = Ncl
             W[o + W_MB + j] = Ncl * U[U_TQ + j]  # seed 002 eq. 7
             muc = W[o + W_MUC + j]
