@@ -1,0 +1,204 @@
+"""The episode core shared by the single env and the native vector env.
+
+:class:`EpisodeBatch` holds one :class:`~envs.plant.Plant` of ``n`` rows and
+everything an env adds to it: the per-row run conditions, the observation
+buffer (:mod:`envs.observation`), the reward parts (:mod:`envs.reward`) and
+the per-row normalisations.  Resetting rows redraws their runs with their own
+generators and rewrites their parameter rows in place; a step is one kernel
+call for all rows plus one numba call each for the reward and the
+observation, so the single env (``n = 1``) and the vector env compute the
+same numbers the same way and a step allocates nothing but what it returns.
+
+>>> import numpy as np
+>>> b = EpisodeBatch(2, conditions="low")
+>>> b.reset_rows(np.ones(2, bool), [np.random.default_rng(0), np.random.default_rng(1)])
+>>> b.set_levels(np.full((2, 4), 6)); b.step()
+>>> b.obs.shape, bool(np.all(b.reward < 0))
+((2, 27), True)
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from . import kernel
+from .conditions import make_conditions
+from .effects import parse_effects
+from .layout import (
+    OA_MU,
+    OA_PSI,
+    OA_SLIDE,
+    OA_WDON,
+    P_PMAX,
+    P_R,
+    SA_LEVEL,
+    SA_MUC,
+    SA_OM,
+    SA_P,
+    SA_PHASE,
+    SV_DONE,
+    SV_STEP,
+    SV_V,
+    SV_X,
+    pack_vehicle,
+)
+from .observation import bounds, obs_size, write_obs
+from .params import KMH, ModelConfig
+from .params import preset as get_preset
+from .plant import Plant, RunSpec
+from .reward import PARTS, RewardConfig, air_ref, compute_reward, distance_ref
+
+OBS_MODES = ("ecu", "privileged")
+
+
+def reward_config(reward) -> RewardConfig:
+    """Build a :class:`RewardConfig` from ``None``, a config, or a dict of weights and limit fields."""
+    if reward is None:
+        return RewardConfig()
+    if isinstance(reward, RewardConfig):
+        return reward
+    if isinstance(reward, dict):
+        d = dict(reward)
+        limits = {k: d.pop(k) for k in ("s_lim", "dv_floor_kmh", "dv_cap_kmh") if k in d}
+        weights = d.pop("weights", None)
+        if weights is None:
+            weights = d
+        elif d:
+            raise ValueError(f"reward: unknown key(s) {sorted(d)} next to 'weights'")
+        return RewardConfig.from_weights(weights, **limits)
+    raise ValueError(f"reward: {reward!r}: expected None, a RewardConfig or a dict of weights")
+
+
+class EpisodeBatch:
+    """``n`` braking episodes over one plant: reset rows, step all, read obs and rewards."""
+
+    def __init__(self, n: int, preset: str = "coach", conditions=None, obs_mode: str = "ecu",
+                 history: int = 1, reward=None, effects=None):
+        if obs_mode not in OBS_MODES:
+            raise ValueError(f"obs_mode={obs_mode!r}: expected one of {list(OBS_MODES)}")
+        if not (isinstance(history, (int, np.integer)) and 1 <= history <= 64):
+            raise ValueError(f"history={history!r}: expected an integer in 1..64")
+        if not (isinstance(n, (int, np.integer)) and n >= 1):
+            raise ValueError(f"number of envs {n!r}: expected a positive integer")
+        self.n = int(n)
+        self.preset = preset
+        self.vehicle = get_preset(preset)
+        self.conditions = make_conditions(conditions, preset)
+        self.effects = None if effects is None else parse_effects(effects, where="effects")
+        self.obs_mode, self.history = obs_mode, int(history)
+        self.privileged = obs_mode == "privileged"
+        self.reward_cfg = reward_config(reward)
+        self.n_axles = self.vehicle.n_axles
+        cfg0 = ModelConfig(vehicle=self.vehicle)
+        run0 = RunSpec(v0_kmh=min(120.0, self.vehicle.v_max_kmh))
+        self.plant = Plant.build([run0] * self.n, cfg0)
+        self.T_c = self.plant.T_c
+        self.v_scale = 1.1 * self.vehicle.v_max_kmh * KMH
+        self.p_scale = self.vehicle.p_max_R
+        self.obs_low, self.obs_high = bounds(self.n_axles, self.history, self.privileged)
+        self.obs = np.zeros((self.n, obs_size(self.n_axles, self.history, self.privileged)), dtype=np.float32)
+        self.prev = np.zeros((2, self.n, self.n_axles))
+        self.parts = np.zeros((self.n, len(PARTS)))
+        self.reward = np.zeros(self.n)
+        self.dref = np.ones(self.n)
+        self.aref = np.ones(self.n)
+        self.w = self.reward_cfg.weight_vector()
+        self.lim = self.reward_cfg.limits()
+        self.levels = np.full((self.n, self.n_axles), 3, dtype=np.int64)
+        self._all = np.ones(self.n, dtype=np.bool_)
+        self._none = np.zeros(self.n, dtype=np.bool_)
+
+    # --- episodes ---------------------------------------------------------------------
+    def load(self, k: int, run: RunSpec, cfg: ModelConfig) -> None:
+        """Write run ``run`` with model ``cfg`` into row ``k`` (takes effect at the row's reset)."""
+        if self.effects is not None:
+            cfg = replace(cfg, effects=self.effects)
+        if cfg.vehicle.n_axles != self.n_axles or cfg.time != self.plant.configs[k].time:
+            raise ValueError("a row's run must keep the batch's axle count and time steps")
+        p = self.plant
+        P, AX, SEG, FOU = pack_vehicle(cfg, run.v0_kmh, run.mode, run.gradient_permille, run.contamination(),
+                                       run.drag_s if run.kind == "drag" else None)
+        if run.kind not in ("stop", "drag"):
+            raise ValueError(f"run kind {run.kind!r}: expected 'stop' or 'drag'")
+        p.P[k], p.AX[k], p.SEG[k], p.FOU[k] = P, AX, SEG, FOU
+        p.runs[k], p.configs[k] = run, cfg
+        self.dref[k] = distance_ref(run.v0_kmh, run.kind)
+        self.aref[k] = air_ref(self.n_axles, cfg.vehicle.V_c, P[P_PMAX])
+
+    def reset_rows(self, mask: np.ndarray, rngs, runs=None) -> None:
+        """Start new episodes in the rows of ``mask``, each drawn with ``rngs[k]`` (or given in ``runs[k]``)."""
+        idx = np.flatnonzero(mask)
+        for k in idx:
+            run, cfg = runs[k] if runs is not None and runs[k] is not None else self.conditions.draw(rngs[k])
+            self.load(int(k), run, cfg)
+        m = np.asarray(mask, dtype=np.bool_)
+        p = self.plant
+        p.reset(m)
+        p.OA[:, m] = 0.0  # nothing happened yet: no slide, no adhesion used, the rail's mu under each axle
+        p.OA[OA_MU, m] = p.SA[SA_MUC, m]
+        p.OV[m] = 0.0
+        self.prev[0, m] = p.SA[SA_LEVEL, m]
+        self.prev[1, m] = p.SA[SA_PHASE, m]
+        self.parts[m] = 0.0
+        self.reward[m] = 0.0
+        write_obs(p.P, p.SV, p.SA, p.OA, m, m, self.history, self.privileged, self.v_scale, self.p_scale,
+                  self.obs)
+
+    # --- stepping ---------------------------------------------------------------------
+    def set_levels(self, levels: np.ndarray) -> None:
+        """Copy checked integer levels ``(n, n_axles)`` in -3..3 into the level buffer."""
+        self.levels[...] = levels
+
+    def step(self) -> None:
+        """Advance one ECU cycle for every row not yet done (done rows stay as they are, reward 0)."""
+        p = self.plant
+        kernel.step_cycle(p.P, p.AX, p.SEG, p.FOU, p.SV, p.SA, p.RE, p.RT, p.RC, self.levels, p.OV, p.OA,
+                          p.TR, p.trace)
+        compute_reward(p.SV, p.SA, p.OA, p.OV, self.prev, self._all, self.dref, self.aref, self.w, self.lim,
+                       self.T_c, self.parts, self.reward)
+        write_obs(p.P, p.SV, p.SA, p.OA, self._all, self._none, self.history, self.privileged, self.v_scale,
+                  self.p_scale, self.obs)
+
+    @property
+    def done(self) -> np.ndarray:
+        """Rows whose run is over (standstill, or a drag test's time)."""
+        return self.plant.SV[:, SV_DONE] > 0
+
+    def mark_done(self, mask: np.ndarray) -> None:
+        """Stop the rows of ``mask`` (cut by a time limit) so that the kernel no longer steps them."""
+        self.plant.SV[mask, SV_DONE] = 1.0
+
+    # --- info -------------------------------------------------------------------------
+    def info_row(self, k: int) -> dict:
+        """Return the privileged values and reward parts of row ``k`` as a single env's ``info``."""
+        p = self.plant
+        return {
+            "v": float(p.SV[k, SV_V]),
+            "x": float(p.SV[k, SV_X]),
+            "t": float(p.SV[k, SV_STEP] * p.dt),
+            "slide": p.OA[OA_SLIDE, k].copy(),
+            "psi": p.OA[OA_PSI, k].copy(),
+            "mu": p.OA[OA_MU, k].copy(),
+            "pressure": p.SA[SA_P, k].copy(),
+            "wheel_speed": p.SA[SA_OM, k] * p.P[k, P_R],
+            "watchdog": p.OA[OA_WDON, k] > 0,
+            "rewards": dict(zip(PARTS, self.parts[k].tolist())),
+        }
+
+    def info_batch(self) -> dict:
+        """Return the same values for all rows, batched as a Gymnasium vector env's ``info`` (with ``_key`` masks)."""
+        p = self.plant
+        n = self.n
+        parts = self.parts
+        rewards = {}
+        for j, name in enumerate(PARTS):
+            rewards[name] = parts[:, j].copy()
+            rewards["_" + name] = np.ones(n, dtype=np.bool_)
+        info = {"v": p.v.copy(), "x": p.x.copy(), "t": p.t, "slide": p.slide.copy(), "psi": p.psi.copy(),
+                "mu": p.mu.copy(), "pressure": p.pressure.copy(), "wheel_speed": p.wheel_speed,
+                "watchdog": p.watchdog, "rewards": rewards}
+        for key in list(info):
+            info["_" + key] = np.ones(n, dtype=np.bool_)
+        return info

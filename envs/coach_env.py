@@ -1,0 +1,244 @@
+"""The Gymnasium environment ``wsp/Coach-v0``: one braking of a coach, one step per ECU cycle.
+
+A thin layer over :class:`envs.batch.EpisodeBatch` (one row), which holds the
+plant, the observation buffer and the reward parts; the physics is the numba
+kernel of :mod:`envs.kernel`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from numba import njit
+
+from .batch import EpisodeBatch
+from .layout import SV_DONE
+from .reward import PARTS
+
+
+@njit(cache=True)
+def _to_levels(action, out):
+    """Write ``action - 3`` into ``out``; return the index of the first value outside 0..6, or -1."""
+    for i in range(action.shape[0]):
+        a = action[i]
+        if a < 0 or a > 6:
+            return i
+        out[i] = a - 3
+    return -1
+
+
+def check_action(action, n_axles: int) -> np.ndarray:
+    """Return ``action`` as an integer array of shape ``(n_axles,)``; raise ``ValueError`` naming what is wrong."""
+    a = action if type(action) is np.ndarray else np.asarray(action)
+    if a.shape != (n_axles,):
+        raise ValueError(f"action has shape {a.shape}, expected ({n_axles},): one index 0..6 per axle")
+    if a.dtype.kind not in "iu":
+        raise ValueError(f"action has dtype {a.dtype}, expected integers (index k + 3 of level k in -3..3)")
+    return a
+
+
+class CoachEnv(gym.Env):
+    r"""Wheel slide protection of one braked coach: choose a valve level per axle every ECU cycle.
+
+    ## Description
+
+    A railway coach brakes from ``v0`` (brake mode R or P, on a gradient, on
+    a rail whose adhesion the episode draws) until it stands still.  Every ECU
+    cycle (``T_c = 0.1 s``) the agent, acting as the WSP controller, picks for
+    each axle one of the seven pressure-change levels of model.md §4 (P3
+    fill ... U3 vent), each a valve pattern applied one state per valve slot.
+    Braking too hard on low adhesion makes the wheels slide and lock;
+    releasing too much lengthens the stop.  Sliding beyond the adhesion peak
+    cleans the rail (adhesion recovery, model.md §7) and shortens the stop,
+    which the reward allows up to a wheel-protection limit.  The plant is the
+    nominal model of model.md (adhesion recovery and lever hysteresis on).
+
+    ## Action Space
+
+    ``MultiDiscrete([7] * n_axles)``: index ``k + 3`` per axle for level ``k``
+    in -3..3, so ``6`` = P3 (fill), ``5`` = P2 (F H), ``4`` = P1 (F H H),
+    ``3`` = H (hold), ``2`` = U1 (V H H), ``1`` = U2 (V H), ``0`` = U3 (vent).
+    A new level restarts its pattern; ``all 6`` is a plain braking without WSP.
+    The WSP safety timer forces fill after 5 s without it (``info["watchdog"]``).
+    A wrong shape, a non-integer dtype or a value outside 0..6 raises
+    ``ValueError``.
+
+    ## Observation Space
+
+    ``Box(float32)`` of ``history * (6 n + 3)`` values (``+ 4 n + 1`` with
+    ``obs_mode="privileged"``), scaled to about [-1, 1] with finite bounds;
+    the full table with units is in :mod:`envs.observation`:
+
+    | entry (per cycle, newest first) | unit | scaling |
+    |---|---|---|
+    | measured axle speeds ``v_i`` | m/s | / (1.1 V_max) |
+    | axle accelerations ``a_i`` | m/s^2 | / 10 |
+    | relative slide against ``v_ref`` | 1 | as is |
+    | absolute slide ``sigma_i = v_ref - v_i`` | km/h | / 30 |
+    | last level ``k_i`` | 1 | / 3 |
+    | pattern phase | 1 | / 2 |
+    | reference speed ``v_ref`` | m/s | / (1.1 V_max) |
+    | brake demand ``p_in / p_max`` | 1 | as is |
+    | time since brake onset | s | / 100 |
+
+    Privileged mode appends the true vehicle speed, true slides, ``psi``,
+    ``mu`` and cylinder pressures.  ``info`` always carries the privileged
+    values: ``v`` [m/s], ``x`` [m], ``t`` [s], ``slide``, ``psi``, ``mu``,
+    ``pressure`` [Pa], ``wheel_speed`` [m/s], ``watchdog`` and ``rewards``.
+
+    ## Rewards
+
+    The sum of the named parts of :mod:`envs.reward`, ``-weight * cost`` each
+    (``info["rewards"]`` holds them): ``distance`` (distance run / ``v0^2/2``),
+    ``slide`` (axle-seconds and slip work above the wheel-protection limit
+    ``clip(0.25 v, 5, 30) km/h`` of slide speed), ``air`` (air drawn per plain
+    fill of all cylinders), ``lock`` (axle-seconds locked above 30 km/h) and
+    ``switch`` (patterns cut short by a level change).  Defaults
+    ``distance 1, slide 0.1, air 0.01, lock 0.5, switch 0.002``; see
+    docs/env.md for the trade-off.
+
+    ## Starting State
+
+    Brake onset: every wheel rolls at ``v0``, cylinders empty, the brake
+    demand rising from zero.  ``v0``, mode, gradient and rail are fixed by
+    ``conditions`` or drawn from its ranges with the env's ``np_random``
+    (:mod:`envs.conditions`): dry rail and contaminated rails with
+    ``mu_min`` in 0.02-0.15, patches, sudden changes, smooth noise,
+    recovery constants, ``v0`` up to ``1.1 V_max``, mode R/P, gradient within
+    ±50 ‰, drag tests.  ``reset(options={"run": RunSpec, "config": ModelConfig})``
+    runs one given episode instead.
+
+    ## Episode End
+
+    Terminated at standstill (``v < 0.5 km/h``) or when a drag test's
+    duration is over.  Truncated by the ``TimeLimit`` wrapper that
+    ``register`` adds (3000 steps = 300 s).
+
+    ## Arguments
+
+    ``gymnasium.make("wsp/Coach-v0", preset="coach", conditions=None,
+    obs_mode="ecu", history=1, reward=None, effects=None, render_mode=None)``
+
+    - ``preset``: vehicle preset (``"coach"``, ``"emu_trailer"``).
+    - ``conditions``: ``None``/``"random"``, a condition name, a ``RunSpec``,
+      ``Ranges`` or a dict (see :func:`envs.conditions.make_conditions`).
+    - ``obs_mode``: ``"ecu"`` (default) or ``"privileged"``.
+    - ``history``: number of ECU cycles in the observation (newest first).
+    - ``reward``: a dict of weights (keys of :data:`envs.reward.PARTS`) and
+      optionally ``s_lim``, ``dv_floor_kmh``, ``dv_cap_kmh``.
+    - ``effects``: effect names of model.md §9 (default: the conditions' nominal set).
+    - ``render_mode``: ``None`` or ``"rgb_array"`` (speeds, pressures, levels so far).
+
+    ## Version History
+
+    - v0: initial version.
+
+    ## Examples
+
+    >>> import gymnasium as gym, envs
+    >>> env = gym.make("wsp/Coach-v0", conditions="low")
+    >>> obs, info = env.reset(seed=1)
+    >>> obs.shape, env.action_space
+    ((27,), MultiDiscrete([7 7 7 7]))
+    >>> obs, reward, terminated, truncated, info = env.step(np.full(4, 6))
+    >>> bool(np.isclose(reward, sum(info["rewards"].values())))
+    True
+    >>> env.step(np.full(4, 7))
+    Traceback (most recent call last):
+    ...
+    ValueError: action[0] = 7 is outside 0..6 (index k + 3 of level k in -3..3)
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, preset: str = "coach", conditions=None, obs_mode: str = "ecu", history: int = 1,
+                 reward=None, effects=None, render_mode: str | None = None):
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode={render_mode!r}: expected None or one of {self.metadata['render_modes']}")
+        self.render_mode = render_mode
+        self.core = EpisodeBatch(1, preset=preset, conditions=conditions, obs_mode=obs_mode, history=history,
+                                 reward=reward, effects=effects)
+        self.n_axles = self.core.n_axles
+        self.action_space = spaces.MultiDiscrete(np.full(self.n_axles, 7, dtype=np.int64))
+        self.observation_space = spaces.Box(self.core.obs_low, self.core.obs_high, dtype=np.float32)
+        self._levels = self.core.levels[0]
+        self._sv = self.core.plant.SV
+        self._mask = np.ones(1, dtype=np.bool_)
+        self._history: list | None = None
+        self._started = False
+
+    @property
+    def plant(self):
+        """The underlying :class:`envs.plant.Plant` (one row)."""
+        return self.core.plant
+
+    @property
+    def run(self):
+        """The :class:`envs.plant.RunSpec` of the current episode."""
+        return self.core.plant.runs[0]
+
+    @property
+    def model_config(self):
+        """The :class:`envs.params.ModelConfig` of the current episode."""
+        return self.core.plant.configs[0]
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Start a braking: draw its run (or take ``options["run"]``/``options["config"]``)."""
+        super().reset(seed=seed)
+        runs = None
+        if options and "run" in options:
+            from .params import ModelConfig
+
+            cfg = options.get("config") or ModelConfig(vehicle=self.core.vehicle)
+            runs = [(options["run"], cfg)]
+        self.core.reset_rows(self._mask, [self.np_random], runs)
+        self._started = True
+        if self.render_mode is not None:
+            self._history = []
+            self._record()
+        return self.core.obs[0].copy(), self.core.info_row(0)
+
+    def step(self, action):
+        """Advance one ECU cycle with one level index (0..6) per axle."""
+        a = check_action(action, self.n_axles)
+        bad = _to_levels(a, self._levels)
+        if bad >= 0:
+            raise ValueError(f"action[{bad}] = {a[bad]} is outside 0..6 (index k + 3 of level k in -3..3)")
+        if not self._started:
+            raise gym.error.ResetNeeded("call reset() before step()")
+        core = self.core
+        core.step()
+        if self._history is not None:
+            self._record()
+        return (core.obs[0].copy(), float(core.reward[0]), bool(self._sv[0, SV_DONE] > 0.0), False,
+                core.info_row(0))
+
+    # --- rendering ----------------------------------------------------------------------
+    def _record(self) -> None:
+        p = self.core.plant
+        self._history.append((float(p.t[0]), float(p.v[0]), float(p.v_ref[0]), p.v_meas[0].copy(),
+                              p.pressure[0].copy(), p.level[0].copy()))
+
+    def render(self):
+        """Draw the run so far (speeds, pressures, levels) as an RGB array (``render_mode="rgb_array"``)."""
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; make the env with render_mode='rgb_array'")
+            return None
+        from .render import draw_run
+
+        return draw_run(self._history or [], title=_title(self.run))
+
+    def close(self):
+        """Release the figure cache of the renderer."""
+        self._history = None
+
+
+def _title(run) -> str:
+    cond = run.condition if isinstance(run.condition, str) else f"mu_min {run.contamination().mu_min:.3f}"
+    return f"{run.kind} {run.mode} from {run.v0_kmh:.0f} km/h, {cond}, {run.gradient_permille:+.0f} permille"
+
+
+__all__ = ["CoachEnv", "PARTS", "check_action"]

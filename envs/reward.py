@@ -1,0 +1,167 @@
+"""The env's reward: named parts whose keys are also their weights (HighwayEnv style).
+
+Each ECU cycle every part is minus its weight times a raw cost of that cycle;
+the reward is their sum, and ``info["rewards"]`` holds the weighted parts:
+
+============  =============================================================  ==========================
+part          raw cost of the cycle                                          unit of the raw cost
+============  =============================================================  ==========================
+distance      distance run / ``D_ref``, ``D_ref = v0^2 / (2 * 1 m/s^2)``     1 (0 in a drag test)
+slide         over-slide: per axle whose slide speed went above the wheel-   axle-seconds
+              protection limit during the cycle, ``T_c`` plus its slip work
+              / 100 kJ (a second of 100 kW of slip power)
+air           air drawn / ``A_ref``, ``A_ref = n V_c p_max / p_atm``, the   1
+              air of one plain fill of every cylinder (model.md §11)
+lock          time locked (circumferential speed < 2 km/h) with the          axle-seconds
+              vehicle above 30 km/h, summed over axles (suite.md §3)
+switch        level changes that cut a multi-slot pattern short (the new    changes
+              level restarts its pattern, model.md §4)
+============  =============================================================  ==========================
+
+So an episode's distance part sums to ``-w * s / D_ref`` (the stopping
+distance in units of a 1 m/s^2 stop from v0) and its air part to ``-w`` times
+the relative air consumption of suite.md §3.
+
+The **wheel-protection limit** (our choice, documented in docs/env.md): an
+axle over-slides while its slide speed ``v - omega r`` exceeds
+
+    dv_lim(v) = clip(s_lim * v, dv_floor, dv_cap),  s_lim = 0.25, dv_floor = 5 km/h, dv_cap = 30 km/h
+
+``dv_cap`` is the 30 km/h wheel/vehicle speed difference above which treads
+are damaged (seed 002 §2); ``s_lim`` keeps the limit relative at lower speeds;
+the floor keeps the last metres of a stop (where slide is noisy and the slip
+energy tiny) out of it.  A lock above 2 km/h vehicle speed is always over the
+limit.
+
+Default weights and why (docs/env.md has the measurements): ``distance 1``
+sets the scale; ``lock 0.5`` per axle-second makes one second of one locked
+axle above 30 km/h cost as much as 50 % longer stop, so no stop bought with
+locks pays; ``slide 0.1`` per axle-second makes sliding past the limit cost
+far more than the metres it gains (regulating at 30 % slide instead of 16 %
+gains about 10 % distance and costs several times that), while a stop that
+stays inside the limit pays nothing: beyond the adhesion peak slide cleans the
+rail and shortens the stop, so a penalty below the limit would push policies
+back to the long peak-slide stop; ``air 0.01`` per plain fill makes air a
+tie-breaker (twenty extra fills, what a nervous WSP uses on low adhesion,
+weigh as much as 20 % of a 1 m/s^2 stop, and a vent on dry rail costs more
+than the metres it loses); ``switch 0.002`` per cut pattern makes a policy
+that changes level every cycle (turning P1/P2/U1/U2 into plain fill or vent)
+pay visibly.
+
+>>> cfg = RewardConfig()
+>>> cfg.weight_vector().tolist()
+[1.0, 0.1, 0.01, 0.5, 0.002]
+>>> RewardConfig.from_weights({"air": 0.0}).weights["air"]
+0.0
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from numba import njit
+
+from .layout import (
+    OA_AIR,
+    OA_DVMAX,
+    OA_ESLIDE,
+    OA_TLOCK30,
+    OV_DX,
+    SA_LEVEL,
+    SA_PHASE,
+    SV_V,
+)
+from .params import KMH, P_ATM
+
+#: Reward parts, in the order of :meth:`RewardConfig.weight_vector` and of the parts arrays.
+PARTS: tuple[str, ...] = ("distance", "slide", "air", "lock", "switch")
+DEFAULT_WEIGHTS: dict[str, float] = {"distance": 1.0, "slide": 0.1, "air": 0.01, "lock": 0.5, "switch": 0.002}
+A_REF = 1.0  # [m/s^2] deceleration of the reference stop that normalises distance
+E_REF = 100e3  # [J] slip work that counts as one over-slide second
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Weights of the reward parts and the wheel-protection limit of the slide part."""
+
+    weights: dict = field(default_factory=lambda: dict(DEFAULT_WEIGHTS))
+    s_lim: float = 0.25  # [-] relative slide limit
+    dv_floor_kmh: float = 5.0  # [km/h] lowest slide-speed limit
+    dv_cap_kmh: float = 30.0  # [km/h] highest slide-speed limit (seed 002 §2)
+
+    @classmethod
+    def from_weights(cls, weights: dict | None = None, **limits) -> "RewardConfig":
+        """Return the defaults overridden by ``weights`` (a subset of :data:`PARTS`) and the limit fields."""
+        w = dict(DEFAULT_WEIGHTS)
+        for k, val in (weights or {}).items():
+            if k not in DEFAULT_WEIGHTS:
+                raise ValueError(f"reward weight {k!r}: expected some of {list(PARTS)}")
+            val = float(val)
+            if not np.isfinite(val):
+                raise ValueError(f"reward weight {k}={val} must be finite")
+            w[k] = val
+        cfg = replace(cls(), weights=w, **limits)
+        if not (0 < cfg.s_lim and 0 <= cfg.dv_floor_kmh <= cfg.dv_cap_kmh):
+            raise ValueError(f"slide limit s_lim={cfg.s_lim}, dv_floor_kmh={cfg.dv_floor_kmh}, "
+                             f"dv_cap_kmh={cfg.dv_cap_kmh}: need s_lim > 0 and 0 <= floor <= cap")
+        return cfg
+
+    def weight_vector(self) -> np.ndarray:
+        """Return the weights as a float64 array in :data:`PARTS` order."""
+        return np.array([self.weights[k] for k in PARTS], dtype=np.float64)
+
+    def limits(self) -> np.ndarray:
+        """Return ``[s_lim, dv_floor, dv_cap]`` with the speeds in m/s."""
+        return np.array([self.s_lim, self.dv_floor_kmh * KMH, self.dv_cap_kmh * KMH])
+
+
+def distance_ref(v0_kmh: float, kind: str = "stop") -> float:
+    """Return ``D_ref = v0^2 / (2 A_REF)`` [m]; infinite for a drag test (its distance is fixed)."""
+    if kind == "drag":
+        return float("inf")
+    v0 = v0_kmh * KMH
+    return v0 * v0 / (2.0 * A_REF)
+
+
+def air_ref(n_axles: int, V_c: float, p_max: float) -> float:
+    """Return the air [NL] of one plain fill of every cylinder to ``p_max`` (model.md §11)."""
+    return n_axles * V_c * p_max / P_ATM
+
+
+@njit(cache=True)
+def compute_reward(SV, SA, OA, OV, prev, rows, dref, aref, w, lim, T_c, parts, reward):
+    """Write the weighted parts ``parts[k]`` and ``reward[k]`` of every vehicle (zero where not ``rows[k]``).
+
+    ``prev[0]``/``prev[1]`` hold the level and phase before the cycle; they are
+    updated to the current ones.
+    """
+    N, nax = SA.shape[1], SA.shape[2]
+    s_lim, dv_floor, dv_cap = lim[0], lim[1], lim[2]
+    for k in range(N):
+        if not rows[k]:
+            for j in range(parts.shape[1]):
+                parts[k, j] = 0.0
+            reward[k] = 0.0
+            continue
+        dv_lim = min(max(s_lim * SV[k, SV_V], dv_floor), dv_cap)
+        r_slide = 0.0
+        r_air = 0.0
+        r_lock = 0.0
+        r_switch = 0.0
+        for i in range(nax):
+            if OA[OA_DVMAX, k, i] > dv_lim:
+                r_slide += T_c + OA[OA_ESLIDE, k, i] / 100e3
+            r_air += OA[OA_AIR, k, i]
+            r_lock += OA[OA_TLOCK30, k, i]
+            lv = SA[SA_LEVEL, k, i]
+            if lv != prev[0, k, i] and prev[1, k, i] != 0.0:
+                r_switch += 1.0
+            prev[0, k, i] = lv
+            prev[1, k, i] = SA[SA_PHASE, k, i]
+        parts[k, 0] = -w[0] * (OV[k, OV_DX] / dref[k])
+        parts[k, 1] = -w[1] * r_slide
+        parts[k, 2] = -w[2] * (r_air / aref[k])
+        parts[k, 3] = -w[3] * r_lock
+        parts[k, 4] = -w[4] * r_switch
+        reward[k] = parts[k, 0] + parts[k, 1] + parts[k, 2] + parts[k, 3] + parts[k, 4]
