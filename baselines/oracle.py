@@ -13,13 +13,20 @@ cycle, from the privileged fields of :class:`baselines.base.EcuObs`:
 - the target ``s* = k * s_B``: with adhesion recovery on, sliding beyond the
   peak cleans the rail and shortens the stop (seed 004 §3.3 fig. 10), so
   ``k`` is tuned, well above 1;
+- a cleaning floor (ours, off at ``c_E = 0``): on very low adhesion
+  ``k * s_B`` dissipates too little to clean the rail (model.md §7: a
+  steady dissipation ``e = psi Q s`` conditions the wheel to ``e * t_rest``,
+  which must pass ``E_min``), so the target is
+  ``max(k * s_B, c_E * E_min / (t_rest * psi_B * Q))`` with the nominal
+  ``E_min``, ``t_rest`` (:class:`envs.params.RecoveryParams`), capped at
+  :data:`S_TARGET_MAX`;
 - the law (ours): relative error ``err = (s - s*) / s*`` of the true slide
   ``s``, level ``= clip(rint(-(kp * err + kd * (err - err_prev))), -3, 3)``.
   The level is a pressure rate, so ``kp`` acts as the integral gain of a PI
   on pressure and ``kd`` as its proportional gain.  With ``kp >= 3`` an axle
   far below its target gets +3: the oracle is silent on dry rail.
 
-Constants that are ours: the law, ``kp``, ``kd`` and ``k`` (all tuned by
+Constants that are ours: the law, the floor, ``kp``, ``kd``, ``c_E`` and ``k`` (all tuned by
 :mod:`baselines.tune`, ``baselines/data/tuned.json``) and the search bracket.
 The Polach contact constants are those of :class:`envs.params.AdhesionParams`
 (the oracle knows the plant; pass others if the plant's differ).
@@ -36,7 +43,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from numba import njit, prange
 
-from envs.params import AdhesionParams
+from envs.params import AdhesionParams, RecoveryParams
 from envs.rail import MU_FLOOR
 
 from .base import Controller, EcuObs
@@ -44,6 +51,7 @@ from .ecu import column
 
 S_LO, S_HI = 1e-4, 0.6  # [-] bracket of the peak search
 WARM_BRACKET = 1.5  # [-] factor around the previous peak of a warm-started search
+S_TARGET_MAX = 0.5  # [-] the target slide never exceeds this (ours)
 _GOLD = 0.5 * (math.sqrt(5.0) - 1.0)
 
 
@@ -90,6 +98,7 @@ def _golden(vk, v, mu, Q, c_eps, v_eps, A, lo, hi, iters):
 def _peak_slide(v, mu, Q, prev, c_eps, v_eps, A, iters):
     fv, fm, fq, fp = v.ravel(), mu.ravel(), Q.ravel(), prev.ravel()
     out = np.empty(fv.size)
+    psi = np.empty(fv.size)
     full_lo, full_hi = math.log(S_LO), math.log(S_HI)
     width = math.log(WARM_BRACKET)
     for k in prange(fv.size):
@@ -104,7 +113,8 @@ def _peak_slide(v, mu, Q, prev, c_eps, v_eps, A, iters):
         if not ok:
             x = _golden(vk, fv[k], fm[k], fq[k], c_eps, v_eps, A, full_lo, full_hi, iters)
         out[k] = math.exp(x)
-    return out.reshape(v.shape)
+        psi[k] = polach_psi(out[k] * vk, fv[k], fm[k], fq[k], c_eps, v_eps, A)
+    return out.reshape(v.shape), psi.reshape(v.shape)
 
 
 def peak_slide(v: np.ndarray, mu: np.ndarray, Q: np.ndarray, adhesion: AdhesionParams | None = None,
@@ -120,6 +130,15 @@ def peak_slide(v: np.ndarray, mu: np.ndarray, Q: np.ndarray, adhesion: AdhesionP
     ad = adhesion or AdhesionParams()
     v, mu, Q = (np.ascontiguousarray(a, dtype=float) for a in np.broadcast_arrays(v, mu, Q))
     pv = np.zeros(v.shape) if prev is None else np.ascontiguousarray(np.broadcast_to(prev, v.shape), dtype=float)
+    return _peak_slide(v, mu, Q, pv, ad.c_eps, ad.v_eps, ad.A, iters)[0]
+
+
+def peak(v: np.ndarray, mu: np.ndarray, Q: np.ndarray, adhesion: AdhesionParams | None = None,
+         iters: int = 30, prev: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Return ``(s_B, psi_B)``: the optimal slide as :func:`peak_slide` and the adhesion coefficient there."""
+    ad = adhesion or AdhesionParams()
+    v, mu, Q = (np.ascontiguousarray(a, dtype=float) for a in np.broadcast_arrays(v, mu, Q))
+    pv = np.zeros(v.shape) if prev is None else np.ascontiguousarray(np.broadcast_to(prev, v.shape), dtype=float)
     return _peak_slide(v, mu, Q, pv, ad.c_eps, ad.v_eps, ad.A, iters)
 
 
@@ -130,6 +149,8 @@ class OracleParams:
     k: float = 4.0  # [-] slide target as a multiple of the optimal slide s_B
     kp: float = 6.0  # [levels] per unit relative slide error
     kd: float = 6.0  # [levels] per unit change of the relative error per cycle
+    c_E: float = 0.0  # [-] cleaning floor: the slide whose own dissipation conditions the wheel
+    #                   to c_E * E_min (0: off, the plain k * s_B target of controllers.md §4)
 
     def to_dict(self) -> dict:
         """Plain dict (JSON)."""
@@ -145,15 +166,17 @@ class Oracle(Controller):
     name = "oracle"
     privileged = True
 
-    def __init__(self, params: OracleParams | None = None, adhesion: AdhesionParams | None = None):
+    def __init__(self, params: OracleParams | None = None, adhesion: AdhesionParams | None = None,
+                 recovery: RecoveryParams | None = None):
         self.params = params or OracleParams()
         self.adhesion = adhesion or AdhesionParams()
+        self.recovery = recovery or RecoveryParams()
 
     def reset(self, n: int, n_axles: int, seed: int | None = None) -> None:
         """Start ``n`` new runs."""
         super().reset(n, n_axles, seed)
         p = self.params
-        self._k = [column(v, n) for v in (p.k, p.kp, p.kd)]
+        self._k = [column(v, n) for v in (p.k, p.kp, p.kd, p.c_E)]
         self.err = np.zeros((n, n_axles))
         self.s_B = np.zeros((n, n_axles))
         self.fresh = np.ones(n, dtype=bool)
@@ -166,12 +189,14 @@ class Oracle(Controller):
         """Levels that drive the true slide towards ``k * s_B``."""
         if obs.slide is None:
             raise ValueError("the oracle needs privileged observations (EcuObs.from_plant(..., privileged=True))")
-        k, kp, kd = self._k
+        k, kp, kd, c_E = self._k
         # before the first physics step the plant reports mu = 0: any positive mu does (slide is 0, err = -1)
         mu = np.maximum(obs.mu, MU_FLOOR)
-        self.s_B = peak_slide(np.broadcast_to(obs.v[:, None], mu.shape), mu, obs.load, self.adhesion,
-                              prev=np.where(self.fresh[:, None], 0.0, self.s_B))
-        self.target = k * self.s_B
+        self.s_B, psi_B = peak(np.broadcast_to(obs.v[:, None], mu.shape), mu, obs.load, self.adhesion,
+                               prev=np.where(self.fresh[:, None], 0.0, self.s_B))
+        rc = self.recovery
+        s_clean = c_E * rc.E_min / (rc.t_rest * np.maximum(psi_B, 1e-6) * obs.load)  # e = psi Q s, E_own = e t_rest
+        self.target = np.minimum(np.maximum(k * self.s_B, s_clean), S_TARGET_MAX)
         err = (obs.slide - self.target) / self.target
         d = np.where(self.fresh[:, None], 0.0, err - self.err)
         self.err = err

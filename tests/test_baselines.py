@@ -1,0 +1,161 @@
+"""The baselines together: registry, silence on dry rail, no lock on low, batching, rollout, CLI, tuning helpers."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import time
+from functools import lru_cache
+
+import numpy as np
+import pytest
+
+from baselines.base import EcuObs, NoWsp
+from baselines.msg1 import Msg1, Msg1Params
+from baselines.registry import CONTROLLERS, PARAMS, load_params, load_tuned, make
+from baselines.score import block_scores, rollout, score
+from envs.plant import Plant, RunSpec
+from envs.simulate import simulate
+
+NAMES = ("none", "msg1", "fuzzy", "oracle")
+RUNS = [RunSpec(v0_kmh=120, condition="dry"), RunSpec(v0_kmh=120, condition="low")]
+
+
+@lru_cache(maxsize=None)
+def traces(name: str):
+    """Dry and low brakings from 120 km/h of a tuned baseline (one batch)."""
+    return simulate(RUNS, controller=make(name))
+
+
+def test_registry_names_and_factories():
+    """Every name builds a fresh controller of that name; the tuned constants load."""
+    assert sorted(CONTROLLERS) == sorted(NAMES)
+    for name in NAMES:
+        a, b = CONTROLLERS[name](), CONTROLLERS[name]()
+        assert a.name == name and a is not b
+    for name in PARAMS:
+        load_params(name)
+    data = load_tuned()
+    if data:  # tuned.json records the set, the score and every controller's constants
+        assert data["tuning_set"]["source"] == "envs.conditions.draw_runs"
+        assert set(data["controllers"]) == set(PARAMS)
+        for name, entry in data["controllers"].items():
+            assert entry["tuning_score"]["score"] <= entry["initial_score"]["score"]
+            assert load_params(name) == PARAMS[name](**entry["params"])
+
+
+@pytest.mark.parametrize("name", ["msg1", "fuzzy", "oracle"])
+def test_silent_on_dry_rail(name):
+    """No vent slot on a dry stop from 120 km/h, and the same stop as no WSP."""
+    tr = traces(name)[0]
+    ref = traces("none")[0]
+    assert tr.vent_slots.sum() == 0
+    assert tr.stopping_distance_m == pytest.approx(ref.stopping_distance_m, rel=1e-3)
+
+
+@pytest.mark.parametrize("name", ["msg1", "fuzzy", "oracle"])
+def test_no_lock_above_30_on_low(name):
+    """On ``low`` from 120 km/h no axle locks above 30 km/h, where no WSP locks them all."""
+    assert (traces("none")[1].lock_time_30_s > 1.0).all()
+    tr = traces(name)[1]
+    assert tr.lock_time_30_s.max() == 0.0
+    assert tr.finished
+
+
+def test_rollout_matches_simulate():
+    """The lean rollout's totals equal the recorded braking's."""
+    runs = [RunSpec(v0_kmh=80, condition="low"), RunSpec(v0_kmh=60, condition="dry")]
+    tr = simulate(runs, controller=make("msg1"))
+    tot = rollout(Plant.build(runs), make("msg1"))
+    for k in range(2):
+        assert tot.stop_m[k] == pytest.approx(tr[k].stopping_distance_m, rel=1e-12)
+        assert tot.air_nl[k] == pytest.approx(tr[k].air_nl.sum(), rel=1e-9)
+        np.testing.assert_allclose(tot.lock30_s[k], tr[k].lock_time_30_s)
+        np.testing.assert_allclose(tot.vent_slots[k], tr[k].vent_slots)
+
+
+def test_per_row_constants_equal_separate_runs():
+    """One plant with two parameter sets (per-row arrays) gives each set's separate result."""
+    run = RunSpec(v0_kmh=100, condition="low")
+    pa, pb = Msg1Params(), Msg1Params(c1=3.0, q1=0.06, a1=-1.5)
+    both = Msg1Params(**{k: np.array([getattr(pa, k), getattr(pb, k)]) for k in pa.__dataclass_fields__})
+    tot = rollout(Plant.build([run, run]), Msg1(both))
+    for j, p in enumerate((pa, pb)):
+        one = rollout(Plant.build([run]), Msg1(p))
+        assert tot.stop_m[j] == one.stop_m[0]
+        np.testing.assert_array_equal(tot.vent_slots[j], one.vent_slots[0])
+    assert tot.stop_m[0] != tot.stop_m[1]
+
+
+def test_score_prefers_wsp_on_low_and_blocks_split():
+    """The score ranks no WSP (locks) far behind MSG1 on ``low``; block scores equal the single scores."""
+    runs = [RunSpec(v0_kmh=80, condition="low")]
+    ref = rollout(Plant.build(runs), NoWsp())
+    s_none = score(ref, ref)
+    s_msg1 = score(rollout(Plant.build(runs), make("msg1")), ref)
+    assert s_none["distance"] == pytest.approx(1.0) and s_none["lock"] > 10
+    assert s_msg1["score"] < s_none["score"] and s_msg1["lock"] == 0.0
+    two = rollout(Plant.build(runs * 2), make("msg1"))
+    for b in block_scores(two, ref, 2):
+        assert b["score"] == pytest.approx(s_msg1["score"])
+
+
+def test_tune_encode_decode_round_trip():
+    """Search vectors map back onto the same constants (inside the box)."""
+    from baselines.tune import CLASSES, SPACES, decode, encode
+    for name in SPACES:
+        p = CLASSES[name][1]()
+        if name == "oracle":
+            p = CLASSES[name][1](c_E=1.0)
+        z = encode(name, p)
+        assert ((z >= 0) & (z <= 1)).all()
+        back = decode(name, z[None, :])
+        for k, v in back.items():
+            assert float(v[0]) == pytest.approx(float(getattr(p, k)), rel=1e-9), (name, k)
+
+
+def test_tune_evaluator_scores_each_candidate_like_a_single_run():
+    """A population in one plant scores each candidate as evaluating it alone does."""
+    from baselines.fuzzy import FuzzyParams
+    from baselines.tune import Evaluator, decode, encode, evaluate_params
+    from envs.params import ModelConfig
+    runs = [RunSpec(v0_kmh=60, condition="low"), RunSpec(v0_kmh=50, condition="dry")]
+    cfgs = [ModelConfig()] * 2
+    ev = Evaluator("fuzzy", runs, cfgs, popsize=2)
+    vals = decode("fuzzy", np.stack([encode("fuzzy", FuzzyParams()), encode("fuzzy", FuzzyParams(e_scale=3.0))]))
+    got = ev.scores(vals)
+    for j in range(2):
+        alone = evaluate_params("fuzzy", FuzzyParams(**{k: float(v[j]) for k, v in vals.items()}), runs, cfgs)
+        assert got[j]["score"] == pytest.approx(alone["score"], rel=1e-12)
+
+
+def test_cli_runs_one_braking_per_controller():
+    """``python -m envs.simulate --controller NAME --json`` works for every baseline."""
+    from envs.simulate import main
+    for name in NAMES:
+        buf = io.StringIO()
+        with contextlib.redirect_stdout(buf):
+            rc = main(["--v0", "60", "--condition", "low", "--controller", name, "--json"])
+        assert rc == 0
+        out = json.loads(buf.getvalue())
+        assert out["controller"] == name and out["finished"]
+
+
+@pytest.mark.parametrize("name", ["msg1", "fuzzy"])
+def test_controller_is_cheap_next_to_the_plant(name):
+    """Acting on 512 vehicles costs less than stepping them one ECU cycle."""
+    plant = Plant.build([RunSpec(v0_kmh=120, condition="low")] * 512)
+    plant.reset()
+    ctrl = make(name)
+    ctrl.reset(plant.n, plant.n_axles)
+    lv = ctrl.act(EcuObs.from_plant(plant))
+    plant.step(lv)
+    t_act = t_step = 0.0
+    for _ in range(10):
+        t0 = time.perf_counter()
+        lv = ctrl.act(EcuObs.from_plant(plant))
+        t1 = time.perf_counter()
+        plant.step(lv)
+        t_act, t_step = t_act + t1 - t0, t_step + time.perf_counter() - t1
+    assert t_act < t_step

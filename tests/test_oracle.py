@@ -1,0 +1,107 @@
+"""Oracle: its Polach law against the plant, the peak search, slide tracking, and the tuned stopping distances."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+import pytest
+
+from baselines.base import EcuObs
+from baselines.oracle import Oracle, OracleParams, peak_slide, polach_psi
+from baselines.registry import make
+from baselines.score import rollout
+from envs.params import G_ACC, AdhesionParams
+from envs.plant import Plant, RunSpec
+
+AD = AdhesionParams()
+Q = 48_000.0 * G_ACC / 4  # [N] coach axle load
+
+
+def test_polach_psi_matches_the_plant():
+    """The oracle's own Polach law gives the plant's ``psi`` from the plant's slide, speed and ``mu``."""
+    plant = Plant.build([RunSpec(v0_kmh=120, condition="low")])
+    plant.reset()
+    ctrl = Oracle(OracleParams(k=6.0))
+    ctrl.reset(1, 4)
+    worst = 0.0
+    for c in range(150):
+        plant.step(ctrl.act(EcuObs.from_plant(plant, privileged=True)))
+        if c < 2:
+            continue
+        v = float(plant.v[0])
+        for i in range(4):
+            s, mu = float(plant.slide[0, i]), float(plant.mu[0, i])
+            psi = polach_psi(s * max(v, AD.v_eps), v, mu, Q, AD.c_eps, AD.v_eps, AD.A)
+            worst = max(worst, abs(psi - plant.psi[0, i]) / max(abs(plant.psi[0, i]), 1e-3))
+    assert worst < 5e-3
+
+
+@pytest.mark.parametrize("mu", [0.02, 0.05, 0.08, 0.15, 0.30])
+@pytest.mark.parametrize("v_kmh", [10.0, 60.0, 160.0])
+def test_peak_slide_is_the_peak(mu, v_kmh):
+    """``s_B`` agrees with a brute-force maximum over a dense slide grid, cold and warm-started."""
+    v = v_kmh / 3.6
+    s = np.geomspace(1e-4, 0.6, 20_001)
+    psi = np.array([polach_psi(x * v, v, mu, Q, AD.c_eps, AD.v_eps, AD.A) for x in s])
+    s_best = s[psi.argmax()]
+    cold = float(peak_slide(np.array([v]), np.array([mu]), np.array([Q]))[0])
+    warm = float(peak_slide(np.array([v]), np.array([mu]), np.array([Q]), prev=np.array([1.3 * cold]))[0])
+    assert cold == pytest.approx(s_best, rel=2e-3)
+    assert warm == pytest.approx(cold, rel=1e-3)
+    assert s_best * 1.01 < 0.6  # an interior peak
+
+
+def test_oracle_needs_privileged_observations():
+    """Without the privileged fields the oracle refuses to act."""
+    plant = Plant.build([RunSpec(v0_kmh=50, condition="dry")])
+    plant.reset()
+    ctrl = Oracle()
+    ctrl.reset(1, 4)
+    with pytest.raises(ValueError, match="privileged"):
+        ctrl.act(EcuObs.from_plant(plant, privileged=False))
+
+
+def test_oracle_tracks_its_target_slide():
+    """On ``low`` from 120 km/h the leading axle's true slide stays near ``k * s_B`` (above 30 km/h).
+
+    (Trailing axles run on rail the leading ones have cleaned: their full brake
+    force may not reach the target slide, and +3 is then the right level.)
+    """
+    plant = Plant.build([RunSpec(v0_kmh=120, condition="low")])
+    plant.reset()
+    ctrl = make("oracle")
+    ctrl.reset(1, 4)
+    ratios = []
+    for _ in range(600):
+        if plant.done.all() or plant.v[0] < 30 / 3.6:
+            break
+        lv = ctrl.act(EcuObs.from_plant(plant, privileged=True))
+        if plant.t[0] > 5.0:
+            ratios.append(plant.slide[0, 0] / ctrl.target[0, 0])
+        plant.step(lv)
+    r = np.array(ratios)
+    assert len(r) > 50
+    assert np.median(np.abs(r - 1.0)) < 0.3
+
+
+@lru_cache(maxsize=1)
+def stops():
+    """Stopping distances and lock times of the tuned baselines on low and very_low from 120 km/h."""
+    runs = [RunSpec(v0_kmh=120, condition="low"), RunSpec(v0_kmh=120, condition="very_low")]
+    out = {}
+    for name in ("none", "msg1", "fuzzy", "oracle"):
+        tot = rollout(Plant.build(runs), make(name))
+        out[name] = (tot.stop_m, tot.lock30_s.sum(axis=1))
+    return out
+
+
+@pytest.mark.parametrize("j,cond", [(0, "low"), (1, "very_low")])
+def test_tuned_oracle_stops_shortest_without_lock(j, cond):
+    """The tuned oracle stops at least as short as tuned MSG1 and fuzzy, with no lock above 30 km/h."""
+    s = stops()
+    assert s["oracle"][1][j] == 0.0
+    assert s["oracle"][0][j] <= s["msg1"][0][j] + 1e-6, (cond, {k: float(v[0][j]) for k, v in s.items()})
+    assert s["oracle"][0][j] <= s["fuzzy"][0][j] + 1e-6, (cond, {k: float(v[0][j]) for k, v in s.items()})
+    if cond == "low":
+        assert s["oracle"][0][j] < s["none"][0][j]  # locked wheels are longer on low
