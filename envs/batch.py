@@ -47,7 +47,7 @@ from .layout import (
 from .observation import bounds, obs_size, write_obs
 from .params import KMH, ModelConfig
 from .params import preset as get_preset
-from .plant import Plant, RunSpec
+from .plant import SERIAL_MAX, Plant, RunSpec
 from .reward import PARTS, RewardConfig, air_ref, compute_reward, distance_ref
 
 OBS_MODES = ("ecu", "privileged")
@@ -95,6 +95,8 @@ class EpisodeBatch:
         run0 = RunSpec(v0_kmh=min(120.0, self.vehicle.v_max_kmh))
         self.plant = Plant.build([run0] * self.n, cfg0)
         self.T_c = self.plant.T_c
+        # small batches step in the calling thread, as Plant.step does
+        self._kstep = kernel.step_cycle if self.n > SERIAL_MAX else kernel.step_cycle_serial
         self.v_scale = 1.1 * self.vehicle.v_max_kmh * KMH
         self.p_scale = self.vehicle.p_max_R
         self.obs_low, self.obs_high = bounds(self.n_axles, self.history, self.privileged)
@@ -154,7 +156,7 @@ class EpisodeBatch:
     def step(self) -> None:
         """Advance one ECU cycle for every row not yet done (done rows stay as they are, reward 0)."""
         p = self.plant
-        kernel.step_cycle(p.P, p.AX, p.SEG, p.FOU, p.SV, p.SA, p.RE, p.RT, p.RC, self.levels, p.OV, p.OA,
+        self._kstep(p.P, p.AX, p.SEG, p.FOU, p.SV, p.SA, p.RE, p.RT, p.RC, self.levels, p.OV, p.OA,
                           p.TR, p.trace)
         compute_reward(p.SV, p.SA, p.OA, p.OV, self.prev, self._all, self.dref, self.aref, self.w, self.lim,
                        self.T_c, self.parts, self.reward)

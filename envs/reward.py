@@ -76,7 +76,7 @@ from .params import KMH, P_ATM
 
 #: Reward parts, in the order of :meth:`RewardConfig.weight_vector` and of the parts arrays.
 PARTS: tuple[str, ...] = ("distance", "slide", "air", "lock", "switch")
-DEFAULT_WEIGHTS: dict[str, float] = {"distance": 1.0, "slide": 0.1, "air": 0.01, "lock": 0.5, "switch": 0.002}
+DEFAULT_WEIGHTS: dict[str, float] = {"distance": 1.0, "slide": 0.1, "air": 0.01, "lock": 0.5, "switch": 0.0005}
 A_REF = 1.0  # [m/s^2] deceleration of the reference stop that normalises distance
 E_REF = 100e3  # [J] slip work that counts as one over-slide second
 
@@ -87,7 +87,7 @@ class RewardConfig:
 
     weights: dict = field(default_factory=lambda: dict(DEFAULT_WEIGHTS))
     s_lim: float = 0.25  # [-] relative slide limit
-    dv_floor_kmh: float = 5.0  # [km/h] lowest slide-speed limit
+    dv_floor_kmh: float = 10.0  # [km/h] lowest slide-speed limit
     dv_cap_kmh: float = 30.0  # [km/h] highest slide-speed limit (seed 002 §2)
 
     @classmethod
@@ -150,8 +150,9 @@ def compute_reward(SV, SA, OA, OV, prev, rows, dref, aref, w, lim, T_c, parts, r
         r_lock = 0.0
         r_switch = 0.0
         for i in range(nax):
-            if OA[OA_DVMAX, k, i] > dv_lim:
-                r_slide += T_c + OA[OA_ESLIDE, k, i] / 100e3
+            dv = OA[OA_DVMAX, k, i]
+            if dv > dv_lim:  # depth of the excursion: time and slip work beyond the limit
+                r_slide += T_c * min((dv - dv_lim) / dv_lim, 1.0) + OA[OA_ESLIDE, k, i] * (1.0 - dv_lim / dv) / E_REF
             r_air += OA[OA_AIR, k, i]
             r_lock += OA[OA_TLOCK30, k, i]
             lv = SA[SA_LEVEL, k, i]

@@ -218,3 +218,44 @@ def _masked(info: dict, mask: np.ndarray) -> dict:
             arr[mask] = val[mask]
             out[key] = arr
     return out
+
+
+def run_controller(controller, runs, max_steps: int = 3000, **env_kwargs) -> dict:
+    """Run a :class:`baselines.base.Controller` on the given ``(RunSpec, ModelConfig)`` runs, one per sub-env.
+
+    Returns per-run arrays: ``return`` (sum of rewards), one array per reward
+    part (``parts[name]``), ``distance_m``, ``steps`` and ``finished``.
+
+    >>> from baselines.base import NoWsp
+    >>> from envs.conditions import draw_runs
+    >>> out = run_controller(NoWsp(), draw_runs(0, 3))
+    >>> out["return"].shape, bool(out["finished"].all())
+    ((3,), True)
+    """
+    from baselines.base import EcuObs
+
+    from .reward import PARTS
+
+    runs = list(runs)
+    n = len(runs)
+    env = CoachVectorEnv(num_envs=n, max_episode_steps=None, autoreset_mode="disabled", **env_kwargs)
+    env.reset(seed=0, options={"runs": runs})
+    controller.reset(n, env.n_axles, seed=0)
+    total = np.zeros(n)
+    parts = np.zeros((n, len(PARTS)))
+    steps = np.zeros(n, dtype=np.int64)
+    plant = env.plant
+    priv = bool(getattr(controller, "privileged", False))
+    for _ in range(max_steps):
+        active = ~plant.done
+        if not active.any():
+            break
+        levels = np.asarray(controller.act(EcuObs.from_plant(plant, privileged=priv)), dtype=np.int64)
+        _, rew, _, _, _ = env.step(levels + 3)
+        total += rew
+        parts += env.core.parts
+        steps += active
+    out = {"return": total, "parts": {k: parts[:, j] for j, k in enumerate(PARTS)},
+           "distance_m": np.where(plant.done, plant.stop_distance, plant.x), "steps": steps,
+           "finished": plant.done.copy()}
+    return out
