@@ -14,16 +14,17 @@ Integration (why it is stable down to standstill at dt = 1 ms):
 - wheels: semi-implicit Euler, the adhesion force linearised in ``omega``
   (only its stabilising slope ``max(dF/dw, 0)`` enters, so the unstable side
   of the creep curve is integrated explicitly and cannot blow up); the
-  vehicle speed change of the same step enters the linearisation too, so the
-  wheel sees the slip it will have at the end of the step;
+  vehicle's speed change (of the previous step, a second-order difference)
+  enters the linearisation too, so the wheel sees the slip it will have at
+  the end of the step;
 - vehicle: explicit Euler (its rate ``n dF/dw / m`` is far below ``1/dt``);
 - energies and positions with the step-mean speeds, so the energy balance
   closes to the linearisation error.
 
 Speed: vehicles are processed in blocks of up to :data:`BLOCK`; at the start
-of a cycle a block's state is copied into axle-major scratch arrays so that
-every physics step runs branch-free loops over the block's vehicles, which
-LLVM vectorises.  ``exp`` and ``atan`` in those loops are the polynomial
+of a cycle a block's state is copied into a flat scratch of axle *lanes* so
+that every physics step runs one branch-free loop over all lanes, which LLVM
+vectorises (a single 4-axle vehicle is one AVX vector).  ``exp`` and ``atan`` in those loops are the polynomial
 :func:`exp_neg` and :func:`atan_pos` (libm calls do not vectorise); their
 errors are below 3e-12 (relative) and 1e-14 (absolute).  Results of a vehicle
 do not depend on the block it is in: every operation is element-wise.
@@ -36,17 +37,102 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from .layout import (AX_D, AX_Q, FX, LOCK_SPEED, LOCK_VEH_SPEED, NOA, NOV, OA_AIR, OA_DVMAX,
-                     OA_EBRAKE, OA_ESLIDE, OA_MU, OA_NVENT, OA_PSI, OA_SLIDE, OA_TLOCK,
-                     OA_TLOCK30, OA_WDON, OV_DX, OV_EGRAD, OV_ERES, OV_NTR, P_AACC, P_ADEC,
-                     P_AK, P_APOL, P_C0, P_C1, P_C2, P_CEPS, P_DRAG, P_DRAG_T, P_DT, P_DXC,
-                     P_ELIM, P_EMIN, P_ETA, P_FF, P_GRAD, P_IP, P_J, P_M, P_MUDEF, P_MUMAX,
-                     P_MUP, P_NAMP, P_NC, P_ND, P_NS, P_NSEG, P_NV, P_PMAX, P_R, P_RB,
-                     P_TAU_IN, P_TF, P_TREST, P_TV, P_TWD, P_V0, P_VC, P_VEPS, P_WDREL, RING,
-                     SA_ACC, SA_ARC, SA_CELL, SA_DEP, SA_EOTH, SA_EOWN, SA_LEVEL, SA_MUC, SA_N,
-                     SA_OM, SA_P, SA_PHASE, SA_SLOT, SA_TNOF, SA_VALVE, SA_VPREV, SA_VS, SA_WD,
-                     STOP_SPEED, SV_DONE, SV_PIN, SV_STEP, SV_TSTOP, SV_V, SV_VREF, SV_X,
-                     SV_XSTOP, TR_FIXED, TR_V, TR_X)
+from .layout import (
+    AX_D,
+    AX_Q,
+    FX,
+    LOCK_SPEED,
+    LOCK_VEH_SPEED,
+    MAX_AXLES,
+    OA_AIR,
+    OA_DVMAX,
+    OA_EBRAKE,
+    OA_ESLIDE,
+    OA_MU,
+    OA_NVENT,
+    OA_PSI,
+    OA_SLIDE,
+    OA_TLOCK,
+    OA_TLOCK30,
+    OA_WDON,
+    OV_DX,
+    OV_EGRAD,
+    OV_ERES,
+    OV_NTR,
+    P_AACC,
+    P_ADEC,
+    P_AK,
+    P_APOL,
+    P_C0,
+    P_C1,
+    P_C2,
+    P_CEPS,
+    P_DRAG,
+    P_DRAG_T,
+    P_DT,
+    P_DXC,
+    P_ELIM,
+    P_EMIN,
+    P_ETA,
+    P_FF,
+    P_GRAD,
+    P_IP,
+    P_J,
+    P_M,
+    P_MUDEF,
+    P_MUMAX,
+    P_MUP,
+    P_NAMP,
+    P_NC,
+    P_ND,
+    P_NS,
+    P_NSEG,
+    P_NV,
+    P_PMAX,
+    P_R,
+    P_RB,
+    P_TAU_IN,
+    P_TF,
+    P_TREST,
+    P_TV,
+    P_TWD,
+    P_V0,
+    P_VC,
+    P_VEPS,
+    P_WDREL,
+    RING,
+    SA_ACC,
+    SA_ARC,
+    SA_CELL,
+    SA_DEP,
+    SA_EOTH,
+    SA_EOWN,
+    SA_LEVEL,
+    SA_MUC,
+    SA_N,
+    SA_OM,
+    SA_P,
+    SA_PHASE,
+    SA_SLOT,
+    SA_TNOF,
+    SA_VALVE,
+    SA_VPREV,
+    SA_VS,
+    SA_WD,
+    STOP_SPEED,
+    SV_DONE,
+    SV_DVP,
+    SV_PIN,
+    SV_STEP,
+    SV_TSTOP,
+    SV_V,
+    SV_VREF,
+    SV_X,
+    SV_XSTOP,
+    TR_FIXED,
+    TR_V,
+    TR_X,
+)
 from .params import G_ACC, P_ATM
 from .rail import MU_FLOOR, N_FOURIER
 
@@ -57,7 +143,7 @@ TWO_OVER_PI = 2.0 / math.pi
 NO_CELL = -1.0e18  # ring-buffer id of a slot that holds no cell yet
 BLOCK = 64  # vehicles per block of the vectorised loops
 
-_JIT = dict(cache=True, error_model="numpy")  # no fastmath: vector and scalar paths must agree bit for bit
+_JIT = dict(cache=True, error_model="numpy", fastmath={"contract"})  # only FMA contraction: vector and scalar paths agree bit for bit
 
 # Taylor coefficients 1/n! and (-1)^n/(2n+1) of the polynomial exp and atan.
 _E = (1.0, 1.0, 0.5, 0.16666666666666666, 0.041666666666666664, 0.008333333333333333,
@@ -95,17 +181,23 @@ def exp_neg(y):
 
 
 @njit(inline="always", **_JIT)
-def atan_pos(x):
-    """``atan(x)`` for ``x >= 0``: reduced to ``|b| <= tan(pi/8)`` and a Taylor series there.
+def atan_reduce(x):
+    """For ``x >= 0``: ``(num, den, base)`` with ``atan(x) = base + atan(num / den)``, ``|num/den| <= tan(pi/8)``.
 
     ``atan(x) = pi/2 + atan(-1/x)`` above ``tan(3 pi/8)``, ``pi/4 + atan((x-1)/(x+1))``
-    above ``tan(pi/8)``: one division whichever branch.
+    above ``tan(pi/8)``; the caller does the one division (and may share it).
     """
     hi = x > _TAN_3PI_8
     mid = x > _TAN_PI_8
     num = -1.0 if hi else (x - 1.0 if mid else x)
     den = x if hi else (x + 1.0 if mid else 1.0)
-    b = num / den
+    base = 0.5 * math.pi if hi else (0.25 * math.pi if mid else 0.0)
+    return num, den, base
+
+
+@njit(inline="always", **_JIT)
+def atan_small(b):
+    """``atan(b)`` for ``|b| <= tan(pi/8)``: Taylor series to ``b^31``."""
     b2 = b * b
     p = _A[15]
     p = p * b2 + _A[14]
@@ -123,7 +215,14 @@ def atan_pos(x):
     p = p * b2 + _A[2]
     p = p * b2 + _A[1]
     p = p * b2 + _A[0]
-    return b * p + (0.5 * math.pi if hi else (0.25 * math.pi if mid else 0.0))
+    return b * p
+
+
+@njit(inline="always", **_JIT)
+def atan_pos(x):
+    """``atan(x)`` for ``x >= 0`` (vectorisable; absolute error below 1e-14)."""
+    num, den, base = atan_reduce(x)
+    return base + atan_small(num / den)
 
 
 @njit(inline="always", **_JIT)
@@ -145,10 +244,15 @@ def polach(w, inv_vv, mu, Q, c_eps, A):
     inv_qf = 1.0 / (Q * f)
     eps = c_eps * a_s * inv_qf
     ke = kA * eps
-    inv_ke2 = 1.0 / (1.0 + ke * ke)
     ks = kS * eps
-    g = ke * inv_ke2 + atan_pos(ks)
-    gp = kA * (1.0 - ke * ke) * inv_ke2 * inv_ke2 + kS / (1.0 + ks * ks)
+    a1 = 1.0 + ke * ke
+    a2 = 1.0 + ks * ks
+    num, den, base = atan_reduce(ks)
+    inv = 1.0 / (a1 * a2 * den)  # one division serves 1/a1, 1/a2 and the atan argument
+    inv_a1 = inv * a2 * den
+    inv_a2 = inv * a1 * den
+    g = ke * inv_a1 + base + atan_small(num * inv * a1 * a2)
+    gp = kA * (1.0 - ke * ke) * inv_a1 * inv_a1 + kS * inv_a2
     sgn = 1.0 if s > 0.0 else (-1.0 if s < 0.0 else 0.0)
     psi = sgn * TWO_OVER_PI * f * g
     deps = c_eps * inv_qf * inv_vv - eps * fp * Q * inv_qf  # d eps / d|w|
@@ -241,209 +345,255 @@ def reset_vehicles(P, AX, SEG, FOU, SV, SA, RE, RT, RC, mask):
             RC[k, j] = NO_CELL
 
 
-# Scratch of one block, flat so that every access in a loop over the block's
-# vehicles j is ``base + constant + j``: LLVM then proves the accesses
-# independent and vectorises without runtime alias checks.  Per-axle fields
-# (state copied from SA, temporaries, accumulated outputs) live at
-# ``W[i * NWB + W_f + j]``, per-vehicle fields at ``U[U_f + j]``.
-(W_OM, W_P, W_N, W_EOWN, W_EOTH, W_DEP, W_ARC, W_TNOF, W_WD, W_LEVEL, W_PHASE, W_SLOT,
- W_CELL, W_MUC, W_VALVE, W_VS, W_Q, W_D, W_F0, W_KK, W_MB, W_PSI, W_MU, W_AIR, W_ESL, W_EBR,
- W_TL, W_TL30, W_NV, W_WDON, W_DVMAX, W_SL) = (f * BLOCK for f in range(32))
-NW = 32
-NWB = NW * BLOCK  # scratch floats per axle
-(U_X, U_V, U_PIN, U_ACT, U_SUMF, U_VNEW, U_M, U_R, U_J, U_AF, U_AV, U_AIN, U_DEC, U_OWNG,
- U_PMAX, U_AK, U_FF, U_NAPP, U_NREL, U_TQ, U_AIRG, U_CEPS, U_VEPS, U_A, U_EMIN, U_ELIM, U_DXC,
- U_MUMAX, U_C0, U_C1, U_C2, U_FGRAD, U_TWD, U_WDREL, U_REC, U_HYST, U_DRAG, U_DRAGN, U_TREST,
- U_ERES, U_EGRAD, U_DX, U_NTR, U_STEP, U_IM, U_JDT, U_IVV, U_IDE, U_IDX, U_AINH) = (
-    f * BLOCK for f in range(50))
-NU = 50  # U_IM 1/m, U_JDT J/dt, U_IVV 1/max(v, v_eps), U_IDE 1/(E_lim - E_min), U_IDX 1/dx_c,
-#          U_AINH exp(-dt / (2 tau_in))
+# Scratch of one block of up to BLOCK vehicles, flat so that every access in a
+# loop is ``base + constant + index``: LLVM then proves the accesses
+# independent and vectorises without runtime alias checks.  Per-axle values
+# live in *lanes* ``e = i * nb + j`` (axle i, vehicle j of the block's nb) at
+# ``W[F_x + e]``; per-vehicle values at ``U[U_x + j]``.  Lanes also hold copies
+# of their vehicle's constants and speeds, so the per-axle work of a physics
+# step is one loop over all lanes: one AVX vector for a single 4-axle vehicle.
+BLOCK = 16  # vehicles per block
+LS = BLOCK * MAX_AXLES  # stride of a lane field
+(F_OM, F_P, F_N, F_EOWN, F_EOTH, F_DEP, F_ARC, F_TNOF, F_WD, F_LEVEL, F_PHASE, F_SLOT, F_VALVE,
+ F_STATE, F_CELL, F_MUC, F_NEXT, F_VS,
+ F_R, F_JDT, F_Q, F_D, F_AK, F_FF, F_NAPP, F_NREL, F_TQ, F_AIRG, F_CEPS, F_A, F_EMIN, F_IDE,
+ F_MUMAX, F_REC, F_HYST, F_AF, F_AV, F_DEC, F_OWNG, F_DTDX, F_R2,
+ F_V, F_IVV, F_DVP, F_PINM, F_ACT,
+ F_F0, F_PSI, F_MU, F_SL, F_AIR, F_ESL, F_EBR, F_TL, F_TL30, F_NV, F_WDON, F_DVMAX) = (
+    f * LS for f in range(58))
+NF = 58
+(U_X, U_V, U_PIN, U_ACT, U_SUMF, U_DVP, U_IM, U_C0, U_C1, U_C2, U_FGRAD, U_DRAG, U_DRAGN, U_STEP,
+ U_ERES, U_EGRAD, U_DX, U_NTR, U_PMAX, U_AIN, U_AINH, U_VEPS, U_TWDN, U_WDREL, U_TREST, U_DXC) = (
+    f * BLOCK for f in range(26))
+NUF = 26  # U_TWDN: the safety timer in sensor samples; U_AINH: exp(-dt / (2 tau_in))
 
-_SA_TO_W = ((SA_OM, W_OM), (SA_P, W_P), (SA_N, W_N), (SA_EOWN, W_EOWN), (SA_EOTH, W_EOTH),
-            (SA_DEP, W_DEP), (SA_ARC, W_ARC), (SA_TNOF, W_TNOF), (SA_WD, W_WD), (SA_LEVEL, W_LEVEL),
-            (SA_PHASE, W_PHASE), (SA_SLOT, W_SLOT), (SA_CELL, W_CELL), (SA_MUC, W_MUC),
-            (SA_VALVE, W_VALVE), (SA_VS, W_VS))
-_W_TO_OA = ((W_SL, OA_SLIDE), (W_PSI, OA_PSI), (W_MU, OA_MU), (W_AIR, OA_AIR), (W_ESL, OA_ESLIDE),
-            (W_EBR, OA_EBRAKE), (W_TL, OA_TLOCK), (W_TL30, OA_TLOCK30), (W_NV, OA_NVENT),
-            (W_WDON, OA_WDON), (W_DVMAX, OA_DVMAX))
+_SA_TO_F = ((SA_OM, F_OM), (SA_P, F_P), (SA_N, F_N), (SA_EOWN, F_EOWN), (SA_EOTH, F_EOTH),
+            (SA_DEP, F_DEP), (SA_ARC, F_ARC), (SA_TNOF, F_TNOF), (SA_WD, F_WD), (SA_LEVEL, F_LEVEL),
+            (SA_PHASE, F_PHASE), (SA_SLOT, F_SLOT), (SA_CELL, F_CELL), (SA_MUC, F_MUC),
+            (SA_VALVE, F_VALVE), (SA_VS, F_VS))
+_F_TO_OA = ((F_SL, OA_SLIDE), (F_PSI, OA_PSI), (F_MU, OA_MU), (F_AIR, OA_AIR), (F_ESL, OA_ESLIDE),
+            (F_EBR, OA_EBRAKE), (F_TL, OA_TLOCK), (F_TL30, OA_TLOCK30), (F_NV, OA_NVENT),
+            (F_WDON, OA_WDON), (F_DVMAX, OA_DVMAX))
 
 
 @njit(inline="always", **_JIT)
 def _load_block(k0, nb, P, AX, SV, SA, levels, W, U):
-    """Copy a block's state into the scratch, derive per-vehicle constants, apply the levels."""
+    """Copy a block's state into the scratch, derive the constants, apply the new levels."""
     nax = AX.shape[1]
     for j in range(nb):
         k = k0 + j
         Pk = P[k]
         dt = Pk[P_DT]
         U[U_X + j], U[U_V + j], U[U_PIN + j] = SV[k, SV_X], SV[k, SV_V], SV[k, SV_PIN]
-        U[U_ACT + j] = 0.0 if SV[k, SV_DONE] > 0.0 else 1.0
-        U[U_M + j], U[U_R + j], U[U_J + j] = Pk[P_M], Pk[P_R], Pk[P_J]
-        U[U_AF + j] = math.exp(-dt / Pk[P_TF])
-        U[U_AV + j] = math.exp(-dt / Pk[P_TV])
-        U[U_AIN + j] = math.exp(-dt / Pk[P_TAU_IN])
-        U[U_AINH + j] = math.exp(-0.5 * dt / Pk[P_TAU_IN])
-        dec = math.exp(-dt / Pk[P_TREST])
-        U[U_DEC + j] = dec
-        U[U_OWNG + j] = Pk[P_TREST] * (1.0 - dec)  # [s] E_own's response to e held over dt
-        U[U_PMAX + j], U[U_AK + j], U[U_FF + j] = Pk[P_PMAX], Pk[P_AK], Pk[P_FF]
-        U[U_NAPP + j] = Pk[P_ETA] * Pk[P_IP]
-        U[U_NREL + j] = (2.0 - Pk[P_ETA]) * Pk[P_IP]
-        U[U_TQ + j] = Pk[P_ND] * Pk[P_MUP] * Pk[P_RB]
-        U[U_AIRG + j] = Pk[P_VC] / P_ATM  # [NL/Pa]
-        U[U_CEPS + j], U[U_VEPS + j], U[U_A + j] = Pk[P_CEPS], Pk[P_VEPS], Pk[P_APOL]
-        U[U_EMIN + j], U[U_ELIM + j], U[U_DXC + j] = Pk[P_EMIN], Pk[P_ELIM], Pk[P_DXC]
-        U[U_MUMAX + j] = Pk[P_MUMAX]
+        U[U_DVP + j], U[U_STEP + j] = SV[k, SV_DVP], SV[k, SV_STEP]
+        act = 0.0 if SV[k, SV_DONE] > 0.0 else 1.0
+        U[U_ACT + j] = act
+        U[U_IM + j] = 1.0 / Pk[P_M]
         U[U_C0 + j], U[U_C1 + j], U[U_C2 + j] = Pk[P_C0], Pk[P_C1], Pk[P_C2]
         U[U_FGRAD + j] = Pk[P_M] * G_ACC * Pk[P_GRAD]
-        U[U_TWD + j], U[U_WDREL + j] = Pk[P_TWD], Pk[P_WDREL]
-        U[U_REC + j] = Pk[FX_RECOVERY]
-        U[U_HYST + j] = Pk[FX_HYST]
         U[U_DRAG + j] = Pk[P_DRAG]
         U[U_DRAGN + j] = Pk[P_DRAG_T] / dt - 0.5
-        U[U_TREST + j] = Pk[P_TREST]
         U[U_ERES + j] = U[U_EGRAD + j] = U[U_DX + j] = U[U_NTR + j] = 0.0
-        U[U_STEP + j] = SV[k, SV_STEP]
-        U[U_IM + j] = 1.0 / Pk[P_M]
-        U[U_JDT + j] = Pk[P_J] / dt
-        U[U_IDE + j] = 1.0 / (Pk[P_ELIM] - Pk[P_EMIN])
-        U[U_IDX + j] = 1.0 / Pk[P_DXC]
+        U[U_PMAX + j] = Pk[P_PMAX]
+        U[U_AIN + j] = math.exp(-dt / Pk[P_TAU_IN])
+        U[U_AINH + j] = math.exp(-0.5 * dt / Pk[P_TAU_IN])
+        U[U_VEPS + j] = Pk[P_VEPS]
+        U[U_TWDN + j] = Pk[P_TWD] / (Pk[P_NS] * dt) + 1e-9
+        U[U_WDREL + j] = Pk[P_WDREL]
+        U[U_TREST + j], U[U_DXC + j] = Pk[P_TREST], Pk[P_DXC]
+        dec = math.exp(-dt / Pk[P_TREST])
         for i in range(nax):
-            o = i * NWB
-            for f_sa, f_w in _SA_TO_W:
-                W[o + f_w + j] = SA[f_sa, k, i]
-            W[o + W_Q + j] = AX[k, i, AX_Q]
-            W[o + W_D + j] = AX[k, i, AX_D]
-            for f_w, _ in _W_TO_OA:
-                W[o + f_w + j] = 0.0
+            e = i * nb + j
+            for f_sa, f_w in _SA_TO_F:
+                W[f_w + e] = SA[f_sa, k, i]
+            for f_w, _ in _F_TO_OA:
+                W[f_w + e] = 0.0
+            W[F_NEXT + e] = (W[F_CELL + e] + 1.0) * Pk[P_DXC]
+            W[F_R + e], W[F_JDT + e], W[F_R2 + e] = Pk[P_R], Pk[P_J] / dt, Pk[P_R] * Pk[P_R]
+            W[F_Q + e], W[F_D + e] = AX[k, i, AX_Q], AX[k, i, AX_D]
+            W[F_AK + e], W[F_FF + e] = Pk[P_AK], Pk[P_FF]
+            W[F_NAPP + e] = Pk[P_ETA] * Pk[P_IP]
+            W[F_NREL + e] = (2.0 - Pk[P_ETA]) * Pk[P_IP]
+            W[F_TQ + e] = Pk[P_ND] * Pk[P_MUP] * Pk[P_RB]  # seed 002 eq. 7
+            W[F_AIRG + e] = Pk[P_VC] / P_ATM  # [NL/Pa]
+            W[F_CEPS + e], W[F_A + e] = Pk[P_CEPS], Pk[P_APOL]
+            W[F_EMIN + e], W[F_IDE + e] = Pk[P_EMIN], 1.0 / (Pk[P_ELIM] - Pk[P_EMIN])
+            W[F_MUMAX + e], W[F_REC + e], W[F_HYST + e] = Pk[P_MUMAX], Pk[FX_RECOVERY], Pk[FX_HYST]
+            W[F_AF + e] = math.exp(-dt / Pk[P_TF])
+            W[F_AV + e] = math.exp(-dt / Pk[P_TV])
+            W[F_DEC + e] = dec
+            W[F_OWNG + e] = Pk[P_TREST] * (1.0 - dec)  # [s] E_own's response to e held over dt
+            W[F_DTDX + e] = dt / Pk[P_DXC]
             lv = float(levels[k, i])
-            if lv != W[o + W_LEVEL + j] and U[U_ACT + j] > 0.0:  # a new level restarts its pattern
-                W[o + W_LEVEL + j] = lv
-                W[o + W_PHASE + j] = 0.0
-                W[o + W_SLOT + j] = 0.0
+            if lv != W[F_LEVEL + e] and act > 0.0:  # a new level restarts its pattern (model.md §4)
+                W[F_LEVEL + e] = lv
+                W[F_PHASE + e] = 0.0
+                W[F_SLOT + e] = 0.0
+    _broadcast(nb, nax, W, U)
 
 
 @njit(inline="always", **_JIT)
-def _store_block(k0, nb, SV, SA, OV, OA, W, U, nax):
+def _broadcast(nb, nax, W, U):
+    """Copy each vehicle's speed, last speed change, mid-step demand and state into its lanes."""
+    for j in range(nb):
+        U[U_SUMF + j] = 1.0 / max(U[U_V + j], U[U_VEPS + j])  # (scratch use: 1 / max(v, v_eps))
+    for i in range(nax):
+        for j in range(nb):
+            e = i * nb + j
+            W[F_V + e] = U[U_V + j]
+            W[F_IVV + e] = U[U_SUMF + j]
+            W[F_DVP + e] = U[U_DVP + j]
+            W[F_PINM + e] = U[U_PMAX + j] - (U[U_PMAX + j] - U[U_PIN + j]) * U[U_AINH + j]  # mid-step p_in
+            W[F_ACT + e] = U[U_ACT + j]
+
+
+@njit(inline="always", **_JIT)
+def _store_block(k0, nb, nax, SV, SA, OV, OA, W, U):
     """Write a block's scratch back into the state and output arrays."""
     for j in range(nb):
         k = k0 + j
         SV[k, SV_X], SV[k, SV_V], SV[k, SV_PIN] = U[U_X + j], U[U_V + j], U[U_PIN + j]
-        SV[k, SV_STEP] = U[U_STEP + j]
+        SV[k, SV_DVP], SV[k, SV_STEP] = U[U_DVP + j], U[U_STEP + j]
         OV[k, OV_DX], OV[k, OV_ERES], OV[k, OV_EGRAD] = U[U_DX + j], U[U_ERES + j], U[U_EGRAD + j]
         OV[k, OV_NTR] = U[U_NTR + j]
         for i in range(nax):
-            o = i * NWB
-            for f_sa, f_w in _SA_TO_W:
-                SA[f_sa, k, i] = W[o + f_w + j]
-            for f_w, f_oa in _W_TO_OA:
-                OA[f_oa, k, i] = W[o + f_w + j]
+            e = i * nb + j
+            for f_sa, f_w in _SA_TO_F:
+                SA[f_sa, k, i] = W[f_w + e]
+            for f_w, f_oa in _F_TO_OA:
+                OA[f_oa, k, i] = W[f_w + e]
 
 
 @njit(inline="always", **_JIT)
-def _physics_step(nb, nax, dt, nv, W, U):
-    """One physics step ``dt`` of a block (branch-free loops over its vehicles)."""
+def _valves(nl, nb, W, U):
+    """At the start of a sensor window: each lane's valve state (model.md §4) and the watchdog.
+
+    A level's pattern gives the state of each valve slot; the WSP safety timer
+    (EN 15595 §5.1.4) forces F once the valve has not been in F for more than
+    ``T_wd`` and holds it until ``p >= wd_release * p_in``.  Both run at the
+    sensor rate ``T_s`` (our choice: the timer is ECU software; at 10 ms the
+    release overshoots 0.9 p_in by at most 0.3 %).
+    """
+    for e in range(nl):
+        j = e % nb
+        act = W[F_ACT + e] > 0.0
+        new_slot = W[F_SLOT + e] == 0.0
+        st = valve_state(W[F_LEVEL + e], W[F_PHASE + e])
+        valve = st if new_slot else W[F_VALVE + e]
+        W[F_VALVE + e] = valve
+        W[F_NV + e] += 1.0 if (new_slot and st < 0.0 and act) else 0.0
+        release = W[F_P + e] >= U[U_WDREL + j] * W[F_PINM + e]
+        wd = 1.0 if (W[F_TNOF + e] > U[U_TWDN + j] or (W[F_WD + e] > 0.0 and not release)) else 0.0
+        W[F_WD + e] = wd
+        W[F_WDON + e] = max(W[F_WDON + e], wd)
+        state = 1.0 if wd > 0.0 else valve
+        W[F_STATE + e] = state
+        W[F_TNOF + e] = 0.0 if state > 0.0 else W[F_TNOF + e] + (1.0 if act else 0.0)
+
+
+@njit(inline="always", **_JIT)
+def _advance_slots(nl, nvs, W):
+    """At the end of a sensor window: the patterns advance one slot every T_v."""
+    for e in range(nl):
+        slot = W[F_SLOT + e] + W[F_ACT + e]
+        wrap = slot >= nvs
+        W[F_SLOT + e] = 0.0 if wrap else slot
+        ph = W[F_PHASE + e] + 1.0
+        ph = 0.0 if ph >= pattern_len(W[F_LEVEL + e]) else ph
+        W[F_PHASE + e] = ph if wrap else W[F_PHASE + e]
+
+
+@njit(inline="always", **_JIT)
+def _axles(nl, dt, W):
+    """One physics step of every lane: cylinder, clamp, adhesion, wheel, energies, cleaning.
+
+    The wheel is integrated semi-implicitly with the vehicle's speed change
+    of the previous step standing in for this step's (it enters only the
+    linearisation, a second-order effect).
+    """
+    for e in range(nl):
+        act = W[F_ACT + e]
+        # --- cylinder (model.md §3): exact exponential update with p_in held ---
+        state = W[F_STATE + e]
+        p_old = W[F_P + e]
+        p_in = W[F_PINM + e]
+        p_new = (p_in + (p_old - p_in) * W[F_AF + e]) if state > 0.0 else (
+            p_old * W[F_AV + e] if state < 0.0 else p_old)
+        p_new = p_new if act > 0.0 else p_old
+        W[F_AIR + e] += max(p_new - p_old, 0.0) * W[F_AIRG + e]
+        W[F_P + e] = p_new
+        # --- clamp and brake torque (model.md §5) ---
+        Ncl = clamp_force(W[F_N + e], p_new, W[F_AK + e], W[F_FF + e], W[F_NAPP + e], W[F_NREL + e],
+                          W[F_HYST + e])
+        W[F_N + e] = Ncl
+        Mb = Ncl * W[F_TQ + e]
+        # --- adhesion (model.md §6-7) ---
+        muc = W[F_MUC + e]
+        mu_rec = cleaned_mu(muc, max(W[F_MUMAX + e], muc), W[F_EOWN + e] + W[F_EOTH + e], W[F_EMIN + e],
+                            W[F_IDE + e])
+        mu = mu_rec if W[F_REC + e] > 0.0 else muc
+        Q, r = W[F_Q + e], W[F_R + e]
+        v, ivv, dv = W[F_V + e], W[F_IVV + e], W[F_DVP + e]
+        om_old = W[F_OM + e]
+        w = v - om_old * r
+        psi, dF = polach(w, ivv, mu, Q, W[F_CEPS + e], W[F_A + e])
+        F0 = psi * Q
+        kk = max(dF, 0.0)
+        # --- wheel (seed 002 eq. 10), semi-implicit ---
+        om_new = om_old + (r * (F0 + kk * dv) - Mb) / (W[F_JDT + e] + kk * W[F_R2 + e])
+        om_new = max(om_new, 0.0)  # wheels never turn backwards; a lock holds statically
+        om_new = om_new if act > 0.0 else om_old
+        dom = om_new - om_old
+        F_lin = F0 + kk * (dv - r * dom)
+        om_mid = 0.5 * (om_old + om_new)
+        v_mid = v + 0.5 * dv
+        W[F_EBR + e] += (r * F_lin - W[F_JDT + e] * dom) * om_mid * dt * act
+        W[F_ESL + e] += F0 * (v_mid - r * om_mid) * dt * act
+        s = w * ivv
+        W[F_SL + e] = s
+        # --- own conditioning and rail deposit (seed 004 eqs. 2-4) ---
+        en = abs(F0 * s) * W[F_REC + e] * act  # [J/m]
+        dec = W[F_DEC + e] if act > 0.0 else 1.0
+        W[F_EOWN + e] = W[F_EOWN + e] * dec + en * W[F_OWNG + e]
+        W[F_EOTH + e] *= dec
+        W[F_DEP + e] = W[F_DEP + e] * dec + en * v_mid * W[F_DTDX + e]
+        # --- sensor arc, lock, outputs ---
+        W[F_ARC + e] += r * om_mid * dt
+        locked = (om_new * r < LOCK_SPEED) and act > 0.0
+        W[F_TL + e] += dt if locked else 0.0
+        W[F_TL30 + e] += dt if (locked and v > LOCK_VEH_SPEED) else 0.0
+        W[F_DVMAX + e] = max(W[F_DVMAX + e], (v - om_new * r) * act)
+        W[F_OM + e] = om_new
+        W[F_F0 + e] = F0
+        W[F_PSI + e] = psi
+        W[F_MU + e] = mu
+
+
+@njit(inline="always", **_JIT)
+def _vehicles(nb, nax, dt, W, U):
+    """One physics step of every vehicle (model.md §8): translation, resistance, gradient, demand."""
     for j in range(nb):
         U[U_SUMF + j] = 0.0
-        U[U_IVV + j] = 1.0 / max(U[U_V + j], U[U_VEPS + j])
-    # --- valves, cylinders, clamp, adhesion at the start of the step ---
     for i in range(nax):
-        o = i * NWB
         for j in range(nb):
-            act = U[U_ACT + j] > 0.0
-            level, slot = W[o + W_LEVEL + j], W[o + W_SLOT + j]
-            new_slot = slot == 0.0
-            st = valve_state(level, W[o + W_PHASE + j])
-            valve = st if new_slot else W[o + W_VALVE + j]
-            W[o + W_VALVE + j] = valve
-            W[o + W_NV + j] += 1.0 if (new_slot and st < 0.0 and act) else 0.0
-            wd = 1.0 if (W[o + W_TNOF + j] > U[U_TWD + j] or W[o + W_WD + j] > 0.0) else 0.0  # EN 15595 §5.1.4
-            state = 1.0 if wd > 0.0 else valve
-            p_old = W[o + W_P + j]
-            p_in = U[U_PMAX + j] - (U[U_PMAX + j] - U[U_PIN + j]) * U[U_AINH + j]  # held at mid-step
-            p_new = (p_in + (p_old - p_in) * U[U_AF + j]) if state > 0.0 else (
-                p_old * U[U_AV + j] if state < 0.0 else p_old)
-            p_new = p_new if act else p_old
-            W[o + W_TNOF + j] = 0.0 if state > 0.0 else W[o + W_TNOF + j] + dt
-            W[o + W_WDON + j] = max(W[o + W_WDON + j], wd)
-            W[o + W_WD + j] = 0.0 if p_new >= U[U_WDREL + j] * p_in else wd
-            W[o + W_AIR + j] += max(p_new - p_old, 0.0) * U[U_AIRG + j]
-            W[o + W_P + j] = p_new
-            Ncl = clamp_force(W[o + W_N + j], p_new, U[U_AK + j], U[U_FF + j], U[U_NAPP + j],
-                              U[U_NREL + j], U[U_HYST + j])
-            W[o + W_N + j] = Ncl
-            W[o + W_MB + j] = Ncl * U[U_TQ + j]  # seed 002 eq. 7
-            muc = W[o + W_MUC + j]
-            mu_hi = max(U[U_MUMAX + j], muc)
-            mu_rec = cleaned_mu(muc, mu_hi, W[o + W_EOWN + j] + W[o + W_EOTH + j], U[U_EMIN + j],
-                                U[U_IDE + j])
-            mu = mu_rec if U[U_REC + j] > 0.0 else muc
-            Q = W[o + W_Q + j]
-            v = U[U_V + j]
-            psi, dF = polach(v - W[o + W_OM + j] * U[U_R + j], U[U_IVV + j], mu, Q, U[U_CEPS + j], U[U_A + j])
-            F0 = psi * Q
-            W[o + W_F0 + j] = F0
-            W[o + W_KK + j] = max(dF, 0.0)
-            W[o + W_PSI + j] = psi
-            W[o + W_MU + j] = mu
-            U[U_SUMF + j] += F0
-    # --- vehicle (model.md §8) ---
+            U[U_SUMF + j] += W[F_F0 + i * nb + j]
     for j in range(nb):
+        act = U[U_ACT + j]
         v = U[U_V + j]
         F_res = U[U_C0 + j] + U[U_C1 + j] * v + U[U_C2 + j] * v * v
         braked = max(v - dt * (U[U_SUMF + j] + F_res + U[U_FGRAD + j]) * U[U_IM + j], 0.0)
-        v_new = v if (U[U_DRAG + j] > 0.0 or U[U_ACT + j] == 0.0) else braked
-        v_mid = 0.5 * (v + v_new)
-        a = U[U_ACT + j] * v_mid * dt
+        v_new = v if (U[U_DRAG + j] > 0.0 or act == 0.0) else braked
+        a = act * 0.5 * (v + v_new) * dt
         U[U_ERES + j] += F_res * a
         U[U_EGRAD + j] += U[U_FGRAD + j] * a
         U[U_DX + j] += a
         U[U_X + j] += a
-        U[U_VNEW + j] = v_new
-    # --- wheels (seed 002 eq. 10), energies, cleaning, sensors ---
-    for i in range(nax):
-        o = i * NWB
-        for j in range(nb):
-            act = U[U_ACT + j]
-            r, J_dt = U[U_R + j], U[U_JDT + j]
-            v, v_new = U[U_V + j], U[U_VNEW + j]
-            dv = v_new - v
-            v_mid = 0.5 * (v + v_new)
-            om_old = W[o + W_OM + j]
-            F0, kk = W[o + W_F0 + j], W[o + W_KK + j]
-            om_new = om_old + (r * (F0 + kk * dv) - W[o + W_MB + j]) / (J_dt + kk * r * r)
-            om_new = max(om_new, 0.0)  # wheels never turn backwards; a lock holds statically
-            om_new = om_new if act > 0.0 else om_old
-            dom = om_new - om_old
-            F_lin = F0 + kk * (dv - r * dom)
-            om_mid = 0.5 * (om_old + om_new)
-            W[o + W_EBR + j] += (r * F_lin - J_dt * dom) * om_mid * dt * act
-            W[o + W_ESL + j] += F0 * (v_mid - r * om_mid) * dt * act
-            s = (v - om_old * r) * U[U_IVV + j]
-            W[o + W_SL + j] = s
-            e = abs(F0 * s) * U[U_REC + j] * act  # [J/m] seed 004 eqs. 2-3
-            dec = U[U_DEC + j] if act > 0.0 else 1.0
-            W[o + W_EOWN + j] = W[o + W_EOWN + j] * dec + e * U[U_OWNG + j]  # seed 004 eq. 4
-            W[o + W_EOTH + j] *= dec
-            W[o + W_DEP + j] = W[o + W_DEP + j] * dec + e * v_mid * dt * U[U_IDX + j]
-            W[o + W_ARC + j] += r * om_mid * dt
-            locked = (om_new * r < LOCK_SPEED) and act > 0.0
-            W[o + W_TL + j] += dt if locked else 0.0
-            W[o + W_TL30 + j] += dt if (locked and v_mid > LOCK_VEH_SPEED) else 0.0
-            W[o + W_DVMAX + j] = max(W[o + W_DVMAX + j], (v_new - om_new * r) * act)
-            W[o + W_OM + j] = om_new
-            slot = W[o + W_SLOT + j] + act  # the pattern advances one slot every T_v
-            wrap = slot >= nv
-            W[o + W_SLOT + j] = 0.0 if wrap else slot
-            ph = W[o + W_PHASE + j] + 1.0
-            ph = 0.0 if ph >= pattern_len(W[o + W_LEVEL + j]) else ph
-            W[o + W_PHASE + j] = ph if wrap else W[o + W_PHASE + j]
-    for j in range(nb):
-        U[U_V + j] = U[U_VNEW + j]
+        U[U_DVP + j] = v_new - v
+        U[U_V + j] = v_new
         p_max = U[U_PMAX + j]
         p_in = p_max - (p_max - U[U_PIN + j]) * U[U_AIN + j]  # seed 002 eq. 1, exact
-        U[U_PIN + j] = p_in if U[U_ACT + j] > 0.0 else U[U_PIN + j]
-        U[U_STEP + j] += U[U_ACT + j]
+        U[U_PIN + j] = p_in if act > 0.0 else U[U_PIN + j]
+        U[U_STEP + j] += act
 
 
 @njit(inline="always", **_JIT)
@@ -453,47 +603,49 @@ def _enter_cells(k0, nb, nax, dt, P, SEG, FOU, RE, RT, RC, W, U):
     The cell an axle leaves gets its (decayed) deposit, added to what earlier
     axles left there (decayed since their pass); the cell it enters gives it
     the others' energy, which then decays with ``t_rest`` while it is there.
+    Axles move less than a cell per step (checked when the run is packed).
     """
     for j in range(nb):
         if U[U_ACT + j] == 0.0:
             continue
-        k = k0 + j
-        dxc = U[U_DXC + j]
-        t_now = U[U_STEP + j] * dt
-        t_rest = U[U_TREST + j]
+        x = U[U_X + j]
         for i in range(nax):
-            o = i * NWB
-            c = math.floor((U[U_X + j] - W[o + W_D + j]) / dxc)
-            old = W[o + W_CELL + j]
-            if c == old:
+            e = i * nb + j
+            if x - W[F_D + e] < W[F_NEXT + e]:
                 continue
-            if U[U_REC + j] > 0.0:
+            k = k0 + j
+            dxc = U[U_DXC + j]
+            t_now = U[U_STEP + j] * dt
+            t_rest = U[U_TREST + j]
+            old = W[F_CELL + e]
+            c = old + 1.0
+            if W[F_REC + e] > 0.0:
                 slot = int(old) & (RING - 1)
                 if RC[k, slot] == old:
-                    RE[k, slot] = RE[k, slot] * math.exp(-(t_now - RT[k, slot]) / t_rest) + W[o + W_DEP + j]
+                    RE[k, slot] = RE[k, slot] * math.exp(-(t_now - RT[k, slot]) / t_rest) + W[F_DEP + e]
                 else:
-                    RE[k, slot] = W[o + W_DEP + j]
+                    RE[k, slot] = W[F_DEP + e]
                     RC[k, slot] = old
                 RT[k, slot] = t_now
                 slot = int(c) & (RING - 1)
                 if RC[k, slot] == c:
-                    W[o + W_EOTH + j] = RE[k, slot] * math.exp(-(t_now - RT[k, slot]) / t_rest)
+                    W[F_EOTH + e] = RE[k, slot] * math.exp(-(t_now - RT[k, slot]) / t_rest)
                 else:
-                    W[o + W_EOTH + j] = 0.0
-                W[o + W_DEP + j] = 0.0
-            W[o + W_CELL + j] = c
-            W[o + W_MUC + j] = mu_profile((c + 0.5) * dxc, P[k], SEG[k], FOU[k])
+                    W[F_EOTH + e] = 0.0
+                W[F_DEP + e] = 0.0
+            W[F_CELL + e] = c
+            W[F_NEXT + e] = (c + 1.0) * dxc
+            W[F_MUC + e] = mu_profile((c + 0.5) * dxc, P[k], SEG[k], FOU[k])
 
 
 @njit(inline="always", **_JIT)
 def _sample_sensors(k0, nb, nax, ns, dt, TR, trace, W, U):
-    """Every T_s: each axle's exact mean circumferential speed over the window (model.md §10)."""
-    for i in range(nax):
-        o = i * NWB
-        for j in range(nb):
-            if U[U_ACT + j] > 0.0:
-                W[o + W_VS + j] = W[o + W_ARC + j] / (ns * dt)
-                W[o + W_ARC + j] = 0.0
+    """At the end of a sensor window: each axle's exact mean circumferential speed (model.md §10)."""
+    inv_T = 1.0 / (ns * dt)
+    for e in range(nax * nb):
+        act = W[F_ACT + e] > 0.0
+        W[F_VS + e] = W[F_ARC + e] * inv_T if act else W[F_VS + e]
+        W[F_ARC + e] = 0.0 if act else W[F_ARC + e]
     if trace:
         for j in range(nb):
             n = int(U[U_NTR + j])
@@ -502,9 +654,8 @@ def _sample_sensors(k0, nb, nax, ns, dt, TR, trace, W, U):
                 TR[k, n, TR_V] = U[U_V + j]
                 TR[k, n, TR_X] = U[U_X + j]
                 for i in range(nax):
-                    o = i * NWB
-                    TR[k, n, TR_FIXED + i] = W[o + W_VS + j]
-                    TR[k, n, TR_FIXED + nax + i] = W[o + W_P + j]
+                    TR[k, n, TR_FIXED + i] = W[F_VS + i * nb + j]
+                    TR[k, n, TR_FIXED + nax + i] = W[F_P + i * nb + j]
                 U[U_NTR + j] = n + 1
 
 
@@ -529,18 +680,25 @@ def _cycle_block(b, bs, P, AX, SEG, FOU, SV, SA, RE, RT, RC, levels, OV, OA, TR,
     N, nax = AX.shape[0], AX.shape[1]
     dt = P[0, P_DT]
     ns, nv, nc = int(P[0, P_NS]), int(P[0, P_NV]), int(P[0, P_NC])
+    nvs = nv // ns  # sensor windows per valve slot
     k0 = b * bs
     nb = min(bs, N - k0)
-    W = np.empty(nax * NWB)
-    U = np.empty(NU * BLOCK)
+    nl = nax * nb
+    W = np.empty(NF * LS)
+    U = np.empty(NUF * BLOCK)
     _load_block(k0, nb, P, AX, SV, SA, levels, W, U)
     for st in range(nc):
-        _physics_step(nb, nax, dt, nv, W, U)
+        if st % ns == 0:
+            _valves(nl, nb, W, U)
+        _axles(nl, dt, W)
+        _vehicles(nb, nax, dt, W, U)
         _enter_cells(k0, nb, nax, dt, P, SEG, FOU, RE, RT, RC, W, U)
         if (st + 1) % ns == 0:
             _sample_sensors(k0, nb, nax, ns, dt, TR, trace, W, U)
+            _advance_slots(nl, nvs, W)
         _check_end(k0, nb, dt, SV, U)
-    _store_block(k0, nb, SV, SA, OV, OA, W, U, nax)
+        _broadcast(nb, nax, W, U)
+    _store_block(k0, nb, nax, SV, SA, OV, OA, W, U)
     # --- the ECU's view at the end of the cycle (model.md §10) ---
     T_c = nc * dt
     for j in range(nb):
@@ -564,9 +722,8 @@ def step_cycle(P, AX, SEG, FOU, SV, SA, RE, RT, RC, levels, OV, OA, TR, trace):
     of vehicles run in parallel threads.
     """
     N = AX.shape[0]
-    bs = min(BLOCK, max(1, (N + 1) // 2))  # at least two blocks for two threads
-    for b in prange((N + bs - 1) // bs):
-        _cycle_block(b, bs, P, AX, SEG, FOU, SV, SA, RE, RT, RC, levels, OV, OA, TR, trace)
+    for b in prange((N + BLOCK - 1) // BLOCK):
+        _cycle_block(b, BLOCK, P, AX, SEG, FOU, SV, SA, RE, RT, RC, levels, OV, OA, TR, trace)
 
 
 @njit(**_JIT)

@@ -37,13 +37,14 @@ AX_D, AX_Q = range(2)  # offset behind axle 1 [m], vertical load [N]
 NAX = 2
 
 # --- per-vehicle state SV -----------------------------------------------------
-(SV_STEP, SV_X, SV_V, SV_PIN, SV_VREF, SV_DONE, SV_TSTOP, SV_XSTOP, SV_SSTEP) = range(9)
-NSV = 9  # SV_STEP: physics steps since onset; SV_SSTEP: steps into the current sample
+(SV_STEP, SV_X, SV_V, SV_PIN, SV_VREF, SV_DONE, SV_TSTOP, SV_XSTOP, SV_DVP) = range(9)
+NSV = 9  # SV_STEP: physics steps since onset; SV_DVP: vehicle speed change of the last step [m/s]
 
 # --- per-axle state SA --------------------------------------------------------
 (SA_OM, SA_P, SA_N, SA_EOWN, SA_EOTH, SA_DEP, SA_ARC, SA_VS, SA_VPREV, SA_TNOF, SA_WD,
  SA_LEVEL, SA_PHASE, SA_SLOT, SA_CELL, SA_MUC, SA_VALVE, SA_ACC) = range(18)
-NSA = 18  # SA_VS: latest sensor sample [m/s]; SA_VALVE: commanded valve state (1 F, 0 H, -1 V)
+NSA = 18  # SA_VS: latest sensor sample [m/s]; SA_VALVE: commanded valve state (1 F, 0 H, -1 V);
+#           SA_SLOT: sensor samples into the current valve slot; SA_TNOF: samples since the valve was in F
 
 # --- per-cycle outputs ------------------------------------------------------------
 (OV_DX, OV_ERES, OV_EGRAD, OV_NTR) = range(4)  # distance [m], resistance and gradient work [J],
@@ -55,6 +56,7 @@ NOA = 11  # slide s [-], psi [-], mu [-], air [NL], slip work [J], brake work [J
 #           largest slide speed v - omega r this cycle [m/s]
 
 RING = 128  # rail cells held per vehicle: 64 m at dx_c = 0.5 m
+MAX_AXLES = 8  # axles per vehicle the kernel's scratch holds
 LOCK_SPEED = 2.0 * KMH  # [m/s] an axle is locked below this circumferential speed (suite.md §3)
 LOCK_VEH_SPEED = 30.0 * KMH  # [m/s] lock split speed (suite.md §3)
 STOP_SPEED = 0.5 * KMH  # [m/s] a stop test ends below this vehicle speed (model.md §8)
@@ -98,6 +100,8 @@ def pack_vehicle(cfg: ModelConfig, v0_kmh: float, mode: str, gradient_permille: 
     for name in cfg.effects:
         P[FX[name]] = 1.0
     n = veh.n_axles
+    if n > MAX_AXLES:
+        raise ValueError(f"vehicle {veh.name}: {n} axles, the kernel holds at most {MAX_AXLES}")
     AX = np.zeros((n, NAX))
     AX[:, AX_D] = veh.axle_offsets
     AX[:, AX_Q] = veh.m * G_ACC / n  # static loads, model.md §8
