@@ -96,7 +96,7 @@ class EpisodeBatch:
         self.plant = Plant.build([run0] * self.n, cfg0)
         self.T_c = self.plant.T_c
         # small batches step in the calling thread, as Plant.step does
-        self._kstep = kernel.step_cycle if self.n > SERIAL_MAX else kernel.step_cycle_serial
+        self.kernel_step = kernel.step_cycle if self.n > SERIAL_MAX else kernel.step_cycle_serial
         self.v_scale = 1.1 * self.vehicle.v_max_kmh * KMH
         self.p_scale = self.vehicle.p_max_R
         self.obs_low, self.obs_high = bounds(self.n_axles, self.history, self.privileged)
@@ -156,7 +156,7 @@ class EpisodeBatch:
     def step(self) -> None:
         """Advance one ECU cycle for every row not yet done (done rows stay as they are, reward 0)."""
         p = self.plant
-        self._kstep(p.P, p.AX, p.SEG, p.FOU, p.SV, p.SA, p.RE, p.RT, p.RC, self.levels, p.OV, p.OA,
+        self.kernel_step(p.P, p.AX, p.SEG, p.FOU, p.SV, p.SA, p.RE, p.RT, p.RC, self.levels, p.OV, p.OA,
                           p.TR, p.trace)
         compute_reward(p.SV, p.SA, p.OA, p.OV, self.prev, self._all, self.dref, self.aref, self.w, self.lim,
                        self.T_c, self.parts, self.reward)

@@ -1,0 +1,8 @@
+"""Train a WSP policy: ``python train.py --algo ppo --timesteps 200000`` (see agents/train.py)."""
+
+import sys
+
+from agents.train import main
+
+if __name__ == "__main__":
+    sys.exit(main())
