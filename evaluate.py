@@ -1,12 +1,13 @@
-"""Evaluate WSP controllers (thin shim over the package).
+"""Evaluate WSP controllers on the EN 15595 test suite (thin shim over :mod:`envs.suite.cli`).
 
-Until the EN 15595 suite lands, this runs the demonstration brakings of the
-coach with no WSP and prints their metrics.
+``python evaluate.py`` runs the baselines through the coach programme and
+writes ``out/evaluation/{results.json,report.md,figures/}``; ``--help`` lists
+the options.
 """
 
 import sys
 
-from envs.demo import main
+from envs.suite.cli import main
 
 if __name__ == "__main__":
     sys.exit(main())

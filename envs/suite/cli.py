@@ -1,0 +1,179 @@
+"""``python evaluate.py``: run controllers through the EN 15595 suite and write the report.
+
+With no arguments: the baselines ``none,msg1,fuzzy,oracle`` through the coach
+programme, 10 repetitions each, seed 0, the nominal model, into
+``out/evaluation`` (``results.json``, ``report.md``, ``figures/``).
+
+    python evaluate.py [--controllers none,msg1,fuzzy,oracle] [--policy PATH ...]
+                       [--suite coach] [--tests T06,T07] [--reps N] [--seed S]
+                       [--out DIR] [--effects a,b | none] [--no-figures] [--threads auto|N] [--quiet]
+
+Bad arguments (an unknown suite, test, controller or effect, an unreadable
+policy) print one clear line and exit with status 2 before any simulation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shlex
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+DEFAULT_CONTROLLERS = "none,msg1,fuzzy,oracle"
+DEFAULT_OUT = "out/evaluation"
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="evaluate.py", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--controllers", default=DEFAULT_CONTROLLERS,
+                    help=f"baselines, comma-separated (default {DEFAULT_CONTROLLERS}); '' for policies only")
+    ap.add_argument("--policy", action="append", default=[], metavar="PATH",
+                    help="a policy to evaluate too: a .py file defining a Controller subclass 'Policy', or an SB3 "
+                         ".zip (through agents.policy.load_policy); repeatable; named by the file's stem")
+    ap.add_argument("--suite", default="coach", help="programme name (envs/data/suite_<name>.yaml) or a YAML path")
+    ap.add_argument("--tests", default=None, help="test ids, comma-separated (default: the whole programme)")
+    ap.add_argument("--reps", type=int, default=None, help="repetitions per test (default: the suite's, 10)")
+    ap.add_argument("--seed", type=int, default=0, help="campaign seed (default 0)")
+    ap.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})")
+    ap.add_argument("--effects", default=None,
+                    help="model effects on, comma-separated, or 'none' (default: the nominal model)")
+    ap.add_argument("--no-figures", action="store_true", help="write results.json and report.md only")
+    ap.add_argument("--threads", default="auto",
+                    help="numba threads: a number, or 'auto' (fewer on a loaded machine; default)")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar, no summary on stdout")
+    return ap
+
+
+def _split(s: str | None) -> list[str] | None:
+    if s is None:
+        return None
+    return [x.strip() for x in s.split(",") if x.strip()]
+
+
+def choose_threads(spec: str) -> int:
+    """Numba threads for ``--threads``: the number given, or for ``auto`` the idle cores (at least 1).
+
+    Under contention (load average at or above the core count) parallel
+    regions wait for descheduled threads, and one thread is several times
+    faster than two on a 2-core machine.
+    """
+    import numba
+
+    top = numba.config.NUMBA_NUM_THREADS
+    if spec == "auto":
+        try:
+            load = os.getloadavg()[0]
+        except OSError:
+            load = 0.0
+        ncpu = os.cpu_count() or 1
+        return max(1, min(top, int(ncpu - load + 0.5)))
+    try:
+        n = int(spec)
+    except ValueError:
+        raise ValueError(f"--threads {spec!r}: expected a positive number or 'auto'") from None
+    if not 1 <= n <= top:
+        raise ValueError(f"--threads {n}: expected 1..{top}")
+    return n
+
+
+def _prepare(a) -> dict:
+    """Check every argument and load what they name; raises ValueError before any simulation."""
+    from baselines.registry import CONTROLLERS
+
+    from ..effects import parse_effects
+    from .policy import load_policy
+    from .programme import load_suite
+
+    suite = load_suite(a.suite)
+    tests = _split(a.tests)
+    if tests is not None and not tests:
+        raise ValueError("--tests: no test ids given")
+    suite.select(tests)
+    names = _split(a.controllers) or []
+    bad = [n for n in names if n not in CONTROLLERS]
+    if bad:
+        raise ValueError(f"--controllers: unknown controller(s) {bad}; expected some of {sorted(CONTROLLERS)}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"--controllers: a controller is named twice in {names}")
+    ctrls: dict = {n: CONTROLLERS[n] for n in names}
+    for p in a.policy:
+        name, ctrl = load_policy(p)
+        if name in ctrls or name in CONTROLLERS:
+            raise ValueError(f"--policy {p!r}: its name {name!r} (the file's stem) clashes with a controller's")
+        ctrls[name] = ctrl
+    if not ctrls:
+        raise ValueError("nothing to evaluate: give --controllers or --policy")
+    if a.reps is not None and a.reps < 1:
+        raise ValueError(f"--reps {a.reps}: expected a positive number")
+    effects = parse_effects(a.effects)
+    threads = choose_threads(a.threads)
+    out = Path(a.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"--out {a.out!r}: cannot be created ({e.strerror or e})") from None
+    if not os.access(out, os.W_OK):
+        raise ValueError(f"--out {a.out!r}: not writable")
+    return {"suite": suite, "tests": tests, "controllers": ctrls, "effects": effects, "threads": threads, "out": out}
+
+
+def _print_table(results: dict) -> None:
+    names = list(results["controllers"])
+    w = 13
+    print(f"{'test':<6}" + "".join(f"{n:>{w}}" for n in names))
+    for i in results["tests"]:
+        cells = []
+        for n in names:
+            T = results["controllers"][n]["tests"][i]
+            s = T["mean"]["stopping_distance_m"]
+            cells.append(f"{('PASS' if T['passed'] else 'FAIL')} {'' if s is None else f'{s:.0f} m':>7}")
+        print(f"{i:<6}" + "".join(f"{c:>{w}}" for c in cells))
+    print(f"{'passed':<6}" + "".join(
+        f"{str(results['controllers'][n]['summary']['tests_passed']) + '/' + str(results['controllers'][n]['summary']['tests_run']):>{w}}"  # noqa: E501
+        for n in names))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command line of ``evaluate.py``; returns the exit status (2 for bad arguments)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    a = _parser().parse_args(argv)
+    try:
+        prep = _prepare(a)
+    except ValueError as e:
+        print(f"evaluate.py: error: {e}", file=sys.stderr)
+        return 2
+    import numba
+
+    from .figures import write_figures
+    from .report import build_results, write_report, write_results
+    from .runner import run_campaign
+
+    numba.set_num_threads(prep["threads"])
+    t0 = time.perf_counter()
+    camp = run_campaign(prep["suite"], prep["controllers"], tests=prep["tests"], reps=a.reps, seed=a.seed,
+                        effects=prep["effects"], progress=not a.quiet, keep_reps=() if a.no_figures else (0,))
+    try:
+        load = round(os.getloadavg()[0], 2)
+    except OSError:
+        load = None
+    results = build_results(camp, extra_timing={"threads": prep["threads"], "load_average_1min": load})
+    out = prep["out"]
+    figures = None
+    if not a.no_figures:
+        t_fig = time.perf_counter()
+        figures = write_figures(camp, results, out, rep=0)
+        results["timing"]["figures_s"] = round(time.perf_counter() - t_fig, 3)
+    results["timing"]["total_s"] = round(time.perf_counter() - t0, 3)
+    write_results(results, out / "results.json")
+    command = "python evaluate.py" + ("" if not argv else " " + shlex.join(argv))
+    write_report(results, out / "report.md", figures, command=command)
+    if not a.quiet:
+        _print_table(results)
+        t = results["timing"]
+        print(f"{t['env_steps']:,} env-steps in {t['simulate_s']:.1f} s simulation, {t['total_s']:.1f} s in all "
+              f"({prep['threads']} numba thread(s)); wrote {out / 'results.json'}, {out / 'report.md'}")
+    return 0

@@ -1,0 +1,229 @@
+"""The batched suite runner: every test x repetition x controller of a campaign in one plant.
+
+One :class:`envs.plant.Plant` holds a row per (test, controller, repetition);
+each ECU cycle every controller acts once, batched, on its own rows (an index
+array into the plant), so there is no per-vehicle Python loop and the whole
+campaign is one kernel call per cycle.  Repetition ``k`` of a test has the
+same run and model for every controller (:meth:`Suite.repetition`), so the
+comparisons are paired.  Rows are ordered by the expected length of their
+run, so that the kernel's blocks of vehicles finish together.
+
+Three reference controllers are always simulated, added when not asked for
+(role ``"reference"``): ``none`` (the air reference: relative air =
+air / air of ``none`` in the same test and repetition), ``oracle`` (the
+adhesion utilisation ``eta = s_oracle / s``, suite.md §3) and ``msg1`` (the
+baseline of the paired differences in the report).
+
+>>> from envs.suite.programme import load_suite
+>>> camp = run_campaign(load_suite("coach"), ["none"], tests=["EN6"], reps=1)
+>>> sorted(camp.controllers), camp.runs["none"]["EN6"][0]["air_rel"]
+(['msg1', 'none', 'oracle'], 1.0)
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+from ..params import G_ACC
+from ..plant import Plant
+from ..rail import condition
+from ..simulate import DEFAULT_MAX_TIME_S, RunTrace, run_plant
+from .metrics import check_criteria, lock_time_above, run_metrics
+from .programme import Suite
+
+REF_AIR = "none"  # reference of the relative air consumption (model.md §11)
+REF_ETA = "oracle"  # reference of the adhesion utilisation (suite.md §3)
+REF_CMP = "msg1"  # baseline of the paired differences (the report)
+REFERENCES = (REF_AIR, REF_ETA, REF_CMP)
+_PRIVILEGED = ("v", "slide", "mu", "psi", "pressure", "load")
+
+
+@dataclass
+class Campaign:
+    """What one campaign ran and measured (the input of :mod:`envs.suite.report`)."""
+
+    suite: Suite
+    tests: list[str]  # ids run, in programme order
+    added: list[str]  # ids run only as the max_ratio_to reference of a requested test
+    reps: int
+    seed: int
+    effects: frozenset
+    controllers: list[str]  # names, requested first, then references
+    roles: dict[str, str]  # name -> "requested" or "reference"
+    runs: dict[str, dict[str, list[dict]]]  # name -> test id -> one metrics dict per repetition
+    traces: dict[tuple[str, str, int], RunTrace] = field(default_factory=dict)  # (name, test, k) kept
+    env_steps: int = 0  # ECU cycles simulated, summed over runs
+    timing: dict = field(default_factory=dict)  # [s] wall times (not reproducible)
+
+
+def _expected_s(test) -> float:
+    """[s] rough length of a test's run, for the row order only."""
+    if test.kind == "drag":
+        return test.drag_s
+    a = G_ACC * min(0.14, 0.06 + 0.4 * condition(test.condition).mu_min)  # [m/s^2] fitted to the baselines
+    return test.v0_kmh / 3.6 / a + 1.5
+
+
+def _subset(obs, idx: np.ndarray, privileged: bool):
+    """The rows ``idx`` of an :class:`baselines.base.EcuObs` (privileged fields only when allowed)."""
+    kw = {}
+    for f in fields(obs):
+        val = getattr(obs, f.name)
+        if val is None or (f.name in _PRIVILEGED and not privileged):
+            kw[f.name] = None
+        else:
+            kw[f.name] = val[idx]
+    return type(obs)(**kw)
+
+
+def _make(ctrl):
+    """An instance from a controller, a controller class or a factory."""
+    return ctrl() if isinstance(ctrl, type) or not hasattr(ctrl, "act") else ctrl
+
+
+def resolve_controllers(names: Sequence[str] | Mapping[str, object]) -> tuple[dict, dict]:
+    """Controllers by name (factories or instances) plus the missing references; and their roles.
+
+    ``names`` is a list of baseline names (:data:`baselines.registry.CONTROLLERS`)
+    or a mapping name -> controller or factory.  Unknown names raise ``ValueError``.
+    """
+    from baselines.registry import CONTROLLERS
+
+    given = dict(names) if isinstance(names, Mapping) else {n: None for n in names}
+    out, roles = {}, {}
+    for n, c in given.items():
+        if c is None:
+            if n not in CONTROLLERS:
+                raise ValueError(f"unknown controller {n!r}; expected some of {sorted(CONTROLLERS)}")
+            c = CONTROLLERS[n]
+        out[n], roles[n] = c, "requested"
+    for n in REFERENCES:
+        if n not in out:
+            out[n], roles[n] = CONTROLLERS[n], "reference"
+    return out, roles
+
+
+def run_campaign(suite: Suite, controllers: Sequence[str] | Mapping[str, object], tests: Sequence[str] | None = None,
+                 reps: int | None = None, seed: int = 0, effects: frozenset | None = None, progress: bool = False,
+                 keep_reps: Sequence[int] = (0,), max_time_s: float = DEFAULT_MAX_TIME_S) -> Campaign:
+    """Run ``tests`` (default all) x ``reps`` x ``controllers`` of ``suite`` in one batch.
+
+    ``controllers``: baseline names, or a mapping name -> :class:`baselines.base.Controller`
+    (or a factory of one); the references of :data:`REFERENCES` are added.
+    ``effects`` (default the nominal model) apply to every run.  The traces of
+    the repetitions in ``keep_reps`` are kept for the figures.  Each run's
+    metrics (:func:`envs.suite.metrics.run_metrics`) gain ``seed`` (the
+    repetition index), ``air_rel``, ``eta``, ``t_rest_s``, ``noise_seed``,
+    ``criteria`` (criterion -> met) and ``passed``.
+    """
+    t_start = time.perf_counter()
+    reps = suite.reps if reps is None else int(reps)
+    if reps < 1:
+        raise ValueError(f"reps={reps} must be at least 1")
+    ids, added = suite.select(list(tests) if tests is not None else None)
+    ctrls, roles = resolve_controllers(controllers)
+    names = list(ctrls)
+    objs = {n: _make(c) for n, c in ctrls.items()}
+    cfg0 = suite.config(effects)
+    # --- rows: (test, controller, repetition), long runs together -----------------------------
+    order = sorted(ids, key=lambda i: (_expected_s(suite.test(i)), ids.index(i)))
+    reps_of = {(i, k): suite.repetition(suite.test(i), seed, k, cfg0.effects) for i in ids for k in range(reps)}
+    rows = [(i, n, k) for i in order for n in names for k in range(reps)]
+    plant = Plant.build([reps_of[(i, k)][0] for i, _, k in rows], [reps_of[(i, k)][1] for i, _, k in rows])
+    groups = {n: np.array([j for j, r in enumerate(rows) if r[1] == n]) for n in names}
+    any_priv = any(getattr(o, "privileged", False) for o in objs.values())
+    nax = plant.n_axles
+    levels = np.full((plant.n, nax), 3, dtype=np.int64)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=plant.n, unit="run", desc=f"suite {suite.name}", leave=False)
+    state = {"done": 0}
+
+    from baselines.base import EcuObs
+
+    def source(p: Plant, cycle: int) -> np.ndarray:
+        if cycle == 0:
+            for n in names:
+                objs[n].reset(len(groups[n]), nax, seed=seed)
+        obs = EcuObs.from_plant(p, privileged=any_priv)
+        for n in names:
+            o = objs[n]
+            lv = np.asarray(o.act(_subset(obs, groups[n], getattr(o, "privileged", False))))
+            if lv.shape != (len(groups[n]), nax):
+                raise ValueError(f"controller {n!r} returned levels of shape {lv.shape}, "
+                                 f"expected {(len(groups[n]), nax)}")
+            levels[groups[n]] = lv
+        if bar is not None:
+            d = int(p.done.sum())
+            if d > state["done"]:
+                bar.update(d - state["done"])
+                state["done"] = d
+        return levels
+
+    t_sim = time.perf_counter()
+    traces = run_plant(plant, source, max_time_s=max_time_s)
+    t_sim = time.perf_counter() - t_sim
+    if bar is not None:
+        bar.update(plant.n - state["done"])
+        bar.close()
+    # --- metrics ----------------------------------------------------------------------------
+    t_met = time.perf_counter()
+    veh = cfg0.vehicle
+    at = {r: j for j, r in enumerate(rows)}
+    runs: dict[str, dict[str, list[dict]]] = {n: {i: [] for i in ids} for n in names}
+    kept: dict[tuple[str, str, int], RunTrace] = {}
+    env_steps = 0
+    for j, (i, n, k) in enumerate(rows):
+        tr = traces[j]
+        env_steps += len(tr.t) - 1
+        test = suite.test(i)
+        m = run_metrics(tr, veh, test.kind)
+        ref_air = traces[at[(i, REF_AIR, k)]]
+        ref_eta = traces[at[(i, REF_ETA, k)]]
+        air_ref = float(np.sum(ref_air.air_nl))
+        m["air_rel"] = round(float(np.sum(tr.air_nl)) / air_ref, 5) if air_ref > 0 else None
+        if test.kind == "stop" and tr.finished and ref_eta.finished and tr.stopping_distance_m > 0:
+            m["eta"] = round(ref_eta.stopping_distance_m / tr.stopping_distance_m, 5)
+        else:
+            m["eta"] = None
+        run, cfg = reps_of[(i, k)]
+        m["t_rest_s"] = round(cfg.recovery.t_rest, 6)
+        m["noise_seed"] = int(run.contamination().seed)
+        lock_speed = test.criteria.no_lock_above_kmh
+        m["_lock_above_crit_s"] = (None if lock_speed is None or abs(lock_speed - 30.0) < 1e-9
+                                   else lock_time_above(tr, lock_speed))
+        runs[n][i].append((k, m))
+        if k in keep_reps:
+            kept[(n, i, k)] = tr
+    del traces
+    for n in names:  # criteria, once every run of the controller is known
+        for i in ids:
+            runs[n][i] = [m for _, m in sorted(runs[n][i], key=lambda km: km[0])]
+        for i in ids:
+            crit = suite.test(i).criteria
+            ref = None
+            if crit.max_ratio_to is not None:
+                ds = [m["stopping_distance_m"] for m in runs[n][crit.max_ratio_to[0]]]
+                ref = float(np.mean(ds)) if ds and all(d is not None for d in ds) else None
+            for k, m in enumerate(runs[n][i]):
+                la = m.pop("_lock_above_crit_s")
+                c = check_criteria(m, crit, ref, la)
+                out = {"seed": k}
+                out.update(m)
+                out["criteria"] = c
+                out["passed"] = bool(all(c.values()))
+                runs[n][i][k] = out
+    t_met = time.perf_counter() - t_met
+    wall = time.perf_counter() - t_start
+    timing = {"wall_s": round(wall, 3), "simulate_s": round(t_sim, 3), "metrics_s": round(t_met, 3),
+              "env_steps": env_steps, "runs": plant.n,
+              "env_steps_per_s": round(env_steps / t_sim, 1) if t_sim > 0 else math.nan}
+    return Campaign(suite=suite, tests=ids, added=added, reps=reps, seed=int(seed), effects=cfg0.effects,
+                    controllers=names, roles=roles, runs=runs, traces=kept, env_steps=env_steps, timing=timing)
+
