@@ -170,6 +170,12 @@ class CoachEnv(gym.Env):
         self._history: list | None = None
         self._started = False
 
+    def __setstate__(self, state):
+        """Restore a pickled env and re-link the views into its core's arrays (pickle copies views)."""
+        self.__dict__.update(state)
+        self._levels = self.core.levels[0]
+        self._sv = self.core.plant.SV
+
     @property
     def plant(self):
         """The underlying :class:`envs.plant.Plant` (one row)."""
