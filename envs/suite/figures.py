@@ -41,8 +41,13 @@ def run_figure(camp: Campaign, test_id: str, rep: int, path: str | Path, results
         raise ValueError(f"no trace kept for test {test_id} repetition {rep}")
     test = camp.suite.test(test_id)
     nc = len(names)
-    fig, axes = plt.subplots(4, nc, figsize=(3.6 * nc, 9.0), sharex="row", squeeze=False,
+    from matplotlib.ticker import MaxNLocator
+
+    fig, axes = plt.subplots(4, nc, figsize=(3.6 * nc, 9.0), sharex="row", sharey="row", squeeze=False,
                              gridspec_kw={"height_ratios": [3, 2, 1.2, 2]})
+    for ax in axes.flat:  # few ticks: tick objects are most of the drawing time
+        ax.xaxis.set_major_locator(MaxNLocator(5))
+        ax.yaxis.set_major_locator(MaxNLocator(4))
     cmap = ListedColormap(["tab:red", "0.85", "tab:green"])  # V, H, F
     t_end = max(float(camp.traces[(n, test_id, rep)].t[-1]) for n in names)
     for c, n in enumerate(names):
@@ -82,6 +87,9 @@ def run_figure(camp: Campaign, test_id: str, rep: int, path: str | Path, results
         for i in range(nax):
             ax.bar(x + (i - (nax - 1) / 2) * w, asb[i], width=w, color=_AXLE_COLOURS[i % 8])
         ax.set_xticks(x, AS_LABELS, fontsize=7)
+        if c > 0:
+            for a in axes[:, c]:
+                a.tick_params(labelleft=False)
         ax.set_ylim(0, 100)
         ax.grid(alpha=0.3, axis="y")
         if c == 0:
@@ -105,7 +113,7 @@ def summary_figure(results: dict, path: str | Path) -> Path:
     plt = _plt()
     names = list(results["controllers"])
     ids = [i for i in results["tests"] if results["programme"][i]["kind"] == "stop"]
-    fig, ax = plt.subplots(figsize=(max(6.0, 0.75 * len(ids) * max(1, len(names)) / 2.0 + 2.0), 4.5))
+    fig, ax = plt.subplots(figsize=(max(7.0, 0.55 * len(ids) * (1 + 0.25 * len(names)) + 1.5), 4.5))
     w = 0.8 / max(1, len(names))
     x = np.arange(len(ids))
     for j, n in enumerate(names):
@@ -121,6 +129,7 @@ def summary_figure(results: dict, path: str | Path) -> Path:
             if lim is not None:
                 ax.hlines(lim, k - 0.45, k + 0.45, colors="k", linestyles="--", lw=1.2)
     ax.set_xticks(x, ids)
+    ax.set_xlim(-0.6, len(ids) - 0.4)
     ax.set_ylabel("stopping distance [m]")
     ax.set_title(f"suite {results['suite']}: mean stopping distance ± std over {results['reps']} repetitions "
                  "(dashed: the test's limit)", fontsize=9)

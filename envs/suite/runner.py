@@ -122,6 +122,7 @@ def run_campaign(suite: Suite, controllers: Sequence[str] | Mapping[str, object]
     ``criteria`` (criterion -> met) and ``passed``.
     """
     t_start = time.perf_counter()
+    cpu_start = time.process_time()
     reps = suite.reps if reps is None else int(reps)
     if reps < 1:
         raise ValueError(f"reps={reps} must be at least 1")
@@ -143,7 +144,7 @@ def run_campaign(suite: Suite, controllers: Sequence[str] | Mapping[str, object]
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=plant.n, unit="run", desc=f"suite {suite.name}", leave=False)
-    state = {"done": 0}
+    state = {"done": 0, "cycles": 0}
 
     from baselines.base import EcuObs
 
@@ -159,6 +160,7 @@ def run_campaign(suite: Suite, controllers: Sequence[str] | Mapping[str, object]
                 raise ValueError(f"controller {n!r} returned levels of shape {lv.shape}, "
                                  f"expected {(len(groups[n]), nax)}")
             levels[groups[n]] = lv
+        state["cycles"] = cycle + 1
         if bar is not None:
             d = int(p.done.sum())
             if d > state["done"]:
@@ -221,8 +223,10 @@ def run_campaign(suite: Suite, controllers: Sequence[str] | Mapping[str, object]
                 runs[n][i][k] = out
     t_met = time.perf_counter() - t_met
     wall = time.perf_counter() - t_start
-    timing = {"wall_s": round(wall, 3), "simulate_s": round(t_sim, 3), "metrics_s": round(t_met, 3),
-              "env_steps": env_steps, "runs": plant.n,
+    timing = {"wall_s": round(wall, 3), "cpu_s": round(time.process_time() - cpu_start, 3),
+              "simulate_s": round(t_sim, 3), "metrics_s": round(t_met, 3),
+              "env_steps": env_steps, "runs": plant.n, "cycles": state["cycles"],
+              "vehicle_cycles_stepped": state["cycles"] * plant.n,
               "env_steps_per_s": round(env_steps / t_sim, 1) if t_sim > 0 else math.nan}
     return Campaign(suite=suite, tests=ids, added=added, reps=reps, seed=int(seed), effects=cfg0.effects,
                     controllers=names, roles=roles, runs=runs, traces=kept, env_steps=env_steps, timing=timing)
