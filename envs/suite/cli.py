@@ -6,7 +6,7 @@ programme, 10 repetitions each, seed 0, the nominal model, into
 
     python evaluate.py [--controllers none,msg1,fuzzy,oracle] [--policy PATH ...]
                        [--suite coach] [--tests T06,T07] [--reps N] [--seed S]
-                       [--out DIR] [--effects a,b | none] [--no-figures] [--threads auto|N] [--quiet]
+                       [--out DIR] [--effects a,-b | none] [--no-figures] [--threads auto|N] [--quiet]
 
 Bad arguments (an unknown suite, test, controller or effect, an unreadable
 policy) print one clear line and exit with status 2 before any simulation.
@@ -40,7 +40,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=int, default=0, help="campaign seed (default 0)")
     ap.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})")
     ap.add_argument("--effects", default=None,
-                    help="model effects on, comma-separated, or 'none' (default: the nominal model)")
+                    help="effects added to the nominal model, comma-separated; '-name' removes one; 'none' for the "
+                         "base model (default: the nominal model, adhesion_recovery and lever_hysteresis)")
     ap.add_argument("--no-figures", action="store_true", help="write results.json and report.md only")
     ap.add_argument("--threads", default="auto",
                     help="numba threads: a number, or 'auto' (fewer on a loaded machine; default)")
@@ -84,9 +85,8 @@ def _prepare(a) -> dict:
     """Check every argument and load what they name; raises ValueError before any simulation."""
     from baselines.registry import CONTROLLERS
 
-    from ..effects import parse_effects
     from .policy import load_policy
-    from .programme import load_suite
+    from .programme import load_suite, suite_effects
 
     suite = load_suite(a.suite)
     tests = _split(a.tests)
@@ -109,7 +109,7 @@ def _prepare(a) -> dict:
         raise ValueError("nothing to evaluate: give --controllers or --policy")
     if a.reps is not None and a.reps < 1:
         raise ValueError(f"--reps {a.reps}: expected a positive number")
-    effects = parse_effects(a.effects)
+    effects = suite_effects(a.effects)
     threads = choose_threads(a.threads)
     out = Path(a.out)
     try:

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from ..effects import NOMINAL
+from ..effects import EFFECTS, NOMINAL, parse_effects
 from ..layout import pack_vehicle
 from ..params import ModelConfig, preset
 from ..plant import RunSpec
@@ -170,18 +170,47 @@ class Suite:
 
         The generator is seeded by ``(seed, crc32(test id), k)``: smooth noise of
         relative std :attr:`noise_std` and correlation :attr:`noise_corr_m` on
-        ``mu_min`` (its own seed drawn from the generator), and ``t_rest``
-        times a factor uniform in ``1 ± t_rest_rel``.
+        ``mu_min`` (its own seed drawn from the generator), ``t_rest`` times a
+        factor uniform in ``1 ± t_rest_rel``, and the seed of the ``sensor``
+        effect's noise where that effect is on.
         """
         rng = rep_rng(seed, test.id, k)
         noise_seed = int(rng.integers(2 ** 31))
         factor = 1.0 + self.t_rest_rel * (2.0 * float(rng.random()) - 1.0)
+        sensor_seed = int(rng.integers(2 ** 31))
         cfg = self.config(effects)
         cfg = replace(cfg, recovery=replace(cfg.recovery, t_rest=cfg.recovery.t_rest * factor))
+        if "sensor" in cfg.effects and hasattr(cfg, "with_effect_params"):  # the sensor noise seed (suite.md §1)
+            sp = cfg.params_of("sensor")
+            if hasattr(sp, "seed"):
+                cfg = cfg.with_effect_params({"sensor": replace(sp, seed=float(sensor_seed))})
         cont = test.run_spec().contamination()
         if self.noise_std > 0:
             cont = cont.with_noise(self.noise_std, self.noise_corr_m, noise_seed)
         return replace(test.run_spec(), condition=cont), cfg
+
+
+def suite_effects(spec: str | None, where: str = "--effects") -> frozenset:
+    """The effects of a campaign: the nominal model plus (or minus) those named (suite.md: ``--effects`` adds).
+
+    ``None`` or ``""``: the nominal model; ``"none"``: the base model (no
+    effect); ``"a,b,-c"``: the nominal model with ``a`` and ``b`` added and
+    ``c`` removed.  Unknown or unimplemented names raise ``ValueError``.
+
+    >>> sorted(suite_effects("-lever_hysteresis"))
+    ['adhesion_recovery']
+    """
+    if spec is None or not spec.strip():
+        return NOMINAL
+    if spec.strip() == "none":
+        return frozenset()
+    names = [x.strip() for x in spec.split(",") if x.strip()]
+    drop = {n[1:] for n in names if n.startswith("-")}
+    add = parse_effects([n for n in names if not n.startswith("-")], where)
+    bad = sorted(drop - set(EFFECTS))
+    if bad:
+        raise ValueError(f"{where}: unknown effect(s) {bad}; expected names from {list(EFFECTS)}")
+    return frozenset((NOMINAL | add) - drop)
 
 
 def rep_rng(seed: int, test_id: str, k: int) -> np.random.Generator:

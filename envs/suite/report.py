@@ -227,12 +227,15 @@ def write_report(results: dict, path: str | Path, figures: dict | None = None, c
     lines.append("")
     if figures and "summary" in figures:
         lines += [f"![stopping distance per test and controller]({figures['summary']})", ""]
-    lines += ["## Pass/fail per controller", ""]
+    lines += ["## Pass/fail per controller", "",
+              "A test passes when every repetition meets every criterion. Columns: mean ± std over the repetitions; "
+              "lock time summed over the axles; vent slots summed over the axles; mu_0 the initial adhesion "
+              "estimated from the axle decelerations before the first WSP intervention (seed 004 §3.4).", ""]
     for n in names:
         C = R["controllers"][n]
         lines += [f"### `{n}`", "",
-                  "| test | run | criteria | result | passed | s [m] | t [s] | GM [%] | lock > 30 [s] | "
-                  "vent slots | air rel | eta | mu_0 |",
+                  "| test | run | criteria: runs meeting it | result | runs passed | s [m] | t [s] | GM [%] | "
+                  "lock > 30 km/h [axle-s] | vent slots | air rel | eta | mu_0 |",
                   "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for i, T in C["tests"].items():
             p = R["programme"][i]
