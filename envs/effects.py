@@ -24,7 +24,7 @@ EFFECTS: tuple[str, ...] = (
 )
 
 #: Effects whose sub-model exists in this version of the kernel.
-IMPLEMENTED: frozenset[str] = frozenset({"adhesion_recovery", "lever_hysteresis"})
+IMPLEMENTED: frozenset[str] = frozenset(EFFECTS)
 
 #: The nominal model (model.md §9): what the env and the suite use by default.
 NOMINAL: frozenset[str] = frozenset({"adhesion_recovery", "lever_hysteresis"})

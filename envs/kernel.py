@@ -40,6 +40,7 @@ from numba import njit, prange
 from .layout import (
     AX_D,
     AX_Q,
+    AX_RT,
     FX,
     LOCK_SPEED,
     LOCK_VEH_SPEED,
@@ -78,20 +79,47 @@ from .layout import (
     P_GRAD,
     P_IP,
     P_J,
+    P_LT_HB,
+    P_LT_HGB,
+    P_LT_HGC,
+    P_LT_HT,
+    P_LT_I,
+    P_LT_MB,
+    P_LT_MC,
+    P_LT_MW,
+    P_LT_P,
     P_M,
     P_MUDEF,
     P_MUMAX,
-    P_MUP,
     P_NAMP,
     P_NC,
     P_ND,
     P_NS,
     P_NSEG,
     P_NV,
+    P_PF_DN,
+    P_PF_DV,
+    P_PF_FLOOR,
+    P_PF_HOT,
+    P_PF_NV,
+    P_PF_TAB,
+    P_PL_B,
+    P_PL_DEAD,
+    P_PL_RELAY,
     P_PMAX,
     P_R,
     P_RB,
+    P_SN_EDGE,
+    P_SN_NOISE,
+    P_SN_PITCH,
+    P_SN_RERR,
+    P_SN_SEED,
     P_TAU_IN,
+    P_TC_ADH,
+    P_TC_C,
+    P_TC_DEC,
+    P_TC_K,
+    P_TC_M,
     P_TF,
     P_TREST,
     P_TV,
@@ -100,21 +128,30 @@ from .layout import (
     P_VC,
     P_VEPS,
     P_WDREL,
+    PF_NN,
+    PF_NV,
     RING,
     SA_ACC,
     SA_ARC,
     SA_CELL,
+    SA_DEADN,
     SA_DEP,
     SA_EOTH,
     SA_EOWN,
+    SA_EPAD,
     SA_LEVEL,
     SA_MUC,
     SA_N,
     SA_OM,
     SA_P,
+    SA_PEND,
     SA_PHASE,
+    SA_PHI,
+    SA_Q,
     SA_SLOT,
+    SA_STATE,
     SA_TNOF,
+    SA_TPREV,
     SA_VALVE,
     SA_VPREV,
     SA_VS,
@@ -122,13 +159,17 @@ from .layout import (
     STOP_SPEED,
     SV_DONE,
     SV_DVP,
+    SV_FC,
     SV_PIN,
+    SV_PINR,
     SV_STEP,
     SV_TSTOP,
     SV_V,
     SV_VREF,
+    SV_VT,
     SV_X,
     SV_XSTOP,
+    SV_XT,
     TR_FIXED,
     TR_V,
     TR_X,
@@ -138,12 +179,17 @@ from .rail import MU_FLOOR, N_FOURIER
 
 FX_RECOVERY = FX["adhesion_recovery"]
 FX_HYST = FX["lever_hysteresis"]
+FX_LOAD = FX["load_transfer"]
+FX_PAD = FX["pad_friction"]
+FX_LAG = FX["pneumatic_lag"]
+FX_SENSOR = FX["sensor"]
+FX_COUPLING = FX["train_coupling"]
 
 TWO_OVER_PI = 2.0 / math.pi
 NO_CELL = -1.0e18  # ring-buffer id of a slot that holds no cell yet
-BLOCK = 64  # vehicles per block of the vectorised loops
 
-_JIT = dict(cache=True, error_model="numpy", fastmath={"contract"})  # only FMA contraction: vector and scalar paths agree bit for bit
+# Only FMA contraction as fast-math: with it the vector body and the scalar remainder agree bit for bit.
+_JIT = dict(cache=True, error_model="numpy", fastmath={"contract"})
 
 # Taylor coefficients 1/n! and (-1)^n/(2n+1) of the polynomial exp and atan.
 _E = (1.0, 1.0, 0.5, 0.16666666666666666, 0.041666666666666664, 0.008333333333333333,
@@ -299,6 +345,21 @@ def clamp_force(N_prev, p, A_k, F_f, n_apply, n_release, hysteresis):
 
 
 @njit(inline="always", **_JIT)
+def pad_mu(bn, mu0, mu1, mu2, mu3, heat, floor):
+    """Pad friction at clamping force ``bn`` grid steps (pad_friction, seed 003 fig. 13, seed 004 §3.2).
+
+    Linear between the four force points of the table column ``mu0..mu3``
+    (already interpolated in speed), held beyond the last, times the hot-pad
+    factor ``max(floor, 1 - heat)``.  ``a + (b - a) t``: exact where flat.
+    """
+    bn = min(bn, 3.0)
+    lo = mu0 if bn < 1.0 else (mu1 if bn < 2.0 else mu2)
+    hi = mu1 if bn < 1.0 else (mu2 if bn < 2.0 else mu3)
+    tb = bn - (0.0 if bn < 1.0 else (1.0 if bn < 2.0 else 2.0))
+    return (lo + (hi - lo) * tb) * max(floor, 1.0 - heat)
+
+
+@njit(inline="always", **_JIT)
 def valve_state(level, phase):
     """Valve state (1 F, 0 H, -1 V) of ``level``'s pattern at slot ``phase`` (model.md §4).
 
@@ -315,6 +376,51 @@ def pattern_len(level):
     return 3.0 if a == 1.0 else (2.0 if a == 2.0 else 1.0)
 
 
+@njit(inline="always", **_JIT)
+def orifice_psi(r, b):
+    """ISO 6358 flow function of a pressure ratio ``r = P_down / P_up``: 1 when choked (``r <= b``)."""
+    z = (r - b) / (1.0 - b)
+    return 1.0 if r <= b else math.sqrt(max(0.0, 1.0 - z * z))
+
+
+@njit(**_JIT)
+def axle_loads(m_c, m_b, m_w, h_gc, h_gb, h_b, h_t, i_dist, p_dist, vdot, T_wa, T_wp, T_t):
+    """Vertical wheel-rail loads [N] of axles 1-4 by seed 004 eq. 1 (quasi-static load transfer).
+
+    ``vdot`` is the vehicle's acceleration [m/s^2] (negative when braking);
+    ``T_wa`` and ``T_wp`` the longitudinal rail force on each wheelset of the
+    front and rear bogie, and ``T_t`` the force from the rest of the train,
+    all signed along the running direction (braking forces are negative).
+    The wheelsets' own weight ``m_w g`` is added to each axle.
+    """
+    g = G_ACC
+    N_a = 0.5 * m_c * g - (m_c * vdot * (h_gc - h_b) + T_t * (h_t - h_b)) / i_dist
+    N_p = 0.5 * m_c * g + (m_c * vdot * (h_gc - h_b) + T_t * (h_t - h_b)) / i_dist
+    ma = (m_b * vdot * (h_gb - h_b) + 2.0 * T_wa * h_b) / p_dist
+    mp = (m_b * vdot * (h_gb - h_b) + 2.0 * T_wp * h_b) / p_dist
+    return (0.5 * (m_b * g + N_a) - ma + m_w * g, 0.5 * (m_b * g + N_a) + ma + m_w * g,
+            0.5 * (m_b * g + N_p) - mp + m_w * g, 0.5 * (m_b * g + N_p) + mp + m_w * g)
+
+
+@njit(inline="always", **_JIT)
+def _mix64(z):
+    """splitmix64 finaliser (a counter-based generator: results do not depend on thread or batch)."""
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
+
+
+@njit(**_JIT)
+def gauss(seed, axle, index):
+    """A standard normal number determined by ``(seed, axle, index)`` (Box-Muller)."""
+    z = _mix64(np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(axle) * np.uint64(0xD1B54A32D192ED03)
+               + np.uint64(index) + np.uint64(1))
+    u1 = (float(z >> np.uint64(11)) + 0.5) * (1.0 / 9007199254740992.0)
+    z2 = _mix64(z + np.uint64(0x9E3779B97F4A7C15))
+    u2 = float(z2 >> np.uint64(11)) * (1.0 / 9007199254740992.0)
+    return math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
+
+
 @njit(parallel=True, **_JIT)
 def reset_vehicles(P, AX, SEG, FOU, SV, SA, RE, RT, RC, mask):
     """Put every vehicle ``k`` with ``mask[k]`` at brake onset (t = 0, v = v0, all samples v0)."""
@@ -326,16 +432,20 @@ def reset_vehicles(P, AX, SEG, FOU, SV, SA, RE, RT, RC, mask):
         SV[k, :] = 0.0
         SV[k, SV_V] = v0
         SV[k, SV_VREF] = v0
-        r = P[k, P_R]
+        SV[k, SV_VT] = v0
         dxc = P[k, P_DXC]
         for i in range(nax):
             for f in range(SA.shape[0]):
                 SA[f, k, i] = 0.0
-            SA[SA_OM, k, i] = v0 / r
+            SA[SA_OM, k, i] = v0 / AX[k, i, AX_RT]
             SA[SA_VS, k, i] = v0
             SA[SA_VPREV, k, i] = v0
             SA[SA_LEVEL, k, i] = 3.0
             SA[SA_VALVE, k, i] = 1.0
+            SA[SA_STATE, k, i] = 1.0
+            SA[SA_PEND, k, i] = 1.0
+            SA[SA_TPREV, k, i] = NO_EDGE
+            SA[SA_Q, k, i] = AX[k, i, AX_Q]
             c = math.floor(-AX[k, i, AX_D] / dxc)
             SA[SA_CELL, k, i] = c
             SA[SA_MUC, k, i] = mu_profile((c + 0.5) * dxc, P[k], SEG[k], FOU[k])
@@ -354,23 +464,30 @@ def reset_vehicles(P, AX, SEG, FOU, SV, SA, RE, RT, RC, mask):
 # step is one loop over all lanes: one AVX vector for a single 4-axle vehicle.
 BLOCK = 16  # vehicles per block
 LS = BLOCK * MAX_AXLES  # stride of a lane field
+NO_EDGE = -1.0e9  # SA_TPREV of an axle that has seen no tooth edge yet
 (F_OM, F_P, F_N, F_EOWN, F_EOTH, F_DEP, F_ARC, F_TNOF, F_WD, F_LEVEL, F_PHASE, F_SLOT, F_VALVE,
- F_STATE, F_CELL, F_MUC, F_NEXT, F_VS,
- F_R, F_JDT, F_Q, F_D, F_AK, F_FF, F_NAPP, F_NREL, F_TQ, F_AIRG, F_CEPS, F_A, F_EMIN, F_IDE,
- F_MUMAX, F_REC, F_HYST, F_AF, F_AV, F_DEC, F_OWNG, F_DTDX, F_R2,
- F_V, F_IVV, F_DVP, F_PINM, F_ACT,
- F_F0, F_PSI, F_MU, F_SL, F_AIR, F_ESL, F_EBR, F_TL, F_TL30, F_NV, F_WDON, F_DVMAX) = (
-    f * LS for f in range(58))
-NF = 58
+ F_STATE, F_CELL, F_MUC, F_NEXT, F_VS, F_PEND, F_DEADN, F_EPAD, F_PHI, F_TPREV,
+ F_R, F_RS, F_JDT, F_Q, F_D, F_AK, F_FF, F_NAPP, F_NREL, F_NDRB, F_AIRG, F_CEPS, F_A, F_EMIN, F_IDE,
+ F_MUMAX, F_REC, F_HYST, F_AF, F_AV, F_DEC, F_OWNG, F_DTDX, F_R2, F_IDN, F_HOT, F_HFL, F_PL, F_KF,
+ F_KV, F_B, F_DEAD, F_SN, F_PITCH, F_EDGE,
+ F_V, F_IVV, F_DVP, F_PINM, F_ACT, F_PF0, F_PF1, F_PF2, F_PF3,
+ F_F0, F_PSI, F_MU, F_SL, F_AIR, F_ESL, F_EBR, F_TL, F_TL30, F_NV, F_WDON, F_DVMAX, F_PCH, F_DTH,
+ F_NEDGE, F_TFIRST, F_TLAST) = (f * LS for f in range(84))
+NF = 84
 (U_X, U_V, U_PIN, U_ACT, U_SUMF, U_DVP, U_IM, U_C0, U_C1, U_C2, U_FGRAD, U_DRAG, U_DRAGN, U_STEP,
- U_ERES, U_EGRAD, U_DX, U_NTR, U_PMAX, U_AIN, U_AINH, U_VEPS, U_TWDN, U_WDREL, U_TREST, U_DXC) = (
-    f * BLOCK for f in range(26))
-NUF = 26  # U_TWDN: the safety timer in sensor samples; U_AINH: exp(-dt / (2 tau_in))
+ U_ERES, U_EGRAD, U_DX, U_NTR, U_PMAX, U_AIN, U_AINH, U_VEPS, U_TWDN, U_WDREL, U_TREST, U_DXC,
+ U_PINR, U_ARL, U_PL, U_XT, U_VT, U_FC, U_TC, U_TCM, U_TCK, U_TCC, U_TCD, U_GG, U_LT, U_MC, U_MB,
+ U_MW, U_HGC, U_HGB, U_HB, U_HT, U_LI, U_LP, U_QS, U_PF, U_PFDV, U_PFNV, U_SEED, U_NOISE, U_TCA) = (
+    f * BLOCK for f in range(55))
+U_PT = 55 * BLOCK  # the pad-friction table: U[U_PT + (a * PF_NN + b) * BLOCK + j]
+NUF = 55 + PF_NV * PF_NN  # U_TWDN: the safety timer in sensor samples; U_AINH: exp(-dt / (2 tau_in));
+#                           U_ARL: relay decay over dt; U_GG: g * gradient; U_QS: static axle load
 
 _SA_TO_F = ((SA_OM, F_OM), (SA_P, F_P), (SA_N, F_N), (SA_EOWN, F_EOWN), (SA_EOTH, F_EOTH),
             (SA_DEP, F_DEP), (SA_ARC, F_ARC), (SA_TNOF, F_TNOF), (SA_WD, F_WD), (SA_LEVEL, F_LEVEL),
             (SA_PHASE, F_PHASE), (SA_SLOT, F_SLOT), (SA_CELL, F_CELL), (SA_MUC, F_MUC),
-            (SA_VALVE, F_VALVE), (SA_VS, F_VS))
+            (SA_VALVE, F_VALVE), (SA_VS, F_VS), (SA_STATE, F_STATE), (SA_PEND, F_PEND),
+            (SA_DEADN, F_DEADN), (SA_EPAD, F_EPAD), (SA_PHI, F_PHI), (SA_TPREV, F_TPREV), (SA_Q, F_Q))
 _F_TO_OA = ((F_SL, OA_SLIDE), (F_PSI, OA_PSI), (F_MU, OA_MU), (F_AIR, OA_AIR), (F_ESL, OA_ESLIDE),
             (F_EBR, OA_EBRAKE), (F_TL, OA_TLOCK), (F_TL30, OA_TLOCK30), (F_NV, OA_NVENT),
             (F_WDON, OA_WDON), (F_DVMAX, OA_DVMAX))
@@ -386,11 +503,13 @@ def _load_block(k0, nb, P, AX, SV, SA, levels, W, U):
         dt = Pk[P_DT]
         U[U_X + j], U[U_V + j], U[U_PIN + j] = SV[k, SV_X], SV[k, SV_V], SV[k, SV_PIN]
         U[U_DVP + j], U[U_STEP + j] = SV[k, SV_DVP], SV[k, SV_STEP]
+        U[U_XT + j], U[U_VT + j], U[U_PINR + j], U[U_FC + j] = SV[k, SV_XT], SV[k, SV_VT], SV[k, SV_PINR], SV[k, SV_FC]
         act = 0.0 if SV[k, SV_DONE] > 0.0 else 1.0
         U[U_ACT + j] = act
         U[U_IM + j] = 1.0 / Pk[P_M]
         U[U_C0 + j], U[U_C1 + j], U[U_C2 + j] = Pk[P_C0], Pk[P_C1], Pk[P_C2]
         U[U_FGRAD + j] = Pk[P_M] * G_ACC * Pk[P_GRAD]
+        U[U_GG + j] = G_ACC * Pk[P_GRAD]
         U[U_DRAG + j] = Pk[P_DRAG]
         U[U_DRAGN + j] = Pk[P_DRAG_T] / dt - 0.5
         U[U_ERES + j] = U[U_EGRAD + j] = U[U_DX + j] = U[U_NTR + j] = 0.0
@@ -401,7 +520,28 @@ def _load_block(k0, nb, P, AX, SV, SA, levels, W, U):
         U[U_TWDN + j] = Pk[P_TWD] / (Pk[P_NS] * dt) + 1e-9
         U[U_WDREL + j] = Pk[P_WDREL]
         U[U_TREST + j], U[U_DXC + j] = Pk[P_TREST], Pk[P_DXC]
+        pl = Pk[FX_LAG]
+        U[U_PL + j] = pl
+        U[U_ARL + j] = math.exp(-dt / Pk[P_PL_RELAY]) if Pk[P_PL_RELAY] > 0.0 else 0.0
+        U[U_TC + j] = Pk[FX_COUPLING] * (1.0 - Pk[P_DRAG])  # a hauled drag test is not coupled
+        U[U_TCM + j] = 1.0 / Pk[P_TC_M] if Pk[P_TC_M] > 0.0 else 0.0
+        U[U_TCK + j], U[U_TCC + j], U[U_TCD + j] = Pk[P_TC_K], Pk[P_TC_C], Pk[P_TC_DEC]
+        U[U_TCA + j] = Pk[P_TC_ADH] * G_ACC / AX.shape[1]  # times the sum of the axles' mu
+        U[U_LT + j] = Pk[FX_LOAD]
+        U[U_MC + j], U[U_MB + j], U[U_MW + j] = Pk[P_LT_MC], Pk[P_LT_MB], Pk[P_LT_MW]
+        U[U_HGC + j], U[U_HGB + j], U[U_HB + j], U[U_HT + j] = Pk[P_LT_HGC], Pk[P_LT_HGB], Pk[P_LT_HB], Pk[P_LT_HT]
+        U[U_LI + j], U[U_LP + j] = Pk[P_LT_I], Pk[P_LT_P]
+        U[U_QS + j] = AX[k, 0, AX_Q]
+        U[U_PF + j] = Pk[FX_PAD]
+        U[U_PFDV + j] = 1.0 / Pk[P_PF_DV]
+        U[U_PFNV + j] = Pk[P_PF_NV]
+        for t in range(PF_NV * PF_NN):
+            U[U_PT + t * BLOCK + j] = Pk[P_PF_TAB + t]
+        U[U_SEED + j] = Pk[P_SN_SEED]
+        U[U_NOISE + j] = Pk[P_SN_NOISE] * Pk[FX_SENSOR]
         dec = math.exp(-dt / Pk[P_TREST])
+        p_max = Pk[P_PMAX]
+        psi0 = orifice_psi(P_ATM / (p_max + P_ATM), Pk[P_PL_B]) if pl > 0.0 else 1.0
         for i in range(nax):
             e = i * nb + j
             for f_sa, f_w in _SA_TO_F:
@@ -409,12 +549,14 @@ def _load_block(k0, nb, P, AX, SV, SA, levels, W, U):
             for f_w, _ in _F_TO_OA:
                 W[f_w + e] = 0.0
             W[F_NEXT + e] = (W[F_CELL + e] + 1.0) * Pk[P_DXC]
-            W[F_R + e], W[F_JDT + e], W[F_R2 + e] = Pk[P_R], Pk[P_J] / dt, Pk[P_R] * Pk[P_R]
-            W[F_Q + e], W[F_D + e] = AX[k, i, AX_Q], AX[k, i, AX_D]
+            r = AX[k, i, AX_RT]
+            W[F_R + e], W[F_JDT + e], W[F_R2 + e] = r, Pk[P_J] / dt, r * r
+            W[F_RS + e] = Pk[P_R] * (1.0 + Pk[P_SN_RERR] * Pk[FX_SENSOR])  # radius the speed sensor uses
+            W[F_D + e] = AX[k, i, AX_D]
             W[F_AK + e], W[F_FF + e] = Pk[P_AK], Pk[P_FF]
             W[F_NAPP + e] = Pk[P_ETA] * Pk[P_IP]
             W[F_NREL + e] = (2.0 - Pk[P_ETA]) * Pk[P_IP]
-            W[F_TQ + e] = Pk[P_ND] * Pk[P_MUP] * Pk[P_RB]  # seed 002 eq. 7
+            W[F_NDRB + e] = Pk[P_ND] * Pk[P_RB]  # seed 002 eq. 7 without mu_p
             W[F_AIRG + e] = Pk[P_VC] / P_ATM  # [NL/Pa]
             W[F_CEPS + e], W[F_A + e] = Pk[P_CEPS], Pk[P_APOL]
             W[F_EMIN + e], W[F_IDE + e] = Pk[P_EMIN], 1.0 / (Pk[P_ELIM] - Pk[P_EMIN])
@@ -424,6 +566,13 @@ def _load_block(k0, nb, P, AX, SV, SA, levels, W, U):
             W[F_DEC + e] = dec
             W[F_OWNG + e] = Pk[P_TREST] * (1.0 - dec)  # [s] E_own's response to e held over dt
             W[F_DTDX + e] = dt / Pk[P_DXC]
+            W[F_IDN + e] = 1.0 / Pk[P_PF_DN]
+            W[F_HOT + e], W[F_HFL + e] = Pk[P_PF_HOT] * Pk[FX_PAD], Pk[P_PF_FLOOR]
+            W[F_PL + e], W[F_B + e], W[F_DEAD + e] = pl, Pk[P_PL_B], Pk[P_PL_DEAD]
+            W[F_KF + e] = p_max / (Pk[P_TF] * (p_max + P_ATM) * psi0)  # choked-flow gains (class docstring)
+            W[F_KV + e] = p_max / (Pk[P_TV] * (p_max + P_ATM) * psi0)
+            W[F_SN + e], W[F_PITCH + e], W[F_EDGE + e] = Pk[FX_SENSOR], Pk[P_SN_PITCH], Pk[P_SN_EDGE]
+            W[F_NEDGE + e] = W[F_TFIRST + e] = W[F_TLAST + e] = 0.0
             lv = float(levels[k, i])
             if lv != W[F_LEVEL + e] and act > 0.0:  # a new level restarts its pattern (model.md §4)
                 W[F_LEVEL + e] = lv
@@ -434,16 +583,33 @@ def _load_block(k0, nb, P, AX, SV, SA, levels, W, U):
 
 @njit(inline="always", **_JIT)
 def _broadcast(nb, nax, W, U):
-    """Copy each vehicle's speed, last speed change, mid-step demand and state into its lanes."""
+    """Copy each vehicle's speed, last speed change, demand, state and pad-friction column into its lanes.
+
+    Pad friction (effect ``pad_friction``): the table is interpolated in the
+    vehicle speed here (``a + (b - a) t``, exact where the table is flat, so
+    the constant ``mu_p`` of the base model comes through unchanged) and in
+    the clamping force per lane in :func:`_axles`.
+    """
     for j in range(nb):
         U[U_SUMF + j] = 1.0 / max(U[U_V + j], U[U_VEPS + j])  # (scratch use: 1 / max(v, v_eps))
-    for i in range(nax):
-        for j in range(nb):
+    for j in range(nb):
+        pin_mid = U[U_PMAX + j] - (U[U_PMAX + j] - U[U_PIN + j]) * U[U_AINH + j]  # mid-step p_in
+        pin = U[U_PINR + j] if U[U_PL + j] > 0.0 else pin_mid  # after the relay valve (pneumatic_lag)
+        a = min(U[U_V + j] * U[U_PFDV + j], U[U_PFNV + j] - 1.0)
+        ia = min(int(a), int(U[U_PFNV + j]) - 2)
+        t = a - ia
+        for b in range(PF_NN):
+            lo = U[U_PT + (ia * PF_NN + b) * BLOCK + j]
+            hi = U[U_PT + ((ia + 1) * PF_NN + b) * BLOCK + j]
+            mu_b = lo + (hi - lo) * t
+            for i in range(nax):
+                W[F_PF0 + b * LS + i * nb + j] = mu_b
+        for i in range(nax):
             e = i * nb + j
             W[F_V + e] = U[U_V + j]
             W[F_IVV + e] = U[U_SUMF + j]
             W[F_DVP + e] = U[U_DVP + j]
-            W[F_PINM + e] = U[U_PMAX + j] - (U[U_PMAX + j] - U[U_PIN + j]) * U[U_AINH + j]  # mid-step p_in
+            W[F_PINM + e] = pin
             W[F_ACT + e] = U[U_ACT + j]
 
 
@@ -454,6 +620,7 @@ def _store_block(k0, nb, nax, SV, SA, OV, OA, W, U):
         k = k0 + j
         SV[k, SV_X], SV[k, SV_V], SV[k, SV_PIN] = U[U_X + j], U[U_V + j], U[U_PIN + j]
         SV[k, SV_DVP], SV[k, SV_STEP] = U[U_DVP + j], U[U_STEP + j]
+        SV[k, SV_XT], SV[k, SV_VT], SV[k, SV_PINR], SV[k, SV_FC] = U[U_XT + j], U[U_VT + j], U[U_PINR + j], U[U_FC + j]
         OV[k, OV_DX], OV[k, OV_ERES], OV[k, OV_EGRAD] = U[U_DX + j], U[U_ERES + j], U[U_EGRAD + j]
         OV[k, OV_NTR] = U[U_NTR + j]
         for i in range(nax):
@@ -466,13 +633,15 @@ def _store_block(k0, nb, nax, SV, SA, OV, OA, W, U):
 
 @njit(inline="always", **_JIT)
 def _valves(nl, nb, W, U):
-    """At the start of a sensor window: each lane's valve state (model.md §4) and the watchdog.
+    """At the start of a sensor window: each lane's valve command (model.md §4) and the watchdog.
 
     A level's pattern gives the state of each valve slot; the WSP safety timer
     (EN 15595 §5.1.4) forces F once the valve has not been in F for more than
     ``T_wd`` and holds it until ``p >= wd_release * p_in``.  Both run at the
     sensor rate ``T_s`` (our choice: the timer is ECU software; at 10 ms the
-    release overshoots 0.9 p_in by at most 0.3 %).
+    release overshoots 0.9 p_in by at most 0.3 %).  With ``pneumatic_lag`` a
+    changed command waits ``dead_time`` before the valve follows
+    (:func:`_dead_time`).
     """
     for e in range(nl):
         j = e % nb
@@ -487,8 +656,44 @@ def _valves(nl, nb, W, U):
         W[F_WD + e] = wd
         W[F_WDON + e] = max(W[F_WDON + e], wd)
         state = 1.0 if wd > 0.0 else valve
-        W[F_STATE + e] = state
+        lag = W[F_PL + e] > 0.0
+        changed = lag and state != W[F_PEND + e]
+        W[F_DEADN + e] = W[F_DEAD + e] if changed else W[F_DEADN + e]
+        W[F_PEND + e] = state
+        W[F_STATE + e] = W[F_STATE + e] if lag else state
         W[F_TNOF + e] = 0.0 if state > 0.0 else W[F_TNOF + e] + (1.0 if act else 0.0)
+
+
+@njit(inline="always", **_JIT)
+def _dead_time(nl, W):
+    """Effect ``pneumatic_lag``: the valve takes up a changed command exactly ``dead_time`` later."""
+    for e in range(nl):
+        lag = W[F_PL + e] > 0.0
+        n = W[F_DEADN + e]
+        W[F_STATE + e] = W[F_PEND + e] if (lag and n <= 0.0) else W[F_STATE + e]
+        W[F_DEADN + e] = n - 1.0 if (lag and n > 0.0 and W[F_ACT + e] > 0.0) else n
+
+
+@njit(inline="always", **_JIT)
+def _choked_flow(nl, dt, W):
+    """Effect ``pneumatic_lag``: fill and vent through orifices (ISO 6358), into ``F_PCH``.
+
+    Fill from ``p_in``: ``dp/dt = K_F P_u psi(P_d / P_u)`` with absolute
+    ``P_u = p_in + p_atm``, ``P_d = p + p_atm``; vent to atmosphere:
+    ``dp/dt = -K_V P_u psi(p_atm / P_u)`` with ``P_u = p + p_atm``.  Choked
+    (constant) flow at high pressure ratios, falling to zero as the pressures
+    meet; explicit Euler (rates are far below ``1/dt``), clipped at the ends.
+    """
+    for e in range(nl):
+        p = W[F_P + e]
+        p_in = W[F_PINM + e]
+        b = W[F_B + e]
+        Pu_f = p_in + P_ATM
+        fill = min(p + W[F_KF + e] * Pu_f * orifice_psi((p + P_ATM) / Pu_f, b) * dt, max(p_in, p))
+        Pu_v = p + P_ATM
+        vent = max(p - W[F_KV + e] * Pu_v * orifice_psi(P_ATM / Pu_v, b) * dt, 0.0)
+        st = W[F_STATE + e]
+        W[F_PCH + e] = fill if st > 0.0 else (vent if st < 0.0 else p)
 
 
 @njit(inline="always", **_JIT)
@@ -517,16 +722,19 @@ def _axles(nl, dt, W):
         state = W[F_STATE + e]
         p_old = W[F_P + e]
         p_in = W[F_PINM + e]
-        p_new = (p_in + (p_old - p_in) * W[F_AF + e]) if state > 0.0 else (
+        p_lin = (p_in + (p_old - p_in) * W[F_AF + e]) if state > 0.0 else (
             p_old * W[F_AV + e] if state < 0.0 else p_old)
+        p_new = W[F_PCH + e] if W[F_PL + e] > 0.0 else p_lin  # pneumatic_lag: the orifice law
         p_new = p_new if act > 0.0 else p_old
         W[F_AIR + e] += max(p_new - p_old, 0.0) * W[F_AIRG + e]
         W[F_P + e] = p_new
-        # --- clamp and brake torque (model.md §5) ---
+        # --- clamp and brake torque (model.md §5); pad friction over force and energy ---
         Ncl = clamp_force(W[F_N + e], p_new, W[F_AK + e], W[F_FF + e], W[F_NAPP + e], W[F_NREL + e],
                           W[F_HYST + e])
         W[F_N + e] = Ncl
-        Mb = Ncl * W[F_TQ + e]
+        mu_p = pad_mu(Ncl * W[F_IDN + e], W[F_PF0 + e], W[F_PF1 + e], W[F_PF2 + e], W[F_PF3 + e],
+                      W[F_HOT + e] * W[F_EPAD + e], W[F_HFL + e])
+        Mb = Ncl * W[F_NDRB + e] * mu_p
         # --- adhesion (model.md §6-7) ---
         muc = W[F_MUC + e]
         mu_rec = cleaned_mu(muc, max(W[F_MUMAX + e], muc), W[F_EOWN + e] + W[F_EOTH + e], W[F_EMIN + e],
@@ -547,7 +755,9 @@ def _axles(nl, dt, W):
         F_lin = F0 + kk * (dv - r * dom)
         om_mid = 0.5 * (om_old + om_new)
         v_mid = v + 0.5 * dv
-        W[F_EBR + e] += (r * F_lin - W[F_JDT + e] * dom) * om_mid * dt * act
+        brake_work = (r * F_lin - W[F_JDT + e] * dom) * om_mid * dt * act
+        W[F_EBR + e] += brake_work
+        W[F_EPAD + e] += brake_work
         W[F_ESL + e] += F0 * (v_mid - r * om_mid) * dt * act
         s = w * ivv
         W[F_SL + e] = s
@@ -557,8 +767,9 @@ def _axles(nl, dt, W):
         W[F_EOWN + e] = W[F_EOWN + e] * dec + en * W[F_OWNG + e]
         W[F_EOTH + e] *= dec
         W[F_DEP + e] = W[F_DEP + e] * dec + en * v_mid * W[F_DTDX + e]
-        # --- sensor arc, lock, outputs ---
-        W[F_ARC + e] += r * om_mid * dt
+        # --- sensor arc (at the radius the sensor assumes), lock, outputs ---
+        W[F_DTH + e] = om_mid * dt * act
+        W[F_ARC + e] += W[F_RS + e] * om_mid * dt
         locked = (om_new * r < LOCK_SPEED) and act > 0.0
         W[F_TL + e] += dt if locked else 0.0
         W[F_TL30 + e] += dt if (locked and v > LOCK_VEH_SPEED) else 0.0
@@ -570,8 +781,41 @@ def _axles(nl, dt, W):
 
 
 @njit(inline="always", **_JIT)
+def _edges(nl, dt, t0, W):
+    """Effect ``sensor``: tooth edges passed in this step, with their times inside the window.
+
+    An edge passes each ``2 pi / teeth`` of wheel rotation; the rotation is
+    linear over the step, so edge times are interpolated exactly.  ``t0`` is
+    the step's start within the sensor window [s].
+    """
+    for e in range(nl):
+        if W[F_SN + e] == 0.0:
+            continue
+        pitch = W[F_PITCH + e]
+        dth = W[F_DTH + e]
+        phi0 = W[F_PHI + e]
+        phi = phi0 + dth
+        n = math.floor(phi / pitch)
+        if n >= 1.0:
+            if W[F_NEDGE + e] == 0.0:
+                W[F_TFIRST + e] = t0 + dt * (pitch - phi0) / dth
+            W[F_TLAST + e] = t0 + dt * (n * pitch - phi0) / dth
+            W[F_NEDGE + e] += n
+        W[F_PHI + e] = phi - n * pitch
+
+
+@njit(inline="always", **_JIT)
 def _vehicles(nb, nax, dt, W, U):
-    """One physics step of every vehicle (model.md §8): translation, resistance, gradient, demand."""
+    """One physics step of every vehicle (model.md §8): translation, resistance, gradient, demand.
+
+    Effects: ``train_coupling`` adds the coupler force between the vehicle and
+    the rest of the train (seed 000 eq. 7: spring and damper; the rest brakes
+    with ``rest_decel * p_in / p_max``, at most ``adhesion_use * g`` times the
+    mean friction this vehicle's axles see), integrated with the vehicle's
+    explicit step; ``load_transfer`` sets the next step's axle loads from this
+    step's deceleration and rail forces (seed 004 eq. 1, :func:`axle_loads`);
+    ``pneumatic_lag`` passes ``p_in`` through the relay's first-order lag.
+    """
     for j in range(nb):
         U[U_SUMF + j] = 0.0
     for i in range(nax):
@@ -581,7 +825,20 @@ def _vehicles(nb, nax, dt, W, U):
         act = U[U_ACT + j]
         v = U[U_V + j]
         F_res = U[U_C0 + j] + U[U_C1 + j] * v + U[U_C2 + j] * v * v
-        braked = max(v - dt * (U[U_SUMF + j] + F_res + U[U_FGRAD + j]) * U[U_IM + j], 0.0)
+        F_c = 0.0
+        if U[U_TC + j] > 0.0 and act > 0.0:
+            F_c = U[U_TCK + j] * (U[U_XT + j] - U[U_X + j]) + U[U_TCC + j] * (U[U_VT + j] - v)
+            vt = U[U_VT + j]
+            demand = U[U_PIN + j] / U[U_PMAX + j]
+            mu_sum = 0.0
+            for i in range(nax):
+                mu_sum += W[F_MU + i * nb + j]
+            a_rest = min(U[U_TCD + j] * demand, U[U_TCA + j] * mu_sum)
+            vt_new = max(vt - dt * (a_rest + U[U_GG + j] + F_c * U[U_TCM + j]), 0.0)
+            U[U_XT + j] += 0.5 * (vt + vt_new) * dt
+            U[U_VT + j] = vt_new
+        U[U_FC + j] = F_c
+        braked = max(v - dt * (U[U_SUMF + j] + F_res + U[U_FGRAD + j] - F_c) * U[U_IM + j], 0.0)
         v_new = v if (U[U_DRAG + j] > 0.0 or act == 0.0) else braked
         a = act * 0.5 * (v + v_new) * dt
         U[U_ERES + j] += F_res * a
@@ -591,9 +848,21 @@ def _vehicles(nb, nax, dt, W, U):
         U[U_DVP + j] = v_new - v
         U[U_V + j] = v_new
         p_max = U[U_PMAX + j]
+        pin_mid = p_max - (p_max - U[U_PIN + j]) * U[U_AINH + j]
         p_in = p_max - (p_max - U[U_PIN + j]) * U[U_AIN + j]  # seed 002 eq. 1, exact
         U[U_PIN + j] = p_in if act > 0.0 else U[U_PIN + j]
+        if U[U_PL + j] > 0.0 and act > 0.0:  # relay valve: first-order lag, input held over the step
+            U[U_PINR + j] = pin_mid + (U[U_PINR + j] - pin_mid) * U[U_ARL + j]
         U[U_STEP + j] += act
+        if U[U_LT + j] > 0.0 and act > 0.0:
+            vdot = (v_new - v) / dt
+            Twa = -0.5 * (W[F_F0 + j] + W[F_F0 + nb + j])  # rail force on each front wheelset, along motion
+            Twp = -0.5 * (W[F_F0 + 2 * nb + j] + W[F_F0 + 3 * nb + j])
+            q1, q2, q3, q4 = axle_loads(U[U_MC + j], U[U_MB + j], U[U_MW + j], U[U_HGC + j], U[U_HGB + j],
+                                        U[U_HB + j], U[U_HT + j], U[U_LI + j], U[U_LP + j], vdot, Twa, Twp, F_c)
+            q_min = 0.01 * U[U_QS + j]  # a wheel never lifts off in this quasi-static model
+            W[F_Q + j], W[F_Q + nb + j] = max(q1, q_min), max(q2, q_min)
+            W[F_Q + 2 * nb + j], W[F_Q + 3 * nb + j] = max(q3, q_min), max(q4, q_min)
 
 
 @njit(inline="always", **_JIT)
@@ -640,12 +909,45 @@ def _enter_cells(k0, nb, nax, dt, P, SEG, FOU, RE, RT, RC, W, U):
 
 @njit(inline="always", **_JIT)
 def _sample_sensors(k0, nb, nax, ns, dt, TR, trace, W, U):
-    """At the end of a sensor window: each axle's exact mean circumferential speed (model.md §10)."""
-    inv_T = 1.0 / (ns * dt)
+    """At the end of a sensor window: each axle's speed sample (model.md §10).
+
+    Base model: the exact mean circumferential speed over the window.  Effect
+    ``sensor`` (seed 001 §2.4.1): the tooth edges seen in the window give
+    ``(n - 1)`` pitches over the time between the first and last edge (or,
+    without edge timing, ``n`` pitches over ``T_s``); with one edge, the time
+    since the previous edge; with none, the speed can be no higher than one
+    pitch over the time since the last edge.  Then Gaussian noise, and the
+    radius the ECU assumes.
+    """
+    T_s = ns * dt
+    inv_T = 1.0 / T_s
     for e in range(nax * nb):
         act = W[F_ACT + e] > 0.0
         W[F_VS + e] = W[F_ARC + e] * inv_T if act else W[F_VS + e]
         W[F_ARC + e] = 0.0 if act else W[F_ARC + e]
+    for e in range(nax * nb):
+        if W[F_SN + e] == 0.0 or W[F_ACT + e] == 0.0:
+            continue
+        j = e % nb
+        i = e // nb
+        n = W[F_NEDGE + e]
+        step = W[F_PITCH + e] * W[F_RS + e]  # [m] of tread per tooth
+        seen = W[F_TPREV + e] > 0.5 * NO_EDGE
+        vm = W[F_VS + e]
+        if W[F_EDGE + e] == 0.0:
+            vm = n * step * inv_T
+        elif n >= 2.0:
+            vm = (n - 1.0) * step / (W[F_TLAST + e] - W[F_TFIRST + e])
+        elif n == 1.0 and seen:
+            vm = step / (W[F_TLAST + e] - W[F_TPREV + e])
+        elif seen:
+            vm = min(vm, step / (T_s - W[F_TPREV + e]))
+        W[F_TPREV + e] = (W[F_TLAST + e] if n >= 1.0 else W[F_TPREV + e]) - T_s if (n >= 1.0 or seen) else NO_EDGE
+        W[F_NEDGE + e] = 0.0
+        sigma = U[U_NOISE + j]
+        if sigma > 0.0:
+            vm += sigma * gauss(int(U[U_SEED + j]), i, int(U[U_STEP + j]) // ns)
+        W[F_VS + e] = max(vm, 0.0)
     if trace:
         for j in range(nb):
             n = int(U[U_NTR + j])
@@ -684,13 +986,22 @@ def _cycle_block(b, bs, P, AX, SEG, FOU, SV, SA, RE, RT, RC, levels, OV, OA, TR,
     k0 = b * bs
     nb = min(bs, N - k0)
     nl = nax * nb
+    lag = sensor = False
+    for k in range(k0, k0 + nb):  # effects whose loops only run where a vehicle has them
+        lag = lag or P[k, FX_LAG] > 0.0
+        sensor = sensor or P[k, FX_SENSOR] > 0.0
     W = np.empty(NF * LS)
     U = np.empty(NUF * BLOCK)
     _load_block(k0, nb, P, AX, SV, SA, levels, W, U)
     for st in range(nc):
         if st % ns == 0:
             _valves(nl, nb, W, U)
+        if lag:
+            _dead_time(nl, W)
+            _choked_flow(nl, dt, W)
         _axles(nl, dt, W)
+        if sensor:
+            _edges(nl, dt, (st % ns) * dt, W)
         _vehicles(nb, nax, dt, W, U)
         _enter_cells(k0, nb, nax, dt, P, SEG, FOU, RE, RT, RC, W, U)
         if (st + 1) % ns == 0:

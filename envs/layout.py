@@ -29,22 +29,39 @@ from .rail import MAX_SEGMENTS, N_FOURIER, Contamination
  P_APOL, P_TREST, P_EMIN, P_ELIM, P_DXC, P_ADEC, P_AACC, P_MUDEF, P_MUMAX, P_NAMP, P_NSEG,
  P_DT, P_NS, P_NV, P_NC) = range(41)
 P_FX0 = 41  # first effect flag; flag of EFFECTS[j] is P[P_FX0 + j]
-NP = P_FX0 + len(EFFECTS)
 FX = {name: P_FX0 + j for j, name in enumerate(EFFECTS)}
+# effect parameters (envs.effect_params), after the flags
+_E0 = P_FX0 + len(EFFECTS)
+(P_LT_MC, P_LT_MB, P_LT_MW, P_LT_HGC, P_LT_HGB, P_LT_HB, P_LT_HT, P_LT_I, P_LT_P,  # load_transfer
+ P_PF_DV, P_PF_NV, P_PF_DN, P_PF_HOT, P_PF_FLOOR,  # pad_friction (table at P_PF_TAB)
+ P_PL_DEAD, P_PL_B, P_PL_RELAY,  # pneumatic_lag
+ P_SN_PITCH, P_SN_EDGE, P_SN_NOISE, P_SN_RERR, P_SN_SEED,  # sensor
+ P_TC_M, P_TC_K, P_TC_C, P_TC_DEC, P_TC_ADH) = range(_E0, _E0 + 27)  # train_coupling
+PF_NV, PF_NN = 8, 4  # pad-friction table: speed points (at most) x clamping-force points
+P_PF_TAB = _E0 + 27  # mu_p at speed a, force b: P[P_PF_TAB + a * PF_NN + b]
+NP = P_PF_TAB + PF_NV * PF_NN
 
 # --- per-axle parameters AX ---------------------------------------------------
-AX_D, AX_Q = range(2)  # offset behind axle 1 [m], vertical load [N]
-NAX = 2
+AX_D, AX_Q, AX_RT = range(3)  # offset behind axle 1 [m], static vertical load [N], true wheel radius [m]
+NAX = 3
 
 # --- per-vehicle state SV -----------------------------------------------------
-(SV_STEP, SV_X, SV_V, SV_PIN, SV_VREF, SV_DONE, SV_TSTOP, SV_XSTOP, SV_DVP) = range(9)
-NSV = 9  # SV_STEP: physics steps since onset; SV_DVP: vehicle speed change of the last step [m/s]
+(SV_STEP, SV_X, SV_V, SV_PIN, SV_VREF, SV_DONE, SV_TSTOP, SV_XSTOP, SV_DVP, SV_XT, SV_VT, SV_PINR,
+ SV_FC) = range(13)
+NSV = 13  # SV_STEP: physics steps since onset; SV_DVP: vehicle speed change of the last step [m/s];
+#           SV_XT, SV_VT: rest of train's displacement [m] and speed [m/s] (train_coupling);
+#           SV_PINR: p_in after the relay valve [Pa] (pneumatic_lag); SV_FC: coupler force [N]
 
 # --- per-axle state SA --------------------------------------------------------
 (SA_OM, SA_P, SA_N, SA_EOWN, SA_EOTH, SA_DEP, SA_ARC, SA_VS, SA_VPREV, SA_TNOF, SA_WD,
- SA_LEVEL, SA_PHASE, SA_SLOT, SA_CELL, SA_MUC, SA_VALVE, SA_ACC) = range(18)
-NSA = 18  # SA_VS: latest sensor sample [m/s]; SA_VALVE: commanded valve state (1 F, 0 H, -1 V);
-#           SA_SLOT: sensor samples into the current valve slot; SA_TNOF: samples since the valve was in F
+ SA_LEVEL, SA_PHASE, SA_SLOT, SA_CELL, SA_MUC, SA_VALVE, SA_ACC, SA_STATE, SA_PEND, SA_DEADN,
+ SA_EPAD, SA_PHI, SA_TPREV, SA_Q) = range(25)
+NSA = 25  # SA_Q: vertical axle load in force [N] (static unless load_transfer); SA_STATE: valve state in force; SA_PEND, SA_DEADN: state pending after the dead time and the
+#           steps left (pneumatic_lag); SA_EPAD: work dissipated in the pads [J]; SA_PHI: angle past
+#           the last tooth edge [rad]; SA_TPREV: time of the last edge before the window [s] (sensor);
+#           SA_VS: latest sensor sample [m/s]; SA_VALVE: commanded valve state (1 F, 0 H, -1 V);
+#           SA_SLOT: sensor samples into the current valve slot;
+#           SA_TNOF: samples since the valve was in F
 
 # --- per-cycle outputs ------------------------------------------------------------
 (OV_DX, OV_ERES, OV_EGRAD, OV_NTR) = range(4)  # distance [m], resistance and gradient work [J],
@@ -105,8 +122,61 @@ def pack_vehicle(cfg: ModelConfig, v0_kmh: float, mode: str, gradient_permille: 
     AX = np.zeros((n, NAX))
     AX[:, AX_D] = veh.axle_offsets
     AX[:, AX_Q] = veh.m * G_ACC / n  # static loads, model.md §8
+    AX[:, AX_RT] = veh.r
+    _pack_effects(cfg, P, AX)
     SEG = np.zeros((MAX_SEGMENTS, 3))
     for j, seg in enumerate(contamination.segments):
         SEG[j] = seg
     FOU = contamination.fourier() if contamination.noise_std > 0 else np.zeros((N_FOURIER, 2))
     return P, AX, SEG, FOU
+
+
+def _pack_effects(cfg: ModelConfig, P: np.ndarray, AX: np.ndarray) -> None:
+    """Write the parameters of the effects that are on (model.md §9) into a vehicle's rows."""
+    veh, on = cfg.vehicle, cfg.effects
+    n = veh.n_axles
+    # pad friction: without the effect the table is the constant mu_p (same kernel path)
+    P[P_PF_DV], P[P_PF_NV], P[P_PF_DN], P[P_PF_FLOOR] = 1.0, 2.0, 1.0, 1.0
+    P[P_PF_TAB:P_PF_TAB + PF_NV * PF_NN] = veh.mu_p
+    if "load_transfer" in on:
+        lt = cfg.params_of("load_transfer")
+        d = veh.axle_offsets
+        if n != 4:
+            raise ValueError(f"effect load_transfer: needs two bogies of two axles, vehicle {veh.name} has {n} axles")
+        m_c = veh.m - 2 * lt.m_b - 4 * lt.m_w
+        if m_c <= 0:
+            raise ValueError(f"effect load_transfer: bogie and wheelset masses exceed the vehicle mass {veh.m} kg")
+        P[P_LT_MC], P[P_LT_MB], P[P_LT_MW] = m_c, lt.m_b, lt.m_w
+        P[P_LT_HGC], P[P_LT_HGB], P[P_LT_HB], P[P_LT_HT] = lt.h_gc, lt.h_gb, lt.h_b, lt.h_t
+        P[P_LT_I] = 0.5 * (d[2] + d[3]) - 0.5 * (d[0] + d[1])  # bogie distance [m]
+        P[P_LT_P] = 0.5 * ((d[1] - d[0]) + (d[3] - d[2]))  # axle distance in a bogie [m]
+    if "pad_friction" in on:
+        pf = cfg.params_of("pad_friction")
+        nv = len(pf.speed_factor)
+        P[P_PF_DV], P[P_PF_NV], P[P_PF_DN] = pf.dv_kmh * KMH, nv, pf.dN
+        P[P_PF_HOT], P[P_PF_FLOOR] = pf.hot_per_MJ * 1e-6, pf.hot_floor
+        tab = veh.mu_p * np.outer(pf.speed_factor, pf.force_factor)
+        full = np.repeat(tab[-1:], PF_NV, axis=0)
+        full[:nv] = tab
+        P[P_PF_TAB:P_PF_TAB + PF_NV * PF_NN] = full.ravel()
+    if "pneumatic_lag" in on:
+        pl = cfg.params_of("pneumatic_lag")
+        dead = pl.dead_time_s / cfg.time.dt
+        if abs(dead - round(dead)) > 1e-6 or pl.dead_time_s >= cfg.time.T_v:
+            raise ValueError(f"effect pneumatic_lag: dead_time_s={pl.dead_time_s} must be a whole number of "
+                             f"dt={cfg.time.dt} s and shorter than T_v={cfg.time.T_v} s")
+        P[P_PL_DEAD], P[P_PL_B], P[P_PL_RELAY] = round(dead), pl.b_crit, pl.relay_tau_s
+    if "sensor" in on:
+        sn = cfg.params_of("sensor")
+        P[P_SN_PITCH] = 2.0 * np.pi / round(sn.teeth)
+        P[P_SN_EDGE], P[P_SN_NOISE], P[P_SN_RERR] = sn.edge_timing, sn.noise_kmh * KMH, sn.radius_error
+        P[P_SN_SEED] = float(int(sn.seed) % (2 ** 31))
+    if "wheel_diameter" in on:
+        wd = cfg.params_of("wheel_diameter")
+        if len(wd.diameters_mm) != n:
+            raise ValueError(f"effect wheel_diameter: {len(wd.diameters_mm)} diameters for {n} axles")
+        AX[:, AX_RT] = np.asarray(wd.diameters_mm) / 2000.0
+    if "train_coupling" in on:
+        tc = cfg.params_of("train_coupling")
+        P[P_TC_M], P[P_TC_K], P[P_TC_C], P[P_TC_DEC] = tc.rest_mass, tc.k, tc.c, tc.rest_decel
+        P[P_TC_ADH] = tc.adhesion_use

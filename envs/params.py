@@ -160,6 +160,23 @@ class ModelConfig:
     recovery: RecoveryParams = field(default_factory=RecoveryParams)
     ecu: EcuParams = field(default_factory=EcuParams)
     effects: frozenset = frozenset({"adhesion_recovery", "lever_hysteresis"})
+    effect_params: dict = field(default_factory=dict)  # effect name -> its parameters (envs.effect_params)
+
+    def params_of(self, name: str):
+        """The parameters of effect ``name`` (its defaults unless set)."""
+        if name == "adhesion_recovery":
+            return self.recovery
+        if name in self.effect_params:
+            return self.effect_params[name]
+        from .effect_params import effect_params
+
+        return effect_params(name)
+
+    def with_effect_params(self, params: dict) -> "ModelConfig":
+        """A copy with effect parameters set (``adhesion_recovery`` goes to :attr:`recovery`)."""
+        rest = {k: v for k, v in params.items() if k != "adhesion_recovery"}
+        rec = params.get("adhesion_recovery", self.recovery)
+        return replace(self, recovery=rec, effect_params={**self.effect_params, **rest})
 
 
 # ``emu_trailer``: the EMU V250 trailer coach T2 of seed 003.  Tables 1-2: 920 mm

@@ -21,6 +21,7 @@ import numpy as np
 
 from . import kernel
 from .layout import (
+    AX_RT,
     NOA,
     NOV,
     NSA,
@@ -44,7 +45,6 @@ from .layout import (
     P_NC,
     P_NS,
     P_PMAX,
-    P_R,
     RING,
     SA_ACC,
     SA_LEVEL,
@@ -230,7 +230,7 @@ class Plant:
     @property
     def wheel_speed(self) -> np.ndarray:
         """[m/s] true circumferential speeds ``omega r``."""
-        return self.SA[SA_OM] * self.P[:, P_R, None]
+        return self.SA[SA_OM] * self.AX[:, :, AX_RT]
 
     @property
     def slide(self) -> np.ndarray:
