@@ -127,7 +127,10 @@ def score(tot: Totals, ref: Totals) -> dict[str, float]:
 
 
 def block_scores(tot: Totals, ref: Totals, blocks: int) -> list[dict[str, float]]:
-    """:func:`score` of each of ``blocks`` equal consecutive blocks of rows (one candidate each)."""
+    """Return :func:`score` of each of ``blocks`` equal consecutive blocks of rows (one candidate each).
+
+    ``ref`` holds no WSP on one block's runs (the runs every block repeats).
+    """
     n = len(tot.stop_m) // blocks
     out = []
     for b in range(blocks):

@@ -22,6 +22,8 @@
 ``python -m baselines.tune --quick`` runs a small set for a few generations
 and prints the result without writing (``--out PATH`` writes it anyway);
 ``--only msg1,fuzzy`` tunes some controllers and keeps the others' entries;
+``--from-tuned --generations N`` goes on from the constants already recorded
+(the file then lists every command that contributed, in order);
 ``--report`` prints the suite-style table (T06, T07, EN5) of the tuned
 baselines without tuning.
 """
@@ -61,9 +63,9 @@ SPACES: dict[str, list[tuple[str, float, float, bool]]] = {
              ("rc3", 1.1, 5.0, True), ("rq3", 1.1, 5.0, True),
              ("a1", -8.0, -0.3, False), ("a2", -2.0, 1.0, False),
              ("da3", 0.05, 3.0, True), ("da4", 0.1, 6.0, True),
-             ("t_quiet", 0.2, 4.0, True), ("a_dec", 0.6, 3.0, False)],
-    "fuzzy": [("e_scale", 0.5, 40.0, True), ("de_scale", 0.05, 10.0, True),
-              ("c_t", 0.3, 20.0, True), ("q_t", 0.005, 0.4, True), ("a_dec", 0.6, 3.0, False)],
+             ("t_quiet", 0.2, 8.0, True), ("a_dec", 0.6, 3.0, False)],
+    "fuzzy": [("e_scale", 0.05, 40.0, True), ("de_scale", 0.05, 10.0, True),
+              ("c_t", 0.3, 20.0, True), ("q_t", 0.001, 0.4, True), ("a_dec", 0.6, 3.0, False)],
     "oracle": [("k", 1.0, 30.0, True), ("kp", 3.0, 60.0, True), ("kd", 0.1, 60.0, True),
                ("c_E", 0.0, 6.0, False)],
 }
@@ -153,11 +155,14 @@ def evaluate_params(name: str, p, runs, configs) -> dict[str, float]:
     return sc.score(tot, ref)
 
 
-def tune_one(name: str, runs, configs, generations: int, seed: int = 1, log=print) -> dict:
-    """CMA-ES over :data:`SPACES` ``[name]`` from the controllers.md initial constants; the best candidate seen."""
+def tune_one(name: str, runs, configs, generations: int, seed: int = 1, log=print, start=None) -> dict:
+    """Run CMA-ES over :data:`SPACES` ``[name]`` from ``start`` (default: the controllers.md initial constants).
+
+    Returns the best candidate seen, its score and the initial constants' score.
+    """
     d = len(SPACES[name])
     popsize = 4 + int(3 * math.log(d))
-    x0 = encode(name, CLASSES[name][1]())
+    x0 = encode(name, start if start is not None else CLASSES[name][1]())
     es = cma.CMAEvolutionStrategy(x0, 0.25, {"bounds": [0.0, 1.0], "popsize": popsize, "seed": seed,
                                              "verbose": -9, "maxiter": generations})
     ev = Evaluator(name, runs, configs, popsize)
@@ -179,7 +184,7 @@ def tune_one(name: str, runs, configs, generations: int, seed: int = 1, log=prin
     vals = {k: float(v[0]) for k, v in decode(name, best[1][None, :]).items()}
     return {"params": _rounded(vals), "tuning_score": best[2], "initial_score": init,
             "generations": generations, "popsize": popsize, "evaluations": n_eval,
-            "wall_s": round(time.time() - t0, 1), "unit_vector": [round(float(x), 6) for x in best[1]]}
+            "wall_s": round(time.time() - t0, 1)}
 
 
 def _rounded(d: dict) -> dict:
@@ -218,6 +223,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--out", default=None, help=f"where to write (default {TUNED_PATH} unless --quick)")
     ap.add_argument("--report", action="store_true", help="print the T06/T07/EN5 table of the tuned baselines")
     ap.add_argument("--seed", type=int, default=1, help="CMA seed")
+    ap.add_argument("--generations", type=int, default=None, help="CMA generations (default: GENERATIONS)")
+    ap.add_argument("--from-tuned", action="store_true", help="start from the constants already in the output file")
     a = ap.parse_args(argv)
     if a.report:
         rows = report()
@@ -243,16 +250,31 @@ def main(argv: Sequence[str] | None = None) -> int:
     data["score"] = {"definition": "baselines.score.score", "W_LOCK": sc.W_LOCK, "W_SLIDE": sc.W_SLIDE,
                      "W_AIR": sc.W_AIR, "W_UNFINISHED": sc.W_UNFINISHED, "SLIDE_LIMIT_KMH": sc.SLIDE_LIMIT_KMH,
                      "MAX_TIME_S": sc.MAX_TIME_S}
-    data["command"] = "python -m baselines.tune" + (" --quick" if a.quick else "") + \
-        (f" --only {a.only}" if a.only != "msg1,fuzzy,oracle" else "")
+    cmd = "python -m baselines.tune " + " ".join(argv if argv is not None else sys.argv[1:])
+    if "command" in data:
+        data.setdefault("commands", []).insert(0, data.pop("command"))
+    data.setdefault("commands", []).append(cmd.strip())
     for name in names:
-        gens = 3 if a.quick else GENERATIONS[name]
-        entry = tune_one(name, runs, cfgs, gens, seed=a.seed)
+        gens = a.generations or (3 if a.quick else GENERATIONS[name])
+        prev = data["controllers"].get(name) if a.from_tuned else None
+        start = load_params_from(name, prev["params"]) if prev else None
+        entry = tune_one(name, runs, cfgs, gens, seed=a.seed, start=start)
+        if prev:  # the search went on from an earlier one: keep the better, and the first initial score
+            if prev["tuning_score"]["score"] < entry["tuning_score"]["score"]:
+                entry.update({k: prev[k] for k in ("params", "tuning_score")})
+            entry["initial_score"] = prev["initial_score"]
+            entry["generations"] += prev["generations"]
+            entry["evaluations"] += prev["evaluations"]
+            entry["wall_s"] = round(entry["wall_s"] + prev["wall_s"], 1)
+            entry["runs"] = prev.get("runs", [{"cma_seed": prev.get("cma_seed"), "generations": prev["generations"]}])
+            entry["runs"].append({"cma_seed": a.seed, "generations": gens, "from_tuned": True})
         p = load_params_from(name, entry["params"])
         entry["holdout_score"] = evaluate_params(name, p, h_runs, h_cfgs)
         entry["holdout_initial_score"] = evaluate_params(name, CLASSES[name][1](), h_runs, h_cfgs)
         entry["cma_seed"] = a.seed
         data["controllers"][name] = entry
+        for e in data["controllers"].values():
+            e.pop("unit_vector", None)  # params are the record; unit vectors depend on SPACES' bounds
         print(f"[{name}] tuned {json.dumps(entry['params'])}")
         t, h = entry["tuning_score"]["score"], entry["holdout_score"]["score"]
         t0, h0 = entry["initial_score"]["score"], entry["holdout_initial_score"]["score"]

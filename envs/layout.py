@@ -56,7 +56,8 @@ NSV = 13  # SV_STEP: physics steps since onset; SV_DVP: vehicle speed change of 
 (SA_OM, SA_P, SA_N, SA_EOWN, SA_EOTH, SA_DEP, SA_ARC, SA_VS, SA_VPREV, SA_TNOF, SA_WD,
  SA_LEVEL, SA_PHASE, SA_SLOT, SA_CELL, SA_MUC, SA_VALVE, SA_ACC, SA_STATE, SA_PEND, SA_DEADN,
  SA_EPAD, SA_PHI, SA_TPREV, SA_Q) = range(25)
-NSA = 25  # SA_Q: vertical axle load in force [N] (static unless load_transfer); SA_STATE: valve state in force; SA_PEND, SA_DEADN: state pending after the dead time and the
+NSA = 25  # SA_Q: vertical axle load in force [N] (static unless load_transfer);
+#           SA_STATE: valve state in force; SA_PEND, SA_DEADN: state pending after the dead time and the
 #           steps left (pneumatic_lag); SA_EPAD: work dissipated in the pads [J]; SA_PHI: angle past
 #           the last tooth edge [rad]; SA_TPREV: time of the last edge before the window [s] (sensor);
 #           SA_VS: latest sensor sample [m/s]; SA_VALVE: commanded valve state (1 F, 0 H, -1 V);
