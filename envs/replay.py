@@ -18,9 +18,8 @@ Choices:
 - a recording with ``condition: null`` (adhesion not known) is replayed on
   :data:`DEFAULT_CONDITION` (``low``, the suite's wet-rail condition), and the
   output says so (``condition_assumed: true`` and a ``note``);
-- ``--effect-params FILE`` (YAML or JSON mapping): for now only
-  ``adhesion_recovery: {t_rest, E_min, E_lim}`` (model.md §7) may be set; the
-  other effects' parameters arrive with their effects;
+- ``--effect-params FILE`` (YAML or JSON ``{effect: {parameter: value}}``,
+  :mod:`envs.effect_params`): parameters of effects that are on;
 - exit status 0 whenever the replay ran (``validated`` says whether it
   passed), 2 for a bad file or bad arguments (message on stderr).
 """
@@ -32,13 +31,14 @@ import json
 import math
 import sys
 from collections.abc import Iterable, Sequence
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
+from .effect_params import effect_params as effect_params_of
+from .effect_params import load_effect_params as effect_params_file
 from .effects import parse_effects
-from .params import ModelConfig, RecoveryParams
+from .params import ModelConfig
 from .plant import Plant
 from .recorded import RecordedRun, RecordedRunError, from_trace, read_run
 from .simulate import DEFAULT_MAX_TIME_S, run_plant
@@ -60,41 +60,17 @@ def cmd_schedule(run: RecordedRun, T_c: float, n_cycles: int) -> np.ndarray:
 
 
 def load_effect_params(path: str | Path | None) -> dict:
-    """Read an ``--effect-params`` file (YAML or JSON mapping); ``None`` gives ``{}``."""
-    if path is None:
-        return {}
-    import yaml
-
-    try:
-        d = yaml.safe_load(Path(path).read_text())
-    except (OSError, yaml.YAMLError) as e:
-        raise ValueError(f"--effect-params {path}: {e}") from None
-    if d is None:
-        return {}
-    if not isinstance(d, dict):
-        raise ValueError(f"--effect-params {path}: expected a mapping of effect name to parameters")
-    return d
+    """Read an ``--effect-params`` file (YAML or JSON, ``{effect: {parameter: value}}``); ``None`` gives ``{}``."""
+    return {} if path is None else effect_params_file(path)
 
 
-def recovery_params(effect_params: dict, effects: Iterable[str], base: RecoveryParams) -> RecoveryParams:
-    """Return ``base`` with the ``adhesion_recovery`` entries of ``effect_params``; refuse any other key."""
-    other = sorted(set(effect_params) - {"adhesion_recovery"})
-    if other:
-        raise ValueError(f"--effect-params: parameters for {other} are not accepted yet: effect parameters "
-                         f"arrive with the effects issue; only adhesion_recovery {list(RECOVERY_KEYS)} can be set")
-    rp = effect_params.get("adhesion_recovery")
-    if not rp:
-        return base
-    if "adhesion_recovery" not in effects:
-        raise ValueError("--effect-params: adhesion_recovery parameters given but the effect is off")
-    if not isinstance(rp, dict) or set(rp) - set(RECOVERY_KEYS):
-        raise ValueError(f"--effect-params: adhesion_recovery takes some of {list(RECOVERY_KEYS)}, got {rp!r}")
-    for k, val in rp.items():
-        if isinstance(val, bool) or not isinstance(val, (int, float)) or not (math.isfinite(val) and val > 0):
-            raise ValueError(f"--effect-params: adhesion_recovery.{k}={val!r} must be a positive number")
-    out = replace(base, **{k: float(v) for k, v in rp.items()})
-    if out.E_lim <= out.E_min:
-        raise ValueError(f"--effect-params: adhesion_recovery E_lim={out.E_lim} must exceed E_min={out.E_min}")
+def checked_effect_params(effect_params: dict, effects: Iterable[str]) -> dict:
+    """``{effect: parameters}`` from plain mappings or parameter objects; each effect must be on."""
+    out = {}
+    for name, vals in effect_params.items():
+        if name not in effects:
+            raise ValueError(f"--effect-params: {name} parameters given but the effect is off")
+        out[name] = effect_params_of(name, vals, where="--effect-params") if isinstance(vals, dict) else vals
     return out
 
 
@@ -102,7 +78,7 @@ def config_for(run: RecordedRun, effects=None, effect_params: dict | None = None
     """Build the model configuration a replay of ``run`` uses (its vehicle, the chosen effects)."""
     eff = parse_effects(effects)
     base = ModelConfig(vehicle=run.meta.vehicle_params(), effects=eff)
-    return replace(base, recovery=recovery_params(effect_params or {}, eff, base.recovery))
+    return base.with_effect_params(checked_effect_params(effect_params or {}, eff))
 
 
 def simulate_recorded(run: RecordedRun, cfg: ModelConfig, condition_default: str = DEFAULT_CONDITION,

@@ -217,11 +217,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--gradient", type=float, default=0.0, help="gradient [per mille], + uphill")
     ap.add_argument("--drag", type=float, default=None, help="drag test of this many seconds at v0")
     ap.add_argument("--effects", default=None, help="effects on, comma-separated, or 'none' (default: nominal)")
+    ap.add_argument("--effect-params", default=None, help="YAML/JSON file {effect: {parameter: value}}")
     ap.add_argument("--controller", default="none")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     try:
         cfg = ModelConfig(vehicle=preset(a.preset), effects=parse_effects(a.effects))
+        if a.effect_params:
+            from .replay import checked_effect_params, load_effect_params
+
+            cfg = cfg.with_effect_params(checked_effect_params(load_effect_params(a.effect_params), cfg.effects))
         if a.condition not in CONDITIONS:
             raise ValueError(f"--condition {a.condition!r}: expected one of {sorted(CONDITIONS)}")
         run = RunSpec(v0_kmh=a.v0, mode=a.mode, gradient_permille=a.gradient, condition=a.condition,

@@ -116,14 +116,20 @@ def test_base_model_recording_shows_gap_on_nominal_replay(tmp_path):
 
 
 def test_effect_params(low_wsp, tmp_path):
-    """--effect-params: recovery parameters change the run; other effects' are refused."""
+    """--effect-params: recovery parameters change the run; parameters of an effect that is off are refused."""
     csv, _ = low_wsp
     rec = read_run(csv)
     slower = replay(rec, effect_params={"adhesion_recovery": {"t_rest": 1.0}})
     assert slower["distance_error_pct"] > 0.1  # a different recovery gives a different run
     assert replay(rec, effect_params={})["distance_error_pct"] < 0.01
-    with pytest.raises(ValueError, match="arrive with the effects issue"):
-        replay(rec, effect_params={"pad_friction": {"k": 1.0}})
+    with pytest.raises(ValueError, match="pad_friction parameters given but the effect is off"):
+        replay(rec, effect_params={"pad_friction": {"hot_per_MJ": 0.0}})
+    with pytest.raises(ValueError, match="no parameter"):
+        replay(rec, effects="adhesion_recovery,lever_hysteresis,pad_friction", effect_params={"pad_friction": {"k": 1}})
+    hot = replay(rec, effects="adhesion_recovery,lever_hysteresis,pad_friction",
+                 effect_params={"pad_friction": {"hot_per_MJ": 0.05}})
+    assert hot["distance_sim_m"] != replay(rec, effects="adhesion_recovery,lever_hysteresis,pad_friction")[
+        "distance_sim_m"]
     with pytest.raises(ValueError, match="effect is off"):
         replay(rec, effects="none", effect_params={"adhesion_recovery": {"t_rest": 1.0}})
 
@@ -196,7 +202,8 @@ def test_cli_bad_effects_and_params_exit_2(low_wsp, tmp_path, capsys):
     params = tmp_path / "p.yaml"
     params.write_text("sensor: {noise: 0.1}\n")
     assert main([str(csv), "--effect-params", str(params)]) == 2
-    assert "arrive with the effects issue" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "p.yaml" in err and "sensor has no parameter(s) ['noise']" in err
     params.write_text("{}\n")
     assert main([str(csv), "--effect-params", str(params), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["validated"] is True
