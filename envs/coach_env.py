@@ -94,10 +94,10 @@ class CoachEnv(gym.Env):
     The sum of the named parts of :mod:`envs.reward`, ``-weight * cost`` each
     (``info["rewards"]`` holds them): ``distance`` (distance run / ``v0^2/2``),
     ``slide`` (axle-seconds and slip work above the wheel-protection limit
-    ``clip(0.25 v, 5, 30) km/h`` of slide speed), ``air`` (air drawn per plain
+    ``clip(0.25 v, 10, 30) km/h`` of slide speed), ``air`` (air drawn per plain
     fill of all cylinders), ``lock`` (axle-seconds locked above 30 km/h) and
     ``switch`` (patterns cut short by a level change).  Defaults
-    ``distance 1, slide 0.1, air 0.01, lock 0.5, switch 0.002``; see
+    ``distance 1, slide 0.1, air 0.01, lock 0.5, switch 0.0005``; see
     docs/env.md for the trade-off.
 
     ## Starting State

@@ -7,9 +7,11 @@ the reward is their sum, and ``info["rewards"]`` holds the weighted parts:
 part          raw cost of the cycle                                          unit of the raw cost
 ============  =============================================================  ==========================
 distance      distance run / ``D_ref``, ``D_ref = v0^2 / (2 * 1 m/s^2)``     1 (0 in a drag test)
-slide         over-slide: per axle whose slide speed went above the wheel-   axle-seconds
-              protection limit during the cycle, ``T_c`` plus its slip work
-              / 100 kJ (a second of 100 kW of slip power)
+slide         over-slide, per axle whose largest slide speed ``dv`` in the   axle-seconds
+              cycle exceeded the wheel-protection limit ``dv_lim``:
+              ``T_c * min(dv / dv_lim - 1, 1)`` (time, by the depth of the
+              excursion) plus ``E_slip * (1 - dv_lim / dv) / 100 kJ`` (the
+              slip work owed to the excess; 100 kJ = one second of 100 kW)
 air           air drawn / ``A_ref``, ``A_ref = n V_c p_max / p_atm``, the   1
               air of one plain fill of every cylinder (model.md §11)
 lock          time locked (circumferential speed < 2 km/h) with the          axle-seconds
@@ -22,35 +24,35 @@ So an episode's distance part sums to ``-w * s / D_ref`` (the stopping
 distance in units of a 1 m/s^2 stop from v0) and its air part to ``-w`` times
 the relative air consumption of suite.md §3.
 
-The **wheel-protection limit** (our choice, documented in docs/env.md): an
-axle over-slides while its slide speed ``v - omega r`` exceeds
+The **wheel-protection limit** (our choice; docs/env.md): an axle over-slides
+while its slide speed ``v - omega r`` exceeds
 
-    dv_lim(v) = clip(s_lim * v, dv_floor, dv_cap),  s_lim = 0.25, dv_floor = 5 km/h, dv_cap = 30 km/h
+    dv_lim(v) = clip(s_lim * v, dv_floor, dv_cap),  s_lim = 0.25, dv_floor = 10 km/h, dv_cap = 30 km/h
 
 ``dv_cap`` is the 30 km/h wheel/vehicle speed difference above which treads
-are damaged (seed 002 §2); ``s_lim`` keeps the limit relative at lower speeds;
-the floor keeps the last metres of a stop (where slide is noisy and the slip
-energy tiny) out of it.  A lock above 2 km/h vehicle speed is always over the
-limit.
+are damaged (seed 002 §2); ``s_lim`` makes the limit relative below 120 km/h;
+the floor keeps the last metres of a stop, where slide is noisy and its energy
+small, from dominating (the suite allows locks below 30 km/h).  The cost grows
+from zero at the limit, so a controller whose slide only touches the limit
+pays little, one that lives beyond it pays a lot.
 
-Default weights and why (docs/env.md has the measurements): ``distance 1``
-sets the scale; ``lock 0.5`` per axle-second makes one second of one locked
-axle above 30 km/h cost as much as 50 % longer stop, so no stop bought with
-locks pays; ``slide 0.1`` per axle-second makes sliding past the limit cost
-far more than the metres it gains (regulating at 30 % slide instead of 16 %
-gains about 10 % distance and costs several times that), while a stop that
-stays inside the limit pays nothing: beyond the adhesion peak slide cleans the
-rail and shortens the stop, so a penalty below the limit would push policies
-back to the long peak-slide stop; ``air 0.01`` per plain fill makes air a
-tie-breaker (twenty extra fills, what a nervous WSP uses on low adhesion,
-weigh as much as 20 % of a 1 m/s^2 stop, and a vent on dry rail costs more
-than the metres it loses); ``switch 0.002`` per cut pattern makes a policy
-that changes level every cycle (turning P1/P2/U1/U2 into plain fill or vent)
-pay visibly.
+Default weights (docs/env.md has the measurements that chose them):
+``distance 1`` sets the scale.  ``lock 0.5`` per axle-second: one second of
+one locked axle above 30 km/h costs half a 1 m/s^2 stop, so stops bought with
+locks (they are short: locked wheels clean the rail) never pay.  ``slide
+0.1`` per axle-second: beyond the adhesion peak, slide cleans the rail and
+shortens the stop, and the physics rewards sliding further and further; with
+0.1 the return-maximising privileged regulator sits at 0.8 of the limit (its
+over-slide 0.4 % of the braking time) and regulating beyond the limit loses
+fast, while with no slide part the most slide wins.  ``air 0.01`` per plain
+fill: a tie-breaker (ten extra fills weigh 10 % of a 1 m/s^2 stop), enough
+that venting on dry rail costs more than nothing.  ``switch 0.0005`` per cut
+pattern: small, but a policy that changes level every cycle (turning P1, P2,
+U1, U2 into plain fill or vent) sees it.
 
 >>> cfg = RewardConfig()
 >>> cfg.weight_vector().tolist()
-[1.0, 0.1, 0.01, 0.5, 0.002]
+[1.0, 0.1, 0.01, 0.5, 0.0005]
 >>> RewardConfig.from_weights({"air": 0.0}).weights["air"]
 0.0
 """
