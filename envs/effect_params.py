@@ -150,13 +150,13 @@ RANGES: dict[str, dict[str, tuple[float, float]]] = {
 }
 
 
-def _check(name: str, obj) -> None:
+def _check(name: str, obj, where: str = "effect params") -> None:
     for f in fields(obj):
         val = getattr(obj, f.name)
         vals = val if isinstance(val, tuple) else (val,)
         for x in vals:
             if not (isinstance(x, (int, float)) and math.isfinite(x)):
-                raise ValueError(f"effect {name}: {f.name}={val!r} must be finite numbers")
+                raise ValueError(f"{where}: effect {name}: {f.name}={val!r} must be finite numbers")
     bad = {
         "load_transfer": lambda p: min(p.m_b, p.m_w, p.h_gc, p.h_gb, p.h_b, p.h_t) < 0,
         "pad_friction": lambda p: (p.dv_kmh <= 0 or p.dN <= 0 or not 2 <= len(p.speed_factor) <= 8
@@ -170,7 +170,7 @@ def _check(name: str, obj) -> None:
         "adhesion_recovery": lambda p: not (p.t_rest > 0 and 0 <= p.E_min < p.E_lim and p.dx_c > 0),
     }[name]
     if bad(obj):
-        raise ValueError(f"effect {name}: parameters {obj} out of their physical range")
+        raise ValueError(f"{where}: effect {name}: parameters {obj} out of their physical range")
 
 
 def effect_params(name: str, overrides: dict | None = None, where: str = "effect params"):
@@ -186,7 +186,7 @@ def effect_params(name: str, overrides: dict | None = None, where: str = "effect
             raise ValueError(f"{where}: {name} has no parameter(s) {unknown}; expected some of {sorted(names)}")
         vals = {k: tuple(float(x) for x in v) if isinstance(v, (list, tuple)) else v for k, v in overrides.items()}
         obj = replace(obj, **vals)
-    _check(name, obj)
+    _check(name, obj, where)
     return obj
 
 
@@ -224,6 +224,8 @@ def draw_effect_params(rng: np.random.Generator, effects, n_axles: int = 4) -> d
         if name == "sensor":
             vals["seed"] = float(rng.integers(0, 2 ** 31))
             vals["teeth"] = float(round(vals["teeth"]))
+        if name == "pneumatic_lag":
+            vals["dead_time_s"] = round(vals["dead_time_s"], 3)  # whole physics steps of 1 ms
         if name == "adhesion_recovery" and vals["E_min"] >= vals["E_lim"]:
             vals["E_lim"] = vals["E_min"] + 1000.0
         out[name] = effect_params(name, vals)
