@@ -11,8 +11,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from envs import kernel
-from envs.effect_params import (PARAMS, draw_effect_params, effect_params, load_effect_params,
-                                to_dict)
+from envs.effect_params import PARAMS, draw_effect_params, effect_params, load_effect_params, to_dict
 from envs.effects import EFFECTS, NOMINAL
 from envs.layout import SA_Q
 from envs.params import G_ACC, KMH, ModelConfig, VehicleParams
