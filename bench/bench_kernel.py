@@ -2,7 +2,7 @@
 
 One env-step = one 100 ms ECU cycle of one vehicle (100 physics steps of 1 ms),
 base model with ``adhesion_recovery`` on, coach on ``low`` with smooth noise,
-no WSP.  Gymnasium's ``CartPole-v1`` ``step()`` time is printed alongside so
+no WSP; then the same with every effect of model.md §9 on.  Gymnasium's ``CartPole-v1`` ``step()`` time is printed alongside so
 that the figures can be compared as ratios on a noisy machine.
 
     python bench/bench_kernel.py [--cycles 40] [--sizes 1,64,4096]
@@ -16,6 +16,7 @@ import time
 import gymnasium as gym
 import numpy as np
 
+from envs.effects import EFFECTS
 from envs.params import ModelConfig
 from envs.plant import Plant, RunSpec
 from envs.rail import condition
@@ -34,10 +35,10 @@ def cartpole_step_us(n: int = 20_000) -> float:
     return (time.perf_counter() - t0) / n * 1e6
 
 
-def kernel_rate(N: int, cycles: int) -> float:
+def kernel_rate(N: int, cycles: int, effects=frozenset({"adhesion_recovery"})) -> float:
     """Env-steps per second of the bare kernel for N vehicles (all running)."""
     cond = condition("low").with_noise(0.05, 10.0, seed=1)
-    cfg = ModelConfig(effects=frozenset({"adhesion_recovery"}))
+    cfg = ModelConfig(effects=frozenset(effects))
     plant = Plant.build([RunSpec(v0_kmh=160.0, condition=cond)] * N, cfg)
     lv = np.full((N, plant.n_axles), 3, dtype=np.int64)
     plant.reset()
@@ -66,6 +67,10 @@ def main() -> None:
         r = kernel_rate(N, a.cycles)
         print(f"kernel N={N:5d}: {r / 1e6:7.3f} M env-steps/s  ({1e6 / r:8.3f} us per env-step, "
               f"{r * cp / 1e6:6.1f}x CartPole steps/s)")
+    N = max(int(s) for s in a.sizes.split(","))
+    base, full = kernel_rate(N, a.cycles), kernel_rate(N, a.cycles, EFFECTS)
+    print(f"all effects of model.md §9 on, N={N}: {full / 1e6:.3f} M env-steps/s = {full / base:.0%} of the base "
+          f"model's {base / 1e6:.3f} M/s (target >= 70 %)")
 
 
 if __name__ == "__main__":
