@@ -27,12 +27,12 @@ from . import kernel
 from .conditions import make_conditions
 from .effects import parse_effects
 from .layout import (
+    AX_RT,
     OA_MU,
     OA_PSI,
     OA_SLIDE,
     OA_WDON,
     P_PMAX,
-    P_R,
     SA_LEVEL,
     SA_MUC,
     SA_OM,
@@ -184,7 +184,7 @@ class EpisodeBatch:
             "psi": p.OA[OA_PSI, k].copy(),
             "mu": p.OA[OA_MU, k].copy(),
             "pressure": p.SA[SA_P, k].copy(),
-            "wheel_speed": p.SA[SA_OM, k] * p.P[k, P_R],
+            "wheel_speed": p.SA[SA_OM, k] * p.AX[k, :, AX_RT],
             "watchdog": p.OA[OA_WDON, k] > 0,
             "rewards": dict(zip(PARTS, self.parts[k].tolist())),
         }

@@ -21,6 +21,9 @@ What a random draw covers (all bounds are fields of :class:`Ranges`):
   changes to another level over a long stretch;
 - smooth noise on ``mu_min`` (relative std, correlation length, seed);
 - the recovery constants ``t_rest``, ``E_min``, ``E_lim`` around their defaults;
+- optionally (``Ranges.effects``) the other effects of model.md §9, each
+  switched on with ``p_effect`` and its parameters drawn over
+  :data:`envs.effect_params.RANGES`;
 - the speed at brake onset up to ``V_max + 10 %`` (the suite's ``T04``/``T09``
   run at 176 km/h for a 160 km/h coach), the brake mode ``R``/``P``, the
   gradient within ±50 ‰ (seed 002 §5.3.1), and now and then a drag test.
@@ -45,7 +48,8 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
-from .effects import NOMINAL
+from .effect_params import draw_effect_params
+from .effects import NOMINAL, parse_effects
 from .params import ModelConfig, RecoveryParams, preset
 from .plant import RunSpec
 from .rail import MAX_SEGMENTS, Contamination, condition
@@ -95,12 +99,21 @@ class Ranges:
     p_drag: float = 0.05  # [-] share of drag tests (hauled at constant v0, suite T12)
     drag_v0_rel: tuple[float, float] = (0.3, 0.8)  # [-] drag speed as a fraction of V_max (T12: 100 km/h)
     drag_s: tuple[float, float] = (10.0, 25.0)  # [s] drag duration (T12: 20 s)
+    # --- domain randomisation of the other effects (model.md §9; off: the nominal model) ---------
+    effects: tuple[str, ...] = ()  # effects beyond the nominal ones that an episode may switch on
+    p_effect: float = 1.0  # [-] each listed effect is on with this probability; its parameters are
+    #                          drawn over envs.effect_params.RANGES
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first bad range."""
         for f in fields(self):
             val = getattr(self, f.name)
-            if f.name.startswith("p_"):
+            if f.name == "effects":
+                parse_effects(val, where="conditions.ranges.effects")
+                if "adhesion_recovery" in val or "lever_hysteresis" in val:
+                    raise ValueError("conditions.ranges.effects: list only effects beyond the nominal model "
+                                     "(adhesion_recovery and lever_hysteresis are always on)")
+            elif f.name.startswith("p_"):
                 if not (isinstance(val, (int, float)) and 0.0 <= val <= 1.0):
                     raise ValueError(f"conditions.ranges.{f.name}={val!r} must be a probability in [0, 1]")
             elif isinstance(val, tuple):
@@ -195,6 +208,10 @@ def draw_run(rng: np.random.Generator, ranges: Ranges = DEFAULT_RANGES,
     e_lim = max(rc.E_lim * _u(rng, ranges.E_lim_rel), 1.5 * e_min)
     rec = replace(rc, t_rest=rc.t_rest * _u(rng, ranges.t_rest_rel), E_min=e_min, E_lim=e_lim)
     cfg = ModelConfig(vehicle=veh, recovery=rec, effects=NOMINAL)
+    if ranges.effects:  # domain randomisation: only drawn when asked, so the nominal stream stays as it was
+        on = [e for e in ranges.effects if rng.random() < ranges.p_effect]
+        cfg = replace(cfg, effects=NOMINAL | frozenset(on)).with_effect_params(
+            draw_effect_params(rng, on, veh.n_axles))
     run = RunSpec(v0_kmh=v0, mode=mode, gradient_permille=grad, condition=cont,
                   kind="drag" if drag else "stop", drag_s=drag_s)
     return run, cfg

@@ -284,8 +284,24 @@ def test_make_conditions_forms():
         Ranges(mu_min=(0.2, 0.1)).validate()
 
 
+def test_effects_can_be_randomised_per_episode():
+    ranges = make_conditions({"mode": "random", "effects": ["sensor", "pneumatic_lag"], "p_effect": 0.5}).ranges
+    seen = set()
+    for run, cfg in draw_runs(2, 40, ranges=ranges):
+        seen |= cfg.effects
+        assert {"adhesion_recovery", "lever_hysteresis"} <= cfg.effects
+        if "sensor" in cfg.effects:
+            assert 60 <= cfg.params_of("sensor").teeth <= 120
+    assert {"sensor", "pneumatic_lag"} <= seen
+    assert draw_runs(2, 5) == draw_runs(2, 5, ranges=DEFAULT_RANGES)  # the nominal draws are untouched
+    with pytest.raises(ValueError):
+        make_conditions({"mode": "random", "effects": ["adhesion_recovery"]})
+    with pytest.raises(ValueError):
+        make_conditions({"mode": "random", "effects": ["warp_drive"]})
+
+
 def test_bad_env_arguments():
     for kw in ({"obs_mode": "true"}, {"history": 0}, {"render_mode": "human"}, {"reward": {"speed": 1.0}},
-               {"preset": "tram"}, {"effects": ["sensor"]}):
+               {"preset": "tram"}, {"effects": ["warp_drive"]}):
         with pytest.raises(ValueError):
             CoachEnv(**kw)

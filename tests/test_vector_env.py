@@ -63,6 +63,12 @@ def test_vector_env_truncation_equals_time_limit_wrapper(mode):
     assert _compare(4, mode, steps=70, max_episode_steps=30, obs_mode="privileged", history=2) >= 8
 
 
+def test_vector_env_equals_single_envs_with_effects_randomised():
+    effects = ["load_transfer", "pad_friction", "pneumatic_lag", "sensor", "wheel_diameter", "train_coupling"]
+    assert _compare(3, AutoresetMode.NEXT_STEP, steps=200, conditions={**SHORT, "effects": effects, "p_effect": 0.6},
+                    obs_mode="privileged") >= 2
+
+
 def test_per_env_randomisation_and_seeding():
     vec = CoachVectorEnv(num_envs=6)
     vec.reset(seed=10)
