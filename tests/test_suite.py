@@ -113,3 +113,14 @@ def test_results_do_not_depend_on_the_rest_of_the_batch(camp):
     a, b = small.runs["msg1"]["T06"][0], camp.runs["msg1"]["T06"][0]
     assert a == b
     assert np.array_equal(small.traces[("msg1", "T06", 0)].v, camp.traces[("msg1", "T06", 0)].v)
+
+
+def test_a_controller_with_bad_levels_is_named():
+    from baselines.base import Controller
+
+    class Floats(Controller):
+        def act(self, obs):
+            return np.full((obs.n, obs.n_axles), 2.5)
+
+    with pytest.raises(ValueError, match="controller 'floats' returned levels of dtype float64"):
+        run_campaign(load_suite("coach"), {"floats": Floats()}, tests=["EN6"], reps=1)

@@ -159,6 +159,10 @@ def run_campaign(suite: Suite, controllers: Sequence[str] | Mapping[str, object]
             if lv.shape != (len(groups[n]), nax):
                 raise ValueError(f"controller {n!r} returned levels of shape {lv.shape}, "
                                  f"expected {(len(groups[n]), nax)}")
+            if not np.issubdtype(lv.dtype, np.integer) or (lv.size and (lv.min() < -3 or lv.max() > 3)):
+                raise ValueError(f"controller {n!r} returned levels of dtype {lv.dtype} in "
+                                 f"{lv.min() if lv.size else 0}..{lv.max() if lv.size else 0}; "
+                                 "expected integers in -3..3")
             levels[groups[n]] = lv
         state["cycles"] = cycle + 1
         if bar is not None:
