@@ -217,7 +217,7 @@ def write_report(results: dict, path: str | Path, figures: dict | None = None, c
         lines.append(f"- simulated {t.get('env_steps', 0):,} env-steps (ECU cycles of one vehicle) in "
                      f"{t.get('simulate_s', 0):.1f} s; whole campaign {t.get('wall_s', 0):.1f} s")
     lines.append("")
-    lines += ["## Summary", "", "| controller | tests passed | runs passed | mean eta | mean air rel | "
+    lines += ["## Summary", "", "| controller | tests passed | runs passed | mean eta (stop tests) | mean air rel | "
               "lock events > 30 km/h | failed |", "|---|---|---|---|---|---|---|"]
     for n in names:
         s = R["controllers"][n]["summary"]
@@ -255,8 +255,9 @@ def write_report(results: dict, path: str | Path, figures: dict | None = None, c
                 f"{_fmt(m['initial_adhesion'], 3)} |")
         lines.append("")
     lines += ["## Side by side", "",
-              "Mean ± sample std over the repetitions; below each table the paired difference to `msg1` "
-              "(mean and 95 % Student-t confidence interval over the repetitions).", ""]
+              "Mean ± sample std over the repetitions; the last columns give the paired difference to `msg1` "
+              "(mean over the repetitions of the difference on the same conditions, and its 95 % Student-t "
+              "confidence interval).", ""]
     others = [n for n in names if n != REF_CMP]
     for key, (label, nd) in _METRIC_FMT.items():
         lines += [f"### {label}", "", "| test | " + " | ".join(f"`{n}`" for n in names) + " | "
