@@ -149,7 +149,8 @@ def build_results(camp: Campaign, extra_timing: dict | None = None) -> dict:
             "mean_air_rel": _r(float(np.mean(airs))) if airs else None,
             "lock_events_above_30": int(sum(r["lock_events_above_30"] for i in judged for r in camp.runs[n][i])),
         }
-        res["controllers"][n] = {"role": camp.roles[n], "tests": tests_out, "summary": summary}
+        res["controllers"][n] = {"role": camp.roles[n], "params": camp.params.get(n), "tests": tests_out,
+                                 "summary": summary}
     comp: dict = {"baseline": REF_CMP, "confidence": CONFIDENCE,
                   "method": "paired differences over repetitions, two-sided Student-t interval", "controllers": {}}
     for n in camp.controllers:

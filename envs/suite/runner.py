@@ -57,6 +57,7 @@ class Campaign:
     roles: dict[str, str]  # name -> "requested" or "reference"
     runs: dict[str, dict[str, list[dict]]]  # name -> test id -> one metrics dict per repetition
     traces: dict[tuple[str, str, int], RunTrace] = field(default_factory=dict)  # (name, test, k) kept
+    params: dict[str, dict] = field(default_factory=dict)  # name -> the controller's constants, where it has them
     env_steps: int = 0  # ECU cycles simulated, summed over runs
     timing: dict = field(default_factory=dict)  # [s] wall times (not reproducible)
 
@@ -233,5 +234,19 @@ def run_campaign(suite: Suite, controllers: Sequence[str] | Mapping[str, object]
               "vehicle_cycles_stepped": state["cycles"] * plant.n,
               "env_steps_per_s": round(env_steps / t_sim, 1) if t_sim > 0 else math.nan}
     return Campaign(suite=suite, tests=ids, added=added, reps=reps, seed=int(seed), effects=cfg0.effects,
-                    controllers=names, roles=roles, runs=runs, traces=kept, env_steps=env_steps, timing=timing)
+                    controllers=names, roles=roles, runs=runs, traces=kept, params=_params(objs),
+                    env_steps=env_steps, timing=timing)
+
+
+def _params(objs: dict) -> dict[str, dict]:
+    """The constants of each controller that keeps them in a dataclass ``params`` (JSON types)."""
+    import json
+    from dataclasses import asdict, is_dataclass
+
+    out = {}
+    for n, o in objs.items():
+        p = getattr(o, "params", None)
+        if is_dataclass(p) and not isinstance(p, type):
+            out[n] = json.loads(json.dumps(asdict(p), default=str))
+    return out
 
