@@ -124,3 +124,18 @@ def test_a_controller_with_bad_levels_is_named():
 
     with pytest.raises(ValueError, match="controller 'floats' returned levels of dtype float64"):
         run_campaign(load_suite("coach"), {"floats": Floats()}, tests=["EN6"], reps=1)
+
+
+def test_ratio_limit_is_the_no_wsp_dry_reference():
+    from envs.suite.report import build_results
+
+    camp = run_campaign(load_suite("coach"), ["msg1"], tests=["T07"], reps=1)
+    assert camp.tests == ["T02", "T07"] and camp.added == ["T02"]
+    res = build_results(camp)
+    s_dry = camp.runs["none"]["T02"][0]["stopping_distance_m"]
+    for n in camp.controllers:
+        c = res["controllers"][n]["tests"]["T07"]["criteria"]["max_ratio_to"]
+        assert c["limit_m"] == pytest.approx(1.5 * s_dry, abs=1e-3)
+        r = camp.runs[n]["T07"][0]
+        assert r["criteria"]["max_ratio_to"] == (r["stopping_distance_m"] <= 1.5 * s_dry)
+    assert res["controllers"]["msg1"]["summary"]["tests_run"] == 1  # T02 ran only as the reference

@@ -9,7 +9,8 @@
 #   max_distance_m: X         stopping distance <= X m
 #   max_ratio_to: {test: ID, ratio: r}
 #                             stopping distance <= r * mean stopping distance of test ID
-#                             for the same controller (ID is run too when not selected)
+#                             with no WSP (the vehicle's dry reference; ID is run too when
+#                             not selected)
 #   no_lock_above_kmh: V      no axle locked (circumferential speed < 2 km/h) while the
 #                             vehicle runs faster than V km/h
 #   never_locked: true        no axle locked at any time

@@ -271,7 +271,7 @@ def check_criteria(m: dict, criteria: Criteria, ref_distance_m: float | None = N
     """Each criterion of ``criteria`` met (True) or not by run metrics ``m`` (:func:`run_metrics`).
 
     ``ref_distance_m`` is the mean stopping distance of the ``max_ratio_to``
-    test for the same controller; ``lock_above_s`` the lock time above the
+    test with no WSP (the dry reference of the vehicle); ``lock_above_s`` the lock time above the
     ``no_lock_above_kmh`` speed (default: ``m["lock_above_30_s"]``).  A stop
     that did not finish fails its distance criteria.
     """

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..metrics import AS_LABELS
-from .runner import REF_CMP, Campaign
+from .runner import REF_AIR, REF_CMP, Campaign
 
 #: Per-run keys of the results file, in order (the brief's, then the rest of suite.md §3).
 RUN_KEYS = ("seed", "passed", "criteria", "stopping_distance_m", "braking_time_s", "distance_m", "finished",
@@ -122,7 +122,8 @@ def build_results(camp: Campaign, extra_timing: dict | None = None) -> dict:
             runs = camp.runs[n][i]
             ref_mean = None
             if test.criteria.max_ratio_to is not None:
-                ref_mean, _ = mean_std(r["stopping_distance_m"] for r in camp.runs[n][test.criteria.max_ratio_to[0]])
+                ref_mean, _ = mean_std(r["stopping_distance_m"]
+                                       for r in camp.runs[REF_AIR][test.criteria.max_ratio_to[0]])
             mean, std = {}, {}
             for key in MEAN_KEYS:
                 mu, sd = mean_std(_scalar(r, key) for r in runs)

@@ -10,7 +10,9 @@ run, so that the kernel's blocks of vehicles finish together.
 
 Three reference controllers are always simulated, added when not asked for
 (role ``"reference"``): ``none`` (the air reference: relative air =
-air / air of ``none`` in the same test and repetition), ``oracle`` (the
+air / air of ``none`` in the same test and repetition; and the dry
+reference distance of ``max_ratio_to``: the mean over the repetitions of
+``none``'s distance in the referenced test), ``oracle`` (the
 adhesion utilisation ``eta = s_oracle / s``, suite.md §3) and ``msg1`` (the
 baseline of the paired differences in the report).
 
@@ -209,14 +211,15 @@ def run_campaign(suite: Suite, controllers: Sequence[str] | Mapping[str, object]
         if k in keep_reps:
             kept[(n, i, k)] = tr
     del traces
-    for n in names:  # criteria, once every run of the controller is known
+    for n in names:
         for i in ids:
             runs[n][i] = [m for _, m in sorted(runs[n][i], key=lambda km: km[0])]
+    for n in names:  # criteria, once every run is known (max_ratio_to compares with `none`'s mean distance)
         for i in ids:
             crit = suite.test(i).criteria
             ref = None
             if crit.max_ratio_to is not None:
-                ds = [m["stopping_distance_m"] for m in runs[n][crit.max_ratio_to[0]]]
+                ds = [m["stopping_distance_m"] for m in runs[REF_AIR][crit.max_ratio_to[0]]]
                 ref = float(np.mean(ds)) if ds and all(d is not None for d in ds) else None
             for k, m in enumerate(runs[n][i]):
                 la = m.pop("_lock_above_crit_s")
