@@ -98,10 +98,19 @@ def stops():
 
 @pytest.mark.parametrize("j,cond", [(0, "low"), (1, "very_low")])
 def test_tuned_oracle_stops_shortest_without_lock(j, cond):
-    """The tuned oracle stops at least as short as tuned MSG1 and fuzzy, with no lock above 30 km/h."""
+    """The tuned oracle, never locked above 30 km/h, stops at least as short as tuned MSG1 and fuzzy.
+
+    A controller that locks above 30 km/h fails the test outright (suite.md
+    §2), and on ``very_low`` locked wheels burn through the contaminant and may
+    stop shorter: such a stop does not count against the oracle.  On ``low``
+    MSG1 and fuzzy must not lock (tests/test_baselines.py), so there the
+    comparison always holds.
+    """
     s = stops()
     assert s["oracle"][1][j] == 0.0
-    assert s["oracle"][0][j] <= s["msg1"][0][j] + 1e-6, (cond, {k: float(v[0][j]) for k, v in s.items()})
-    assert s["oracle"][0][j] <= s["fuzzy"][0][j] + 1e-6, (cond, {k: float(v[0][j]) for k, v in s.items()})
+    info = (cond, {k: (round(float(v[0][j]), 1), round(float(v[1][j]), 2)) for k, v in s.items()})
+    for other in ("msg1", "fuzzy"):
+        locked = s[other][1][j] > 0.0
+        assert s["oracle"][0][j] <= s[other][0][j] + 1e-6 or (locked and cond == "very_low"), info
     if cond == "low":
         assert s["oracle"][0][j] < s["none"][0][j]  # locked wheels are longer on low
