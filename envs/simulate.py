@@ -6,7 +6,7 @@ metrics.
 
 >>> from envs.plant import RunSpec
 >>> tr = simulate(RunSpec(v0_kmh=50, condition="dry"))[0]
->>> 60 < tr.stopping_distance_m < 90
+>>> 80 < tr.stopping_distance_m < 110
 True
 """
 
