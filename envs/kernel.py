@@ -477,10 +477,10 @@ NF = 84
 (U_X, U_V, U_PIN, U_ACT, U_SUMF, U_DVP, U_IM, U_C0, U_C1, U_C2, U_FGRAD, U_DRAG, U_DRAGN, U_STEP,
  U_ERES, U_EGRAD, U_DX, U_NTR, U_PMAX, U_AIN, U_AINH, U_VEPS, U_TWDN, U_WDREL, U_TREST, U_DXC,
  U_PINR, U_ARL, U_PL, U_XT, U_VT, U_FC, U_TC, U_TCM, U_TCK, U_TCC, U_TCD, U_GG, U_LT, U_MC, U_MB,
- U_MW, U_HGC, U_HGB, U_HB, U_HT, U_LI, U_LP, U_QS, U_PF, U_PFDV, U_PFNV, U_SEED, U_NOISE, U_TCA) = (
-    f * BLOCK for f in range(55))
-U_PT = 55 * BLOCK  # the pad-friction table: U[U_PT + (a * PF_NN + b) * BLOCK + j]
-NUF = 55 + PF_NV * PF_NN  # U_TWDN: the safety timer in sensor samples; U_AINH: exp(-dt / (2 tau_in));
+ U_MW, U_HGC, U_HGB, U_HB, U_HT, U_LI, U_LP, U_QS, U_PF, U_PFDV, U_PFNV, U_SEED, U_NOISE, U_TCA, U_ACT0) = (
+    f * BLOCK for f in range(56))
+U_PT = 56 * BLOCK  # the pad-friction table: U[U_PT + (a * PF_NN + b) * BLOCK + j]
+NUF = 56 + PF_NV * PF_NN  # U_TWDN: the safety timer in sensor samples; U_AINH: exp(-dt / (2 tau_in));
 #                           U_ARL: relay decay over dt; U_GG: g * gradient; U_QS: static axle load
 
 _SA_TO_F = ((SA_OM, F_OM), (SA_P, F_P), (SA_N, F_N), (SA_EOWN, F_EOWN), (SA_EOTH, F_EOTH),
@@ -506,6 +506,7 @@ def _load_block(k0, nb, P, AX, SV, SA, levels, W, U):
         U[U_XT + j], U[U_VT + j], U[U_PINR + j], U[U_FC + j] = SV[k, SV_XT], SV[k, SV_VT], SV[k, SV_PINR], SV[k, SV_FC]
         act = 0.0 if SV[k, SV_DONE] > 0.0 else 1.0
         U[U_ACT + j] = act
+        U[U_ACT0 + j] = act
         U[U_IM + j] = 1.0 / Pk[P_M]
         U[U_C0 + j], U[U_C1 + j], U[U_C2 + j] = Pk[P_C0], Pk[P_C1], Pk[P_C2]
         U[U_FGRAD + j] = Pk[P_M] * G_ACC * Pk[P_GRAD]
@@ -986,10 +987,18 @@ def _cycle_block(b, bs, P, AX, SEG, FOU, SV, SA, RE, RT, RC, levels, OV, OA, TR,
     k0 = b * bs
     nb = min(bs, N - k0)
     nl = nax * nb
-    lag = sensor = False
+    lag = sensor = running = False
     for k in range(k0, k0 + nb):  # effects whose loops only run where a vehicle has them
         lag = lag or P[k, FX_LAG] > 0.0
         sensor = sensor or P[k, FX_SENSOR] > 0.0
+        running = running or SV[k, SV_DONE] == 0.0
+    if not running:  # every run of the block is over: nothing moves, no increments
+        for k in range(k0, k0 + nb):
+            OV[k, :] = 0.0
+            for f in range(OA.shape[0]):
+                for i in range(nax):
+                    OA[f, k, i] = 0.0
+        return
     W = np.empty(NF * LS)
     U = np.empty(NUF * BLOCK)
     _load_block(k0, nb, P, AX, SV, SA, levels, W, U)
@@ -1013,6 +1022,8 @@ def _cycle_block(b, bs, P, AX, SEG, FOU, SV, SA, RE, RT, RC, levels, OV, OA, TR,
     # --- the ECU's view at the end of the cycle (model.md §10) ---
     T_c = nc * dt
     for j in range(nb):
+        if U[U_ACT0 + j] == 0.0:  # a run that was over before this cycle keeps its last view
+            continue
         k = k0 + j
         vmax = SA[SA_VS, k, 0]
         for i in range(nax):
