@@ -32,7 +32,7 @@ reference-speed slopes; all are tuned by :mod:`baselines.tune`
 
 >>> lv = surface()
 >>> lv.shape, int(lv[0, 0]), int(lv[-1, -1]), int(lv[GRID // 2, GRID // 2])
-((121, 121), -3, 3, 0)
+((100, 100), -3, 3, 0)
 """
 
 from __future__ import annotations

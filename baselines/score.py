@@ -22,9 +22,11 @@ slide speed above 30 km/h (tread damage risk, suite.md §3) costs a tenth of
 that; air is a tie-breaker (relative air 3 costs as much as 1.5 % distance).
 
 >>> from envs.plant import Plant, RunSpec
+>>> from envs.simulate import simulate
 >>> from baselines.base import NoWsp
->>> tot = rollout(Plant.build([RunSpec(v0_kmh=50, condition="dry")]), NoWsp())
->>> 60 < float(tot.stop_m[0]) < 90 and bool(tot.finished[0])
+>>> run = RunSpec(v0_kmh=50, condition="dry")
+>>> tot = rollout(Plant.build([run]), NoWsp())
+>>> bool(tot.finished[0]) and float(tot.stop_m[0]) == simulate(run)[0].stopping_distance_m
 True
 """
 

@@ -56,6 +56,9 @@ N_TUNE = 96  # runs in the tuning set
 N_HOLDOUT = 96  # runs in the held-out set
 PRESET = "coach"
 
+# The reference speed may never fall slower than the coach brakes on dry rail (about 1.5 m/s^2 in R),
+# or it lags the vehicle there and a controller vents on a dry stop (where a WSP must be silent).
+A_DEC_MIN = 1.8  # [m/s^2] lowest a_dec searched
 # (variable, lo, hi, log) per controller; see decode() for the derived constants.
 SPACES: dict[str, list[tuple[str, float, float, bool]]] = {
     "msg1": [("c1", 0.5, 8.0, True), ("q1", 0.005, 0.15, True),
@@ -63,9 +66,9 @@ SPACES: dict[str, list[tuple[str, float, float, bool]]] = {
              ("rc3", 1.1, 5.0, True), ("rq3", 1.1, 5.0, True),
              ("a1", -8.0, -0.3, False), ("a2", -2.0, 1.0, False),
              ("da3", 0.05, 3.0, True), ("da4", 0.1, 6.0, True),
-             ("t_quiet", 0.2, 8.0, True), ("a_dec", 0.6, 3.0, False)],
+             ("t_quiet", 0.2, 8.0, True), ("a_dec", A_DEC_MIN, 3.0, False)],
     "fuzzy": [("e_scale", 0.05, 40.0, True), ("de_scale", 0.05, 10.0, True),
-              ("c_t", 0.3, 20.0, True), ("q_t", 0.001, 0.4, True), ("a_dec", 0.6, 3.0, False)],
+              ("c_t", 0.3, 20.0, True), ("q_t", 0.001, 0.4, True), ("a_dec", A_DEC_MIN, 3.0, False)],
     "oracle": [("k", 1.0, 30.0, True), ("kp", 3.0, 60.0, True), ("kd", 0.1, 60.0, True),
                ("c_E", 0.0, 6.0, False)],
 }
@@ -187,6 +190,13 @@ def tune_one(name: str, runs, configs, generations: int, seed: int = 1, log=prin
             "wall_s": round(time.time() - t0, 1)}
 
 
+def _inside(name: str, p) -> bool:
+    """Whether parameters ``p`` lie inside the search box of :data:`SPACES` (encode/decode round trip)."""
+    back = decode(name, encode(name, p)[None, :])
+    return all(abs(float(v[0]) - float(getattr(p, k))) <= 1e-9 * max(1.0, abs(float(getattr(p, k))))
+               for k, v in back.items())
+
+
 def _rounded(d: dict) -> dict:
     return {k: float(f"{v:.6g}") for k, v in d.items()}
 
@@ -260,7 +270,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         start = load_params_from(name, prev["params"]) if prev else None
         entry = tune_one(name, runs, cfgs, gens, seed=a.seed, start=start)
         if prev:  # the search went on from an earlier one: keep the better, and the first initial score
-            if prev["tuning_score"]["score"] < entry["tuning_score"]["score"]:
+            if prev["tuning_score"]["score"] < entry["tuning_score"]["score"] and _inside(name, start):
                 entry.update({k: prev[k] for k in ("params", "tuning_score")})
             entry["initial_score"] = prev["initial_score"]
             entry["generations"] += prev["generations"]
