@@ -1,0 +1,130 @@
+"""The candidate library: for each effect of model.md §9, a few fittable parameters with physical bounds.
+
+Each :class:`Candidate` maps a parameter vector ``theta`` (inside its box) to
+the effect's parameter object of :mod:`envs.effect_params`.  Bounds use or
+narrow :data:`envs.effect_params.RANGES` where it has them, and stay in the
+physical range where it has none; every other parameter keeps its default.
+
+- ``adhesion_recovery``: ``t_rest`` 1.5-6 s, ``E_lim`` 3-15 kJ/m, and the
+  clean-rail friction ``mu_max`` 0.12-0.35 of the runs whose condition is
+  unknown (shared by the campaign: it is the rail, not the run);
+- ``load_transfer``: carbody and bogie centre-of-gravity heights
+  ``h_gc`` 1.3-2.3 m, ``h_gb`` 0.4-0.8 m;
+- ``pad_friction``: the amplitude ``speed_amp`` 0-2.5 of the library's speed
+  shape (``speed_factor = 1 + amp (default - 1)``: 1 is the default table,
+  0 a constant ``mu_p``; the factor at 120 km/h stays 1, so a pure level
+  change of the brake force is *not* reachable) and ``hot_per_MJ`` 0-0.03;
+- ``pneumatic_lag``: ``dead_time_s`` 0-60 ms (whole ms), ``b_crit`` 0.2-0.6,
+  ``relay_tau_s`` 0-0.5 s;
+- ``lever_hysteresis``: no parameter (the band is set by ``eta``);
+- ``sensor``: ``radius_error`` -2..+2 % (noise and quantisation are not
+  fitted: they are not reproducible sample by sample);
+- ``wheel_diameter``: one diameter per bogie, 850-920 mm (worn limit to new);
+- ``train_coupling``: ``rest_mass`` 50-800 t, ``rest_decel`` 0.5-1.6 m/s^2,
+  the mode frequency 0.8-2.5 Hz (stiffness from it, 10 % damping).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from envs.effect_params import PadFrictionParams, effect_params
+from envs.params import RecoveryParams
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One effect's fittable parameters: names, bounds, and the default point."""
+
+    effect: str
+    names: tuple[str, ...]
+    lo: tuple[float, ...]
+    hi: tuple[float, ...]
+    default: tuple[float, ...]
+
+    @property
+    def dim(self) -> int:
+        """Number of fitted parameters."""
+        return len(self.names)
+
+    def clip(self, theta) -> np.ndarray:
+        """``theta`` clipped into the box."""
+        return np.clip(np.asarray(theta, float), self.lo, self.hi)
+
+    def to_unit(self, theta) -> np.ndarray:
+        """``theta`` scaled to ``[0, 1]^d``."""
+        lo, hi = np.asarray(self.lo), np.asarray(self.hi)
+        return (np.asarray(theta, float) - lo) / (hi - lo)
+
+    def from_unit(self, u) -> np.ndarray:
+        """Inverse of :meth:`to_unit` (clipped)."""
+        lo, hi = np.asarray(self.lo), np.asarray(self.hi)
+        return self.clip(lo + np.clip(np.asarray(u, float), 0, 1) * (hi - lo))
+
+    def params(self, theta, m_vehicle: float = 48_000.0) -> dict:
+        """``{effect: parameter object}`` for ``theta`` (empty for an effect without parameters)."""
+        th = dict(zip(self.names, (float(x) for x in self.clip(theta))))
+        e = self.effect
+        if e == "adhesion_recovery":
+            return {e: RecoveryParams(t_rest=th["t_rest"], E_lim=th["E_lim"])}
+        if e == "pad_friction":
+            d = PadFrictionParams()
+            sf = tuple(1.0 + th["speed_amp"] * (s - 1.0) for s in d.speed_factor)
+            return {e: effect_params(e, {"speed_factor": sf, "hot_per_MJ": th["hot_per_MJ"]})}
+        if e == "pneumatic_lag":
+            return {e: effect_params(e, {"dead_time_s": round(th["dead_time_s"], 3), "b_crit": th["b_crit"],
+                                         "relay_tau_s": th["relay_tau_s"]})}
+        if e == "load_transfer":
+            return {e: effect_params(e, {"h_gc": th["h_gc"], "h_gb": th["h_gb"]})}
+        if e == "sensor":
+            return {e: effect_params(e, {"radius_error": th["radius_error"]})}
+        if e == "wheel_diameter":
+            f, r = th["d_bogie1_mm"], th["d_bogie2_mm"]
+            return {e: effect_params(e, {"diameters_mm": (f, f, r, r)})}
+        if e == "train_coupling":
+            M = th["rest_mass"]
+            m_eff = m_vehicle * M / (m_vehicle + M)
+            k = (2 * math.pi * th["freq_hz"]) ** 2 * m_eff
+            return {e: effect_params(e, {"rest_mass": M, "k": k, "c": 2 * 0.1 * math.sqrt(k * m_eff),
+                                         "rest_decel": th["rest_decel"]})}
+        return {}
+
+    def mu_max(self, theta) -> float | None:
+        """The clean-rail friction ``theta`` sets for runs of unknown condition (recovery only)."""
+        if self.effect != "adhesion_recovery":
+            return None
+        return float(self.clip(theta)[self.names.index("mu_max")])
+
+
+#: effect -> its candidate (model.md §9 order)
+LIBRARY: dict[str, Candidate] = {
+    "adhesion_recovery": Candidate("adhesion_recovery", ("t_rest", "E_lim", "mu_max"),
+                                   (1.5, 3000.0, 0.12), (6.0, 15000.0, 0.35), (3.0, 7500.0, 0.20)),
+    "load_transfer": Candidate("load_transfer", ("h_gc", "h_gb"), (1.3, 0.4), (2.3, 0.8), (1.8, 0.6)),
+    "pad_friction": Candidate("pad_friction", ("speed_amp", "hot_per_MJ"), (0.0, 0.0), (2.5, 0.03), (1.0, 0.01)),
+    "pneumatic_lag": Candidate("pneumatic_lag", ("dead_time_s", "b_crit", "relay_tau_s"),
+                               (0.0, 0.2, 0.0), (0.06, 0.6, 0.5), (0.02, 0.45, 0.15)),
+    "lever_hysteresis": Candidate("lever_hysteresis", (), (), (), ()),
+    "sensor": Candidate("sensor", ("radius_error",), (-0.02,), (0.02,), (0.0,)),
+    "wheel_diameter": Candidate("wheel_diameter", ("d_bogie1_mm", "d_bogie2_mm"), (850.0, 850.0), (920.0, 920.0),
+                                (920.0, 885.0)),
+    "train_coupling": Candidate("train_coupling", ("rest_mass", "rest_decel", "freq_hz"),
+                                (5e4, 0.5, 0.8), (8e5, 1.6, 2.5), (4e5, 1.2, 1.5)),
+}
+
+
+def design(cand: Candidate, n: int, seed: int) -> np.ndarray:
+    """A space-filling design of ``n`` points in the candidate's box (data-independent), its default first."""
+    if cand.dim == 0:
+        return np.zeros((1, 0))
+    if cand.dim == 1:
+        pts = np.linspace(0.0, 1.0, n)[:, None]
+    else:
+        from scipy.stats import qmc
+
+        pts = qmc.Sobol(cand.dim, scramble=True, seed=seed).random(n)
+    th = np.array([cand.from_unit(u) for u in pts])
+    return np.concatenate([np.asarray(cand.default, float)[None, :], th])

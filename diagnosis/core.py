@@ -1,0 +1,560 @@
+"""The diagnosis of a campaign against a base model (data.md §2): where, which effect, how far it shrinks.
+
+Steps (docs/diagnosis.md gives the reasons):
+
+1. *Nuisance first*: the unknown adhesion of every ``condition: null`` run is
+   estimated for the base model (:func:`diagnosis.nuisance.fit`).
+2. *Evidence of the base model*: multiple-shooting residuals (horizon
+   ``Options.horizon`` ECU cycles), whole-run open-loop replays of the
+   recorded cmd and closed-loop runs with the recorded controller (sidecar
+   key ``controller``, a registry name), each run's conditioning (how far a
+   whole-run replay moves under ``dt/2`` and adhesion +-1 %), the EN 15595
+   metrics and the ``where`` cells.  The per-run gap is
+   ``G = S + w_open O + w_closed C`` (shooting loss plus the
+   conditioning-weighted whole-run EN losses).
+3. *Noise floor*: the base model's own ``G`` on synthetic replicates of each
+   run (the fitted base model with the suite's adhesion noise, 5 % / 10 m,
+   and the measurement noise estimated from the recording).  The gap of a
+   run is ``G - floor``.
+4. *Candidates*: each effect not in the base is fitted jointly with the
+   nuisance (a data-independent design in its parameter box, the nuisance
+   re-fitted at the best point, the design again) and scored by grouped
+   k-fold cross-validation over runs (the parameters chosen on the training
+   runs: the best design point, refined with ``scipy.optimize.minimize`` on
+   an RBF surrogate; the adhesion of a held-out run is re-estimated on that
+   run alone, as it must be on any new run).  The held-out gap closed is
+   ``1 - sum(G_c - floor) / sum(G_base - floor)``, with a bootstrap 90 %
+   interval over runs; when no single effect closes half of it, the two best
+   are fitted as a pair.
+5. *Verdict*: ``no_significant_gap`` when the base model's gap is within the
+   noise (the bootstrap interval of ``sum(G_base - floor) / sum(floor)``
+   reaches below :data:`Options.gap_rel_min`); ``identified`` when the best
+   effect (or pair) closes at least ``Options.identify_min`` of the held-out
+   gap with an interval above zero; else ``unexplained``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from envs.effects import EFFECTS
+from envs.rail import condition
+
+from . import nuisance
+from .candidates import LIBRARY, Candidate, design
+from .engine import Job, Model, RunData, replay_closed, replay_open, shoot
+from .evidence import (
+    cell_contributions,
+    conditioning_weight,
+    en_summary,
+    en_terms,
+    noise_levels,
+)
+from .nuisance import contamination, known
+
+
+@dataclass
+class Options:
+    """Knobs of the diagnosis (defaults as documented in docs/diagnosis.md)."""
+
+    horizon: int = 10  # [ECU cycles] multiple-shooting horizon (1 s)
+    folds: int = 4  # grouped k-fold over runs (leave-one-out when there are fewer runs)
+    n_boot: int = 2000  # bootstrap resamples over runs
+    replicates: int = 2  # noise-floor replicates per run
+    seed: int = 0
+    design_n: tuple = (1, 5, 8, 10)  # design points by number of fitted parameters (0, 1, 2, 3)
+    identify_min: float = 0.5  # an effect "closes most of the gap"
+    gap_rel_min: float = 0.15  # the base gap is within the noise when its interval reaches below this
+    pairs: bool = True
+    log: object = None  # callable(str) for progress
+
+
+def _log(opt: Options, msg: str) -> None:
+    if opt.log:
+        opt.log(msg)
+
+
+def _controller(d: RunData) -> str | None:
+    from baselines.registry import CONTROLLERS
+
+    name = d.run.meta.extra.get("controller")
+    return name if isinstance(name, str) and name in CONTROLLERS else None
+
+
+def _scaled(cont, f: float):
+    """A contamination with its contaminated level scaled by ``f`` (conditioning probe)."""
+    segs = tuple((a, b, min(1.0, mu * f)) for a, b, mu in cont.segments)
+    return replace(cont, mu_min=min(1.0, cont.mu_min * f), segments=segs)
+
+
+@dataclass
+class Evaluation:
+    """A model's evidence on every run."""
+
+    S: np.ndarray  # shooting loss per run
+    phi: np.ndarray  # nuisance per run
+    en_open: list  # EN summary per run (open-loop replay)
+    en_closed: list  # EN summary per run or None (closed loop)
+    sims_open: list = field(default_factory=list)
+    sims_closed: list = field(default_factory=list)
+
+    def G(self, w_open: np.ndarray, w_closed: np.ndarray) -> np.ndarray:
+        """The per-run gap ``S + w_open O + w_closed C``."""
+        O = np.array([en_terms(s) for s in self.en_open])
+        C = np.array([en_terms(s) if s is not None else 0.0 for s in self.en_closed])
+        return self.S + w_open * O + w_closed * C
+
+
+def _whole(datas, models, phis, mumax, ctrls, keep=False):
+    """EN summaries of whole-run open-loop and closed-loop runs of each (run, model)."""
+    jobs = [Job(d, m.config(d.run), contamination(d, p, mm)) for d, m, p, mm in zip(datas, models, phis, mumax)]
+    so = replay_open(jobs)
+    en_o = [en_summary(d.run, s) for d, s in zip(datas, so)]
+    en_c, sc = [None] * len(jobs), [None] * len(jobs)
+    for name in sorted({c for c in ctrls if c}):
+        idx = [i for i, c in enumerate(ctrls) if c == name]
+        for i, s in zip(idx, replay_closed([jobs[i] for i in idx], name)):
+            en_c[i], sc[i] = en_summary(datas[i].run, s), s
+    return en_o, en_c, (so if keep else []), (sc if keep else [])
+
+
+def _mumax(cand_list, theta_list, n):
+    mm = None
+    for c, th in zip(cand_list, theta_list):
+        v = c.mu_max(th)
+        if v is not None:
+            mm = v
+    return [mm] * n
+
+
+def _model(base: frozenset, cands: Sequence[Candidate], thetas, m_vehicle: float) -> Model:
+    params = {}
+    for c, th in zip(cands, thetas):
+        params.update(c.params(th, m_vehicle))
+    return Model(frozenset(base) | {c.effect for c in cands}, params)
+
+
+def _folds(n: int, k: int, seed: int) -> np.ndarray:
+    """Fold index of each run (grouped by run; leave-one-out when ``n <= k``)."""
+    k = min(k, n)
+    rng = np.random.default_rng(seed)
+    f = np.arange(n) % k
+    rng.shuffle(f)
+    return f
+
+
+def _boot_ratio(num: np.ndarray, den: np.ndarray, B: int, seed: int) -> tuple[float, list]:
+    """``sum(num) / sum(den)`` and its bootstrap 90 % interval over runs."""
+    rng = np.random.default_rng(seed)
+    n = len(num)
+    idx = rng.integers(0, n, (B, n))
+    dn = den[idx].sum(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.where(dn > 0, num[idx].sum(axis=1) / dn, np.nan)
+    point = float(num.sum() / den.sum()) if den.sum() > 0 else float("nan")
+    lo, hi = np.nanpercentile(r, [5, 95]) if np.isfinite(r).any() else (np.nan, np.nan)
+    return point, [float(lo), float(hi)]
+
+
+class Diagnosis:
+    """A diagnosis of ``runs`` (all of one preset) against ``base_effects`` (see the module doc)."""
+
+    def __init__(self, runs, base_effects=(), candidates=None, options: Options | None = None):
+        self.opt = options or Options()
+        self.runs = list(runs)
+        self.base = frozenset(base_effects)
+        cands = [e for e in EFFECTS if e not in self.base] if candidates is None else list(candidates)
+        for e in cands:
+            if e in self.base:
+                raise ValueError(f"candidate {e!r} is already in the base model")
+        self.cands = [LIBRARY[e] for e in cands]
+        self.datas = [RunData(r) for r in self.runs]
+        self.n = len(self.datas)
+        self.ctrls = [_controller(d) for d in self.datas]
+        self.m_vehicle = self.runs[0].meta.vehicle_params().m
+        self.timing = {}
+
+    # ------------------------------------------------------------------ base
+    def _base(self):
+        opt, D = self.opt, self.datas
+        base = Model(self.base, {})
+        t0 = time.perf_counter()
+        self.phi_base, self.S_base = nuisance.fit(D, base, horizon=opt.horizon)
+        _log(opt, f"nuisance of the base model: {time.perf_counter() - t0:.1f} s")
+        mm = [None] * self.n
+        en_o, en_c, so, sc = _whole(D, [base] * self.n, self.phi_base, mm, self.ctrls, keep=True)
+        self.base_eval = Evaluation(self.S_base, self.phi_base, en_o, en_c, so, sc)
+        # conditioning: dt halved, adhesion +-1 %
+        jobs, owner = [], []
+        for i, d in enumerate(D):
+            cont = contamination(d, self.phi_base[i])
+            for cfg, c in ((base.config(d.run, dt=5e-4), cont), (base.config(d.run), _scaled(cont, 1.01)),
+                           (base.config(d.run), _scaled(cont, 0.99))):
+                jobs.append(Job(d, cfg, c))
+                owner.append(i)
+        so_p = replay_open(jobs)
+        spread_o = np.zeros(self.n)
+        spread_c = np.zeros(self.n)
+        for j, s in zip(owner, so_p):
+            s0 = en_o[j]["distance_sim_m"]
+            s1 = en_summary(D[j].run, s)["distance_sim_m"]
+            spread_o[j] = max(spread_o[j], abs(s1 - s0) / max(s0, 1e-9) * 100)
+        for name in sorted({c for c in self.ctrls if c}):
+            sel = [k for k, j in enumerate(owner) if self.ctrls[j] == name]
+            for k, s in zip(sel, replay_closed([jobs[k] for k in sel], name)):
+                j = owner[k]
+                s0 = en_c[j]["distance_sim_m"]
+                s1 = en_summary(D[j].run, s)["distance_sim_m"]
+                spread_c[j] = max(spread_c[j], abs(s1 - s0) / max(s0, 1e-9) * 100)
+        self.spread_open, self.spread_closed = spread_o, spread_c
+        self.w_open = np.array([conditioning_weight(s) for s in spread_o])
+        self.w_closed = np.array([conditioning_weight(s) if c else 0.0 for s, c in zip(spread_c, self.ctrls)])
+        self.G_base = self.base_eval.G(self.w_open, self.w_closed)
+        # where: cells of the base model's shooting residuals
+        preds = shoot([Job(d, base.config(d.run), contamination(d, self.phi_base[i])) for i, d in enumerate(D)],
+                      horizon=opt.horizon)
+        self.cells = {}
+        self.base_preds = preds
+        for d, p in zip(D, preds):
+            for k, v in cell_contributions(d, p).items():
+                self.cells[k] = self.cells.get(k, 0.0) + v
+        self.timing["base_s"] = time.perf_counter() - t0
+
+    def _floor(self):
+        """Noise floor of ``G`` per run: the base model's gap on its own synthetic replicates."""
+        from .synth import _measure_sigma
+
+        opt, D = self.opt, self.datas
+        base = Model(self.base, {})
+        t0 = time.perf_counter()
+        reps, owner = [], []
+        jobs_o, jobs_c, seeds = [], {}, []
+        for r in range(opt.replicates):
+            for i, d in enumerate(D):
+                seed = 1000 * (opt.seed + 1) + 37 * r + i
+                cont = contamination(d, self.phi_base[i]).with_noise(0.05, 10.0, seed)
+                job = Job(d, base.config(d.run), cont)
+                if self.ctrls[i]:
+                    jobs_c.setdefault(self.ctrls[i], []).append((len(owner), job))
+                else:
+                    jobs_o.append((len(owner), job))
+                owner.append(i)
+                seeds.append(seed)
+        sims = [None] * len(owner)
+        if jobs_o:
+            for (k, _), s in zip(jobs_o, replay_open([j for _, j in jobs_o])):
+                sims[k] = s
+        for name, lst in jobs_c.items():
+            for (k, _), s in zip(lst, replay_closed([j for _, j in lst], name)):
+                sims[k] = s
+        rng = np.random.default_rng(opt.seed + 99)
+        for k, s in enumerate(sims):
+            d = D[owner[k]]
+            reps.append(_measure_sigma(s, noise_levels(d), rng, keep_pressure=d.run.p_pa is not None))
+        RD = [RunData(r) for r in reps]
+        phis = np.array([self.phi_base[i] for i in owner])
+        preds = shoot([Job(rd, base.config(rd.run), contamination(D[i], phis[k])) for k, (rd, i) in
+                       enumerate(zip(RD, owner))], horizon=opt.horizon)
+        from .evidence import shoot_loss
+
+        S = np.array([shoot_loss(rd, p) for rd, p in zip(RD, preds)])
+        # contamination of the original run (same distance profile) for the whole-run terms
+        jobs = [Job(rd, base.config(rd.run), contamination(D[i], phis[k])) for k, (rd, i) in enumerate(zip(RD, owner))]
+        so = replay_open(jobs)
+        O = np.array([en_terms(en_summary(rd.run, s)) for rd, s in zip(RD, so)])
+        C = np.zeros(len(RD))
+        for name in sorted({c for c in self.ctrls if c}):
+            sel = [k for k, i in enumerate(owner) if self.ctrls[i] == name]
+            for k, s in zip(sel, replay_closed([jobs[k] for k in sel], name)):
+                C[k] = en_terms(en_summary(RD[k].run, s))
+        own = np.array(owner)
+        G = S + self.w_open[own] * O + self.w_closed[own] * C
+        self.floor = np.array([G[own == i].mean() for i in range(self.n)])
+        self.floor_S = np.array([S[own == i].mean() for i in range(self.n)])
+        self.timing["floor_s"] = time.perf_counter() - t0
+        _log(opt, f"noise floor: {self.timing['floor_s']:.1f} s")
+
+    # ------------------------------------------------------------- candidates
+    def _archive(self, cands, thetas, phis):
+        """Profiled shooting losses ``L[j, r]`` and nuisances of design points ``thetas`` (one row per point)."""
+        D = self.datas
+        models, dd, ph, mm, own = [], [], [], [], []
+        for j, th in enumerate(thetas):
+            m = _model(self.base, cands, th, self.m_vehicle)
+            mmax = _mumax(cands, th, 1)[0]
+            for i, d in enumerate(D):
+                models.append(m)
+                dd.append(d)
+                ph.append(phis[i])
+                mm.append(mmax)
+                own.append((j, i))
+        L, newphi = nuisance.profile_losses(dd, models, np.array(ph), mm, horizon=self.opt.horizon)
+        out = np.zeros((len(thetas), self.n))
+        nphi = np.zeros((len(thetas), self.n, 2))
+        for (j, i), v, p in zip(own, L, newphi):
+            out[j, i] = v
+            nphi[j, i] = p
+        return out, nphi
+
+    def _split_thetas(self, cands, theta):
+        out, k = [], 0
+        for c in cands:
+            out.append(np.asarray(theta[k:k + c.dim], float))
+            k += c.dim
+        return out
+
+    def fit(self, cands: Sequence[Candidate], seed: int, thetas0=None) -> dict:
+        """Fit ``cands`` (one effect, or a pair) jointly with the nuisance; held-out scores by grouped k-fold."""
+        opt, D = self.opt, self.datas
+        t0 = time.perf_counter()
+        dim = sum(c.dim for c in cands)
+        if thetas0 is None:
+            parts = [design(c, opt.design_n[min(c.dim, 3)], seed + 17 * k) for k, c in enumerate(cands)]
+            thetas = parts[0]
+        else:
+            thetas = np.asarray(thetas0, float)
+        split = lambda th: self._split_thetas(cands, th)  # noqa: E731
+        # 1. nuisance at the default point, 2. the design, 3. nuisance at the best point, 4. the design again
+        m0 = _model(self.base, cands, split(thetas[0]), self.m_vehicle)
+        phi0, _ = nuisance.fit(D, m0, mu_max=_mumax(cands, split(thetas[0]), 1)[0], iters=3, horizon=opt.horizon,
+                               init=self.phi_base, step0=0.15)
+        L1, _ = self._archive(cands, [split(t) for t in thetas], phi0)
+        jb = int(np.argmin(L1.sum(axis=1)))
+        mb = _model(self.base, cands, split(thetas[jb]), self.m_vehicle)
+        phi1, _ = nuisance.fit(D, mb, mu_max=_mumax(cands, split(thetas[jb]), 1)[0], iters=3, horizon=opt.horizon,
+                               init=phi0, step0=0.1)
+        L, PH = self._archive(cands, [split(t) for t in thetas], phi1)
+        # folds: choose on the training runs
+        folds = _folds(self.n, opt.folds, opt.seed)
+        K = int(folds.max()) + 1
+        chosen = []
+        for f in range(K):
+            tr = folds != f
+            j = int(np.argmin(L[:, tr].sum(axis=1)))
+            th = thetas[j]
+            if dim > 0 and len(thetas) > dim + 2:
+                th = self._refine(cands, thetas, L[:, tr].sum(axis=1), j)
+            chosen.append((j, th))
+        extra = [th for j, th in chosen if not any(np.allclose(th, t) for t in thetas)]
+        if extra:
+            Lx, PHx = self._archive(cands, [split(t) for t in extra], phi1)
+            thetas = np.concatenate([thetas, np.array(extra)])
+            L = np.concatenate([L, Lx])
+            PH = np.concatenate([PH, PHx])
+        held_theta = np.zeros((self.n, dim))
+        held_j = np.zeros(self.n, dtype=int)
+        fold_params = []
+        for f in range(K):
+            tr = folds != f
+            j = int(np.argmin(L[:, tr].sum(axis=1)))
+            held_j[folds == f] = j
+            held_theta[folds == f] = thetas[j]
+            fold_params.append(thetas[j].tolist())
+        S_held = L[held_j, np.arange(self.n)]
+        phi_held = PH[held_j, np.arange(self.n)]
+        models = [_model(self.base, cands, split(held_theta[i]), self.m_vehicle) for i in range(self.n)]
+        mm = [_mumax(cands, split(held_theta[i]), 1)[0] for i in range(self.n)]
+        en_o, en_c, so, sc = _whole(D, models, phi_held, mm, self.ctrls, keep=True)
+        ev = Evaluation(S_held, phi_held, en_o, en_c, so, sc)
+        j_all = int(np.argmin(L.sum(axis=1)))
+        res = {"cands": cands, "theta_all": thetas[j_all], "phi_all": PH[j_all], "eval": ev,
+               "G": ev.G(self.w_open, self.w_closed), "archive": (thetas, L), "folds": folds,
+               "fold_params": fold_params, "time_s": time.perf_counter() - t0}
+        _log(opt, f"  {'+'.join(c.effect for c in cands)}: {res['time_s']:.1f} s")
+        return res
+
+    def _refine(self, cands, thetas, loss, j) -> np.ndarray:
+        """Minimise an RBF surrogate of the training loss over the design (scipy), from design point ``j``."""
+        from scipy.interpolate import RBFInterpolator
+        from scipy.optimize import minimize
+
+        units, lo, hi = [], [], []
+        for c in cands:
+            lo += list(c.lo)
+            hi += list(c.hi)
+        lo, hi = np.array(lo), np.array(hi)
+        U = (thetas - lo) / (hi - lo)
+        try:
+            rbf = RBFInterpolator(U, loss, kernel="thin_plate_spline", smoothing=1e-3 * float(np.var(loss) + 1e-12),
+                                  degree=1)
+            r = minimize(lambda u: float(rbf(u[None, :])[0]), U[j], method="L-BFGS-B", bounds=[(0, 1)] * len(lo))
+            u = np.clip(r.x, 0, 1)
+        except Exception:  # noqa: BLE001 - a degenerate design: keep the design point
+            return thetas[j]
+        del units
+        return lo + u * (hi - lo)
+
+    # ------------------------------------------------------------------ all
+    def run(self) -> dict:
+        """Run the whole diagnosis; returns the result dict (data.md §2 keys and more)."""
+        opt = self.opt
+        t0 = time.perf_counter()
+        self._base()
+        self._floor()
+        gap = self.G_base - self.floor
+        excess, excess_ci = _boot_ratio(gap, self.floor, opt.n_boot, opt.seed)
+        self.fits = {}
+        closure = {}
+        for k, c in enumerate(self.cands):
+            res = self.fit([c], seed=opt.seed + 101 * k)
+            self.fits[c.effect] = res
+            num = res["G"] - self.floor
+            den = self.G_base - self.floor
+            ratio, ci = _boot_ratio(num, den, opt.n_boot, opt.seed + k)
+            closure[c.effect] = (1.0 - ratio, [1.0 - ci[1], 1.0 - ci[0]])
+        ranked = sorted(closure, key=lambda e: -closure[e][0] if np.isfinite(closure[e][0]) else 1e9)
+        pair = None
+        significant = bool(np.isfinite(excess_ci[0]) and excess_ci[0] >= opt.gap_rel_min)
+        if (opt.pairs and significant and len(ranked) >= 2 and closure[ranked[0]][0] < opt.identify_min):
+            pair = self._pair(ranked[0], ranked[1])
+            ratio, ci = _boot_ratio(pair["G"] - self.floor, self.G_base - self.floor, opt.n_boot, opt.seed + 77)
+            pair["closure"] = (1.0 - ratio, [1.0 - ci[1], 1.0 - ci[0]])
+        self.closure, self.ranked, self.pair = closure, ranked, pair
+        self.excess, self.excess_ci, self.significant = excess, excess_ci, significant
+        self.timing["total_s"] = time.perf_counter() - t0
+        return self.result()
+
+    def _pair(self, e1: str, e2: str) -> dict:
+        """Fit the two best effects together: their best design points crossed."""
+        f1, f2 = self.fits[e1], self.fits[e2]
+        c1, c2 = f1["cands"][0], f2["cands"][0]
+
+        def top(f, k=4):
+            th, L = f["archive"]
+            return th[np.argsort(L.sum(axis=1))[:k]]
+
+        combos = [np.concatenate([a, b]) for a in top(f1) for b in top(f2)]
+        if not combos or len(combos[0]) == 0:
+            combos = [np.zeros(0)]
+        res = self.fit([c1, c2], seed=self.opt.seed + 999, thetas0=np.array(combos))
+        return res
+
+    # ------------------------------------------------------------------ output
+    def _gap_metrics(self, ev: Evaluation) -> dict:
+        """Campaign EN metrics of an evaluation: closed loop where the controller is known, else open loop."""
+        rows, w = [], []
+        for i in range(self.n):
+            if ev.en_closed[i] is not None:
+                rows.append(ev.en_closed[i])
+                w.append(max(self.w_closed[i], 0.05))
+            else:
+                rows.append(ev.en_open[i])
+                w.append(max(self.w_open[i], 0.05))
+        w = np.array(w)
+
+        def wm(key):
+            return float(np.sum(w * np.array([r[key] for r in rows])) / w.sum())
+
+        return {"distance_error_pct": round(wm("distance_error_pct"), 3),
+                "speed_error_max_kmh": round(wm("speed_error_max_kmh"), 3),
+                "as_error_pct": round(wm("as_error_pct"), 3),
+                "validated_fraction": round(float(np.mean([r["validated"] for r in rows])), 3)}
+
+    def where(self, top: int = 12) -> list:
+        """The cells ranked by their share of the base model's residual excess."""
+        tot = sum(self.cells.values())
+        items = sorted(self.cells.items(), key=lambda kv: -kv[1])[:top]
+        return [{"signal": k[0], "axle": k[1], "speed_band": k[2], "phase": k[3],
+                 "share": round(v / tot, 4) if tot > 0 else 0.0} for k, v in items]
+
+    def chosen(self):
+        """The fit the verdict names (best single effect or the pair), or None."""
+        if self.pair is not None and self.pair["closure"][0] > self.closure[self.ranked[0]][0]:
+            return self.pair
+        return self.fits[self.ranked[0]] if self.ranked else None
+
+    def verdict(self) -> dict:
+        """``{"status", "effect", ...}`` (module doc)."""
+        opt = self.opt
+        best = self.chosen()
+        if not self.significant:
+            return {"status": "no_significant_gap", "effect": None,
+                    "reason": f"base-model gap {self.excess:.3f} of the noise floor (90 % CI "
+                              f"{self.excess_ci[0]:.3f}..{self.excess_ci[1]:.3f}) < {opt.gap_rel_min}"}
+        if best is not None:
+            names = [c.effect for c in best["cands"]]
+            clo, ci = best.get("closure") or self.closure[names[0]]
+            if clo >= opt.identify_min and ci[0] > 0:
+                out = {"status": "identified", "effect": names[0], "heldout_gap_closed": round(clo, 4),
+                       "ci90": [round(x, 4) for x in ci]}
+                if len(names) > 1:
+                    out["effects"] = names
+                return out
+        w = self.where(3)
+        desc = ", ".join(f"{c['signal']} {c['phase']} {c['speed_band']} km/h ({c['share']:.0%})" for c in w)
+        e0 = self.ranked[0] if self.ranked else None
+        return {"status": "unexplained", "effect": None,
+                "reason": f"no candidate closes {opt.identify_min:.0%} of the held-out gap "
+                          f"(best {e0}: {self.closure[e0][0]:.2f})" if e0 else "no candidates",
+                "where": desc}
+
+    def result(self) -> dict:
+        """The ``diagnosis.json`` content (data.md §2 keys plus evidence details)."""
+        ranking = []
+        for e in self.ranked:
+            f = self.fits[e]
+            c = f["cands"][0]
+            clo, ci = self.closure[e]
+            ranking.append({"effect": e, "heldout_gap_closed": round(float(clo), 4),
+                            "ci90": [round(float(x), 4) for x in ci],
+                            "params": {k: float(v) for k, v in zip(c.names, f["theta_all"])},
+                            "fold_params": f["fold_params"], "heldout_validated_fraction":
+                                self._gap_metrics(f["eval"])["validated_fraction"],
+                            "fit_time_s": round(f["time_s"], 2)})
+        v = self.verdict()
+        best = self.chosen()
+        if v["status"] == "identified":
+            after = self._gap_metrics(best["eval"])
+        else:
+            after = self._gap_metrics(self.base_eval)
+        runs = []
+        for i, d in enumerate(self.datas):
+            runs.append({"file": str(d.run.path) if d.run.path else d.run.name, "test": d.run.meta.test,
+                         "v0_kmh": d.run.meta.v0_kmh, "condition": d.run.meta.condition,
+                         "controller": self.ctrls[i],
+                         "nuisance": None if known(d) else {"mu_a": round(float(self.phi_base[i][0]), 4),
+                                                             "mu_b": round(float(self.phi_base[i][1]), 4)},
+                         "conditioning": {"open_loop_spread_pct": round(float(self.spread_open[i]), 4),
+                                          "closed_loop_spread_pct": round(float(self.spread_closed[i]), 4)
+                                          if self.ctrls[i] else None,
+                                          "w_open": round(float(self.w_open[i]), 4),
+                                          "w_closed": round(float(self.w_closed[i]), 4)},
+                         "shooting_loss": round(float(self.S_base[i]), 4),
+                         "gap": round(float(self.G_base[i]), 4), "floor": round(float(self.floor[i]), 4),
+                         "en_open": self.base_eval.en_open[i], "en_closed": self.base_eval.en_closed[i]})
+        out = {
+            "runs": self.n, "base_effects": sorted(self.base),
+            "candidates": [c.effect for c in self.cands],
+            "gap_before": self._gap_metrics(self.base_eval), "where": self.where(),
+            "ranking": ranking, "verdict": v, "gap_after": after,
+            "gap_relative_to_noise": {"value": round(float(self.excess), 4),
+                                      "ci90": [round(float(x), 4) for x in self.excess_ci]},
+            "pair": None if self.pair is None else {
+                "effects": [c.effect for c in self.pair["cands"]],
+                "heldout_gap_closed": round(float(self.pair["closure"][0]), 4),
+                "ci90": [round(float(x), 4) for x in self.pair["closure"][1]]},
+            "evidence": {"shooting_horizon_s": self.opt.horizon * 0.1, "folds": int(min(self.opt.folds, self.n)),
+                         "bootstrap": self.opt.n_boot, "floor_replicates": self.opt.replicates},
+            "per_run": runs, "timing_s": {k: round(v, 2) for k, v in self.timing.items()},
+        }
+        return out
+
+    def fitted_params(self) -> dict:
+        """``{effect: parameter object}`` of the verdict's model fitted on all runs (empty if none)."""
+        best = self.chosen()
+        if best is None or self.verdict()["status"] != "identified":
+            return {}
+        th = self._split_thetas(best["cands"], best["theta_all"])
+        params = {}
+        for c, t in zip(best["cands"], th):
+            params.update(c.params(t, self.m_vehicle))
+        return params
+
+
+def known_condition_default(d: RunData):
+    """The contamination of a run with a known condition (suite.md §1)."""
+    return condition(d.run.meta.condition)

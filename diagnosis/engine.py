@@ -1,0 +1,221 @@
+"""Batched simulations of recorded runs: multiple shooting, open-loop replay, closed loop.
+
+Every simulation of the diagnosis goes through here, many model variants of
+many runs in one kernel batch (:class:`envs.plant.Plant`), so that one kernel
+call advances all of them.
+
+- :func:`shoot`: multiple shooting.  The recorded ``cmd`` sequence is applied
+  open loop and every ``horizon`` ECU cycles the model's state is restarted
+  from the recorded one (vehicle speed, each axle's speed, each cylinder
+  pressure when recorded); the prediction over each horizon is kept.  Hidden
+  states (clamp force in the hysteresis band, rail energies, relay and
+  coupler states, pad energy) carry over from the model itself.  Each
+  prediction starts from measured values, so an error cannot grow beyond one
+  horizon: this is the well-conditioned evidence;
+- :func:`replay_open`: the whole run with the recorded ``cmd`` open loop
+  (:func:`envs.replay.cmd_schedule`), as :func:`envs.replay.replay` does;
+- :func:`replay_closed`: the whole run closed loop with a controller model
+  (a name of :data:`baselines.registry.CONTROLLERS`).
+
+Recorded signals are resampled once onto the sensor grid ``t = j T_s``
+(:class:`RunData`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from envs.layout import SA_OM, SA_P, SA_VPREV, SA_VS, SV_DONE, SV_V
+from envs.params import KMH, ModelConfig, TimeParams
+from envs.plant import Plant, RunSpec
+from envs.rail import Contamination
+from envs.recorded import RecordedRun, from_trace
+from envs.replay import cmd_schedule
+from envs.simulate import controller_levels, run_plant
+
+BATCH_MAX = 192  # vehicles per kernel batch
+EVAL_END_KMH = 3.0  # [km/h] residuals are taken while the recorded vehicle speed is above this
+
+
+@dataclass
+class Model:
+    """A model variant: the effects that are on and their parameter objects (envs.effect_params)."""
+
+    effects: frozenset
+    params: dict
+
+    def config(self, run: RecordedRun, dt: float | None = None) -> ModelConfig:
+        """The model configuration of this variant for ``run`` (its vehicle); ``dt`` overrides the step."""
+        cfg = ModelConfig(vehicle=run.meta.vehicle_params(), effects=frozenset(self.effects))
+        cfg = cfg.with_effect_params({k: v for k, v in self.params.items() if k in self.effects})
+        if dt is not None:
+            cfg = replace(cfg, time=TimeParams(dt=dt))
+        return cfg
+
+
+def _smooth(a: np.ndarray, n: int) -> np.ndarray:
+    """Centred moving average over ``n`` samples along axis 0 (edges: shorter windows)."""
+    if n <= 1:
+        return a
+    k = np.ones(n) / n
+    if a.ndim == 1:
+        num = np.convolve(a, k, mode="same")
+        den = np.convolve(np.ones_like(a), k, mode="same")
+        return num / den
+    return np.stack([_smooth(a[:, i], n) for i in range(a.shape[1])], axis=1)
+
+
+class RunData:
+    """A recorded run resampled onto the sensor grid ``t_j = (j + 1) T_s`` of the model, with its cmd schedule."""
+
+    def __init__(self, run: RecordedRun, T_s: float = 0.01, T_c: float = 0.1):
+        self.run = run
+        self.T_s, self.T_c = T_s, T_c
+        self.per_cycle = int(round(T_c / T_s))
+        t_end = float(run.t[-1])
+        self.n_cycles = max(1, int(np.floor(t_end / T_c + 1e-9)))
+        n = self.n_cycles * self.per_cycle
+        self.t = T_s * np.arange(1, n + 1)
+        self.v = np.interp(self.t, run.t, run.v_ms)  # [m/s]
+        self.w = np.stack([np.interp(self.t, run.t, run.v_axles_ms[:, i]) for i in range(run.n_axles)], axis=1)
+        self.p = None if run.p_pa is None else np.stack(
+            [np.interp(self.t, run.t, run.p_pa[:, i]) for i in range(run.n_axles)], axis=1)
+        # restart values at the end of each cycle c (grid index (c + 1) * per_cycle - 1): lightly smoothed
+        v_s, w_s = _smooth(self.v, 11), _smooth(self.w, 3)
+        p_s = None if self.p is None else _smooth(self.p, 3)
+        idx = np.arange(1, self.n_cycles + 1) * self.per_cycle - 1
+        self.reset_v = np.concatenate([[run.meta.v0_kmh * KMH], v_s[idx]])  # state at the start of cycle c
+        w0 = np.full((1, run.n_axles), run.meta.v0_kmh * KMH)
+        self.reset_w = np.concatenate([w0, np.maximum(w_s[idx], 0.0)])
+        self.reset_p = None if p_s is None else np.concatenate([np.zeros((1, run.n_axles)), p_s[idx]])
+        self.sched = cmd_schedule(run, T_c, self.n_cycles)
+        below = np.flatnonzero(self.v < EVAL_END_KMH * KMH)
+        self.n_eval = int(below[0]) if below.size else n  # grid samples used by the residuals
+        self.n_axles = run.n_axles
+
+    def spec(self, cont: Contamination) -> RunSpec:
+        """The run's test on contamination ``cont``."""
+        return replace(self.run.run_spec(), condition=cont)
+
+
+@dataclass
+class Job:
+    """One simulation: run ``data`` on model configuration ``cfg`` and contamination ``cont``."""
+
+    data: RunData
+    cfg: ModelConfig
+    cont: Contamination
+
+
+def _batches(jobs: Sequence[Job]) -> list[list[int]]:
+    """Job indices grouped by run length (similar lengths share a batch) and by time step."""
+    order = sorted(range(len(jobs)), key=lambda i: (jobs[i].cfg.time.dt, jobs[i].data.n_cycles))
+    out, cur = [], []
+    for i in order:
+        if cur and (len(cur) >= BATCH_MAX or jobs[cur[0]].cfg.time.dt != jobs[i].cfg.time.dt):
+            out.append(cur)
+            cur = []
+        cur.append(i)
+    if cur:
+        out.append(cur)
+    return out
+
+
+def shoot(jobs: Sequence[Job], horizon: int = 10, stride: int = 5) -> list[dict]:
+    """Multiple shooting of every job: restart from the recorded state every ``horizon`` ECU cycles.
+
+    Returns per job ``{"idx": grid indices kept, "v": (n,), "w": (n, nax), "p": (n, nax)}`` of the
+    model's predictions [m/s, Pa] at every ``stride``-th sensor sample up to the job's ``n_eval``.
+    """
+    out: list[dict | None] = [None] * len(jobs)
+    for bidx in _batches(jobs):
+        bj = [jobs[i] for i in bidx]
+        N = len(bj)
+        nax = bj[0].data.n_axles
+        plant = Plant.build([j.data.spec(j.cont) for j in bj], [j.cfg for j in bj], trace=True)
+        pc = bj[0].data.per_cycle
+        if int(round(plant.T_c / plant.T_s)) != pc:
+            raise ValueError("the run grid and the model's T_s/T_c disagree")
+        ncyc = np.array([j.data.n_cycles for j in bj])
+        C = int(ncyc.max())
+        lv = np.full((N, C, nax), 3, dtype=np.int64)
+        rv = np.zeros((N, C + 1))
+        rw = np.zeros((N, C + 1, nax))
+        rp = np.full((N, C + 1, nax), np.nan)
+        r_s = np.zeros((N, nax))
+        for k, j in enumerate(bj):
+            d = j.data
+            lv[k, :d.n_cycles] = d.sched
+            lv[k, d.n_cycles:] = d.sched[-1]
+            rv[k, :d.n_cycles + 1] = d.reset_v
+            rw[k, :d.n_cycles + 1] = d.reset_w
+            if d.reset_p is not None:
+                rp[k, :d.n_cycles + 1] = d.reset_p
+            err = j.cfg.params_of("sensor").radius_error if "sensor" in j.cfg.effects else 0.0
+            r_s[k] = j.cfg.vehicle.r * (1.0 + err)
+        has_p = ~np.isnan(rp[:, 0, 0])
+        keep = np.arange(stride - 1, pc, stride)
+        rows = np.zeros((N, C, len(keep), plant.TR.shape[2]))
+        plant.reset()
+        for c in range(C):
+            if c > 0 and c % horizon == 0:
+                ks = np.flatnonzero(c < ncyc)
+                if ks.size:
+                    plant.SV[ks, SV_V] = rv[ks, c]
+                    plant.SA[SA_OM, ks, :] = rw[ks, c] / r_s[ks]
+                    plant.SA[SA_VS, ks, :] = rw[ks, c]
+                    plant.SA[SA_VPREV, ks, :] = rw[ks, c]
+                    kp = ks[has_p[ks]]
+                    if kp.size:
+                        plant.SA[SA_P, kp, :] = np.maximum(rp[kp, c], 0.0)
+                    plant.SV[ks[rv[ks, c] > 0.6 * KMH], SV_DONE] = 0.0
+            plant.step(lv[:, c])
+            rows[:, c] = plant.TR[:, keep, :]
+        for k, j in enumerate(bj):
+            d = j.data
+            flat = rows[k].reshape(C * len(keep), -1)
+            gidx = (np.arange(C)[:, None] * pc + keep[None, :]).ravel()
+            m = gidx < d.n_eval
+            out[bidx[k]] = {"idx": gidx[m], "v": flat[m, 0], "w": flat[m, 2:2 + nax],
+                            "p": flat[m, 2 + nax:2 + 2 * nax]}
+    return out
+
+
+def _max_time(d: RunData) -> float:
+    return min(400.0, 1.6 * float(d.run.t[-1]) + 20.0)
+
+
+def replay_open(jobs: Sequence[Job]) -> list[RecordedRun]:
+    """Whole-run open-loop replays of the recorded cmd, one :class:`RecordedRun` per job (sensor rate)."""
+    out: list[RecordedRun | None] = [None] * len(jobs)
+    for bidx in _batches(jobs):
+        bj = [jobs[i] for i in bidx]
+        plant = Plant.build([j.data.spec(j.cont) for j in bj], [j.cfg for j in bj], trace=True)
+        T_max = max(_max_time(j.data) for j in bj)
+        C = int(np.ceil(T_max / plant.T_c)) + 1
+        lv = np.stack([cmd_schedule(j.data.run, plant.T_c, C) for j in bj])
+
+        def levels(_p, c, lv=lv):
+            return lv[:, min(c, C - 1)]
+
+        for k, tr in enumerate(run_plant(plant, levels, max_time_s=T_max)):
+            out[bidx[k]] = from_trace(tr, bj[k].data.run.meta)
+    return out
+
+
+def replay_closed(jobs: Sequence[Job], controller: str) -> list[RecordedRun]:
+    """Whole-run closed-loop runs with the controller model ``controller`` (a registry name)."""
+    from baselines.registry import CONTROLLERS
+
+    out: list[RecordedRun | None] = [None] * len(jobs)
+    for bidx in _batches(jobs):
+        bj = [jobs[i] for i in bidx]
+        plant = Plant.build([j.data.spec(j.cont) for j in bj], [j.cfg for j in bj], trace=True)
+        T_max = max(_max_time(j.data) for j in bj)
+        ctrl = CONTROLLERS[controller]()
+        for k, tr in enumerate(run_plant(plant, controller_levels(ctrl), max_time_s=T_max)):
+            out[bidx[k]] = from_trace(tr, bj[k].data.run.meta)
+    return out

@@ -1,0 +1,155 @@
+"""Evidence of the gap: residuals, measurement noise, conditioning, the ``where`` cells, the per-run gap.
+
+- Multiple-shooting residuals (:func:`shoot_loss`): per signal (vehicle
+  speed, each axle's speed, each pressure when recorded) the robust loss
+  ``log(1 + (e / tol)^2)`` averaged over the samples, tolerances
+  :data:`TOL_V_KMH`, :data:`TOL_W_KMH`, :data:`TOL_P_KPA`; the three signal
+  groups are summed (axles and pressures averaged within their group).  With
+  a one-cycle horizon the same residuals are the equation errors of each
+  sub-model on the recorded signals (each axle's torque balance from its
+  recorded speed and pressure, the pressure response to the recorded
+  command, the axle-to-vehicle speed ratio while rolling).
+- Whole-run EN 15595 metrics (:func:`en_terms`) of open-loop and closed-loop
+  runs, turned into a loss with the same robust form over the EN limits
+  (5 %, 3 km/h, 20 %).
+- Conditioning (:func:`conditioning_weight`): how far a whole-run replay moves
+  when nothing physical changes (dt halved, adhesion +-1 %); the whole-run
+  terms of a run are weighted by ``1 / (1 + (spread / 0.5 %)^2)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from envs.metrics import slide_pct
+from envs.params import KMH
+from envs.validation import validate
+
+from .engine import RunData
+
+TOL_V_KMH = 0.5  # [km/h] vehicle-speed residual scale (radar noise 0.2 km/h, EN limit 3 km/h)
+TOL_W_KMH = 1.0  # [km/h] axle-speed residual scale
+TOL_P_KPA = 10.0  # [kPa] pressure residual scale
+COND_TOL_PCT = 0.5  # [%] a whole-run replay that moves this much under dt/2 or mu +-1 % gets weight 1/2
+SPEED_BANDS = ((0.0, 40.0), (40.0, 80.0), (80.0, 120.0), (120.0, 160.0), (160.0, 400.0))  # [km/h]
+PHASES = ("application", "first_slide", "modulation", "steady", "low_speed")
+LOW_SPEED_KMH = 20.0  # [km/h] the low-speed phase
+SLIDE_ON_PCT = 5.0  # [%] a slide begins
+SLIDE_OFF_PCT = 2.0  # [%] a slide is over
+APPLY_MAX_S = 4.0  # [s] the application phase ends at the first slide or after this
+
+
+def rho(e: np.ndarray) -> np.ndarray:
+    """Robust loss ``log(1 + e^2)`` of residuals ``e`` already divided by their tolerance."""
+    return np.log1p(e * e)
+
+
+def residuals(d: RunData, pred: dict) -> dict:
+    """Normalised residuals ``(model - recorded) / tol`` of one shooting prediction, per signal."""
+    i = pred["idx"]
+    out = {"v": (pred["v"] - d.v[i]) / KMH / TOL_V_KMH,
+           "w": (pred["w"] - d.w[i]) / KMH / TOL_W_KMH}
+    if d.p is not None:
+        out["p"] = (pred["p"] - d.p[i]) / 1e3 / TOL_P_KPA
+    return out
+
+
+def shoot_loss(d: RunData, pred: dict) -> float:
+    """The multiple-shooting loss of one run (sum over signal groups of the mean robust loss)."""
+    r = residuals(d, pred)
+    if r["v"].size == 0:
+        return 0.0
+    return float(sum(rho(e).mean() for e in r.values()))
+
+
+def noise_levels(d: RunData) -> dict:
+    """Measurement-noise std of the recorded signals [m/s, Pa] from robust second differences."""
+    def sd(x):
+        x = np.asarray(x)
+        dd = x[2:] - 2 * x[1:-1] + x[:-2]
+        return float(np.median(np.abs(dd), axis=0).mean() / 0.6745 / np.sqrt(6.0)) if dd.size else 0.0
+    # at the sensor grid of the model, resampled; use the raw recording where possible
+    r = d.run
+    out = {"v": sd(r.v_ms), "w": sd(r.v_axles_ms)}
+    out["p"] = sd(r.p_pa) if r.p_pa is not None else None
+    return out
+
+
+def labels(d: RunData) -> tuple[np.ndarray, np.ndarray]:
+    """Per grid sample: the braking phase (index into :data:`PHASES`) and the speed band (index)."""
+    t, v = d.t, d.v
+    s = slide_pct(v, d.w).max(axis=1)
+    s[v < 5.0 * KMH] = 0.0
+    on = np.flatnonzero(s >= SLIDE_ON_PCT)
+    n = len(t)
+    phase = np.full(n, PHASES.index("steady"))
+    if on.size:
+        j0 = int(on[0])
+        app_end = min(j0, int(np.searchsorted(t, APPLY_MAX_S)))
+        after = np.flatnonzero((s < SLIDE_OFF_PCT) & (t >= t[j0] + 1.0))
+        j1 = int(after[0]) if after.size else n
+        j1 = min(j1, int(np.searchsorted(t, t[j0] + 4.0)))
+        phase[:] = PHASES.index("modulation")
+        phase[j0:j1] = PHASES.index("first_slide")
+        phase[:app_end] = PHASES.index("application")
+    else:
+        phase[:int(np.searchsorted(t, APPLY_MAX_S))] = PHASES.index("application")
+    phase[(v <= LOW_SPEED_KMH * KMH) & (phase != PHASES.index("application"))] = PHASES.index("low_speed")
+    vk = v / KMH
+    band = np.zeros(n, dtype=int)
+    for b, (lo, hi) in enumerate(SPEED_BANDS):
+        band[(vk >= lo) & (vk < hi)] = b
+    return phase, band
+
+
+def band_label(b: int) -> str:
+    """Label of speed band ``b`` [km/h]."""
+    lo, hi = SPEED_BANDS[b]
+    return f"{lo:g}-{hi:g}" if hi < 400 else f">={lo:g}"
+
+
+def cell_contributions(d: RunData, pred: dict) -> dict:
+    """Robust-loss sums per (signal, axle, speed band, phase) cell of one run's shooting residuals."""
+    r = residuals(d, pred)
+    phase, band = labels(d)
+    i = pred["idx"]
+    ph, bd = phase[i], band[i]
+    n = max(len(i), 1)
+    out = {}
+
+    def add(sig, axle, e):
+        c = rho(e) / n
+        for p in np.unique(ph):
+            for b in np.unique(bd[ph == p]):
+                m = (ph == p) & (bd == b)
+                key = (sig, axle, band_label(int(b)), PHASES[int(p)])
+                out[key] = out.get(key, 0.0) + float(c[m].sum())
+
+    add("v", None, r["v"])
+    nax = r["w"].shape[1]
+    for a in range(nax):
+        add(f"v{a + 1}", a + 1, r["w"][:, a] / nax)
+    if "p" in r:
+        for a in range(nax):
+            add(f"p{a + 1}", a + 1, r["p"][:, a] / nax)
+    return out
+
+
+def en_summary(real, sim) -> dict:
+    """The EN 15595 validation metrics of ``sim`` against ``real`` (suite.md §4) that the diagnosis keeps."""
+    m = validate(real, sim)
+    as_err = [e for e in m["as_error_checked_pct"] if e is not None]
+    return {"distance_error_pct": float(m["distance_error_pct"]), "speed_error_max_kmh": float(m["speed_error_max_kmh"]),
+            "as_error_pct": float(np.mean(as_err)) if as_err else 0.0, "validated": bool(m["validated"]),
+            "distance_sim_m": float(m["distance_sim_m"]), "distance_real_m": float(m["distance_real_m"])}
+
+
+def en_terms(s: dict) -> float:
+    """Whole-run loss of one EN summary: robust over the EN limits (5 %, 3 km/h, 20 %; AS at half weight)."""
+    return float(np.log1p((s["distance_error_pct"] / 5.0) ** 2) + np.log1p((s["speed_error_max_kmh"] / 3.0) ** 2)
+                 + 0.5 * np.log1p((s["as_error_pct"] / 20.0) ** 2))
+
+
+def conditioning_weight(spread_pct: float) -> float:
+    """Weight of a run's whole-run evidence from its conditioning spread [%] (module doc)."""
+    return float(1.0 / (1.0 + (spread_pct / COND_TOL_PCT) ** 2))

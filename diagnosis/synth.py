@@ -1,0 +1,183 @@
+"""Synthetic campaigns and the withheld-effect scenarios of the benchmark.
+
+A campaign is simulated with this project's own model (the *truth*), closed
+loop with a WSP controller (``msg1`` of the registry by default) that
+produces the recorded ``cmd`` sequence, then measured: Gaussian noise on the
+recorded speeds (radar ``v``: 0.2 km/h, axle speeds 0.1 km/h) and pressures
+(2 kPa), written with :func:`envs.recorded.save_run`.  Runs: coach, dry runs
+at 100-160 km/h with the condition known (``dry``), wet runs at 60-100 km/h
+with ``condition: null`` whose true contamination (``mu_min`` 0.05-0.11,
+``mu_max`` 0.15-0.25, smooth noise 5 % / 10 m as the suite's repetitions) is
+never written.  The sidecar names the controller (key ``controller``, kept
+by :mod:`envs.recorded` as an unknown key).
+
+Scenarios (:data:`SCENARIOS`) put into the truth an effect the diagnosis is
+not told about, in functional forms and values that differ from the
+candidate library of :mod:`diagnosis.candidates`; see docs/diagnosis.md.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from envs.effect_params import (
+    LoadTransferParams,
+    PadFrictionParams,
+    PneumaticLagParams,
+    SensorParams,
+    TrainCouplingParams,
+    WheelDiameterParams,
+)
+from envs.params import KMH, ModelConfig, RecoveryParams, preset
+from envs.plant import Plant, RunSpec
+from envs.rail import Contamination, condition
+from envs.recorded import RecordedRun, from_trace, meta_for, save_run
+from envs.simulate import controller_levels, run_plant
+
+NOISE_V_KMH = 0.2  # [km/h] radar speed noise (seed 003 table 3: +-1 km/h accuracy, mostly bias)
+NOISE_W_KMH = 0.1  # [km/h] axle speed noise
+NOISE_P_KPA = 2.0  # [kPa] pressure transducer noise (seed 003 table 3: 0.5 % of 12 bar is the accuracy)
+
+
+@dataclass(frozen=True)
+class Truth:
+    """What a scenario's truth adds to the base model: effects, their parameters, hidden vehicle changes."""
+
+    name: str  # scenario name
+    label: str | None  # the effect of model.md §9 that it withholds (None: null or outside the vocabulary)
+    effects: frozenset = frozenset()
+    params: dict = field(default_factory=dict)
+    vehicle_changes: dict = field(default_factory=dict)  # hidden VehicleParams changes (outside vocabulary)
+    note: str = ""
+
+
+def _pad_truth() -> PadFrictionParams:
+    # another family than the library's shape: an exponential fall with speed, on a 25 km/h grid,
+    # a steeper force dependence on an 18 kN grid and hotter pads
+    v = 25.0 * np.arange(8)
+    return PadFrictionParams(dv_kmh=25.0, speed_factor=tuple(float(x) for x in 0.98 + 0.35 * np.exp(-v / 40.0)),
+                             dN=18_000.0, force_factor=(1.12, 1.05, 1.0, 0.96), hot_per_MJ=0.015, hot_floor=0.7)
+
+
+def _coupling_truth() -> TrainCouplingParams:
+    m, M = 48_000.0, 250_000.0
+    m_eff = m * M / (m + M)
+    k = (2 * math.pi * 2.0) ** 2 * m_eff  # 2.0 Hz
+    return TrainCouplingParams(rest_mass=M, k=k, c=2 * 0.18 * math.sqrt(k * m_eff), rest_decel=1.0, adhesion_use=0.7)
+
+
+#: Scenario name -> truth.  Values are within physical ranges but off the candidates' defaults and forms.
+SCENARIOS: dict[str, Truth] = {
+    "pad_friction": Truth("pad_friction", "pad_friction", frozenset({"pad_friction"}), {"pad_friction": _pad_truth()},
+                          note="exponential speed law on a 25 km/h grid, 18 kN force grid, hot pads"),
+    "pneumatic_lag": Truth("pneumatic_lag", "pneumatic_lag", frozenset({"pneumatic_lag"}),
+                           {"pneumatic_lag": PneumaticLagParams(dead_time_s=0.035, b_crit=0.36, relay_tau_s=0.22)},
+                           vehicle_changes={"T_V": 0.36},
+                           note="35 ms dead time, b 0.36, 0.22 s relay, and a 20 % slower vent law"),
+    "load_transfer": Truth("load_transfer", "load_transfer", frozenset({"load_transfer"}),
+                           {"load_transfer": LoadTransferParams(m_b=3_800.0, m_w=1_250.0, h_gc=2.05, h_gb=0.45,
+                                                                h_b=0.95)},
+                           note="high carbody centre of gravity, heavier bogies"),
+    "lever_hysteresis": Truth("lever_hysteresis", "lever_hysteresis", frozenset({"lever_hysteresis"}),
+                              vehicle_changes={"eta": 0.92, "i_p": 2.69 * 0.95 / 0.92},
+                              note="a wider band (eta 0.92) with the apply ray unchanged"),
+    "sensor": Truth("sensor", "sensor", frozenset({"sensor"}),
+                    {"sensor": SensorParams(teeth=72.0, edge_timing=0.0, noise_kmh=0.12, radius_error=-0.012,
+                                            seed=7.0)},
+                    note="72 teeth counted per window (no edge timing), 1.2 % radius error"),
+    "wheel_diameter": Truth("wheel_diameter", "wheel_diameter", frozenset({"wheel_diameter"}),
+                            {"wheel_diameter": WheelDiameterParams(diameters_mm=(912.0, 896.0, 871.0, 858.0))},
+                            note="four different diameters (the candidate fits one per bogie)"),
+    "train_coupling": Truth("train_coupling", "train_coupling", frozenset({"train_coupling"}),
+                            {"train_coupling": _coupling_truth()},
+                            note="250 t rest of train, 2.0 Hz, 18 % damping, rest brakes at 1.0 m/s^2"),
+    "adhesion_recovery": Truth("adhesion_recovery", "adhesion_recovery", frozenset({"adhesion_recovery"}),
+                               {"adhesion_recovery": RecoveryParams(t_rest=2.3, E_min=500.0, E_lim=5_200.0)},
+                               note="faster cleaning: E_min 0.5 kJ/m, E_lim 5.2 kJ/m, t_rest 2.3 s"),
+    "null": Truth("null", None, note="the base model itself"),
+    "outside": Truth("outside", None, vehicle_changes={"p_max_R": 385e3 * 0.9, "p_max_P": 280e3 * 0.9},
+                     note="outside the vocabulary: the brake demand is 10 % low (p_max scaled)"),
+}
+
+
+def campaign_specs(n_runs: int, seed: int, wet_share: float = 0.67) -> list[tuple[RunSpec, str | None]]:
+    """Runs of a synthetic campaign: (the truth's RunSpec, the condition the sidecar states)."""
+    rng = np.random.default_rng(np.random.SeedSequence([0xD1A6, seed]))
+    n_wet = int(round(n_runs * wet_share))
+    out = []
+    for i in range(n_runs):
+        if i < n_wet:
+            v0 = float(rng.choice([60.0, 80.0, 100.0]))
+            mu = float(rng.uniform(0.05, 0.11))
+            cont = Contamination(mu_min=mu, mu_max=float(rng.uniform(0.15, 0.25)), noise_std=0.05,
+                                 noise_corr_m=10.0, seed=int(rng.integers(1 << 30)))
+            out.append((RunSpec(v0_kmh=v0, condition=cont), None))
+        else:
+            v0 = float(rng.choice([100.0, 120.0, 140.0, 160.0]))
+            cont = condition("dry").with_noise(0.05, 10.0, int(rng.integers(1 << 30)))
+            out.append((RunSpec(v0_kmh=v0, condition=cont), "dry"))
+    return out
+
+
+def truth_config(truth: Truth, base_effects, vehicle: str = "coach") -> ModelConfig:
+    """The truth's model configuration: base effects + the withheld ones, hidden vehicle changes."""
+    veh = preset(vehicle)
+    if truth.vehicle_changes:
+        veh = replace(veh, **truth.vehicle_changes)
+    cfg = ModelConfig(vehicle=veh, effects=frozenset(base_effects) | truth.effects)
+    return cfg.with_effect_params(dict(truth.params))
+
+
+def _measure(rec: RecordedRun, rng: np.random.Generator) -> RecordedRun:
+    """Add measurement noise to the recorded speeds and pressures."""
+    v = rec.v_ms + rng.normal(0.0, NOISE_V_KMH * KMH, rec.v_ms.shape)
+    w = np.maximum(rec.v_axles_ms + rng.normal(0.0, NOISE_W_KMH * KMH, rec.v_axles_ms.shape), 0.0)
+    p = None if rec.p_pa is None else np.maximum(rec.p_pa + rng.normal(0.0, NOISE_P_KPA * 1e3, rec.p_pa.shape), 0.0)
+    return replace(rec, v_ms=v, v_axles_ms=w, p_pa=p)
+
+
+def generate(folder: str | Path, truth: Truth | str, n_runs: int = 12, seed: int = 0, base_effects=(),
+             controller: str = "msg1", pressures: bool = True, prefix: str = "run") -> list[Path]:
+    """Simulate a campaign with ``truth`` and write it to ``folder`` (CSV + sidecars); the file paths."""
+    from baselines.registry import CONTROLLERS
+
+    truth = SCENARIOS[truth] if isinstance(truth, str) else truth
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    specs = campaign_specs(n_runs, seed)
+    cfg = truth_config(truth, base_effects)
+    plant = Plant.build([s for s, _ in specs], cfg, trace=True)
+    traces = run_plant(plant, controller_levels(CONTROLLERS[controller]()))
+    rng = np.random.default_rng(np.random.SeedSequence([0x5E45, seed]))
+    paths = []
+    for k, ((spec, cond), tr) in enumerate(zip(specs, traces)):
+        side = replace(spec, condition=cond or "low")
+        meta = meta_for(side, vehicle="coach", test=f"{prefix}{k:02d}", notes="synthetic", controller=controller)
+        meta = replace(meta, condition=cond)
+        rec = _measure(from_trace(tr, meta), rng)
+        if not pressures:
+            rec = replace(rec, p_pa=None)
+        paths.append(save_run(folder / f"{prefix}{k:02d}.csv", rec))
+    return paths
+
+
+def seal(folder: str | Path, truth: Truth) -> Path:
+    """Write the scenario's label where the diagnosis never looks (``folder/../NAME.label.json``)."""
+    p = Path(folder).with_suffix(".label.json")
+    p.write_text(json.dumps({"scenario": truth.name, "label": truth.label, "note": truth.note}))
+    return p
+
+
+def _measure_sigma(rec: RecordedRun, sigma: dict, rng: np.random.Generator, keep_pressure: bool = True) -> RecordedRun:
+    """Add white measurement noise of std ``sigma`` (``{"v", "w", "p"}`` [m/s, m/s, Pa]) to a simulated run."""
+    v = rec.v_ms + rng.normal(0.0, sigma["v"], rec.v_ms.shape)
+    w = np.maximum(rec.v_axles_ms + rng.normal(0.0, sigma["w"], rec.v_axles_ms.shape), 0.0)
+    p = None
+    if keep_pressure and rec.p_pa is not None:
+        p = np.maximum(rec.p_pa + rng.normal(0.0, sigma["p"] or 0.0, rec.p_pa.shape), 0.0)
+    return replace(rec, v_ms=v, v_axles_ms=w, p_pa=p)
