@@ -123,8 +123,12 @@ def design(cand: Candidate, n: int, seed: int) -> np.ndarray:
     if cand.dim == 1:
         pts = np.linspace(0.0, 1.0, n)[:, None]
     else:
+        import warnings
+
         from scipy.stats import qmc
 
-        pts = qmc.Sobol(cand.dim, scramble=True, seed=seed).random(n)
+        with warnings.catch_warnings():  # balance needs a power of 2; a few points cover the box well enough
+            warnings.simplefilter("ignore", UserWarning)
+            pts = qmc.Sobol(cand.dim, scramble=True, seed=seed).random(n)
     th = np.array([cand.from_unit(u) for u in pts])
     return np.concatenate([np.asarray(cand.default, float)[None, :], th])

@@ -104,9 +104,9 @@ class Evaluation:
 
     def G(self, w_open: np.ndarray, w_closed: np.ndarray) -> np.ndarray:
         """The per-run gap ``S + w_open O + w_closed C``."""
-        O = np.array([en_terms(s) for s in self.en_open])
-        C = np.array([en_terms(s) if s is not None else 0.0 for s in self.en_closed])
-        return self.S + w_open * O + w_closed * C
+        lo = np.array([en_terms(s) for s in self.en_open])
+        lc = np.array([en_terms(s) if s is not None else 0.0 for s in self.en_closed])
+        return self.S + w_open * lo + w_closed * lc
 
 
 def _whole(datas, models, phis, mumax, ctrls, keep=False):
@@ -263,16 +263,17 @@ class Diagnosis:
 
         S = np.array([shoot_loss(rd, p) for rd, p in zip(RD, preds)])
         # contamination of the original run (same distance profile) for the whole-run terms
-        jobs = [Job(rd, base.config(rd.run), contamination(D[i], phis[k])) for k, (rd, i) in enumerate(zip(RD, owner))]
+        jobs = [Job(rd, base.config(rd.run), contamination(D[i], phis[k]))
+                for k, (rd, i) in enumerate(zip(RD, owner))]
         so = replay_open(jobs)
-        O = np.array([en_terms(en_summary(rd.run, s)) for rd, s in zip(RD, so)])
-        C = np.zeros(len(RD))
+        Ow = np.array([en_terms(en_summary(rd.run, s)) for rd, s in zip(RD, so)])
+        Cw = np.zeros(len(RD))
         for name in sorted({c for c in self.ctrls if c}):
             sel = [k for k, i in enumerate(owner) if self.ctrls[i] == name]
             for k, s in zip(sel, replay_closed([jobs[k] for k in sel], name)):
-                C[k] = en_terms(en_summary(RD[k].run, s))
+                Cw[k] = en_terms(en_summary(RD[k].run, s))
         own = np.array(owner)
-        G = S + self.w_open[own] * O + self.w_closed[own] * C
+        G = S + self.w_open[own] * Ow + self.w_closed[own] * Cw
         self.floor = np.array([G[own == i].mean() for i in range(self.n)])
         self.floor_S = np.array([S[own == i].mean() for i in range(self.n)])
         self.timing["floor_s"] = time.perf_counter() - t0

@@ -139,7 +139,8 @@ def en_summary(real, sim) -> dict:
     """The EN 15595 validation metrics of ``sim`` against ``real`` (suite.md §4) that the diagnosis keeps."""
     m = validate(real, sim)
     as_err = [e for e in m["as_error_checked_pct"] if e is not None]
-    return {"distance_error_pct": float(m["distance_error_pct"]), "speed_error_max_kmh": float(m["speed_error_max_kmh"]),
+    return {"distance_error_pct": float(m["distance_error_pct"]),
+            "speed_error_max_kmh": float(m["speed_error_max_kmh"]),
             "as_error_pct": float(np.mean(as_err)) if as_err else 0.0, "validated": bool(m["validated"]),
             "distance_sim_m": float(m["distance_sim_m"]), "distance_real_m": float(m["distance_real_m"])}
 

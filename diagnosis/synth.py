@@ -105,20 +105,25 @@ SCENARIOS: dict[str, Truth] = {
 }
 
 
-def campaign_specs(n_runs: int, seed: int, wet_share: float = 0.67) -> list[tuple[RunSpec, str | None]]:
+WET_V0 = (60.0, 80.0, 100.0)  # [km/h] wet runs of a campaign
+DRY_V0 = (100.0, 120.0, 140.0, 160.0)  # [km/h] dry runs
+
+
+def campaign_specs(n_runs: int, seed: int, wet_share: float = 0.67, wet_v0=WET_V0,
+                   dry_v0=DRY_V0) -> list[tuple[RunSpec, str | None]]:
     """Runs of a synthetic campaign: (the truth's RunSpec, the condition the sidecar states)."""
     rng = np.random.default_rng(np.random.SeedSequence([0xD1A6, seed]))
     n_wet = int(round(n_runs * wet_share))
     out = []
     for i in range(n_runs):
         if i < n_wet:
-            v0 = float(rng.choice([60.0, 80.0, 100.0]))
+            v0 = float(rng.choice(wet_v0))
             mu = float(rng.uniform(0.05, 0.11))
             cont = Contamination(mu_min=mu, mu_max=float(rng.uniform(0.15, 0.25)), noise_std=0.05,
                                  noise_corr_m=10.0, seed=int(rng.integers(1 << 30)))
             out.append((RunSpec(v0_kmh=v0, condition=cont), None))
         else:
-            v0 = float(rng.choice([100.0, 120.0, 140.0, 160.0]))
+            v0 = float(rng.choice(dry_v0))
             cont = condition("dry").with_noise(0.05, 10.0, int(rng.integers(1 << 30)))
             out.append((RunSpec(v0_kmh=v0, condition=cont), "dry"))
     return out
@@ -142,14 +147,17 @@ def _measure(rec: RecordedRun, rng: np.random.Generator) -> RecordedRun:
 
 
 def generate(folder: str | Path, truth: Truth | str, n_runs: int = 12, seed: int = 0, base_effects=(),
-             controller: str = "msg1", pressures: bool = True, prefix: str = "run") -> list[Path]:
-    """Simulate a campaign with ``truth`` and write it to ``folder`` (CSV + sidecars); the file paths."""
+             controller: str = "msg1", pressures: bool = True, prefix: str = "run", **spec_kw) -> list[Path]:
+    """Simulate a campaign with ``truth`` and write it to ``folder`` (CSV + sidecars); the file paths.
+
+    ``spec_kw`` go to :func:`campaign_specs` (``wet_share``, ``wet_v0``, ``dry_v0``).
+    """
     from baselines.registry import CONTROLLERS
 
     truth = SCENARIOS[truth] if isinstance(truth, str) else truth
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    specs = campaign_specs(n_runs, seed)
+    specs = campaign_specs(n_runs, seed, **spec_kw)
     cfg = truth_config(truth, base_effects)
     plant = Plant.build([s for s, _ in specs], cfg, trace=True)
     traces = run_plant(plant, controller_levels(CONTROLLERS[controller]()))

@@ -1,0 +1,228 @@
+"""``python diagnose.py``: diagnose a campaign, or run the withheld-effect benchmark.
+
+    python diagnose.py --runs DIR [--base-effects LIST] [--candidates LIST] --out DIR [--seed N]
+    python diagnose.py --benchmark --out DIR [--bench-runs 8] [--scenarios a,b] [--jobs 1] [--seed N]
+
+Bad files are named and left out (data.md §1).  Runs of different presets
+(vehicle name and ``vehicle_overrides``) are diagnosed per preset, each in
+``OUT/<preset>/``; ``OUT/diagnosis.json`` then lists the presets and their
+verdicts.  A preset with fewer than :data:`MIN_RUNS` runs is refused (the
+held-out scoring needs a run to hold out).  Exit status 0 when a diagnosis
+was written, 2 when nothing could be diagnosed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from envs.effects import EFFECTS, parse_effects
+from envs.recorded import RecordedRunError, read_campaign
+
+MIN_RUNS = 2
+
+
+def preset_key(run) -> str:
+    """A name for the vehicle of a run: its preset, plus a digest of its overrides when it has some."""
+    ov = run.meta.vehicle_overrides
+    if not ov:
+        return run.meta.vehicle
+    import hashlib
+
+    h = hashlib.sha1(json.dumps(ov, sort_keys=True).encode()).hexdigest()[:8]
+    return f"{run.meta.vehicle}-{h}"
+
+
+def diagnose_folder(runs_dir, out, base_effects=(), candidates=None, seed: int = 0, options=None,
+                    log=print, command: str = "") -> dict:
+    """Diagnose the campaign in ``runs_dir`` and write the outputs into ``out``; returns the top-level JSON."""
+    from .core import Diagnosis, Options
+    from .report import write_all, write_json
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    runs, refused = read_campaign(runs_dir)
+    for f, e in refused:
+        log(f"refused: {e}")
+    groups: dict[str, list] = {}
+    for r in runs:
+        groups.setdefault(preset_key(r), []).append(r)
+    opt = options or Options(seed=seed, log=log)
+    results = {}
+    for key, rs in groups.items():
+        sub = out if len(groups) == 1 else out / key
+        if len(rs) < MIN_RUNS:
+            msg = f"preset {key}: {len(rs)} run(s), at least {MIN_RUNS} are needed for held-out scoring"
+            log(f"refused: {msg}")
+            results[key] = {"error": msg, "runs": [str(r.path) for r in rs]}
+            continue
+        t0 = time.perf_counter()
+        d = Diagnosis(rs, base_effects, candidates, opt)
+        res = d.run()
+        res = write_all(d, res, sub, refused, command)
+        results[key] = {"folder": str(sub), "runs": len(rs), "verdict": res["verdict"],
+                        "time_s": round(time.perf_counter() - t0, 1)}
+        log(f"{key}: {res['verdict']['status']} {res['verdict'].get('effect') or ''} "
+            f"({time.perf_counter() - t0:.0f} s) -> {sub}")
+    if len(groups) != 1:
+        top = {"mixed_presets": len(groups) > 1, "presets": results,
+               "refused": [{"file": f, "error": e} for f, e in refused]}
+        write_json(out / "diagnosis.json", top)
+        return top
+    return json.loads((out / "diagnosis.json").read_text()) if "folder" in next(iter(results.values())) else {
+        "presets": results, "refused": [{"file": f, "error": e} for f, e in refused]}
+
+
+# ------------------------------------------------------------------ benchmark
+def _bench_one(args) -> dict:
+    sid, folder, out, seed = args
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    t0 = time.perf_counter()
+    res = diagnose_folder(folder, out, (), None, seed=seed, log=lambda m: None)
+    v = res.get("verdict", {})
+    top = res.get("ranking", [{}])[0] if res.get("ranking") else {}
+    return {"id": sid, "verdict": v, "top1": top.get("effect"), "top1_closed": top.get("heldout_gap_closed"),
+            "gap_before": res.get("gap_before"), "gap_after": res.get("gap_after"),
+            "time_s": round(time.perf_counter() - t0, 1)}
+
+
+def benchmark(out, n_runs: int = 8, scenarios: Sequence[str] | None = None, seed: int = 0, jobs: int = 1,
+              log=print) -> dict:
+    """The withheld-effect benchmark: generate sealed scenarios, diagnose each, then score (module doc)."""
+    from .report import write_json
+    from .synth import SCENARIOS, generate
+
+    out = Path(out)
+    names = list(scenarios) if scenarios else list(SCENARIOS)
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(len(names))
+    sealed = out / "sealed"
+    sealed.mkdir(parents=True, exist_ok=True)
+    tasks = []
+    for k, j in enumerate(order):
+        sid = f"S{k:02d}"
+        truth = SCENARIOS[names[j]]
+        folder = out / "campaigns" / sid
+        generate(folder, truth, n_runs=n_runs, seed=seed * 100 + k)
+        (sealed / f"{sid}.json").write_text(json.dumps({"scenario": truth.name, "label": truth.label,
+                                                         "note": truth.note}))
+        tasks.append((sid, str(folder), str(out / "diagnoses" / sid), seed))
+    log(f"generated {len(tasks)} sealed scenarios of {n_runs} runs in {out / 'campaigns'}")
+    t0 = time.perf_counter()
+    if jobs > 1:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        # spawn, not fork: the parent's numba/OpenMP threads must not be forked
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as ex:
+            rows = list(ex.map(_bench_one, tasks))
+    else:
+        rows = []
+        for t in tasks:
+            rows.append(_bench_one(t))
+            log(f"  {t[0]}: {rows[-1]['verdict'].get('status')} {rows[-1]['verdict'].get('effect') or ''} "
+                f"({rows[-1]['time_s']} s)")
+    # scoring: unseal
+    labels = {sid: json.loads((sealed / f"{sid}.json").read_text()) for sid, *_ in tasks}
+    cols = list(EFFECTS) + ["no_significant_gap", "unexplained"]
+    conf = {n: {c: 0 for c in cols} for n in list(EFFECTS) + ["null", "outside"]}
+    per, closed, n_eff, n_ok = [], [], 0, 0
+    null_v, out_v = [], []
+    for r in rows:
+        lab = labels[r["id"]]
+        v = r["verdict"]
+        pred = v.get("effect") if v.get("status") == "identified" else v.get("status")
+        truth = lab["label"] or lab["scenario"]
+        conf[truth][pred] = conf[truth].get(pred, 0) + 1
+        if lab["label"]:
+            n_eff += 1
+            ok = pred == lab["label"]
+            n_ok += ok
+            if v.get("status") == "identified":
+                closed.append(v.get("heldout_gap_closed"))
+        elif lab["scenario"] == "null":
+            null_v.append(v.get("status"))
+        else:
+            out_v.append({"status": v.get("status"), "effect": v.get("effect")})
+        per.append({**r, "scenario": lab["scenario"], "label": lab["label"], "predicted": pred})
+    summary = {
+        "scenarios": len(rows), "runs_per_scenario": n_runs, "seed": seed,
+        "top1_accuracy": round(n_ok / n_eff, 4) if n_eff else None, "effect_scenarios": n_eff,
+        "correct": n_ok, "null_verdict": null_v, "outside_verdict": out_v,
+        "median_heldout_gap_closed_identified": round(float(np.median(closed)), 4) if closed else None,
+        "confusion": conf, "per_scenario": sorted(per, key=lambda r: r["scenario"]),
+        "wall_s": round(time.perf_counter() - t0, 1), "jobs": jobs,
+        "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
+    }
+    write_json(out / "benchmark.json", summary)
+    _bench_md(out / "benchmark.md", summary, cols)
+    return summary
+
+
+def _bench_md(path: Path, s: dict, cols) -> None:
+    L = ["# Withheld-effect benchmark", "",
+         f"{s['scenarios']} scenarios of {s['runs_per_scenario']} runs (seed {s['seed']}), wall {s['wall_s']} s.", "",
+         f"- top-1 accuracy on the effect scenarios: {s['top1_accuracy']} ({s['correct']}/{s['effect_scenarios']})",
+         f"- null scenario verdict: {s['null_verdict']}",
+         f"- outside-vocabulary verdict: {s['outside_verdict']}",
+         f"- median held-out gap closed where identified: {s['median_heldout_gap_closed_identified']}", "",
+         "| scenario | verdict | effect | best-ranked | its held-out gap closed | time [s] |",
+         "|---|---|---|---|---|---|"]
+    for r in s["per_scenario"]:
+        v = r["verdict"]
+        L.append(f"| {r['scenario']} | {v.get('status')} | {v.get('effect') or '-'} | {r['top1']} | "
+                 f"{r['top1_closed']} | {r['time_s']} |")
+    L += ["", "Confusion matrix (rows: truth, columns: verdict):", "",
+          "| truth | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for t, row in s["confusion"].items():
+        if sum(row.values()):
+            L.append(f"| {t} | " + " | ".join(str(row.get(c, 0)) for c in cols) + " |")
+    path.write_text("\n".join(L) + "\n")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command line (module doc)."""
+    ap = argparse.ArgumentParser(prog="python diagnose.py", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--runs", help="campaign folder (data.md §1)")
+    ap.add_argument("--base-effects", default="", help="effects the base model has, comma-separated ('' = none)")
+    ap.add_argument("--candidates", default=None, help="effects to try (default: every effect not in the base)")
+    ap.add_argument("--out", required=True, help="output folder")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--benchmark", action="store_true", help="run the withheld-effect benchmark into --out")
+    ap.add_argument("--bench-runs", type=int, default=8, help="runs per benchmark scenario")
+    ap.add_argument("--scenarios", default=None, help="benchmark scenarios (default: all)")
+    ap.add_argument("--jobs", type=int, default=1, help="benchmark scenarios diagnosed in parallel")
+    a = ap.parse_args(argv)
+    try:
+        if a.benchmark:
+            s = benchmark(a.out, a.bench_runs, a.scenarios.split(",") if a.scenarios else None, a.seed, a.jobs)
+            print(json.dumps({k: s[k] for k in ("top1_accuracy", "null_verdict", "outside_verdict",
+                                                 "median_heldout_gap_closed_identified", "wall_s")}))
+            return 0
+        if not a.runs:
+            ap.error("--runs DIR is required (or --benchmark)")
+        base = parse_effects(a.base_effects, "--base-effects")
+        cands = None if a.candidates is None else sorted(parse_effects(a.candidates, "--candidates"),
+                                                         key=EFFECTS.index)
+        if cands is not None and set(cands) & base:
+            raise ValueError(f"--candidates {sorted(set(cands) & base)} already in --base-effects")
+        cmd = "python diagnose.py " + " ".join(sys.argv[1:] if argv is None else argv)
+        res = diagnose_folder(a.runs, a.out, base, cands, a.seed, command=cmd)
+    except (RecordedRunError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if "verdict" not in res and not any("folder" in v for v in res.get("presets", {}).values()):
+        print("error: nothing could be diagnosed", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
