@@ -281,7 +281,11 @@ class Diagnosis:
 
     # ------------------------------------------------------------- candidates
     def _archive(self, cands, thetas, phis):
-        """Profiled shooting losses ``L[j, r]`` and nuisances of design points ``thetas`` (one row per point)."""
+        """Per-run gaps ``G[j, r]`` (profiled shooting loss + weighted whole-run EN losses) of design points.
+
+        Returns ``(G, S, nuisance)``, one row per point of ``thetas``; the whole runs use the
+        re-optimised nuisance of the shooting profile.
+        """
         D = self.datas
         models, dd, ph, mm, own = [], [], [], [], []
         for j, th in enumerate(thetas):
@@ -294,12 +298,16 @@ class Diagnosis:
                 mm.append(mmax)
                 own.append((j, i))
         L, newphi = nuisance.profile_losses(dd, models, np.array(ph), mm, horizon=self.opt.horizon)
-        out = np.zeros((len(thetas), self.n))
+        en_o, en_c, _, _ = _whole(dd, models, newphi, mm, [self.ctrls[i] for _, i in own])
+        S = np.zeros((len(thetas), self.n))
+        G = np.zeros((len(thetas), self.n))
         nphi = np.zeros((len(thetas), self.n, 2))
-        for (j, i), v, p in zip(own, L, newphi):
-            out[j, i] = v
+        for k, ((j, i), v, p) in enumerate(zip(own, L, newphi)):
+            S[j, i] = v
             nphi[j, i] = p
-        return out, nphi
+            G[j, i] = (v + self.w_open[i] * en_terms(en_o[k])
+                       + (self.w_closed[i] * en_terms(en_c[k]) if en_c[k] is not None else 0.0))
+        return G, S, nphi
 
     def _split_thetas(self, cands, theta):
         out, k = [], 0
@@ -323,12 +331,12 @@ class Diagnosis:
         m0 = _model(self.base, cands, split(thetas[0]), self.m_vehicle)
         phi0, _ = nuisance.fit(D, m0, mu_max=_mumax(cands, split(thetas[0]), 1)[0], iters=3, horizon=opt.horizon,
                                init=self.phi_base, step0=0.15)
-        L1, _ = self._archive(cands, [split(t) for t in thetas], phi0)
+        L1, _, _ = self._archive(cands, [split(t) for t in thetas], phi0)
         jb = int(np.argmin(L1.sum(axis=1)))
         mb = _model(self.base, cands, split(thetas[jb]), self.m_vehicle)
         phi1, _ = nuisance.fit(D, mb, mu_max=_mumax(cands, split(thetas[jb]), 1)[0], iters=3, horizon=opt.horizon,
                                init=phi0, step0=0.1)
-        L, PH = self._archive(cands, [split(t) for t in thetas], phi1)
+        L, LS, PH = self._archive(cands, [split(t) for t in thetas], phi1)
         # folds: choose on the training runs
         folds = _folds(self.n, opt.folds, opt.seed)
         K = int(folds.max()) + 1
@@ -342,9 +350,10 @@ class Diagnosis:
             chosen.append((j, th))
         extra = [th for j, th in chosen if not any(np.allclose(th, t) for t in thetas)]
         if extra:
-            Lx, PHx = self._archive(cands, [split(t) for t in extra], phi1)
+            Lx, LSx, PHx = self._archive(cands, [split(t) for t in extra], phi1)
             thetas = np.concatenate([thetas, np.array(extra)])
             L = np.concatenate([L, Lx])
+            LS = np.concatenate([LS, LSx])
             PH = np.concatenate([PH, PHx])
         held_theta = np.zeros((self.n, dim))
         held_j = np.zeros(self.n, dtype=int)
@@ -355,7 +364,7 @@ class Diagnosis:
             held_j[folds == f] = j
             held_theta[folds == f] = thetas[j]
             fold_params.append(thetas[j].tolist())
-        S_held = L[held_j, np.arange(self.n)]
+        S_held = LS[held_j, np.arange(self.n)]
         phi_held = PH[held_j, np.arange(self.n)]
         models = [_model(self.base, cands, split(held_theta[i]), self.m_vehicle) for i in range(self.n)]
         mm = [_mumax(cands, split(held_theta[i]), 1)[0] for i in range(self.n)]

@@ -1,0 +1,137 @@
+"""The sim-to-real diagnosis on tiny synthetic campaigns generated here (docs/diagnosis.md).
+
+Campaigns of 4 short runs (2 dry at 80-100 km/h with the condition known,
+2 wet at 40-50 km/h with the adhesion unknown), two candidates, a light
+design: each diagnosis takes a few seconds.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from diagnosis.cli import diagnose_folder
+from diagnosis.core import Diagnosis, Options
+from diagnosis.engine import Job, Model, RunData, shoot
+from diagnosis.nuisance import contamination
+from diagnosis.synth import generate
+from envs.recorded import read_campaign
+
+SMALL = dict(n_runs=4, wet_share=0.5, wet_v0=(40.0, 50.0), dry_v0=(80.0, 100.0))
+CANDS = ["pad_friction", "sensor"]
+
+
+def opts(**kw) -> Options:
+    return Options(folds=4, n_boot=400, replicates=1, design_n=(1, 4, 6, 6), **kw)
+
+
+@pytest.fixture(scope="module")
+def camps(tmp_path_factory):
+    root = tmp_path_factory.mktemp("camps")
+    out = {}
+    for name in ("null", "pad_friction"):
+        generate(root / name, name, seed=3, **SMALL)
+        out[name] = root / name
+    return out
+
+
+@pytest.fixture(scope="module")
+def null_diag(camps):
+    runs, bad = read_campaign(camps["null"])
+    assert not bad
+    d = Diagnosis(runs, (), CANDS, opts())
+    return d, d.run()
+
+
+@pytest.fixture(scope="module")
+def pad_diag(camps):
+    runs, _ = read_campaign(camps["pad_friction"])
+    d = Diagnosis(runs, (), CANDS, opts())
+    return d, d.run()
+
+
+def test_shooting_restart_reproduces_a_run_of_the_same_model(camps):
+    """Restarting from the recorded state keeps a correct model within the measurement noise."""
+    runs, _ = read_campaign(camps["null"])
+    d = RunData(runs[-1])  # a dry run: known condition, no slide
+    pred = shoot([Job(d, Model(frozenset(), {}).config(d.run), contamination(d, (0.3, 0.3)))])[0]
+    err = (pred["v"] - d.v[pred["idx"]]) * 3.6
+    assert np.sqrt(np.mean(err ** 2)) < 0.4  # radar noise is 0.2 km/h
+
+
+def test_null_campaign_validates_and_has_no_significant_gap(null_diag):
+    d, res = null_diag
+    assert res["verdict"]["status"] == "no_significant_gap", res["verdict"]
+    assert res["gap_before"]["distance_error_pct"] < 5.0
+    dry = [r for r in res["per_run"] if r["condition"] == "dry"]
+    assert all(r["en_closed"]["validated"] for r in dry)
+    for k in ("runs", "base_effects", "gap_before", "where", "ranking", "verdict", "gap_after"):
+        assert k in res
+
+
+def test_injected_effect_is_identified_and_heldout_gap_shrinks(pad_diag):
+    d, res = pad_diag
+    v = res["verdict"]
+    assert v["status"] == "identified" and v["effect"] == "pad_friction", v
+    assert res["ranking"][0]["effect"] == "pad_friction"
+    assert res["ranking"][0]["ci90"][0] > 0
+    held = d.fits["pad_friction"]["G"]
+    assert held.sum() < d.G_base.sum()
+    assert res["gap_after"]["distance_error_pct"] < res["gap_before"]["distance_error_pct"]
+    lo, hi = d.cands[0].lo, d.cands[0].hi  # fitted parameters stay inside the physical box
+    assert all(lo[k] <= x <= hi[k] for k, x in enumerate(d.fits["pad_friction"]["theta_all"]))
+
+
+def test_where_ranks_cells_and_conditioning_is_reported(pad_diag):
+    _, res = pad_diag
+    shares = [c["share"] for c in res["where"]]
+    assert shares == sorted(shares, reverse=True) and 0 < sum(shares) <= 1.0 + 1e-9
+    assert {"signal", "axle", "speed_band", "phase", "share"} <= set(res["where"][0])
+    for r in res["per_run"]:
+        c = r["conditioning"]
+        assert c["open_loop_spread_pct"] >= 0 and 0 <= c["w_open"] <= 1
+
+
+def test_bad_file_and_mixed_presets(camps, tmp_path):
+    """A broken file is named and left out; a second preset is diagnosed apart (here refused: one run)."""
+    camp = tmp_path / "camp"
+    shutil.copytree(camps["null"], camp)
+    bad = camp / "broken.csv"
+    shutil.copy(camp / "run00.csv", bad)
+    shutil.copy(camp / "run00.json", camp / "broken.json")
+    lines = bad.read_text().splitlines()
+    lines[5] = ",".join(["nan"] + lines[5].split(",")[1:])
+    bad.write_text("\n".join(lines) + "\n")
+    side = json.loads((camp / "run01.json").read_text())
+    side["vehicle"] = "emu_trailer"
+    for f in ("csv", "json"):
+        shutil.copy(camp / f"run01.{f}", camp / f"other.{f}")
+    (camp / "other.json").write_text(json.dumps(side))
+    out = tmp_path / "out"
+    top = diagnose_folder(camp, out, (), ["sensor"], options=opts(), log=lambda m: None)
+    assert top["mixed_presets"] is True
+    assert any("broken.csv" in r["file"] and "NaN" in r["error"] for r in top["refused"])
+    assert "error" in top["presets"]["emu_trailer"]
+    coach = top["presets"]["coach"]
+    assert coach["runs"] == 4 and coach["verdict"]["status"] in ("no_significant_gap", "unexplained", "identified")
+    sub = json.loads((out / "coach" / "diagnosis.json").read_text())
+    assert any("broken.csv" in r["file"] for r in sub["refused"])
+    assert (out / "coach" / "report.md").exists() and (out / "coach" / "heatmap.png").exists()
+
+
+def test_fitted_configuration_is_accepted_by_replay(pad_diag, camps, tmp_path):
+    from diagnosis.report import write_all
+    from envs.replay import main as replay_main
+
+    d, res = pad_diag
+    write_all(d, res, tmp_path, [])
+    cfg = json.loads((tmp_path / "fitted_config.json").read_text())
+    assert "pad_friction" in cfg["effects"]
+    run = sorted(Path(camps["pad_friction"]).glob("*.csv"))[-1]
+    rc = replay_main([str(run), "--effects", ",".join(cfg["effects"]),
+                      "--effect-params", str(tmp_path / "fitted_effect_params.json"), "--json"])
+    assert rc == 0
