@@ -1,6 +1,8 @@
 # Hyperparameters for agents/train.py, keyed by env id; `default:` fills what an id leaves out.
 # Per algorithm: `policy`, `n_envs`, `n_timesteps` (used when --timesteps is not given),
 # `normalize` (VecNormalize of observations; its statistics are saved next to the model),
+# `prior_level`/`prior_logit` (start the policy biased to one level, +3: plain braking; see
+# agents.train.set_action_prior),
 # `env_kwargs` (passed to the env: conditions, obs_mode, history, reward, ...) and the
 # keyword arguments of the SB3 algorithm (`policy_kwargs` may name `net_arch`).
 default:
@@ -10,6 +12,8 @@ default:
     n_timesteps: 2000000
     normalize: true
     env_kwargs: {history: 2}
+    prior_level: 3
+    prior_logit: 3.0
     n_steps: 256
     batch_size: 4096
     n_epochs: 10
@@ -25,6 +29,7 @@ default:
     n_timesteps: 500000
     normalize: true
     env_kwargs: {history: 2}
+    prior_level: 3
     learning_rate: 3.0e-4
     buffer_size: 1000000
     batch_size: 256

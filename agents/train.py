@@ -32,7 +32,7 @@ import yaml
 
 HYPERPARAMS = Path(__file__).with_name("hyperparams.yaml")
 ALGOS = ("ppo", "sac")
-_OWN_KEYS = ("policy", "n_envs", "n_timesteps", "normalize", "env_kwargs")
+_OWN_KEYS = ("policy", "n_envs", "n_timesteps", "normalize", "env_kwargs", "prior_level", "prior_logit")
 
 
 def _merge(base: dict, over: dict) -> dict:
@@ -68,6 +68,32 @@ def make_vec_env(env_id: str, algo: str, n_envs: int, seed: int, env_kwargs: dic
     return venv
 
 
+def set_action_prior(model, level: int, logit: float = 3.0) -> None:
+    """Bias a fresh policy towards one level on every axle (e.g. +3: start from a plain braking, no WSP).
+
+    PPO (MultiDiscrete): ``logit`` is added to that level's logit of every
+    axle (3.0 makes it about 77 % likely among 7).  SAC (continuous): the
+    actor's mean starts at the centre of that level's bin.  Exploration then
+    starts from a braking that only vents where the wheels slide, instead of
+    from uniformly random levels (which vent or hold most of the time).
+    """
+    import numpy as np
+    import torch
+
+    idx = int(level) + 3
+    if not 0 <= idx <= 6:
+        raise ValueError(f"prior_level={level}: expected a level in -3..3")
+    with torch.no_grad():
+        if hasattr(model.policy, "action_net"):  # PPO
+            bias = model.policy.action_net.bias
+            n_axles = bias.shape[0] // 7
+            for i in range(n_axles):
+                bias[7 * i + idx] += float(logit)
+        else:  # SAC: mean action u = tanh(mu); the bin centre of the level, kept inside (-1, 1)
+            u = float(np.clip(idx / 3.0 - 1.0, -0.95, 0.95))
+            model.actor.mu.bias.fill_(float(np.arctanh(u)))
+
+
 def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None = None, n_envs: int | None = None,
           seed: int = 0, out: str | Path = "runs", hyperparams: str | Path | None = None, verbose: int = 0,
           argv: Sequence[str] | None = None, torch_threads: int = 1) -> Path:
@@ -88,6 +114,8 @@ def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None
     venv = make_vec_env(env_id, algo, hp["n_envs"], seed, hp.get("env_kwargs") or {}, bool(hp.get("normalize")))
     cls = {"ppo": PPO, "sac": SAC}[algo]
     model = cls(hp.get("policy", "MlpPolicy"), venv, seed=seed, verbose=verbose, device="cpu", **algo_kwargs)
+    if hp.get("prior_level") is not None:
+        set_action_prior(model, hp["prior_level"], float(hp.get("prior_logit", 3.0)))
     stamp = time.strftime("%Y%m%d-%H%M%S")
     run_dir = Path(out) / f"{env_id.replace('/', '_')}_{algo}_{seed}_{stamp}"
     run_dir.mkdir(parents=True, exist_ok=False)

@@ -112,3 +112,18 @@ def test_default_hyperparams_cover_every_registered_id():
             assert hp["policy"] == "MlpPolicy" and hp["n_envs"] >= 1 and hp["n_timesteps"] > 0
     with pytest.raises(ValueError, match="algo"):
         load_hyperparams("wsp/Coach-v0", "dqn")
+
+
+def test_action_prior_starts_from_plain_braking():
+    from stable_baselines3 import PPO
+
+    from agents.train import set_action_prior
+
+    venv = Sb3VecEnv(num_envs=4)
+    obs = venv.reset()
+    model = PPO("MlpPolicy", venv, n_steps=16, batch_size=64, device="cpu", seed=0)
+    set_action_prior(model, 3)
+    acts = np.concatenate([model.predict(obs)[0] for _ in range(40)])
+    assert (acts == 6).mean() > 0.6
+    with pytest.raises(ValueError, match="prior_level"):
+        set_action_prior(model, 5)
