@@ -1,0 +1,1 @@
+"""Training helpers, policy networks and export for learned WSP controllers."""

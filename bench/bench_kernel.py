@@ -2,8 +2,9 @@
 
 One env-step = one 100 ms ECU cycle of one vehicle (100 physics steps of 1 ms),
 base model with ``adhesion_recovery`` on, coach on ``low`` with smooth noise,
-no WSP; then the same with every effect of model.md §9 on.  Gymnasium's ``CartPole-v1`` ``step()`` time is printed alongside so
-that the figures can be compared as ratios on a noisy machine.
+no WSP; then the same with every effect of model.md §9 on.  Gymnasium's
+``CartPole-v1`` ``step()`` time is printed alongside so that the figures can
+be compared as ratios on a noisy machine.
 
     python bench/bench_kernel.py [--cycles 40] [--sizes 1,64,4096]
 """

@@ -1,0 +1,1 @@
+"""Tests: physics against closed forms, envs, baselines, suite, diagnosis."""
