@@ -246,10 +246,10 @@ class Diagnosis:
                 seeds.append(seed)
         sims = [None] * len(owner)
         if jobs_o:
-            for (k, _), s in zip(jobs_o, replay_open([j for _, j in jobs_o])):
+            for (k, _), s in zip(jobs_o, replay_open([j for _, j in jobs_o], trace=True)):
                 sims[k] = s
         for name, lst in jobs_c.items():
-            for (k, _), s in zip(lst, replay_closed([j for _, j in lst], name)):
+            for (k, _), s in zip(lst, replay_closed([j for _, j in lst], name, trace=True)):
                 sims[k] = s
         rng = np.random.default_rng(opt.seed + 99)
         for k, s in enumerate(sims):
@@ -280,7 +280,7 @@ class Diagnosis:
         _log(opt, f"noise floor: {self.timing['floor_s']:.1f} s")
 
     # ------------------------------------------------------------- candidates
-    def _archive(self, cands, thetas, phis):
+    def _archive(self, cands, thetas, phis, whole: bool = True):
         """Per-run gaps ``G[j, r]`` (profiled shooting loss + weighted whole-run EN losses) of design points.
 
         Returns ``(G, S, nuisance)``, one row per point of ``thetas``; the whole runs use the
@@ -298,15 +298,16 @@ class Diagnosis:
                 mm.append(mmax)
                 own.append((j, i))
         L, newphi = nuisance.profile_losses(dd, models, np.array(ph), mm, horizon=self.opt.horizon)
-        en_o, en_c, _, _ = _whole(dd, models, newphi, mm, [self.ctrls[i] for _, i in own])
+        if whole:
+            en_o, en_c, _, _ = _whole(dd, models, newphi, mm, [self.ctrls[i] for _, i in own])
         S = np.zeros((len(thetas), self.n))
         G = np.zeros((len(thetas), self.n))
         nphi = np.zeros((len(thetas), self.n, 2))
         for k, ((j, i), v, p) in enumerate(zip(own, L, newphi)):
             S[j, i] = v
             nphi[j, i] = p
-            G[j, i] = (v + self.w_open[i] * en_terms(en_o[k])
-                       + (self.w_closed[i] * en_terms(en_c[k]) if en_c[k] is not None else 0.0))
+            G[j, i] = v if not whole else (v + self.w_open[i] * en_terms(en_o[k])
+                                           + (self.w_closed[i] * en_terms(en_c[k]) if en_c[k] is not None else 0.0))
         return G, S, nphi
 
     def _split_thetas(self, cands, theta):
@@ -331,7 +332,7 @@ class Diagnosis:
         m0 = _model(self.base, cands, split(thetas[0]), self.m_vehicle)
         phi0, _ = nuisance.fit(D, m0, mu_max=_mumax(cands, split(thetas[0]), 1)[0], iters=3, horizon=opt.horizon,
                                init=self.phi_base, step0=0.15)
-        L1, _, _ = self._archive(cands, [split(t) for t in thetas], phi0)
+        L1, _, _ = self._archive(cands, [split(t) for t in thetas], phi0, whole=False)
         jb = int(np.argmin(L1.sum(axis=1)))
         mb = _model(self.base, cands, split(thetas[jb]), self.m_vehicle)
         phi1, _ = nuisance.fit(D, mb, mu_max=_mumax(cands, split(thetas[jb]), 1)[0], iters=3, horizon=opt.horizon,

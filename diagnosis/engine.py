@@ -188,12 +188,16 @@ def _max_time(d: RunData) -> float:
     return min(400.0, 1.6 * float(d.run.t[-1]) + 20.0)
 
 
-def replay_open(jobs: Sequence[Job]) -> list[RecordedRun]:
-    """Whole-run open-loop replays of the recorded cmd, one :class:`RecordedRun` per job (sensor rate)."""
+def replay_open(jobs: Sequence[Job], trace: bool = False) -> list[RecordedRun]:
+    """Whole-run open-loop replays of the recorded cmd, one :class:`RecordedRun` per job.
+
+    Cycle-rate rows (10 Hz) unless ``trace`` (sensor rate): the EN metrics need no more, and
+    the sensor-rate trace costs a Python loop per sample.
+    """
     out: list[RecordedRun | None] = [None] * len(jobs)
     for bidx in _batches(jobs):
         bj = [jobs[i] for i in bidx]
-        plant = Plant.build([j.data.spec(j.cont) for j in bj], [j.cfg for j in bj], trace=True)
+        plant = Plant.build([j.data.spec(j.cont) for j in bj], [j.cfg for j in bj], trace=trace)
         T_max = max(_max_time(j.data) for j in bj)
         C = int(np.ceil(T_max / plant.T_c)) + 1
         lv = np.stack([cmd_schedule(j.data.run, plant.T_c, C) for j in bj])
@@ -206,14 +210,17 @@ def replay_open(jobs: Sequence[Job]) -> list[RecordedRun]:
     return out
 
 
-def replay_closed(jobs: Sequence[Job], controller: str) -> list[RecordedRun]:
-    """Whole-run closed-loop runs with the controller model ``controller`` (a registry name)."""
+def replay_closed(jobs: Sequence[Job], controller: str, trace: bool = False) -> list[RecordedRun]:
+    """Whole-run closed-loop runs with the controller model ``controller`` (a registry name).
+
+    Rows as :func:`replay_open`.
+    """
     from baselines.registry import CONTROLLERS
 
     out: list[RecordedRun | None] = [None] * len(jobs)
     for bidx in _batches(jobs):
         bj = [jobs[i] for i in bidx]
-        plant = Plant.build([j.data.spec(j.cont) for j in bj], [j.cfg for j in bj], trace=True)
+        plant = Plant.build([j.data.spec(j.cont) for j in bj], [j.cfg for j in bj], trace=trace)
         T_max = max(_max_time(j.data) for j in bj)
         ctrl = CONTROLLERS[controller]()
         for k, tr in enumerate(run_plant(plant, controller_levels(ctrl), max_time_s=T_max)):

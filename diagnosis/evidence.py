@@ -19,11 +19,13 @@
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 from envs.metrics import slide_pct
 from envs.params import KMH
-from envs.validation import validate
+from envs.validation import DRY_LIMIT_PCT, distance_error_pct, theoretical_distance, validate
 
 from .engine import RunData
 
@@ -135,9 +137,23 @@ def cell_contributions(d: RunData, pred: dict) -> dict:
     return out
 
 
+@lru_cache(maxsize=4096)
+def _theory(veh, mode: str, v0_kmh: float, grad: float) -> float:
+    return theoretical_distance(veh, mode, v0_kmh, grad)
+
+
 def en_summary(real, sim) -> dict:
-    """The EN 15595 validation metrics of ``sim`` against ``real`` (suite.md §4) that the diagnosis keeps."""
-    m = validate(real, sim)
+    """The EN 15595 validation metrics of ``sim`` against ``real`` (suite.md §4) that the diagnosis keeps.
+
+    The dry-rail check (seed 000 §5.1.1) is that of :func:`envs.validation.validate` with the
+    theoretical distance of each test computed once.
+    """
+    m = validate(real, sim, dry=False)
+    meta = real.meta
+    if meta.condition == "dry" and meta.kind == "stop":
+        s_th = _theory(meta.vehicle_params(), meta.brake_mode, float(meta.v0_kmh), float(meta.gradient_permille))
+        dry_ok = distance_error_pct(s_th, m["distance_sim_m"]) < DRY_LIMIT_PCT
+        m["validated"] = bool(m["validated"] and dry_ok)
     as_err = [e for e in m["as_error_checked_pct"] if e is not None]
     return {"distance_error_pct": float(m["distance_error_pct"]),
             "speed_error_max_kmh": float(m["speed_error_max_kmh"]),
