@@ -106,8 +106,8 @@ def ranking() -> dict:
         out[c.name] = {
             "return": float(o["return"].mean()),
             "distance_m": float(o["distance_m"].mean()),
-            "lock_s": float(-o["parts"]["lock"].sum() / w["lock"]),
-            "over": float(-o["parts"]["slide"].sum() / w["slide"] / axle_time),
+            "lock_s": float(-o["parts"]["lock"].sum() / w["lock"]) + 0.0,  # + 0.0: no "-0.00"
+            "over": float(-o["parts"]["slide"].sum() / w["slide"] / axle_time) + 0.0,
             "air": float(-o["parts"]["air"].mean() / w["air"]),
         }
     return out
