@@ -28,7 +28,9 @@ Steps (docs/diagnosis.md gives the reasons):
    are fitted as a pair.
 5. *Verdict*: ``no_significant_gap`` when the base model's gap is within the
    noise (the bootstrap interval of ``sum(G_base - floor) / sum(floor)``
-   reaches below :data:`Options.gap_rel_min`); ``identified`` when the best
+   reaches below :data:`Options.gap_rel_min`) and no candidate's held-out gain
+   ``sum(G_base - G_c) / sum(floor)`` has its interval above it either;
+   ``identified`` when the best
    effect (or pair) closes at least ``Options.identify_min`` of the held-out
    gap with an interval above zero; else ``unexplained``.
 """
@@ -419,7 +421,15 @@ class Diagnosis:
             closure[c.effect] = (1.0 - ratio, [1.0 - ci[1], 1.0 - ci[0]])
         ranked = sorted(closure, key=lambda e: -closure[e][0] if np.isfinite(closure[e][0]) else 1e9)
         pair = None
-        significant = bool(np.isfinite(excess_ci[0]) and excess_ci[0] >= opt.gap_rel_min)
+        # the gap is significant when the base model's excess over its floor is, or when a candidate
+        # removes a significant part of it on held-out runs (both relative to the summed floor)
+        self.gain = {}
+        for e in ranked:
+            g, gci = _boot_ratio(self.G_base - self.fits[e]["G"], self.floor, opt.n_boot, opt.seed + 5)
+            self.gain[e] = (g, gci)
+        best_gain = max((self.gain[e][1][0] for e in ranked), default=-np.inf)
+        significant = bool((np.isfinite(excess_ci[0]) and excess_ci[0] >= opt.gap_rel_min)
+                           or best_gain >= opt.gap_rel_min)
         if (opt.pairs and significant and len(ranked) >= 2 and closure[ranked[0]][0] < opt.identify_min):
             pair = self._pair(ranked[0], ranked[1])
             ratio, ci = _boot_ratio(pair["G"] - self.floor, self.G_base - self.floor, opt.n_boot, opt.seed + 77)
@@ -485,7 +495,8 @@ class Diagnosis:
         if not self.significant:
             return {"status": "no_significant_gap", "effect": None,
                     "reason": f"base-model gap {self.excess:.3f} of the noise floor (90 % CI "
-                              f"{self.excess_ci[0]:.3f}..{self.excess_ci[1]:.3f}) < {opt.gap_rel_min}"}
+                              f"{self.excess_ci[0]:.3f}..{self.excess_ci[1]:.3f}) and no candidate's held-out "
+                              f"gain reaches {opt.gap_rel_min} of it"}
         if best is not None:
             names = [c.effect for c in best["cands"]]
             clo, ci = best.get("closure") or self.closure[names[0]]
@@ -544,6 +555,9 @@ class Diagnosis:
             "ranking": ranking, "verdict": v, "gap_after": after,
             "gap_relative_to_noise": {"value": round(float(self.excess), 4),
                                       "ci90": [round(float(x), 4) for x in self.excess_ci]},
+            "heldout_gain_relative_to_noise": {
+                e: {"value": round(float(g), 4), "ci90": [round(float(x), 4) for x in ci]}
+                for e, (g, ci) in self.gain.items()},
             "pair": None if self.pair is None else {
                 "effects": [c.effect for c in self.pair["cands"]],
                 "heldout_gap_closed": round(float(self.pair["closure"][0]), 4),
