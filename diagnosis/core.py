@@ -32,7 +32,10 @@ Steps (docs/diagnosis.md gives the reasons):
    ``sum(G_base - G_c) / sum(floor)`` has its interval above it either;
    ``identified`` when the best
    effect (or pair) closes at least ``Options.identify_min`` of the held-out
-   gap with an interval above zero; else ``unexplained``.
+   gap with an interval above zero, and leaves no evidence group (shooting
+   vehicle speed, axle speeds, pressures, whole-run metrics) that holds at
+   least ``Options.group_share`` of the gap less than ``Options.group_closed_min``
+   closed; else ``unexplained``.
 """
 
 from __future__ import annotations
@@ -55,6 +58,7 @@ from .evidence import (
     en_summary,
     en_terms,
     noise_levels,
+    shoot_parts,
 )
 from .nuisance import contamination, known
 
@@ -72,7 +76,12 @@ class Options:
     identify_min: float = 0.5  # an effect "closes most of the gap"
     gap_rel_min: float = 0.15  # the base gap is within the noise when its interval reaches below this
     pairs: bool = True
+    group_share: float = 0.2  # an evidence group holding this share of the gap ...
+    group_closed_min: float = 0.25  # ... must be closed at least this far by an identified effect
     log: object = None  # callable(str) for progress
+
+
+GROUP_NAMES = {"v": "vehicle-speed", "w": "axle-speed", "p": "pressure", "whole": "whole-run"}
 
 
 def _log(opt: Options, msg: str) -> None:
@@ -221,6 +230,7 @@ class Diagnosis:
                       horizon=opt.horizon)
         self.cells = {}
         self.base_preds = preds
+        self.parts_base = self._parts(preds, self.G_base - self.S_base)
         for d, p in zip(D, preds):
             for k, v in cell_contributions(d, p).items():
                 self.cells[k] = self.cells.get(k, 0.0) + v
@@ -264,6 +274,7 @@ class Diagnosis:
         from .evidence import shoot_loss
 
         S = np.array([shoot_loss(rd, p) for rd, p in zip(RD, preds)])
+        rep_parts = [shoot_parts(rd, p) for rd, p in zip(RD, preds)]
         # contamination of the original run (same distance profile) for the whole-run terms
         jobs = [Job(rd, base.config(rd.run), contamination(D[i], phis[k]))
                 for k, (rd, i) in enumerate(zip(RD, owner))]
@@ -278,8 +289,33 @@ class Diagnosis:
         G = S + self.w_open[own] * Ow + self.w_closed[own] * Cw
         self.floor = np.array([G[own == i].mean() for i in range(self.n)])
         self.floor_S = np.array([S[own == i].mean() for i in range(self.n)])
+        self.parts_floor = {}
+        for g in self.parts_base:
+            if g == "whole":
+                vals = G - S
+            else:
+                vals = np.array([rp.get(g, 0.0) for rp in rep_parts])
+            self.parts_floor[g] = np.array([vals[own == i].mean() for i in range(self.n)])
         self.timing["floor_s"] = time.perf_counter() - t0
         _log(opt, f"noise floor: {self.timing['floor_s']:.1f} s")
+
+    def _parts(self, preds, whole) -> dict:
+        """Per-run gap by evidence group: shooting ``v``, ``w``, ``p`` and the weighted whole-run terms."""
+        rows = [shoot_parts(d, p) for d, p in zip(self.datas, preds)]
+        out = {g: np.array([r.get(g, 0.0) for r in rows]) for g in ("v", "w", "p") if any(g in r for r in rows)}
+        out["whole"] = np.asarray(whole, float)
+        return out
+
+    def group_closure(self, parts: dict) -> dict:
+        """Per evidence group: its share of the base gap and the fraction of it that ``parts`` closes."""
+        gaps = {g: float(np.sum(self.parts_base[g] - self.parts_floor[g])) for g in self.parts_base}
+        tot = sum(max(v, 0.0) for v in gaps.values())
+        out = {}
+        for g, gap in gaps.items():
+            share = max(gap, 0.0) / tot if tot > 0 else 0.0
+            clo = 1.0 - float(np.sum(parts[g] - self.parts_floor[g])) / gap if gap > 0 else float("nan")
+            out[g] = {"share": round(share, 4), "closed": round(clo, 4) if np.isfinite(clo) else None}
+        return out
 
     # ------------------------------------------------------------- candidates
     def _archive(self, cands, thetas, phis, whole: bool = True):
@@ -373,9 +409,13 @@ class Diagnosis:
         mm = [_mumax(cands, split(held_theta[i]), 1)[0] for i in range(self.n)]
         en_o, en_c, so, sc = _whole(D, models, phi_held, mm, self.ctrls, keep=True)
         ev = Evaluation(S_held, phi_held, en_o, en_c, so, sc)
+        preds = shoot([Job(d, models[i].config(d.run), contamination(d, phi_held[i], mm[i])) for i, d in enumerate(D)],
+                      horizon=opt.horizon)
+        G_held = ev.G(self.w_open, self.w_closed)
+        parts = self._parts(preds, G_held - S_held)
         j_all = int(np.argmin(L.sum(axis=1)))
         res = {"cands": cands, "theta_all": thetas[j_all], "phi_all": PH[j_all], "eval": ev,
-               "G": ev.G(self.w_open, self.w_closed), "archive": (thetas, L), "folds": folds,
+               "G": G_held, "parts": parts, "archive": (thetas, L), "folds": folds,
                "fold_params": fold_params, "time_s": time.perf_counter() - t0}
         _log(opt, f"  {'+'.join(c.effect for c in cands)}: {res['time_s']:.1f} s")
         return res
@@ -500,12 +540,22 @@ class Diagnosis:
         if best is not None:
             names = [c.effect for c in best["cands"]]
             clo, ci = best.get("closure") or self.closure[names[0]]
-            if clo >= opt.identify_min and ci[0] > 0:
+            groups = self.group_closure(best["parts"])
+            left = [g for g, v in groups.items() if v["share"] >= opt.group_share and (v["closed"] or 0.0)
+                    < opt.group_closed_min]
+            if clo >= opt.identify_min and ci[0] > 0 and not left:
                 out = {"status": "identified", "effect": names[0], "heldout_gap_closed": round(clo, 4),
-                       "ci90": [round(x, 4) for x in ci]}
+                       "ci90": [round(x, 4) for x in ci], "by_evidence": groups}
                 if len(names) > 1:
                     out["effects"] = names
                 return out
+            if clo >= opt.identify_min and ci[0] > 0:
+                w = self.where(3)
+                return {"status": "unexplained", "effect": None, "partial": names,
+                        "reason": f"{'+'.join(names)} closes {clo:.2f} of the held-out gap but leaves the "
+                                  f"{', '.join(GROUP_NAMES[g] for g in left)} gap open", "by_evidence": groups,
+                        "where": ", ".join(f"{c['signal']} {c['phase']} {c['speed_band']} km/h ({c['share']:.0%})"
+                                           for c in w)}
         w = self.where(3)
         desc = ", ".join(f"{c['signal']} {c['phase']} {c['speed_band']} km/h ({c['share']:.0%})" for c in w)
         e0 = self.ranked[0] if self.ranked else None

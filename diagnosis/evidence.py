@@ -64,6 +64,12 @@ def shoot_loss(d: RunData, pred: dict) -> float:
     return float(sum(rho(e).mean() for e in r.values()))
 
 
+def shoot_parts(d: RunData, pred: dict) -> dict:
+    """The shooting loss of one run split by signal group (``v``, ``w`` axle speeds, ``p`` pressures)."""
+    r = residuals(d, pred)
+    return {k: float(rho(e).mean()) if e.size else 0.0 for k, e in r.items()}
+
+
 def noise_levels(d: RunData) -> dict:
     """Measurement-noise std of the recorded signals [m/s, Pa] from robust second differences."""
     def sd(x):
