@@ -34,7 +34,6 @@ from .layout import (
     OA_WDON,
     P_PMAX,
     SA_LEVEL,
-    SA_MUC,
     SA_OM,
     SA_P,
     SA_PHASE,
@@ -42,7 +41,6 @@ from .layout import (
     SV_STEP,
     SV_V,
     SV_X,
-    pack_vehicle,
 )
 from .observation import bounds, obs_size, write_obs
 from .params import KMH, ModelConfig
@@ -117,17 +115,9 @@ class EpisodeBatch:
         """Write run ``run`` with model ``cfg`` into row ``k`` (takes effect at the row's reset)."""
         if self.effects is not None:
             cfg = replace(cfg, effects=self.effects)
-        if cfg.vehicle.n_axles != self.n_axles or cfg.time != self.plant.configs[k].time:
-            raise ValueError("a row's run must keep the batch's axle count and time steps")
-        p = self.plant
-        P, AX, SEG, FOU = pack_vehicle(cfg, run.v0_kmh, run.mode, run.gradient_permille, run.contamination(),
-                                       run.drag_s if run.kind == "drag" else None)
-        if run.kind not in ("stop", "drag"):
-            raise ValueError(f"run kind {run.kind!r}: expected 'stop' or 'drag'")
-        p.P[k], p.AX[k], p.SEG[k], p.FOU[k] = P, AX, SEG, FOU
-        p.runs[k], p.configs[k] = run, cfg
+        self.plant.load_row(k, run, cfg)
         self.dref[k] = distance_ref(run.v0_kmh, run.kind)
-        self.aref[k] = air_ref(self.n_axles, cfg.vehicle.V_c, P[P_PMAX])
+        self.aref[k] = air_ref(self.n_axles, cfg.vehicle.V_c, self.plant.P[k, P_PMAX])
 
     def reset_rows(self, mask: np.ndarray, rngs, runs=None) -> None:
         """Start new episodes in the rows of ``mask``, each drawn with ``rngs[k]`` (or given in ``runs[k]``)."""
@@ -138,9 +128,6 @@ class EpisodeBatch:
         m = np.asarray(mask, dtype=np.bool_)
         p = self.plant
         p.reset(m)
-        p.OA[:, m] = 0.0  # nothing happened yet: no slide, no adhesion used, the rail's mu under each axle
-        p.OA[OA_MU, m] = p.SA[SA_MUC, m]
-        p.OV[m] = 0.0
         self.prev[0, m] = p.SA[SA_LEVEL, m]
         self.prev[1, m] = p.SA[SA_PHASE, m]
         self.parts[m] = 0.0

@@ -422,14 +422,22 @@ def gauss(seed, axle, index):
 
 
 @njit(parallel=True, **_JIT)
-def reset_vehicles(P, AX, SEG, FOU, SV, SA, RE, RT, RC, mask):
-    """Put every vehicle ``k`` with ``mask[k]`` at brake onset (t = 0, v = v0, all samples v0)."""
+def reset_vehicles(P, AX, SEG, FOU, SV, SA, RE, RT, RC, mask, OV, OA):
+    """Put every vehicle ``k`` with ``mask[k]`` at brake onset (t = 0, v = v0, all samples v0).
+
+    Its per-cycle outputs are cleared, and the friction it sees is that of the
+    rail under each axle (the rail is not yet cleaned at onset).
+    """
     N, nax = AX.shape[0], AX.shape[1]
     for k in prange(N):
         if not mask[k]:
             continue
         v0 = P[k, P_V0]
         SV[k, :] = 0.0
+        OV[k, :] = 0.0
+        for f in range(OA.shape[0]):
+            for i in range(nax):
+                OA[f, k, i] = 0.0
         SV[k, SV_V] = v0
         SV[k, SV_VREF] = v0
         SV[k, SV_VT] = v0
@@ -449,6 +457,7 @@ def reset_vehicles(P, AX, SEG, FOU, SV, SA, RE, RT, RC, mask):
             c = math.floor(-AX[k, i, AX_D] / dxc)
             SA[SA_CELL, k, i] = c
             SA[SA_MUC, k, i] = mu_profile((c + 0.5) * dxc, P[k], SEG[k], FOU[k])
+            OA[OA_MU, k, i] = SA[SA_MUC, k, i]
         for j in range(RE.shape[1]):
             RE[k, j] = 0.0
             RT[k, j] = 0.0

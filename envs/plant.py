@@ -134,13 +134,27 @@ class Plant:
         P, AX, SEG, FOU = (np.ascontiguousarray(np.stack(a)) for a in zip(*rows))
         return cls(P, AX, SEG, FOU, configs, runs, trace=trace)
 
+    def load_row(self, k: int, run: RunSpec, config: ModelConfig) -> None:
+        """Put ``run`` with ``config`` into row ``k`` (it starts at the row's next reset).
+
+        The row must keep the batch's axle count and time steps.
+        """
+        if config.vehicle.n_axles != self.n_axles or config.time != self.configs[k].time:
+            raise ValueError("a row's run must keep the batch's axle count and time steps")
+        if run.kind not in ("stop", "drag"):
+            raise ValueError(f"run kind {run.kind!r}: expected 'stop' or 'drag'")
+        rows = pack_vehicle(config, run.v0_kmh, run.mode, run.gradient_permille, run.contamination(),
+                            run.drag_s if run.kind == "drag" else None)
+        self.P[k], self.AX[k], self.SEG[k], self.FOU[k] = rows
+        self.runs[k], self.configs[k] = run, config
+
     # --- running ---------------------------------------------------------------
     def reset(self, mask: np.ndarray | None = None) -> None:
         """Put the vehicles in ``mask`` (default: all) at brake onset."""
         if mask is None:
             mask = np.ones(self.n, dtype=np.bool_)
         kernel.reset_vehicles(self.P, self.AX, self.SEG, self.FOU, self.SV, self.SA,
-                              self.RE, self.RT, self.RC, np.asarray(mask, dtype=np.bool_))
+                              self.RE, self.RT, self.RC, np.asarray(mask, dtype=np.bool_), self.OV, self.OA)
 
     def step(self, levels: np.ndarray) -> None:
         """Advance one ECU cycle with per-axle levels in -3..3, shape ``(n, n_axles)``."""
