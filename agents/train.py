@@ -9,6 +9,8 @@ leaves out; loaded with ``yaml.safe_load``), and writes a run folder::
     <out>/<env>_<algo>_<seed>_<time>/
         model.zip          the SB3 model
         vecnormalize.pkl   observation normalisation statistics (when normalize)
+        env.json           the env as built (id, preset, obs_mode, history, n_axles, algo, ...):
+                           what agents.policy.load_policy (evaluate.py --policy) reads
         config.yaml        the hyperparameters used (after merging)
         args.yaml          the parsed arguments
         cmd.txt            the command line
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import json
 import shlex
 import sys
 import time
@@ -120,6 +123,12 @@ def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None
     run_dir = Path(out) / f"{env_id.replace('/', '_')}_{algo}_{seed}_{stamp}"
     run_dir.mkdir(parents=True, exist_ok=False)
     (run_dir / "config.yaml").write_text(yaml.safe_dump({"env_id": env_id, "algo": algo, **hp}, sort_keys=False))
+    from .policy import ENV_FILE, env_record
+
+    rec = env_record(env_id, algo, hp.get("env_kwargs") or {}, bool(hp.get("normalize")))
+    if (rec["obs_size"],) != venv.observation_space.shape:  # the record describes the env trained on
+        raise ValueError(f"env record {rec} does not match the training env's {venv.observation_space}")
+    (run_dir / ENV_FILE).write_text(json.dumps(rec, indent=1) + "\n")
     args = {"env_id": env_id, "algo": algo, "timesteps": hp["n_timesteps"], "n_envs": hp["n_envs"], "seed": seed,
             "out": str(out), "hyperparams": str(hyperparams or HYPERPARAMS), "torch_threads": int(torch_threads)}
     (run_dir / "args.yaml").write_text(yaml.safe_dump(args, sort_keys=False))

@@ -1,0 +1,239 @@
+"""agents.policy: a model trained by train.py acts in the suite exactly as it acts in the gym env.
+
+Tiny models are trained with train.py's own ``train`` (a few hundred steps,
+seconds; uniform initial policy, so the levels vary with the observation),
+then run twice on the same suite repetitions: through ``load_policy`` in the
+suite runner (``run_plant``), and in ``gymnasium.make`` of the recorded env,
+with the model loaded by SB3 on its own, VecNormalize's statistics through
+``VecNormalize.load`` and SAC's actions through ``ContinuousLevels``.  The
+comparison is bit for bit: both paths feed the same plant state through the
+same ``write_obs`` and the same kernel, so every observation, every level and
+the stopping distance must be identical, not merely close.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import yaml
+
+import envs  # noqa: F401
+from agents.policy import ENV_FILE, VECNORM_FILE, load_policy, read_env_record
+from agents.train import train
+from envs.suite.cli import main
+from envs.suite.programme import load_suite
+from envs.suite.runner import run_campaign
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY = {"policy": "MlpPolicy", "policy_kwargs": {"net_arch": [16]}}
+HP = {
+    "ppo": {**TINY, "n_envs": 4, "n_timesteps": 256, "n_steps": 64, "batch_size": 64, "n_epochs": 1,
+            "normalize": False, "env_kwargs": {"history": 3}},
+    "ppo_norm": {**TINY, "n_envs": 4, "n_timesteps": 256, "n_steps": 64, "batch_size": 64, "n_epochs": 1,
+                 "normalize": True, "env_kwargs": {"history": 2}},
+    "sac": {**TINY, "n_envs": 2, "n_timesteps": 128, "learning_starts": 64, "batch_size": 32, "normalize": True,
+            "env_kwargs": {"history": 1}},
+}
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """Run folders of train.py: PPO (history 3), PPO with VecNormalize (history 2), SAC with VecNormalize."""
+    out = {}
+    for key, hp in HP.items():
+        d = tmp_path_factory.mktemp(key)
+        algo = key.split("_")[0]
+        (d / "hp.yaml").write_text(yaml.safe_dump({"default": {algo: hp}}))
+        out[key] = train("wsp/Coach-v0", algo, seed=1, out=d / "runs", hyperparams=d / "hp.yaml")
+    return out
+
+
+def env_reference(run_dir: Path, run, cfg):
+    """Observations, levels and stopping distance of the model in the gym env on ``(run, cfg)``."""
+    from stable_baselines3 import PPO, SAC
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    from envs.sb3_vec import ContinuousLevels
+
+    rec = json.loads((run_dir / ENV_FILE).read_text())
+    env = gym.make(rec["env_id"], **rec["env_kwargs"])
+    if rec["continuous"]:
+        env = ContinuousLevels(env)
+    model = {"ppo": PPO, "sac": SAC}[rec["algo"]].load(run_dir / "model.zip", device="cpu")
+    vn = None
+    if rec["normalize"]:
+        vn = VecNormalize.load(str(run_dir / VECNORM_FILE),
+                               DummyVecEnv([lambda: gym.make(rec["env_id"], **rec["env_kwargs"])]))
+        vn.training = False
+    obs, _ = env.reset(seed=0, options={"run": run, "config": cfg})
+    seen, levels = [], []
+    while True:
+        seen.append(obs)
+        action, _ = model.predict(vn.normalize_obs(obs) if vn else obs, deterministic=True)
+        obs, _, term, trunc, _ = env.step(action)
+        levels.append(env.unwrapped.core.levels[0].copy())  # what the env commanded (its own mapping)
+        if term or trunc:
+            break
+    assert term and not trunc
+    return np.array(seen), np.array(levels), float(env.unwrapped.plant.stop_distance[0])
+
+
+def recording(ctrl):
+    """Keep a copy of every observation the controller builds."""
+    seen = []
+    observe = ctrl.observe
+
+    def rec(obs):
+        o = observe(obs)
+        seen.append(o.copy())
+        return o
+
+    ctrl.observe = rec
+    return seen
+
+
+@pytest.mark.parametrize("key", ["ppo", "ppo_norm", "sac"])
+def test_policy_in_the_suite_is_the_policy_in_the_env(runs, key):
+    suite, seed, reps = load_suite("coach"), 5, 2
+    ctrl = load_policy(runs[key] / "model.zip")
+    assert ctrl.name == "model" and (ctrl.vecnormalize is not None) == HP[key]["normalize"]
+    seen = recording(ctrl)
+    camp = run_campaign(suite, {"pol": ctrl}, tests=["EN6"], reps=reps, seed=seed, keep_reps=range(reps))
+    cfg0 = suite.config(None)
+    ends = set()
+    for k in range(reps):  # the policy's rows are repetition 0 and 1 of EN6, in that order
+        run, cfg = suite.repetition(suite.test("EN6"), seed, k, cfg0.effects)
+        ref_obs, ref_levels, ref_s = env_reference(runs[key], run, cfg)
+        n = len(ref_levels)
+        ours = np.array([o[k] for o in seen[:n]])
+        assert ours.shape == ref_obs.shape and ours.dtype == np.float32
+        assert np.array_equal(ours, ref_obs)  # every observation, bit for bit (history blocks included)
+        tr = camp.traces[("pol", "EN6", k)]
+        assert len(tr.level) == n + 1 and np.array_equal(tr.level[:n], ref_levels)
+        assert tr.stopping_distance_m == ref_s
+        assert camp.runs["pol"]["EN6"][k]["stopping_distance_m"] == pytest.approx(ref_s, abs=0.01)
+        assert len(np.unique(ref_levels)) >= 4  # the model's levels vary: the comparison has teeth
+        ends.add(n)
+    assert len(ends) == 2  # one row ran on, done, while the other still stepped
+
+
+def test_the_legacy_config_yaml_gives_the_same_record(runs, tmp_path):
+    d = tmp_path / "old"
+    shutil.copytree(runs["ppo_norm"], d)
+    rec = json.loads((d / ENV_FILE).read_text())
+    (d / ENV_FILE).unlink()
+    got, path = read_env_record(d / "model.zip")
+    assert path.name == "config.yaml" and got == rec
+    assert load_policy(d / "model.zip").history == 2
+
+
+def _edit(field, value):
+    def f(d: Path):
+        rec = json.loads((d / ENV_FILE).read_text())
+        if value is _DROP:
+            del rec[field]
+        else:
+            rec[field] = value
+        (d / ENV_FILE).write_text(json.dumps(rec))
+    return f
+
+
+_DROP = object()
+
+
+def _rm(*names):
+    def f(d: Path):
+        for n in names:
+            (d / n).unlink()
+    return f
+
+
+def _write(name, data: bytes):
+    def f(d: Path):
+        (d / name).write_bytes(data)
+    return f
+
+
+def _foreign_vecnormalize(runs):
+    def f(d: Path):
+        shutil.copy(runs["ppo_norm"] / VECNORM_FILE, d / VECNORM_FILE)  # statistics of a history-2 observation
+        _edit("normalize", True)(d)
+    return f
+
+
+BAD = [
+    ("no env.json", _rm(ENV_FILE, "config.yaml"), [ENV_FILE, "missing"]),
+    ("env.json not JSON", _write(ENV_FILE, b"{history: 3"), [ENV_FILE, "cannot be read as JSON"]),
+    ("field missing", _edit("history", _DROP), [ENV_FILE, "field 'history' is missing"]),
+    ("field of wrong type", _edit("history", "3"), [ENV_FILE, "field 'history' = '3': expected int"]),
+    ("privileged", _edit("obs_mode", "privileged"), [ENV_FILE, "'obs_mode' = 'privileged'", "no ECU"]),
+    ("wrong history", _edit("history", 1), ["the model observes", "'history' 1", "(27,)"]),
+    ("wrong axles", _edit("n_axles", 2), [ENV_FILE, "field 'n_axles' = 2", "4 axles"]),
+    ("wrong algo", _edit("algo", "sac"), [ENV_FILE, "field 'continuous' = False"]),
+    ("wrong algo and continuous", lambda d: (_edit("algo", "sac")(d), _edit("continuous", True)(d)),
+     ["cannot be loaded as an SB3 SAC model"]),
+    ("no vecnormalize.pkl", _edit("normalize", True), [VECNORM_FILE, "missing", "'normalize' true"]),
+    ("broken model", _write("model.zip", b"PK\x03\x04 not a zip at all"), ["cannot be loaded as an SB3 PPO model"]),
+]
+
+
+@pytest.mark.parametrize("what, damage, msgs", BAD, ids=[b[0] for b in BAD])
+def test_unusable_model_folders_raise_a_clear_value_error(runs, tmp_path, what, damage, msgs):
+    d = tmp_path / "run"
+    shutil.copytree(runs["ppo"], d)
+    damage(d)
+    with pytest.raises(ValueError) as e:
+        load_policy(d / "model.zip")
+    for m in msgs:
+        assert m in str(e.value)
+
+
+def test_foreign_statistics_and_a_vehicle_of_other_axles_are_refused(runs, tmp_path):
+    d = tmp_path / "run"
+    shutil.copytree(runs["ppo"], d)
+    _foreign_vecnormalize(runs)(d)
+    with pytest.raises(ValueError, match=r"vecnormalize.pkl: observation statistics of shape \(54,\).*\(81,\)"):
+        load_policy(d / "model.zip")
+    ctrl = load_policy(runs["ppo"] / "model.zip")
+    with pytest.raises(ValueError, match="trained on 4 axles"):
+        ctrl.reset(3, 2)
+
+
+def test_evaluate_exits_2_on_a_broken_zip(runs, tmp_path, capsys):
+    d = tmp_path / "run"
+    shutil.copytree(runs["ppo"], d)
+    broken = d / "broken.zip"
+    broken.write_bytes(b"\x00" * 64)
+    assert main(["--policy", str(broken), "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("evaluate.py: error:") and "cannot be loaded as an SB3 PPO model" in err
+    _rm(ENV_FILE, "config.yaml")(d)
+    p = subprocess.run([sys.executable, "evaluate.py", "--policy", str(broken), "--out", str(tmp_path / "out")],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and f"{d / ENV_FILE}: missing" in p.stderr and p.stdout == ""
+    assert not (tmp_path / "out").exists()
+
+
+def test_evaluate_a_trained_model_end_to_end(runs, tmp_path):
+    d = runs["ppo_norm"]
+    zipf = d / "tiny_ppo.zip"
+    shutil.copy(d / "model.zip", zipf)
+    out = tmp_path / "out"
+    assert main(["--policy", str(zipf), "--tests", "T06", "--reps", "1", "--seed", "0", "--quiet", "--no-figures",
+                 "--out", str(out)]) == 0
+    r = json.loads((out / "results.json").read_text())
+    assert list(r["controllers"]) == ["none", "msg1", "fuzzy", "oracle", "tiny_ppo"]
+    assert r["controllers"]["tiny_ppo"]["role"] == "requested" and r["tests"] == ["T06"]
+    got = r["controllers"]["tiny_ppo"]["tests"]["T06"]["runs"][0]
+    suite = load_suite("coach")
+    run, cfg = suite.repetition(suite.test("T06"), 0, 0, suite.config(None).effects)
+    _, _, ref_s = env_reference(d, run, cfg)
+    assert got["stopping_distance_m"] == pytest.approx(ref_s, abs=0.01)  # results.json rounds
+    assert "tiny_ppo" in (out / "report.md").read_text()
