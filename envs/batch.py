@@ -143,7 +143,7 @@ class EpisodeBatch:
     def step(self) -> None:
         """Advance one ECU cycle for every row not yet done (done rows stay as they are, reward 0)."""
         p = self.plant
-        self.kernel_step(p.P, p.AX, p.SEG, p.FOU, p.SV, p.SA, p.RE, p.RT, p.RC, self.levels, p.OV, p.OA,
+        self.kernel_step(p.P, p.AX, p.SEG, p.FOU, p.SV, p.SA, p.RE, p.RT, p.RC, p.RM, self.levels, p.OV, p.OA,
                           p.TR, p.trace)
         compute_reward(p.SV, p.SA, p.OA, p.OV, self.prev, self._all, self.dref, self.aref, self.w, self.lim,
                        self.T_c, self.parts, self.reward)

@@ -26,7 +26,9 @@ of a cycle a block's state is copied into a flat scratch of axle *lanes* so
 that every physics step runs one branch-free loop over all lanes, which LLVM
 vectorises (a single 4-axle vehicle is one AVX vector).  ``exp`` and ``atan`` in those loops are the polynomial
 :func:`exp_neg` and :func:`atan_pos` (libm calls do not vectorise); their
-errors are below 3e-12 (relative) and 1e-14 (absolute).  Results of a vehicle
+errors are below 1e-13 (relative) and 1e-15 (absolute).  The rail profile's
+cosines are :func:`cos_poly` and are evaluated once per rail cell, outside
+the physics step (:func:`_fill_cells`).  Results of a vehicle
 do not depend on the block it is in: every operation is element-wise.
 """
 
@@ -191,39 +193,59 @@ NO_CELL = -1.0e18  # ring-buffer id of a slot that holds no cell yet
 # Only FMA contraction as fast-math: with it the vector body and the scalar remainder agree bit for bit.
 _JIT = dict(cache=True, error_model="numpy", fastmath={"contract"})
 
-# Taylor coefficients 1/n! and (-1)^n/(2n+1) of the polynomial exp and atan.
-_E = (1.0, 1.0, 0.5, 0.16666666666666666, 0.041666666666666664, 0.008333333333333333,
-      0.001388888888888889, 0.0001984126984126984, 2.48015873015873e-05, 2.7557319223985893e-06,
-      2.755731922398589e-07, 2.505210838544172e-08, 2.08767569878681e-09, 1.6059043836821613e-10)
-_A = (1.0, -0.3333333333333333, 0.2, -0.14285714285714285, 0.1111111111111111,
-      -0.09090909090909091, 0.07692307692307693, -0.06666666666666667, 0.058823529411764705,
-      -0.05263157894736842, 0.047619047619047616, -0.043478260869565216, 0.04,
-      -0.037037037037037035, 0.034482758620689655, -0.03225806451612903)
+# Polynomials of degree 10 for exp(-z) on [0, 40/64], atan(sqrt(t))/sqrt(t) on [0, tan(pi/8)^2] and
+# cos(sqrt(t)) on [0, pi^2]: Chebyshev least-squares fits on 4000 Chebyshev nodes against mpmath
+# (numpy.polynomial.chebyshev), written in monomials.  Max errors: exp(-z) 6e-16 relative, the atan
+# ratio 2e-16, the cosine 2e-15 absolute.  Evaluated by Estrin's scheme (:func:`_poly10`): a short
+# dependency chain, so the vectorised loops are not bound by FMA latency.
+_EXP = (1.0, -0.9999999999999826, 0.499999999998839, -0.16666666663837695, 0.04166666630566658,
+        -0.008333330599594025, 0.0013888758543166998, -0.00019837253500994384, 2.4721601786711157e-05,
+        -2.655786790941384e-06, 2.0313889029810565e-07)
+_ATAN = (0.9999999999999999, -0.33333333333327275, 0.19999999998650594, -0.1428571416658165,
+         0.11111105654968234, -0.09090761857475767, 0.07689805565409707, -0.06639013332321538,
+         0.05682217036851369, -0.04330908885977888, 0.02093098577045753)
+_COS = (1.0, -0.5000000000000013, 0.041666666666672215, -0.0013888888888950082, 2.4801587304309293e-05,
+        -2.75573192640609e-07, 2.0876756127606847e-09, -1.1470699582282709e-11, 4.7786355234717734e-14,
+        -1.5538348334282835e-16, 3.700462956099334e-19)
+_TWO_PI_HI = 6.2831853069365025  # 2 pi rounded to 33 bits: q * _TWO_PI_HI is exact for |q| < 2^20
+_TWO_PI_LO = 2.430840202602477e-10  # 2 pi - _TWO_PI_HI
+_INV_TWO_PI = 0.15915494309189535
 _TAN_PI_8 = math.tan(math.pi / 8.0)
 _TAN_3PI_8 = math.tan(3.0 * math.pi / 8.0)
 
 
 @njit(inline="always", **_JIT)
+def _poly10(z, c):
+    """``sum(c[n] z^n, n = 0..10)`` by Estrin's scheme."""
+    z2 = z * z
+    z4 = z2 * z2
+    r0 = (c[0] + c[1] * z) + (c[2] + c[3] * z) * z2
+    r1 = (c[4] + c[5] * z) + (c[6] + c[7] * z) * z2
+    r2 = (c[8] + c[9] * z) + c[10] * z2
+    return (r0 + r1 * z4) + r2 * (z4 * z4)
+
+
+@njit(inline="always", **_JIT)
 def exp_neg(y):
-    """``exp(-y)`` for ``y >= 0`` (``exp(-40)`` below that): Taylor of ``exp(-y/64)``, squared 6 times."""
-    z = -min(y, 40.0) * (1.0 / 64.0)
-    p = _E[13]
-    p = p * z + _E[12]
-    p = p * z + _E[11]
-    p = p * z + _E[10]
-    p = p * z + _E[9]
-    p = p * z + _E[8]
-    p = p * z + _E[7]
-    p = p * z + _E[6]
-    p = p * z + _E[5]
-    p = p * z + _E[4]
-    p = p * z + _E[3]
-    p = p * z + _E[2]
-    p = p * z + _E[1]
-    p = p * z + _E[0]
+    """``exp(-y)`` for ``y >= 0`` (``exp(-40)`` above 40): the polynomial at ``y/64``, squared 6 times.
+
+    Relative error below 1e-13 (the squarings multiply the polynomial's by 64).
+    """
+    p = _poly10(min(y, 40.0) * (1.0 / 64.0), _EXP)
     for _ in range(6):
         p = p * p
     return p
+
+
+@njit(inline="always", **_JIT)
+def cos_poly(th):
+    """``cos(th)`` (vectorisable): Cody-Waite reduction to ``[-pi, pi]`` and a polynomial in ``r^2``.
+
+    Absolute error below 1e-14 for ``|th| < 1e5``.
+    """
+    q = math.floor(th * _INV_TWO_PI + 0.5)
+    r = (th - q * _TWO_PI_HI) - q * _TWO_PI_LO
+    return _poly10(r * r, _COS)
 
 
 @njit(inline="always", **_JIT)
@@ -243,25 +265,8 @@ def atan_reduce(x):
 
 @njit(inline="always", **_JIT)
 def atan_small(b):
-    """``atan(b)`` for ``|b| <= tan(pi/8)``: Taylor series to ``b^31``."""
-    b2 = b * b
-    p = _A[15]
-    p = p * b2 + _A[14]
-    p = p * b2 + _A[13]
-    p = p * b2 + _A[12]
-    p = p * b2 + _A[11]
-    p = p * b2 + _A[10]
-    p = p * b2 + _A[9]
-    p = p * b2 + _A[8]
-    p = p * b2 + _A[7]
-    p = p * b2 + _A[6]
-    p = p * b2 + _A[5]
-    p = p * b2 + _A[4]
-    p = p * b2 + _A[3]
-    p = p * b2 + _A[2]
-    p = p * b2 + _A[1]
-    p = p * b2 + _A[0]
-    return b * p
+    """``atan(b)`` for ``|b| <= tan(pi/8)``: ``b`` times a polynomial in ``b^2``."""
+    return b * _poly10(b * b, _ATAN)
 
 
 @njit(inline="always", **_JIT)
@@ -317,7 +322,7 @@ def mu_profile(x, Pk, SEGk, FOUk):
     if amp > 0.0:
         acc = 0.0
         for j in range(N_FOURIER):
-            acc += math.cos(FOUk[j, 0] * x + FOUk[j, 1])
+            acc += cos_poly(FOUk[j, 0] * x + FOUk[j, 1])
         mu *= 1.0 + amp * acc
     hi = max(Pk[P_MUMAX], mu)
     return min(max(mu, MU_FLOOR), hi)
@@ -422,7 +427,7 @@ def gauss(seed, axle, index):
 
 
 @njit(parallel=True, **_JIT)
-def reset_vehicles(P, AX, SEG, FOU, SV, SA, RE, RT, RC, mask, OV, OA):
+def reset_vehicles(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, mask, OV, OA):
     """Put every vehicle ``k`` with ``mask[k]`` at brake onset (t = 0, v = v0, all samples v0).
 
     Its per-cycle outputs are cleared, and the friction it sees is that of the
@@ -462,6 +467,7 @@ def reset_vehicles(P, AX, SEG, FOU, SV, SA, RE, RT, RC, mask, OV, OA):
             RE[k, j] = 0.0
             RT[k, j] = 0.0
             RC[k, j] = NO_CELL
+            RM[k, j] = 0.0
 
 
 # Scratch of one block of up to BLOCK vehicles, flat so that every access in a
@@ -588,32 +594,35 @@ def _load_block(k0, nb, P, AX, SV, SA, levels, W, U):
                 W[F_LEVEL + e] = lv
                 W[F_PHASE + e] = 0.0
                 W[F_SLOT + e] = 0.0
-    _broadcast(nb, nax, W, U)
+    _broadcast(nb, nax, W, U, True)
 
 
 @njit(inline="always", **_JIT)
-def _broadcast(nb, nax, W, U):
+def _broadcast(nb, nax, W, U, pad):
     """Copy each vehicle's speed, last speed change, demand, state and pad-friction column into its lanes.
 
     Pad friction (effect ``pad_friction``): the table is interpolated in the
     vehicle speed here (``a + (b - a) t``, exact where the table is flat, so
     the constant ``mu_p`` of the base model comes through unchanged) and in
-    the clamping force per lane in :func:`_axles`.
+    the clamping force per lane in :func:`_axles`.  Without ``pad`` (no vehicle
+    of the block has the effect, so every table is flat) the columns written
+    when the block was loaded stay valid and are not rewritten.
     """
     for j in range(nb):
         U[U_SUMF + j] = 1.0 / max(U[U_V + j], U[U_VEPS + j])  # (scratch use: 1 / max(v, v_eps))
     for j in range(nb):
         pin_mid = U[U_PMAX + j] - (U[U_PMAX + j] - U[U_PIN + j]) * U[U_AINH + j]  # mid-step p_in
         pin = U[U_PINR + j] if U[U_PL + j] > 0.0 else pin_mid  # after the relay valve (pneumatic_lag)
-        a = min(U[U_V + j] * U[U_PFDV + j], U[U_PFNV + j] - 1.0)
-        ia = min(int(a), int(U[U_PFNV + j]) - 2)
-        t = a - ia
-        for b in range(PF_NN):
-            lo = U[U_PT + (ia * PF_NN + b) * BLOCK + j]
-            hi = U[U_PT + ((ia + 1) * PF_NN + b) * BLOCK + j]
-            mu_b = lo + (hi - lo) * t
-            for i in range(nax):
-                W[F_PF0 + b * LS + i * nb + j] = mu_b
+        if pad:
+            a = min(U[U_V + j] * U[U_PFDV + j], U[U_PFNV + j] - 1.0)
+            ia = min(int(a), int(U[U_PFNV + j]) - 2)
+            t = a - ia
+            for b in range(PF_NN):
+                lo = U[U_PT + (ia * PF_NN + b) * BLOCK + j]
+                hi = U[U_PT + ((ia + 1) * PF_NN + b) * BLOCK + j]
+                mu_b = lo + (hi - lo) * t
+                for i in range(nax):
+                    W[F_PF0 + b * LS + i * nb + j] = mu_b
         for i in range(nax):
             e = i * nb + j
             W[F_V + e] = U[U_V + j]
@@ -876,7 +885,7 @@ def _vehicles(nb, nax, dt, W, U):
 
 
 @njit(inline="always", **_JIT)
-def _enter_cells(k0, nb, nax, dt, P, SEG, FOU, RE, RT, RC, W, U):
+def _enter_cells(k0, nb, nax, dt, P, SEG, FOU, RE, RT, RC, RM, W, U):
     """Axles that entered a new rail cell: profile and the other axles' deposits (model.md §7).
 
     The cell an axle leaves gets its (decayed) deposit, added to what earlier
@@ -898,13 +907,16 @@ def _enter_cells(k0, nb, nax, dt, P, SEG, FOU, RE, RT, RC, W, U):
             t_rest = U[U_TREST + j]
             old = W[F_CELL + e]
             c = old + 1.0
+            mu_old = W[F_MUC + e]
+            W[F_MUC + e] = RM[k, int(c) & (RING - 1)]  # written by _fill_cells
             if W[F_REC + e] > 0.0:
                 slot = int(old) & (RING - 1)
                 if RC[k, slot] == old:
                     RE[k, slot] = RE[k, slot] * math.exp(-(t_now - RT[k, slot]) / t_rest) + W[F_DEP + e]
-                else:
+                else:  # the cell the axle stood in at onset: nobody entered it in the run
                     RE[k, slot] = W[F_DEP + e]
                     RC[k, slot] = old
+                    RM[k, slot] = mu_old
                 RT[k, slot] = t_now
                 slot = int(c) & (RING - 1)
                 if RC[k, slot] == c:
@@ -914,7 +926,36 @@ def _enter_cells(k0, nb, nax, dt, P, SEG, FOU, RE, RT, RC, W, U):
                 W[F_DEP + e] = 0.0
             W[F_CELL + e] = c
             W[F_NEXT + e] = (c + 1.0) * dxc
-            W[F_MUC + e] = mu_profile((c + 0.5) * dxc, P[k], SEG[k], FOU[k])
+
+
+@njit(inline="always", **_JIT)
+def _fill_cells(k0, nb, nax, ahead, P, SEG, FOU, RE, RT, RC, RM, W, U):
+    """The rail cells each axle can reach in the next ``ahead - 1`` steps get their ``mu_min``.
+
+    A cell is described once per vehicle, when it first comes within reach of
+    any axle, as the ring record ``(RC, RM)`` with no deposit yet (``RE = 0``,
+    so the first deposit ``0 exp(.) + dep`` is exact); the axles then read it
+    in :func:`_enter_cells`.  This keeps the profile's cosines out of the
+    physics step (in it, the code alone slowed the whole step down) and
+    evaluates each cell once instead of once per axle.  Axles move less than
+    a cell per step (checked when the run is packed), so ``ahead = T_s / dt + 1``
+    cells, refilled every sensor window, always cover what they reach.
+    """
+    for j in range(nb):
+        if U[U_ACT + j] == 0.0:
+            continue
+        k = k0 + j
+        dxc = U[U_DXC + j]
+        for i in range(nax):
+            c0 = W[F_CELL + i * nb + j]
+            for n in range(1, ahead + 1):
+                c = c0 + n
+                slot = int(c) & (RING - 1)
+                if RC[k, slot] != c:
+                    RM[k, slot] = mu_profile((c + 0.5) * dxc, P[k], SEG[k], FOU[k])
+                    RC[k, slot] = c
+                    RE[k, slot] = 0.0
+                    RT[k, slot] = 0.0
 
 
 @njit(inline="always", **_JIT)
@@ -987,7 +1028,7 @@ def _check_end(k0, nb, dt, SV, U):
 
 
 @njit(inline="always", **_JIT)
-def _cycle_block(b, bs, P, AX, SEG, FOU, SV, SA, RE, RT, RC, levels, OV, OA, TR, trace):
+def _cycle_block(b, bs, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace):
     """One ECU cycle of the vehicles ``b * bs ..`` (one block)."""
     N, nax = AX.shape[0], AX.shape[1]
     dt = P[0, P_DT]
@@ -996,10 +1037,11 @@ def _cycle_block(b, bs, P, AX, SEG, FOU, SV, SA, RE, RT, RC, levels, OV, OA, TR,
     k0 = b * bs
     nb = min(bs, N - k0)
     nl = nax * nb
-    lag = sensor = running = False
+    lag = sensor = pad = running = False
     for k in range(k0, k0 + nb):  # effects whose loops only run where a vehicle has them
         lag = lag or P[k, FX_LAG] > 0.0
         sensor = sensor or P[k, FX_SENSOR] > 0.0
+        pad = pad or P[k, FX_PAD] > 0.0
         running = running or SV[k, SV_DONE] == 0.0
     if not running:  # every run of the block is over: nothing moves, no increments
         for k in range(k0, k0 + nb):
@@ -1013,6 +1055,7 @@ def _cycle_block(b, bs, P, AX, SEG, FOU, SV, SA, RE, RT, RC, levels, OV, OA, TR,
     _load_block(k0, nb, P, AX, SV, SA, levels, W, U)
     for st in range(nc):
         if st % ns == 0:
+            _fill_cells(k0, nb, nax, ns + 1, P, SEG, FOU, RE, RT, RC, RM, W, U)
             _valves(nl, nb, W, U)
         if lag:
             _dead_time(nl, W)
@@ -1021,12 +1064,12 @@ def _cycle_block(b, bs, P, AX, SEG, FOU, SV, SA, RE, RT, RC, levels, OV, OA, TR,
         if sensor:
             _edges(nl, dt, (st % ns) * dt, W)
         _vehicles(nb, nax, dt, W, U)
-        _enter_cells(k0, nb, nax, dt, P, SEG, FOU, RE, RT, RC, W, U)
+        _enter_cells(k0, nb, nax, dt, P, SEG, FOU, RE, RT, RC, RM, W, U)
         if (st + 1) % ns == 0:
             _sample_sensors(k0, nb, nax, ns, dt, TR, trace, W, U)
             _advance_slots(nl, nvs, W)
         _check_end(k0, nb, dt, SV, U)
-        _broadcast(nb, nax, W, U)
+        _broadcast(nb, nax, W, U, pad)
     _store_block(k0, nb, nax, SV, SA, OV, OA, W, U)
     # --- the ECU's view at the end of the cycle (model.md §10) ---
     T_c = nc * dt
@@ -1044,7 +1087,7 @@ def _cycle_block(b, bs, P, AX, SEG, FOU, SV, SA, RE, RT, RC, levels, OV, OA, TR,
 
 
 @njit(parallel=True, **_JIT)
-def step_cycle(P, AX, SEG, FOU, SV, SA, RE, RT, RC, levels, OV, OA, TR, trace):
+def step_cycle(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace):
     """Advance every vehicle by one ECU cycle with per-axle ``levels`` in -3..3.
 
     Vehicles already done are left as they are (increments zero).  ``TR``
@@ -1054,12 +1097,12 @@ def step_cycle(P, AX, SEG, FOU, SV, SA, RE, RT, RC, levels, OV, OA, TR, trace):
     """
     N = AX.shape[0]
     for b in prange((N + BLOCK - 1) // BLOCK):
-        _cycle_block(b, BLOCK, P, AX, SEG, FOU, SV, SA, RE, RT, RC, levels, OV, OA, TR, trace)
+        _cycle_block(b, BLOCK, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace)
 
 
 @njit(**_JIT)
-def step_cycle_serial(P, AX, SEG, FOU, SV, SA, RE, RT, RC, levels, OV, OA, TR, trace):
+def step_cycle_serial(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace):
     """:func:`step_cycle` in the calling thread: for small batches (no thread wake-up cost)."""
     N = AX.shape[0]
     for b in range((N + BLOCK - 1) // BLOCK):
-        _cycle_block(b, BLOCK, P, AX, SEG, FOU, SV, SA, RE, RT, RC, levels, OV, OA, TR, trace)
+        _cycle_block(b, BLOCK, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace)

@@ -98,9 +98,9 @@ def pack_vehicle(cfg: ModelConfig, v0_kmh: float, mode: str, gradient_permille: 
         raise ValueError(f"gradient_permille={gradient_permille} must lie within +-50")
     if v0 * 1.2 * tm.dt >= rc.dx_c:
         raise ValueError(f"dt={tm.dt} s is too long for rail cells of {rc.dx_c} m at {v0_kmh} km/h")
-    if veh.axle_offsets[-1] >= (RING - 8) * rc.dx_c:
+    if veh.axle_offsets[-1] >= (RING - n_s - 4) * rc.dx_c:  # the kernel describes n_s + 1 cells ahead
         raise ValueError(f"vehicle {veh.name}: axles span {veh.axle_offsets[-1]} m, the rail ring holds "
-                         f"{(RING - 8) * rc.dx_c} m")
+                         f"{(RING - n_s - 4) * rc.dx_c} m at T_s / dt = {n_s}")
     P = np.zeros(NP)
     P[P_M], P[P_R], P[P_J], P[P_ND], P[P_RB] = veh.m, veh.r, veh.J, veh.n_d, veh.r_b
     P[P_AK], P[P_FF], P[P_ETA], P[P_IP], P[P_MUP] = veh.A_k, veh.F_f, veh.eta, veh.i_p, veh.mu_p

@@ -99,6 +99,7 @@ class Plant:
         self.RE = np.zeros((N, RING))
         self.RT = np.zeros((N, RING))
         self.RC = np.zeros((N, RING))
+        self.RM = np.zeros((N, RING))
         self.OV = np.zeros((N, NOV))
         self.OA = np.zeros((NOA, N, nax))
         self.trace = bool(trace)
@@ -154,7 +155,7 @@ class Plant:
         if mask is None:
             mask = np.ones(self.n, dtype=np.bool_)
         kernel.reset_vehicles(self.P, self.AX, self.SEG, self.FOU, self.SV, self.SA,
-                              self.RE, self.RT, self.RC, np.asarray(mask, dtype=np.bool_), self.OV, self.OA)
+                              self.RE, self.RT, self.RC, self.RM, np.asarray(mask, dtype=np.bool_), self.OV, self.OA)
 
     def step(self, levels: np.ndarray) -> None:
         """Advance one ECU cycle with per-axle levels in -3..3, shape ``(n, n_axles)``."""
@@ -167,7 +168,7 @@ class Plant:
             raise ValueError(f"levels must lie in -3..3, got {int(lv.min())}..{int(lv.max())}")
         self._levels[...] = lv
         self._step(self.P, self.AX, self.SEG, self.FOU, self.SV, self.SA, self.RE,
-                   self.RT, self.RC, self._levels, self.OV, self.OA, self.TR, self.trace)
+                   self.RT, self.RC, self.RM, self._levels, self.OV, self.OA, self.TR, self.trace)
 
     # --- what the ECU sees (model.md §10) ---------------------------------------
     @property

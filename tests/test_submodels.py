@@ -185,11 +185,14 @@ def test_polach_peak_is_where_the_slope_vanishes(mu):
     assert -res.fun < mu  # the peak lies below the friction coefficient
 
 
-def test_polynomial_exp_and_atan_are_accurate():
+def test_polynomial_exp_atan_and_cos_are_accurate():
     for y in np.linspace(0, 40, 4001):
-        assert kernel.exp_neg(y) == pytest.approx(math.exp(-y), rel=3e-12)
+        assert kernel.exp_neg(y) == pytest.approx(math.exp(-y), rel=1e-13)
     for x in np.concatenate([np.linspace(0, 5, 5001), np.logspace(-9, 9, 400)]):
-        assert kernel.atan_pos(x) == pytest.approx(math.atan(x), abs=1e-14)
+        assert kernel.atan_pos(x) == pytest.approx(math.atan(x), abs=1e-15)
+    for th in np.concatenate([np.linspace(-7, 7, 1401), np.linspace(-9e4, 9e4, 4001)]):
+        assert kernel.cos_poly(th) == pytest.approx(math.cos(th), abs=1e-14)
+    assert kernel.exp_neg(0.0) == 1.0 and kernel.cos_poly(0.0) == 1.0  # no slip: f = mu exactly
 
 
 # --- adhesion recovery (model.md §7) ------------------------------------------------------------
