@@ -426,6 +426,43 @@ def gauss(seed, axle, index):
     return math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
 
 
+@njit(inline="always", **_JIT)
+def _reset_vehicle(k, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, OV, OA):
+    """Put vehicle ``k`` at brake onset (see :func:`reset_vehicles`)."""
+    nax = AX.shape[1]
+    v0 = P[k, P_V0]
+    SV[k, :] = 0.0
+    OV[k, :] = 0.0
+    for f in range(OA.shape[0]):
+        for i in range(nax):
+            OA[f, k, i] = 0.0
+    SV[k, SV_V] = v0
+    SV[k, SV_VREF] = v0
+    SV[k, SV_VT] = v0
+    dxc = P[k, P_DXC]
+    for i in range(nax):
+        for f in range(SA.shape[0]):
+            SA[f, k, i] = 0.0
+        SA[SA_OM, k, i] = v0 / AX[k, i, AX_RT]
+        SA[SA_VS, k, i] = v0
+        SA[SA_VPREV, k, i] = v0
+        SA[SA_LEVEL, k, i] = 3.0
+        SA[SA_VALVE, k, i] = 1.0
+        SA[SA_STATE, k, i] = 1.0
+        SA[SA_PEND, k, i] = 1.0
+        SA[SA_TPREV, k, i] = NO_EDGE
+        SA[SA_Q, k, i] = AX[k, i, AX_Q]
+        c = math.floor(-AX[k, i, AX_D] / dxc)
+        SA[SA_CELL, k, i] = c
+        SA[SA_MUC, k, i] = mu_profile((c + 0.5) * dxc, P[k], SEG[k], FOU[k])
+        OA[OA_MU, k, i] = SA[SA_MUC, k, i]
+    for j in range(RE.shape[1]):
+        RE[k, j] = 0.0
+        RT[k, j] = 0.0
+        RC[k, j] = NO_CELL
+        RM[k, j] = 0.0
+
+
 @njit(parallel=True, **_JIT)
 def reset_vehicles(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, mask, OV, OA):
     """Put every vehicle ``k`` with ``mask[k]`` at brake onset (t = 0, v = v0, all samples v0).
@@ -433,41 +470,17 @@ def reset_vehicles(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, mask, OV, OA):
     Its per-cycle outputs are cleared, and the friction it sees is that of the
     rail under each axle (the rail is not yet cleaned at onset).
     """
-    N, nax = AX.shape[0], AX.shape[1]
-    for k in prange(N):
-        if not mask[k]:
-            continue
-        v0 = P[k, P_V0]
-        SV[k, :] = 0.0
-        OV[k, :] = 0.0
-        for f in range(OA.shape[0]):
-            for i in range(nax):
-                OA[f, k, i] = 0.0
-        SV[k, SV_V] = v0
-        SV[k, SV_VREF] = v0
-        SV[k, SV_VT] = v0
-        dxc = P[k, P_DXC]
-        for i in range(nax):
-            for f in range(SA.shape[0]):
-                SA[f, k, i] = 0.0
-            SA[SA_OM, k, i] = v0 / AX[k, i, AX_RT]
-            SA[SA_VS, k, i] = v0
-            SA[SA_VPREV, k, i] = v0
-            SA[SA_LEVEL, k, i] = 3.0
-            SA[SA_VALVE, k, i] = 1.0
-            SA[SA_STATE, k, i] = 1.0
-            SA[SA_PEND, k, i] = 1.0
-            SA[SA_TPREV, k, i] = NO_EDGE
-            SA[SA_Q, k, i] = AX[k, i, AX_Q]
-            c = math.floor(-AX[k, i, AX_D] / dxc)
-            SA[SA_CELL, k, i] = c
-            SA[SA_MUC, k, i] = mu_profile((c + 0.5) * dxc, P[k], SEG[k], FOU[k])
-            OA[OA_MU, k, i] = SA[SA_MUC, k, i]
-        for j in range(RE.shape[1]):
-            RE[k, j] = 0.0
-            RT[k, j] = 0.0
-            RC[k, j] = NO_CELL
-            RM[k, j] = 0.0
+    for k in prange(AX.shape[0]):
+        if mask[k]:
+            _reset_vehicle(k, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, OV, OA)
+
+
+@njit(**_JIT)
+def reset_vehicles_serial(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, mask, OV, OA):
+    """:func:`reset_vehicles` in the calling thread: for small batches (no thread wake-up cost)."""
+    for k in range(AX.shape[0]):
+        if mask[k]:
+            _reset_vehicle(k, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, OV, OA)
 
 
 # Scratch of one block of up to BLOCK vehicles, flat so that every access in a
@@ -909,10 +922,10 @@ def _enter_cells(k0, nb, nax, dt, P, SEG, FOU, RE, RT, RC, RM, W, U):
             c = old + 1.0
             mu_old = W[F_MUC + e]
             W[F_MUC + e] = RM[k, int(c) & (RING - 1)]  # written by _fill_cells
-            if W[F_REC + e] > 0.0:
+            if W[F_REC + e] > 0.0:  # decay by exp_neg: past 40 t_rest a deposit keeps exp(-40) of itself
                 slot = int(old) & (RING - 1)
                 if RC[k, slot] == old:
-                    RE[k, slot] = RE[k, slot] * math.exp(-(t_now - RT[k, slot]) / t_rest) + W[F_DEP + e]
+                    RE[k, slot] = RE[k, slot] * exp_neg((t_now - RT[k, slot]) / t_rest) + W[F_DEP + e]
                 else:  # the cell the axle stood in at onset: nobody entered it in the run
                     RE[k, slot] = W[F_DEP + e]
                     RC[k, slot] = old
@@ -920,7 +933,7 @@ def _enter_cells(k0, nb, nax, dt, P, SEG, FOU, RE, RT, RC, RM, W, U):
                 RT[k, slot] = t_now
                 slot = int(c) & (RING - 1)
                 if RC[k, slot] == c:
-                    W[F_EOTH + e] = RE[k, slot] * math.exp(-(t_now - RT[k, slot]) / t_rest)
+                    W[F_EOTH + e] = RE[k, slot] * exp_neg((t_now - RT[k, slot]) / t_rest)
                 else:
                     W[F_EOTH + e] = 0.0
                 W[F_DEP + e] = 0.0
@@ -1086,6 +1099,16 @@ def _cycle_block(b, bs, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA,
         SV[k, SV_VREF] = min(max(vmax, vref - P[k, P_ADEC] * T_c), vref + P[k, P_AACC] * T_c)
 
 
+@njit(inline="always", **_JIT)
+def _first_bad_level(levels):
+    """Flat index of the first level outside -3..3, or -1."""
+    flat = levels.ravel()
+    for n in range(flat.size):
+        if flat[n] < -3 or flat[n] > 3:
+            return n
+    return -1
+
+
 @njit(parallel=True, **_JIT)
 def step_cycle(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace):
     """Advance every vehicle by one ECU cycle with per-axle ``levels`` in -3..3.
@@ -1093,16 +1116,25 @@ def step_cycle(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trac
     Vehicles already done are left as they are (increments zero).  ``TR``
     gets one row per sensor sample when ``trace`` is true (``OV[:, OV_NTR]``
     rows).  All vehicles share ``dt``, ``T_s``, ``T_v`` and ``T_c``.  Blocks
-    of vehicles run in parallel threads.
+    of vehicles run in parallel threads.  Returns -1, or, without stepping
+    anything, the flat index of the first level outside -3..3.
     """
+    bad = _first_bad_level(levels)
+    if bad >= 0:
+        return bad
     N = AX.shape[0]
     for b in prange((N + BLOCK - 1) // BLOCK):
         _cycle_block(b, BLOCK, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace)
+    return -1
 
 
 @njit(**_JIT)
 def step_cycle_serial(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace):
     """:func:`step_cycle` in the calling thread: for small batches (no thread wake-up cost)."""
+    bad = _first_bad_level(levels)
+    if bad >= 0:
+        return bad
     N = AX.shape[0]
     for b in range((N + BLOCK - 1) // BLOCK):
         _cycle_block(b, BLOCK, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace)
+    return -1

@@ -113,6 +113,7 @@ class Plant:
         self._levels = np.zeros((N, nax), dtype=np.int64)
         # Small batches stay in the calling thread: waking threads costs more than they save.
         self._step = kernel.step_cycle if N > SERIAL_MAX else kernel.step_cycle_serial
+        self._reset = kernel.reset_vehicles if N > SERIAL_MAX else kernel.reset_vehicles_serial
 
     @classmethod
     def build(cls, runs: Sequence[RunSpec], configs: Sequence[ModelConfig] | ModelConfig | None = None,
@@ -154,21 +155,22 @@ class Plant:
         """Put the vehicles in ``mask`` (default: all) at brake onset."""
         if mask is None:
             mask = np.ones(self.n, dtype=np.bool_)
-        kernel.reset_vehicles(self.P, self.AX, self.SEG, self.FOU, self.SV, self.SA,
+        self._reset(self.P, self.AX, self.SEG, self.FOU, self.SV, self.SA,
                               self.RE, self.RT, self.RC, self.RM, np.asarray(mask, dtype=np.bool_), self.OV, self.OA)
 
     def step(self, levels: np.ndarray) -> None:
         """Advance one ECU cycle with per-axle levels in -3..3, shape ``(n, n_axles)``."""
-        lv = np.asarray(levels)
-        if lv.shape != (self.n, self.n_axles):
+        lv = levels if type(levels) is np.ndarray else np.asarray(levels)
+        if lv.shape != self._levels.shape:
             raise ValueError(f"levels have shape {lv.shape}, expected {(self.n, self.n_axles)}")
-        if not np.issubdtype(lv.dtype, np.integer):
+        if lv.dtype.kind not in "iu":
             raise ValueError(f"levels have dtype {lv.dtype}, expected integers in -3..3")
-        if lv.size and (lv.min() < -3 or lv.max() > 3):
-            raise ValueError(f"levels must lie in -3..3, got {int(lv.min())}..{int(lv.max())}")
-        self._levels[...] = lv
-        self._step(self.P, self.AX, self.SEG, self.FOU, self.SV, self.SA, self.RE,
-                   self.RT, self.RC, self.RM, self._levels, self.OV, self.OA, self.TR, self.trace)
+        self._levels[...] = lv  # the kernel checks the range before it steps anything
+        bad = self._step(self.P, self.AX, self.SEG, self.FOU, self.SV, self.SA, self.RE,
+                         self.RT, self.RC, self.RM, self._levels, self.OV, self.OA, self.TR, self.trace)
+        if bad >= 0:
+            k, i = divmod(int(bad), self.n_axles)
+            raise ValueError(f"levels[{k}, {i}] = {int(lv[k, i])}: levels must lie in -3..3")
 
     # --- what the ECU sees (model.md §10) ---------------------------------------
     @property

@@ -147,8 +147,11 @@ def test_bad_input_is_refused_with_a_clear_message():
         plant.step(np.zeros((1, 3), dtype=np.int64))
     with pytest.raises(ValueError, match="dtype"):
         plant.step(np.zeros((1, 4)))
-    with pytest.raises(ValueError, match="-3..3"):
-        plant.step(np.full((1, 4), 4))
+    state = plant.SV.copy(), plant.SA.copy()
+    with pytest.raises(ValueError, match=r"levels\[0, 2\] = -4: levels must lie in -3..3"):
+        plant.step(np.array([[3, 0, -4, 3]]))
+    np.testing.assert_array_equal(plant.SV, state[0])  # refused before anything moved
+    np.testing.assert_array_equal(plant.SA, state[1])
     with pytest.raises(ValueError, match="unknown adhesion condition 'wet'"):
         Plant.build([RunSpec(condition="wet")])
     with pytest.raises(ValueError, match="unknown vehicle preset"):
