@@ -12,7 +12,7 @@ same numbers the same way and a step allocates nothing but what it returns.
 >>> import numpy as np
 >>> b = EpisodeBatch(2, conditions="low")
 >>> b.reset_rows(np.ones(2, bool), [np.random.default_rng(0), np.random.default_rng(1)])
->>> b.set_levels(np.full((2, 4), 6)); b.step()
+>>> b.set_levels(np.full((2, 4), 3)); b.step()
 >>> b.obs.shape, bool(np.all(b.reward < 0))
 ((2, 27), True)
 """
@@ -143,8 +143,11 @@ class EpisodeBatch:
     def step(self) -> None:
         """Advance one ECU cycle for every row not yet done (done rows stay as they are, reward 0)."""
         p = self.plant
-        self.kernel_step(p.P, p.AX, p.SEG, p.FOU, p.SV, p.SA, p.RE, p.RT, p.RC, p.RM, self.levels, p.OV, p.OA,
-                          p.TR, p.trace)
+        bad = self.kernel_step(p.P, p.AX, p.SEG, p.FOU, p.SV, p.SA, p.RE, p.RT, p.RC, p.RM, self.levels, p.OV,
+                               p.OA, p.TR, p.trace)
+        if bad >= 0:  # nothing was stepped
+            k, i = divmod(int(bad), self.n_axles)
+            raise ValueError(f"levels[{k}, {i}] = {int(self.levels[k, i])}: levels must lie in -3..3")
         compute_reward(p.SV, p.SA, p.OA, p.OV, self.prev, self._all, self.dref, self.aref, self.w, self.lim,
                        self.T_c, self.parts, self.reward)
         write_obs(p.P, p.SV, p.SA, p.OA, self._all, self._none, self.history, self.privileged, self.v_scale,
