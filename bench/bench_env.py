@@ -67,7 +67,7 @@ def single_env(n_steps: int, reps: int) -> dict:
         for _ in range(n_steps):
             if p.SV[0, SV_DONE] > 0:
                 env.reset()
-            step(p.P, p.AX, p.SEG, p.FOU, p.SV, p.SA, p.RE, p.RT, p.RC, c.levels, p.OV, p.OA, p.TR, p.trace)
+            step(p.P, p.AX, p.SEG, p.FOU, p.SV, p.SA, p.RE, p.RT, p.RC, p.RM, c.levels, p.OV, p.OA, p.TR, p.trace)
 
     out["kernel (1 vehicle)"] = _best(bare, reps) / n_steps * 1e6
     return out
@@ -91,7 +91,7 @@ def vector_env(n: int, n_steps: int, reps: int) -> dict:
 
     def bare():
         for _ in range(n_steps):
-            c.kernel_step(p.P, p.AX, p.SEG, p.FOU, p.SV, p.SA, p.RE, p.RT, p.RC, c.levels, p.OV, p.OA, p.TR,
+            c.kernel_step(p.P, p.AX, p.SEG, p.FOU, p.SV, p.SA, p.RE, p.RT, p.RC, p.RM, c.levels, p.OV, p.OA, p.TR,
                           p.trace)
 
     vec.reset(seed=0)
