@@ -8,12 +8,23 @@ physical range where it has none; every other parameter keeps its default.
 - ``adhesion_recovery``: ``t_rest`` 1.5-6 s, ``E_lim`` 3-15 kJ/m, and the
   clean-rail friction ``mu_max`` 0.12-0.35 of the runs whose condition is
   unknown (shared by the campaign: it is the rail, not the run);
-- ``load_transfer``: carbody and bogie centre-of-gravity heights
-  ``h_gc`` 1.3-2.3 m, ``h_gb`` 0.4-0.8 m;
-- ``pad_friction``: the amplitude ``speed_amp`` 0-2.5 of the library's speed
-  shape (``speed_factor = 1 + amp (default - 1)``: 1 is the default table,
-  0 a constant ``mu_p``; the factor at 120 km/h stays 1, so a pure level
-  change of the brake force is *not* reachable) and ``hot_per_MJ`` 0-0.03;
+- ``load_transfer``: the carbody's centre-of-gravity height ``h_gc``
+  1.3-2.3 m and the carbody-bogie pivot height ``h_b`` 0.6-1.1 m, the two
+  heights that set the transfer (seed 004 eq. 1): between the bogies
+  ``m_c a (h_gc - h_b) / i``, within a bogie ``(2 T h_b + m_b a (h_gb - h_b)) / p``,
+  where the rail force term ``2 T h_b`` is ~10 times the bogie-mass term, so
+  ``h_gb`` (default 0.6 m) is left alone: fitted, it could move the
+  within-bogie transfer by only ~5 %;
+- ``pad_friction``: the amplitudes ``amp_low`` and ``amp_high`` 0-2.5 of the
+  library's speed shape below and above 120 km/h (``speed_factor = 1 + amp
+  (default - 1)``: 1 is the default table, 0 a constant ``mu_p``; the
+  factor at 120 km/h stays 1, so a pure level change of the brake force is
+  *not* reachable) and ``hot_per_MJ`` 0-0.03.  Two amplitudes, because the
+  low-speed rise of a pad's friction and its high-speed fall are of
+  independent size (seed 003 fig. 13 shows the curve, not a law tying them);
+  with one, the fit has to trade the high-speed part that decides a 160 km/h
+  dry stop against the low-speed part that decides wet modulation, and the
+  hot-pad term then compensates along a valley;
 - ``pneumatic_lag``: ``dead_time_s`` 0-60 ms (whole ms), ``b_crit`` 0.2-0.6,
   ``relay_tau_s`` 0-0.5 s;
 - ``lever_hysteresis``: no parameter (the band is set by ``eta``);
@@ -33,6 +44,9 @@ import numpy as np
 
 from envs.effect_params import PadFrictionParams, effect_params
 from envs.params import RecoveryParams
+
+
+PAD_PIVOT_KMH = 120.0  # [km/h] the pad-friction shape is 1 here; its amplitudes below and above are fitted
 
 
 @dataclass(frozen=True)
@@ -72,13 +86,15 @@ class Candidate:
             return {e: RecoveryParams(t_rest=th["t_rest"], E_lim=th["E_lim"])}
         if e == "pad_friction":
             d = PadFrictionParams()
-            sf = tuple(1.0 + th["speed_amp"] * (s - 1.0) for s in d.speed_factor)
+            v = d.dv_kmh * np.arange(len(d.speed_factor))
+            sf = tuple(1.0 + (th["amp_low"] if vk <= PAD_PIVOT_KMH else th["amp_high"]) * (s - 1.0)
+                       for vk, s in zip(v, d.speed_factor))
             return {e: effect_params(e, {"speed_factor": sf, "hot_per_MJ": th["hot_per_MJ"]})}
         if e == "pneumatic_lag":
             return {e: effect_params(e, {"dead_time_s": round(th["dead_time_s"], 3), "b_crit": th["b_crit"],
                                          "relay_tau_s": th["relay_tau_s"]})}
         if e == "load_transfer":
-            return {e: effect_params(e, {"h_gc": th["h_gc"], "h_gb": th["h_gb"]})}
+            return {e: effect_params(e, {"h_gc": th["h_gc"], "h_b": th["h_b"]})}
         if e == "sensor":
             return {e: effect_params(e, {"radius_error": th["radius_error"]})}
         if e == "wheel_diameter":
@@ -103,8 +119,9 @@ class Candidate:
 LIBRARY: dict[str, Candidate] = {
     "adhesion_recovery": Candidate("adhesion_recovery", ("t_rest", "E_lim", "mu_max"),
                                    (1.5, 3000.0, 0.12), (6.0, 15000.0, 0.35), (3.0, 7500.0, 0.20)),
-    "load_transfer": Candidate("load_transfer", ("h_gc", "h_gb"), (1.3, 0.4), (2.3, 0.8), (1.8, 0.6)),
-    "pad_friction": Candidate("pad_friction", ("speed_amp", "hot_per_MJ"), (0.0, 0.0), (2.5, 0.03), (1.0, 0.01)),
+    "load_transfer": Candidate("load_transfer", ("h_gc", "h_b"), (1.3, 0.6), (2.3, 1.1), (1.8, 0.8)),
+    "pad_friction": Candidate("pad_friction", ("amp_low", "amp_high", "hot_per_MJ"), (0.0, 0.0, 0.0),
+                              (2.5, 2.5, 0.03), (1.0, 1.0, 0.01)),
     "pneumatic_lag": Candidate("pneumatic_lag", ("dead_time_s", "b_crit", "relay_tau_s"),
                                (0.0, 0.2, 0.0), (0.06, 0.6, 0.5), (0.02, 0.45, 0.15)),
     "lever_hysteresis": Candidate("lever_hysteresis", (), (), (), ()),
@@ -114,6 +131,52 @@ LIBRARY: dict[str, Candidate] = {
     "train_coupling": Candidate("train_coupling", ("rest_mass", "rest_decel", "freq_hz"),
                                 (5e4, 0.5, 0.8), (8e5, 1.6, 2.5), (4e5, 1.2, 1.5)),
 }
+
+
+ROLL_MIN_KMH = 20.0  # [km/h] samples above this speed give the rolling speed ratios
+ROLL_QUANTILE = 0.2  # a slide only lowers an axle's speed: the rolling ratio is a low quantile of v / v_i
+
+
+def rolling_ratios(datas) -> np.ndarray | None:
+    """Each axle's rolling speed ratio ``v / v_i`` (recorded vehicle over recorded axle speed), or None.
+
+    Per run and axle the :data:`ROLL_QUANTILE` quantile of the ratio over the samples above
+    :data:`ROLL_MIN_KMH` after the first 0.5 s (a slide raises the ratio, so the low quantile is the
+    rolling one as long as an axle rolls a fifth of the time), then the smallest over the runs (a
+    wet run may slide most of its time; the run that rolls most gives the rolling ratio).  This is
+    the sub-model residual "axle-to-vehicle speed ratio while rolling" read as an estimate.
+    """
+    rows = []
+    for d in datas:
+        m = (d.v > ROLL_MIN_KMH / 3.6) & (d.t > 0.5)
+        if m.sum() < 50:
+            continue
+        ratio = d.v[m, None] / np.maximum(d.w[m], 0.1)
+        rows.append(np.quantile(ratio, ROLL_QUANTILE, axis=0))
+    return np.min(np.array(rows), axis=0) if rows else None
+
+
+def estimate(cand: Candidate, datas) -> np.ndarray | None:
+    """A data-driven starting point of ``cand`` from the recorded signals alone (no simulation), or None.
+
+    ``wheel_diameter``: each bogie's mean of ``d_nominal * v / v_i`` while rolling (a worn wheel turns
+    faster, and the recording converts with the nominal radius); ``sensor``: ``radius_error`` from the
+    mean ``v_i / v`` while rolling (the ECU, and the recording, convert with ``r (1 + radius_error)``).
+    Both are :func:`rolling_ratios`; creep (0.1-0.5 % under braking) biases them slightly, so they
+    enter the design as points, not as the answer.
+    """
+    if cand.effect not in ("wheel_diameter", "sensor") or not datas:
+        return None
+    q = rolling_ratios(datas)
+    if q is None:
+        return None
+    if cand.effect == "sensor":
+        return cand.clip([float(np.mean(1.0 / q)) - 1.0])
+    if len(q) != 4:
+        return None
+    d_nom = 2000.0 * datas[0].run.meta.vehicle_params().r  # [mm]
+    dia = d_nom * q
+    return cand.clip([0.5 * (dia[0] + dia[1]), 0.5 * (dia[2] + dia[3])])
 
 
 def design(cand: Candidate, n: int, seed: int) -> np.ndarray:

@@ -5,10 +5,11 @@ Steps (docs/diagnosis.md gives the reasons):
 1. *Nuisance first*: the unknown adhesion of every ``condition: null`` run is
    estimated for the base model (:func:`diagnosis.nuisance.fit`).
 2. *Evidence of the base model*: multiple-shooting residuals (horizon
-   ``Options.horizon`` ECU cycles), whole-run open-loop replays of the
-   recorded cmd and closed-loop runs with the recorded controller (sidecar
-   key ``controller``, a registry name), each run's conditioning (how far a
-   whole-run replay moves under ``dt/2`` and adhesion +-1 %), the EN 15595
+   ``Options.horizon`` ECU cycles) by signal and the per-axle pattern,
+   whole-run open-loop replays of the recorded cmd and closed-loop runs with
+   the recorded controller (sidecar key ``controller``, a registry name),
+   each run's conditioning (how far the whole run's EN metrics move under
+   ``dt/2``, adhesion +-1 % and the rail's own adhesion noise), the EN 15595
    metrics and the ``where`` cells.  The per-run gap is
    ``G = S + w_open O + w_closed C`` (shooting loss plus the
    conditioning-weighted whole-run EN losses).
@@ -19,23 +20,25 @@ Steps (docs/diagnosis.md gives the reasons):
 4. *Candidates*: each effect not in the base is fitted jointly with the
    nuisance (a data-independent design in its parameter box, the nuisance
    re-fitted at the best point, the design again) and scored by grouped
-   k-fold cross-validation over runs (the parameters chosen on the training
-   runs: the best design point, refined with ``scipy.optimize.minimize`` on
-   an RBF surrogate; the adhesion of a held-out run is re-estimated on that
-   run alone, as it must be on any new run).  The held-out gap closed is
-   ``1 - sum(G_c - floor) / sum(G_base - floor)``, with a bootstrap 90 %
-   interval over runs; when no single effect closes half of it, the two best
-   are fitted as a pair.
+   k-fold cross-validation over runs, the folds stratified by test (the
+   parameters chosen on the training runs: the best design point, refined
+   with ``scipy.optimize.minimize`` on an RBF surrogate; the adhesion of a
+   held-out run is re-estimated on that run alone, as it must be on any new
+   run).  The held-out gap closed is ``1 - sum(G_c - floor) / sum(G_base -
+   floor)``, with a bootstrap 90 % interval over runs (resampled within the
+   kinds of run: stated condition or unknown); when no single effect closes
+   half of it, the two best are fitted as a pair.
 5. *Verdict*: ``no_significant_gap`` when the base model's gap is within the
    noise (the bootstrap interval of ``sum(G_base - floor) / sum(floor)``
    reaches below :data:`Options.gap_rel_min`) and no candidate's held-out gain
    ``sum(G_base - G_c) / sum(floor)`` has its interval above it either;
-   ``identified`` when the best
-   effect (or pair) closes at least ``Options.identify_min`` of the held-out
-   gap with an interval above zero, and leaves no evidence group (shooting
-   vehicle speed, axle speeds, pressures, whole-run metrics) that holds at
-   least ``Options.group_share`` of the gap less than ``Options.group_closed_min``
-   closed; else ``unexplained``.
+   ``identified`` when the best effect (or pair) closes at least
+   ``Options.identify_min`` of the held-out gap with an interval above zero,
+   and leaves no evidence group open (shooting vehicle speed, axle speeds,
+   pressures, per-axle pattern, whole-run metrics): every group that holds at
+   least ``Options.group_share`` of the gap, or whose own gap is significant
+   (the same interval test on that group alone), must be closed at least
+   ``Options.group_closed_min``; else ``unexplained``.
 """
 
 from __future__ import annotations
@@ -50,9 +53,10 @@ from envs.effects import EFFECTS
 from envs.rail import condition
 
 from . import nuisance
-from .candidates import LIBRARY, Candidate, design
+from .candidates import LIBRARY, Candidate, design, estimate
 from .engine import Job, Model, RunData, replay_closed, replay_open, shoot
 from .evidence import (
+    axle_bias,
     cell_contributions,
     conditioning_weight,
     en_summary,
@@ -76,12 +80,15 @@ class Options:
     identify_min: float = 0.5  # an effect "closes most of the gap"
     gap_rel_min: float = 0.15  # the base gap is within the noise when its interval reaches below this
     pairs: bool = True
+    stratify: bool = True  # bootstrap within the kinds of run (stated condition or unknown)
+    refine_rounds: int = 2  # surrogate rounds of the fit after the design (docs/diagnosis.md)
     group_share: float = 0.2  # an evidence group holding this share of the gap ...
     group_closed_min: float = 0.25  # ... must be closed at least this far by an identified effect
     log: object = None  # callable(str) for progress
 
 
-GROUP_NAMES = {"v": "vehicle-speed", "w": "axle-speed", "p": "pressure", "whole": "whole-run"}
+GROUP_NAMES = {"v": "vehicle-speed", "w": "axle-speed", "p": "pressure", "a": "axle-pattern",
+               "whole": "whole-run"}
 
 
 def _log(opt: Options, msg: str) -> None:
@@ -149,20 +156,44 @@ def _model(base: frozenset, cands: Sequence[Candidate], thetas, m_vehicle: float
     return Model(frozenset(base) | {c.effect for c in cands}, params)
 
 
-def _folds(n: int, k: int, seed: int) -> np.ndarray:
-    """Fold index of each run (grouped by run; leave-one-out when ``n <= k``)."""
+def _folds(keys: Sequence, k: int, seed: int) -> np.ndarray:
+    """Fold index of each run, grouped by run and stratified by test (leave-one-out when ``n <= k``).
+
+    ``keys[i]`` orders the runs by their test (stated condition, speed); runs in that order are dealt
+    to the folds in turn (random ties, random fold labels), so that the training runs of every fold
+    span the campaign's tests: two runs of the same test land in different folds where they can, and
+    a held-out run is never scored on a model fitted without any run of its kind (extrapolation is
+    not validation).
+    """
+    n = len(keys)
     k = min(k, n)
     rng = np.random.default_rng(seed)
-    f = np.arange(n) % k
-    rng.shuffle(f)
+    tie = rng.permutation(n)
+    order = sorted(range(n), key=lambda i: (keys[i], tie[i]))
+    labels = rng.permutation(k)
+    start = int(rng.integers(k))
+    f = np.zeros(n, dtype=int)
+    for pos, i in enumerate(order):
+        f[i] = labels[(start + pos) % k]
     return f
 
 
-def _boot_ratio(num: np.ndarray, den: np.ndarray, B: int, seed: int) -> tuple[float, list]:
-    """``sum(num) / sum(den)`` and its bootstrap 90 % interval over runs."""
+def _boot_ratio(num: np.ndarray, den: np.ndarray, B: int, seed: int, strata=None) -> tuple[float, list]:
+    """``sum(num) / sum(den)`` and its bootstrap 90 % interval over runs.
+
+    ``strata`` (an integer per run): resample the runs within each stratum, keeping its size (a
+    campaign is a designed test programme: its mix of dry and wet runs is not random).
+    """
     rng = np.random.default_rng(seed)
     n = len(num)
-    idx = rng.integers(0, n, (B, n))
+    if strata is None:
+        idx = rng.integers(0, n, (B, n))
+    else:
+        strata = np.asarray(strata)
+        idx = np.empty((B, n), dtype=int)
+        for s in np.unique(strata):
+            mem = np.flatnonzero(strata == s)
+            idx[:, mem] = mem[rng.integers(0, len(mem), (B, len(mem)))]
     dn = den[idx].sum(axis=1)
     with np.errstate(divide="ignore", invalid="ignore"):
         r = np.where(dn > 0, num[idx].sum(axis=1) / dn, np.nan)
@@ -188,6 +219,15 @@ class Diagnosis:
         self.ctrls = [_controller(d) for d in self.datas]
         self.m_vehicle = self.runs[0].meta.vehicle_params().m
         self.timing = {}
+        # the test of each run (folds) and its kind, the stated condition or unknown (bootstrap strata)
+        conds = [r.meta.condition or "" for r in self.runs]
+        self.test_keys = [(c == "", c, float(r.meta.v0_kmh), r.meta.brake_mode) for c, r in zip(conds, self.runs)]
+        kinds = sorted(set(conds))
+        self.strata = np.array([kinds.index(c) for c in conds]) if self.opt.stratify else None
+
+    def _boot(self, num, den, seed: int) -> tuple[float, list]:
+        """:func:`_boot_ratio` over the campaign's runs, stratified by kind of run (``Options.stratify``)."""
+        return _boot_ratio(np.asarray(num, float), np.asarray(den, float), self.opt.n_boot, seed, self.strata)
 
     # ------------------------------------------------------------------ base
     def _base(self):
@@ -199,7 +239,8 @@ class Diagnosis:
         mm = [None] * self.n
         en_o, en_c, so, sc = _whole(D, [base] * self.n, self.phi_base, mm, self.ctrls, keep=True)
         self.base_eval = Evaluation(self.S_base, self.phi_base, en_o, en_c, so, sc)
-        # conditioning: dt halved, adhesion +-1 %
+        # conditioning: how far a whole run moves when nothing physical changes -- dt halved, the adhesion
+        # scaled by 1.01 and 0.99, and the rail's own adhesion noise (the floor's replicates)
         jobs, owner = [], []
         for i, d in enumerate(D):
             cont = contamination(d, self.phi_base[i])
@@ -207,23 +248,24 @@ class Diagnosis:
                            (base.config(d.run), _scaled(cont, 0.99))):
                 jobs.append(Job(d, cfg, c))
                 owner.append(i)
-        so_p = replay_open(jobs)
-        spread_o = np.zeros(self.n)
-        spread_c = np.zeros(self.n)
-        for j, s in zip(owner, so_p):
-            s0 = en_o[j]["distance_sim_m"]
-            s1 = en_summary(D[j].run, s)["distance_sim_m"]
-            spread_o[j] = max(spread_o[j], abs(s1 - s0) / max(s0, 1e-9) * 100)
+        self._replicate_sims()
+        probes_o = list(zip(owner, replay_open(jobs)))
+        probes_o += list(zip(self._rep_owner, replay_open(self._rep_jobs)))
+        probes_c = []
         for name in sorted({c for c in self.ctrls if c}):
             sel = [k for k, j in enumerate(owner) if self.ctrls[j] == name]
-            for k, s in zip(sel, replay_closed([jobs[k] for k in sel], name)):
-                j = owner[k]
-                s0 = en_c[j]["distance_sim_m"]
-                s1 = en_summary(D[j].run, s)["distance_sim_m"]
-                spread_c[j] = max(spread_c[j], abs(s1 - s0) / max(s0, 1e-9) * 100)
-        self.spread_open, self.spread_closed = spread_o, spread_c
-        self.w_open = np.array([conditioning_weight(s) for s in spread_o])
-        self.w_closed = np.array([conditioning_weight(s) if c else 0.0 for s, c in zip(spread_c, self.ctrls)])
+            probes_c += [(owner[k], s) for k, s in zip(sel, replay_closed([jobs[k] for k in sel], name))]
+        probes_c += [(j, s) for j, s in zip(self._rep_owner, self._rep_sims) if self.ctrls[j]]
+        self.spread_open, self.cond_open = np.zeros(self.n), np.zeros(self.n)
+        self.spread_closed, self.cond_closed = np.zeros(self.n), np.zeros(self.n)
+        for probes, ref, spread, cond in ((probes_o, so, self.spread_open, self.cond_open),
+                                          (probes_c, sc, self.spread_closed, self.cond_closed)):
+            for j, s in probes:
+                m = en_summary(ref[j], s)  # the probe against the unperturbed run, as if it were recorded
+                spread[j] = max(spread[j], m["distance_error_pct"])
+                cond[j] = max(cond[j], en_terms(m))
+        self.w_open = np.array([conditioning_weight(c) for c in self.cond_open])
+        self.w_closed = np.array([conditioning_weight(c) if k else 0.0 for c, k in zip(self.cond_closed, self.ctrls)])
         self.G_base = self.base_eval.G(self.w_open, self.w_closed)
         # where: cells of the base model's shooting residuals
         preds = shoot([Job(d, base.config(d.run), contamination(d, self.phi_base[i])) for i, d in enumerate(D)],
@@ -236,15 +278,13 @@ class Diagnosis:
                 self.cells[k] = self.cells.get(k, 0.0) + v
         self.timing["base_s"] = time.perf_counter() - t0
 
-    def _floor(self):
-        """Noise floor of ``G`` per run: the base model's gap on its own synthetic replicates."""
-        from .synth import _measure_sigma
-
+    def _replicate_sims(self):
+        """The floor's synthetic replicates of each run: the fitted base model on the fitted adhesion with
+        the suite's noise (5 %, 10 m), closed loop with the recorded controller (open loop on the
+        recorded cmd without one), at the sensor rate."""
         opt, D = self.opt, self.datas
         base = Model(self.base, {})
-        t0 = time.perf_counter()
-        reps, owner = [], []
-        jobs_o, jobs_c, seeds = [], {}, []
+        owner, jobs, jobs_o, jobs_c = [], [], [], {}
         for r in range(opt.replicates):
             for i, d in enumerate(D):
                 seed = 1000 * (opt.seed + 1) + 37 * r + i
@@ -255,7 +295,7 @@ class Diagnosis:
                 else:
                     jobs_o.append((len(owner), job))
                 owner.append(i)
-                seeds.append(seed)
+                jobs.append(job)
         sims = [None] * len(owner)
         if jobs_o:
             for (k, _), s in zip(jobs_o, replay_open([j for _, j in jobs_o], trace=True)):
@@ -263,6 +303,16 @@ class Diagnosis:
         for name, lst in jobs_c.items():
             for (k, _), s in zip(lst, replay_closed([j for _, j in lst], name, trace=True)):
                 sims[k] = s
+        self._rep_owner, self._rep_jobs, self._rep_sims = owner, jobs, sims
+
+    def _floor(self):
+        """Noise floor of ``G`` per run: the base model's gap on its own synthetic replicates."""
+        from .synth import _measure_sigma
+
+        opt, D = self.opt, self.datas
+        base = Model(self.base, {})
+        t0 = time.perf_counter()
+        reps, owner, sims = [], list(self._rep_owner), self._rep_sims
         rng = np.random.default_rng(opt.seed + 99)
         for k, s in enumerate(sims):
             d = D[owner[k]]
@@ -302,20 +352,38 @@ class Diagnosis:
     def _parts(self, preds, whole) -> dict:
         """Per-run gap by evidence group: shooting ``v``, ``w``, ``p`` and the weighted whole-run terms."""
         rows = [shoot_parts(d, p) for d, p in zip(self.datas, preds)]
-        out = {g: np.array([r.get(g, 0.0) for r in rows]) for g in ("v", "w", "p") if any(g in r for r in rows)}
+        out = {g: np.array([r.get(g, 0.0) for r in rows]) for g in ("v", "w", "p", "a") if any(g in r for r in rows)}
         out["whole"] = np.asarray(whole, float)
         return out
 
     def group_closure(self, parts: dict) -> dict:
-        """Per evidence group: its share of the base gap and the fraction of it that ``parts`` closes."""
+        """Per evidence group: its share of the base gap, whether it is significant on its own, and the
+        fraction of it that ``parts`` closes.
+
+        A group is significant when the bootstrap 90 % interval of its gap over the campaign's noise
+        floor, ``sum(base_g - floor_g) / sum(floor)``, lies above ``Options.gap_rel_min``: the same
+        test as the campaign's, on that group's evidence alone.
+        """
+        opt = self.opt
         gaps = {g: float(np.sum(self.parts_base[g] - self.parts_floor[g])) for g in self.parts_base}
         tot = sum(max(v, 0.0) for v in gaps.values())
         out = {}
-        for g, gap in gaps.items():
+        for k, (g, gap) in enumerate(gaps.items()):
             share = max(gap, 0.0) / tot if tot > 0 else 0.0
             clo = 1.0 - float(np.sum(parts[g] - self.parts_floor[g])) / gap if gap > 0 else float("nan")
-            out[g] = {"share": round(share, 4), "closed": round(clo, 4) if np.isfinite(clo) else None}
+            rel, ci = self._boot(self.parts_base[g] - self.parts_floor[g], self.floor, opt.seed + 31 + k)
+            out[g] = {"share": round(share, 4), "closed": round(clo, 4) if np.isfinite(clo) else None,
+                      "gap_rel_floor": round(rel, 4), "ci90": [round(x, 4) for x in ci],
+                      "significant": bool(np.isfinite(ci[0]) and ci[0] >= opt.gap_rel_min)}
         return out
+
+    def open_groups(self, groups: dict) -> list:
+        """The evidence groups an explanation leaves open (module doc): each group that holds at least
+        ``Options.group_share`` of the gap or is significant on its own must be closed at least
+        ``Options.group_closed_min``."""
+        opt = self.opt
+        return [g for g, v in groups.items() if (v["share"] >= opt.group_share or v["significant"])
+                and (v["closed"] or 0.0) < opt.group_closed_min]
 
     # ------------------------------------------------------------- candidates
     def _archive(self, cands, thetas, phis, whole: bool = True):
@@ -375,22 +443,37 @@ class Diagnosis:
         mb = _model(self.base, cands, split(thetas[jb]), self.m_vehicle)
         phi1, _ = nuisance.fit(D, mb, mu_max=_mumax(cands, split(thetas[jb]), 1)[0], iters=3, horizon=opt.horizon,
                                init=phi0, step0=0.1)
-        L, LS, PH = self._archive(cands, [split(t) for t in thetas], phi1)
-        # folds: choose on the training runs
-        folds = _folds(self.n, opt.folds, opt.seed)
+        folds = _folds(self.test_keys, opt.folds, opt.seed)
         K = int(folds.max()) + 1
-        chosen = []
-        for f in range(K):
-            tr = folds != f
-            j = int(np.argmin(L[:, tr].sum(axis=1)))
-            th = thetas[j]
-            if dim > 0 and len(thetas) > dim + 2:
-                th = self._refine(cands, thetas, L[:, tr].sum(axis=1), j)
-            chosen.append((j, th))
-        extra = [th for j, th in chosen if not any(np.allclose(th, t) for t in thetas)]
-        if extra:
+        # owner of each point: -1 data-independent (or from all runs, for the final fit only when it is
+        # data-driven), f: proposed from fold f's training runs; fold f chooses among -1 and f only
+        owner = [-1] * len(thetas)
+        if thetas0 is None and len(cands) == 1:
+            for f in range(K):  # data-driven starting points from the recorded signals (candidates.estimate)
+                est = estimate(cands[0], [D[i] for i in np.flatnonzero(folds != f)])
+                if est is not None:
+                    thetas = np.concatenate([thetas, est[None, :]])
+                    owner.append(f)
+        owner = np.array(owner)
+        L, LS, PH = self._archive(cands, [split(t) for t in thetas], phi1)
+        # surrogate rounds: each fold proposes the minimum of an RBF surrogate of its training gap over
+        # the points it may use; the proposals are evaluated exactly and join the archive
+        for _ in range(opt.refine_rounds if dim > 0 else 0):
+            extra, own = [], []
+            for f in range(K):
+                ok = (owner == -1) | (owner == f)
+                if ok.sum() <= dim + 2:
+                    continue
+                loss = L[ok][:, folds != f].sum(axis=1)
+                th = self._refine(cands, thetas[ok], loss, int(np.argmin(loss)))
+                if not any(np.allclose(th, t, rtol=1e-4, atol=1e-9) for t in thetas[ok]):
+                    extra.append(th)
+                    own.append(f)
+            if not extra:
+                break
             Lx, LSx, PHx = self._archive(cands, [split(t) for t in extra], phi1)
             thetas = np.concatenate([thetas, np.array(extra)])
+            owner = np.concatenate([owner, own])
             L = np.concatenate([L, Lx])
             LS = np.concatenate([LS, LSx])
             PH = np.concatenate([PH, PHx])
@@ -399,7 +482,8 @@ class Diagnosis:
         fold_params = []
         for f in range(K):
             tr = folds != f
-            j = int(np.argmin(L[:, tr].sum(axis=1)))
+            ok = np.flatnonzero((owner == -1) | (owner == f))
+            j = int(ok[np.argmin(L[ok][:, tr].sum(axis=1))])
             held_j[folds == f] = j
             held_theta[folds == f] = thetas[j]
             fold_params.append(thetas[j].tolist())
@@ -449,7 +533,7 @@ class Diagnosis:
         self._base()
         self._floor()
         gap = self.G_base - self.floor
-        excess, excess_ci = _boot_ratio(gap, self.floor, opt.n_boot, opt.seed)
+        excess, excess_ci = self._boot(gap, self.floor, opt.seed)
         self.fits = {}
         closure = {}
         for k, c in enumerate(self.cands):
@@ -457,7 +541,7 @@ class Diagnosis:
             self.fits[c.effect] = res
             num = res["G"] - self.floor
             den = self.G_base - self.floor
-            ratio, ci = _boot_ratio(num, den, opt.n_boot, opt.seed + k)
+            ratio, ci = self._boot(num, den, opt.seed + k)
             closure[c.effect] = (1.0 - ratio, [1.0 - ci[1], 1.0 - ci[0]])
         ranked = sorted(closure, key=lambda e: -closure[e][0] if np.isfinite(closure[e][0]) else 1e9)
         pair = None
@@ -465,14 +549,14 @@ class Diagnosis:
         # removes a significant part of it on held-out runs (both relative to the summed floor)
         self.gain = {}
         for e in ranked:
-            g, gci = _boot_ratio(self.G_base - self.fits[e]["G"], self.floor, opt.n_boot, opt.seed + 5)
+            g, gci = self._boot(self.G_base - self.fits[e]["G"], self.floor, opt.seed + 5)
             self.gain[e] = (g, gci)
         best_gain = max((self.gain[e][1][0] for e in ranked), default=-np.inf)
         significant = bool((np.isfinite(excess_ci[0]) and excess_ci[0] >= opt.gap_rel_min)
                            or best_gain >= opt.gap_rel_min)
         if (opt.pairs and significant and len(ranked) >= 2 and closure[ranked[0]][0] < opt.identify_min):
             pair = self._pair(ranked[0], ranked[1])
-            ratio, ci = _boot_ratio(pair["G"] - self.floor, self.G_base - self.floor, opt.n_boot, opt.seed + 77)
+            ratio, ci = self._boot(pair["G"] - self.floor, self.G_base - self.floor, opt.seed + 77)
             pair["closure"] = (1.0 - ratio, [1.0 - ci[1], 1.0 - ci[0]])
         self.closure, self.ranked, self.pair = closure, ranked, pair
         self.excess, self.excess_ci, self.significant = excess, excess_ci, significant
@@ -541,8 +625,7 @@ class Diagnosis:
             names = [c.effect for c in best["cands"]]
             clo, ci = best.get("closure") or self.closure[names[0]]
             groups = self.group_closure(best["parts"])
-            left = [g for g, v in groups.items() if v["share"] >= opt.group_share and (v["closed"] or 0.0)
-                    < opt.group_closed_min]
+            left = self.open_groups(groups)
             if clo >= opt.identify_min and ci[0] > 0 and not left:
                 out = {"status": "identified", "effect": names[0], "heldout_gap_closed": round(clo, 4),
                        "ci90": [round(x, 4) for x in ci], "by_evidence": groups}
@@ -559,10 +642,15 @@ class Diagnosis:
         w = self.where(3)
         desc = ", ".join(f"{c['signal']} {c['phase']} {c['speed_band']} km/h ({c['share']:.0%})" for c in w)
         e0 = self.ranked[0] if self.ranked else None
-        return {"status": "unexplained", "effect": None,
-                "reason": f"no candidate closes {opt.identify_min:.0%} of the held-out gap "
-                          f"(best {e0}: {self.closure[e0][0]:.2f})" if e0 else "no candidates",
-                "where": desc}
+        if e0 is None:
+            reason = "no candidates"
+        elif best is not None and clo >= opt.identify_min:
+            reason = (f"{'+'.join(names)} closes {clo:.2f} of the held-out gap but its 90 % interval "
+                      f"{ci[0]:.2f}..{ci[1]:.2f} does not exclude zero")
+        else:
+            reason = (f"no candidate closes {opt.identify_min:.0%} of the held-out gap "
+                      f"(best {e0}: {self.closure[e0][0]:.2f})")
+        return {"status": "unexplained", "effect": None, "reason": reason, "where": desc}
 
     def result(self) -> dict:
         """The ``diagnosis.json`` content (data.md §2 keys plus evidence details)."""
@@ -593,8 +681,13 @@ class Diagnosis:
                          "conditioning": {"open_loop_spread_pct": round(float(self.spread_open[i]), 4),
                                           "closed_loop_spread_pct": round(float(self.spread_closed[i]), 4)
                                           if self.ctrls[i] else None,
+                                          "open_loop_spread_loss": round(float(self.cond_open[i]), 4),
+                                          "closed_loop_spread_loss": round(float(self.cond_closed[i]), 4)
+                                          if self.ctrls[i] else None,
                                           "w_open": round(float(self.w_open[i]), 4),
                                           "w_closed": round(float(self.w_closed[i]), 4)},
+                         "axle_bias": {ph: [round(float(x), 3) for x in c] for ph, (c, _se, _sh) in
+                                       axle_bias(d, self.base_preds[i]).items()},
                          "shooting_loss": round(float(self.S_base[i]), 4),
                          "gap": round(float(self.G_base[i]), 4), "floor": round(float(self.floor[i]), 4),
                          "en_open": self.base_eval.en_open[i], "en_closed": self.base_eval.en_closed[i]})

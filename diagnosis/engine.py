@@ -9,7 +9,9 @@ call advances all of them.
   from the recorded one (vehicle speed, each axle's speed, each cylinder
   pressure when recorded); the prediction over each horizon is kept.  Hidden
   states (clamp force in the hysteresis band, rail energies, relay and
-  coupler states, pad energy) carry over from the model itself.  Each
+  coupler states, pad energy) carry over from the model itself (the rest of
+  the train of ``train_coupling`` is shifted with the restarted vehicle
+  speed: the coupler keeps the model's extension and relative speed).  Each
   prediction starts from measured values, so an error cannot grow beyond one
   horizon: this is the well-conditioned evidence;
 - :func:`replay_open`: the whole run with the recorded ``cmd`` open loop
@@ -28,7 +30,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from envs.layout import SA_OM, SA_P, SA_VPREV, SA_VS, SV_DONE, SV_V
+from envs.layout import SA_OM, SA_P, SA_VPREV, SA_VS, SV_DONE, SV_V, SV_VT
 from envs.params import KMH, ModelConfig, TimeParams
 from envs.plant import Plant, RunSpec
 from envs.rail import Contamination
@@ -96,6 +98,14 @@ class RunData:
         self.n_eval = int(below[0]) if below.size else n  # grid samples used by the residuals
         self.n_axles = run.n_axles
 
+    def phase_labels(self) -> tuple[np.ndarray, np.ndarray]:
+        """Braking phase and speed band of every grid sample (:func:`diagnosis.evidence.labels`), cached."""
+        if getattr(self, "_labels", None) is None:
+            from .evidence import labels
+
+            self._labels = labels(self)
+        return self._labels
+
     def spec(self, cont: Contamination) -> RunSpec:
         """The run's test on contamination ``cont``."""
         return replace(self.run.run_spec(), condition=cont)
@@ -157,6 +167,7 @@ def shoot(jobs: Sequence[Job], horizon: int = 10, stride: int = 5) -> list[dict]
             err = j.cfg.params_of("sensor").radius_error if "sensor" in j.cfg.effects else 0.0
             r_s[k] = j.cfg.vehicle.r * (1.0 + err)
         has_p = ~np.isnan(rp[:, 0, 0])
+        tc = np.array(["train_coupling" in j.cfg.effects for j in bj])
         keep = np.arange(stride - 1, pc, stride)
         rows = np.zeros((N, C, len(keep), plant.TR.shape[2]))
         plant.reset()
@@ -164,6 +175,10 @@ def shoot(jobs: Sequence[Job], horizon: int = 10, stride: int = 5) -> list[dict]
             if c > 0 and c % horizon == 0:
                 ks = np.flatnonzero(c < ncyc)
                 if ks.size:
+                    # the rest of the train (train_coupling) moves with the restarted vehicle: the
+                    # coupler keeps the model's own extension and relative speed
+                    vt = plant.SV[ks, SV_VT] + (rv[ks, c] - plant.SV[ks, SV_V])
+                    plant.SV[ks, SV_VT] = np.where(tc[ks], np.maximum(vt, 0.0), plant.SV[ks, SV_VT])
                     plant.SV[ks, SV_V] = rv[ks, c]
                     plant.SA[SA_OM, ks, :] = rw[ks, c] / r_s[ks]
                     plant.SA[SA_VS, ks, :] = rw[ks, c]

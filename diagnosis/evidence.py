@@ -1,20 +1,29 @@
 """Evidence of the gap: residuals, measurement noise, conditioning, the ``where`` cells, the per-run gap.
 
-- Multiple-shooting residuals (:func:`shoot_loss`): per signal (vehicle
-  speed, each axle's speed, each pressure when recorded) the robust loss
-  ``log(1 + (e / tol)^2)`` averaged over the samples, tolerances
-  :data:`TOL_V_KMH`, :data:`TOL_W_KMH`, :data:`TOL_P_KPA`; the three signal
-  groups are summed (axles and pressures averaged within their group).  With
-  a one-cycle horizon the same residuals are the equation errors of each
-  sub-model on the recorded signals (each axle's torque balance from its
-  recorded speed and pressure, the pressure response to the recorded
-  command, the axle-to-vehicle speed ratio while rolling).
+- Multiple-shooting residuals (:func:`shoot_parts`, :func:`shoot_loss`): per
+  signal (vehicle speed, each axle's speed, each pressure when recorded) the
+  robust loss ``log(1 + (e / tol)^2)`` averaged over the samples, tolerances
+  :data:`TOL_V_KMH`, :data:`TOL_W_KMH`, :data:`TOL_P_KPA` (axles and
+  pressures averaged within their group).  With a one-cycle horizon the same
+  residuals are the equation errors of each sub-model on the recorded
+  signals (each axle's torque balance from its recorded speed and pressure,
+  the pressure response to the recorded command, the axle-to-vehicle speed
+  ratio while rolling).
+- The per-axle pattern (:func:`axle_bias`, :func:`axle_bias_loss`): per
+  braking phase, each axle's mean speed residual with the vehicle's common
+  mode removed, against its block standard error and :data:`TOL_BIAS_KMH`.
+  Whatever acts on the whole vehicle (the unknown adhesion above all) drops
+  out of it; an axle-dependent cause (normal loads, wheel radii, cleaning by
+  the leading axles) does not.  The four groups (``v``, ``w``, ``p``, ``a``)
+  are summed into the shooting loss.
 - Whole-run EN 15595 metrics (:func:`en_terms`) of open-loop and closed-loop
   runs, turned into a loss with the same robust form over the EN limits
   (5 %, 3 km/h, 20 %).
-- Conditioning (:func:`conditioning_weight`): how far a whole-run replay moves
-  when nothing physical changes (dt halved, adhesion +-1 %); the whole-run
-  terms of a run are weighted by ``1 / (1 + (spread / 0.5 %)^2)``.
+- Conditioning (:func:`conditioning_weight`): how far a whole run's EN
+  metrics move when nothing physical changes (dt halved, adhesion +-1 %, the
+  rail's own adhesion noise), as the whole-run loss between the run and each
+  probe; the whole-run terms of a run are weighted by
+  ``1 / (1 + (spread / COND_TOL_LOSS)^2)``.
 """
 
 from __future__ import annotations
@@ -32,13 +41,16 @@ from .engine import RunData
 TOL_V_KMH = 0.5  # [km/h] vehicle-speed residual scale (radar noise 0.2 km/h, EN limit 3 km/h)
 TOL_W_KMH = 1.0  # [km/h] axle-speed residual scale
 TOL_P_KPA = 10.0  # [kPa] pressure residual scale
-COND_TOL_PCT = 0.5  # [%] a whole-run replay that moves this much under dt/2 or mu +-1 % gets weight 1/2
+COND_TOL_PCT = 0.5  # [%] a probe that moves the EN metrics as much as this distance change gets weight 1/2
 SPEED_BANDS = ((0.0, 40.0), (40.0, 80.0), (80.0, 120.0), (120.0, 160.0), (160.0, 400.0))  # [km/h]
 PHASES = ("application", "first_slide", "modulation", "steady", "low_speed")
 LOW_SPEED_KMH = 20.0  # [km/h] the low-speed phase
 SLIDE_ON_PCT = 5.0  # [%] a slide begins
 SLIDE_OFF_PCT = 2.0  # [%] a slide is over
 APPLY_MAX_S = 4.0  # [s] the application phase ends at the first slide or after this
+TOL_BIAS_KMH = 0.5  # [km/h] scale of a systematic per-axle bias of the axle-speed predictions
+BIAS_BLOCK_S = 1.0  # [s] blocks for the standard error of a per-axle bias (one shooting horizon)
+BIAS_MIN_BLOCKS = 3  # a phase needs this many blocks for its per-axle pattern to count
 
 
 def rho(e: np.ndarray) -> np.ndarray:
@@ -57,17 +69,83 @@ def residuals(d: RunData, pred: dict) -> dict:
 
 
 def shoot_loss(d: RunData, pred: dict) -> float:
-    """The multiple-shooting loss of one run (sum over signal groups of the mean robust loss)."""
-    r = residuals(d, pred)
-    if r["v"].size == 0:
+    """The multiple-shooting loss of one run: the sum of its :func:`shoot_parts`."""
+    if pred["idx"].size == 0:
         return 0.0
-    return float(sum(rho(e).mean() for e in r.values()))
+    return float(sum(shoot_parts(d, pred).values()))
 
 
 def shoot_parts(d: RunData, pred: dict) -> dict:
-    """The shooting loss of one run split by signal group (``v``, ``w`` axle speeds, ``p`` pressures)."""
+    """The shooting loss of one run by evidence group.
+
+    ``v``, ``w`` (axle speeds), ``p`` (pressures, when recorded): the mean robust loss of the
+    residuals; ``a``: the per-axle pattern (:func:`axle_bias_loss`).
+    """
     r = residuals(d, pred)
-    return {k: float(rho(e).mean()) if e.size else 0.0 for k, e in r.items()}
+    out = {k: float(rho(e).mean()) if e.size else 0.0 for k, e in r.items()}
+    out["a"] = axle_bias_loss(axle_bias(d, pred, r["w"]))
+    return out
+
+
+def axle_bias(d: RunData, pred: dict, ew: np.ndarray | None = None) -> dict:
+    """Per braking phase: each axle's mean speed residual with the vehicle's common mode removed.
+
+    ``ew``: the normalised axle-speed residuals of ``pred`` (computed when not given).  Returns
+    ``{phase: (c, se, share)}``: ``c[a]`` the mean over the phase's samples of axle ``a``'s residual
+    minus the mean over the axles [in units of ``TOL_W_KMH``], ``se[a]`` its standard error from the
+    means of the :data:`BIAS_BLOCK_S` blocks (shooting residuals are correlated within a horizon),
+    ``share`` the phase's share of the run's samples.  Phases with fewer than
+    :data:`BIAS_MIN_BLOCKS` blocks are left out.
+
+    Anything that acts on the whole vehicle alike (the rail's adhesion level and profile, a brake
+    demand, a coupler force) moves every axle's residual together and drops out of ``c``; an
+    axle-dependent cause (normal loads under load transfer, wheel radii, the rail cleaned by the
+    leading axles) leaves a systematic pattern in ``c`` that shows over a run while a slide's
+    mistiming averages out.
+    """
+    if ew is None:
+        ew = residuals(d, pred)["w"]
+    i = pred["idx"]
+    if ew.ndim != 2 or ew.shape[1] < 2 or len(i) == 0:
+        return {}
+    x = ew - ew.mean(axis=1, keepdims=True)
+    out = {}
+    for name, sel, inv, nb, share in _bias_index(d, i):
+        xm = x[sel]
+        cnt = np.bincount(inv, minlength=nb).astype(float)
+        bm = np.stack([np.bincount(inv, weights=xm[:, a], minlength=nb) for a in range(x.shape[1])], axis=1)
+        bm /= cnt[:, None]
+        c = xm.mean(axis=0)
+        se = bm.std(axis=0, ddof=1) / np.sqrt(nb)
+        out[name] = (c, se, share)
+    return out
+
+
+def _bias_index(d: RunData, i: np.ndarray) -> list:
+    """Per phase of the samples ``i`` of run ``d``: (name, sample indices, block of each, blocks, share); cached."""
+    cache = d.__dict__.setdefault("_bias_cache", {})
+    key = (len(i), int(i[0]), int(i[-1]))
+    if key not in cache:
+        phase = d.phase_labels()[0][i]
+        blk = (i // max(1, int(round(BIAS_BLOCK_S / d.T_s)))).astype(np.int64)
+        rows = []
+        for ph in np.unique(phase):
+            sel = np.flatnonzero(phase == ph)
+            ub, inv = np.unique(blk[sel], return_inverse=True)
+            if len(ub) >= BIAS_MIN_BLOCKS:
+                rows.append((PHASES[int(ph)], sel, inv, len(ub), len(sel) / len(i)))
+        cache[key] = rows
+    return cache[key]
+
+
+def axle_bias_loss(bias: dict) -> float:
+    """Loss of a run's per-axle pattern: per phase the mean over axles of ``log(1 + c^2 / (tau^2 + se^2))``,
+    weighted by the phase's share of the run (``tau`` = :data:`TOL_BIAS_KMH`; see :func:`axle_bias`)."""
+    tau = TOL_BIAS_KMH / TOL_W_KMH
+    tot = 0.0
+    for c, se, share in bias.values():
+        tot += share * float(np.mean(np.log1p(c * c / (tau * tau + se * se))))
+    return tot
 
 
 def noise_levels(d: RunData) -> dict:
@@ -119,7 +197,7 @@ def band_label(b: int) -> str:
 def cell_contributions(d: RunData, pred: dict) -> dict:
     """Robust-loss sums per (signal, axle, speed band, phase) cell of one run's shooting residuals."""
     r = residuals(d, pred)
-    phase, band = labels(d)
+    phase, band = d.phase_labels()
     i = pred["idx"]
     ph, bd = phase[i], band[i]
     n = max(len(i), 1)
@@ -173,6 +251,16 @@ def en_terms(s: dict) -> float:
                  + 0.5 * np.log1p((s["as_error_pct"] / 20.0) ** 2))
 
 
-def conditioning_weight(spread_pct: float) -> float:
-    """Weight of a run's whole-run evidence from its conditioning spread [%] (module doc)."""
-    return float(1.0 / (1.0 + (spread_pct / COND_TOL_PCT) ** 2))
+#: the whole-run loss (:func:`en_terms`) of a distance error of :data:`COND_TOL_PCT` alone
+COND_TOL_LOSS = float(np.log1p((COND_TOL_PCT / 5.0) ** 2))
+
+
+def conditioning_weight(spread_loss: float) -> float:
+    """Weight of a run's whole-run evidence from its conditioning (module doc).
+
+    ``spread_loss``: the largest whole-run loss (:func:`en_terms`) between the run and its probes
+    (the same run with ``dt`` halved, the adhesion scaled by 1.01 and 0.99, and on the rail's own
+    adhesion noise); ``1 / (1 + (spread_loss / COND_TOL_LOSS)^2)``: a probe that moves the EN metrics
+    as much as a 0.5 % change of the stopping distance gives weight 1/2.
+    """
+    return float(1.0 / (1.0 + (spread_loss / COND_TOL_LOSS) ** 2))

@@ -15,8 +15,10 @@ import numpy as np
 import pytest
 
 from diagnosis.cli import diagnose_folder
-from diagnosis.core import Diagnosis, Options
+from diagnosis import nuisance
+from diagnosis.core import Diagnosis, Options, _boot_ratio, _folds
 from diagnosis.engine import Job, Model, RunData, shoot
+from diagnosis.evidence import axle_bias, shoot_parts
 from diagnosis.nuisance import contamination
 from diagnosis.synth import generate
 from envs.recorded import read_campaign
@@ -33,7 +35,7 @@ def opts(**kw) -> Options:
 def camps(tmp_path_factory):
     root = tmp_path_factory.mktemp("camps")
     out = {}
-    for name in ("null", "pad_friction"):
+    for name in ("null", "pad_friction", "load_transfer", "outside"):
         generate(root / name, name, seed=3, **SMALL)
         out[name] = root / name
     return out
@@ -135,3 +137,91 @@ def test_fitted_configuration_is_accepted_by_replay(pad_diag, camps, tmp_path):
     rc = replay_main([str(run), "--effects", ",".join(cfg["effects"]),
                       "--effect-params", str(tmp_path / "fitted_effect_params.json"), "--json"])
     assert rc == 0
+
+
+def _base_bias(folder):
+    """The base model's per-axle pattern (modulation phase) and axle-pattern loss of each wet run."""
+    runs, _ = read_campaign(folder)
+    D = [RunData(r) for r in runs if r.meta.condition is None]
+    base = Model(frozenset(), {})
+    phi, _ = nuisance.fit(D, base, iters=2)
+    preds = shoot([Job(d, base.config(d.run), contamination(d, phi[i])) for i, d in enumerate(D)])
+    return [axle_bias(d, p).get("modulation") for d, p in zip(D, preds)], \
+        [shoot_parts(d, p)["a"] for d, p in zip(D, preds)]
+
+
+def test_axle_pattern_points_at_load_transfer(camps):
+    """Load transfer loads the leading axle of each bogie: the base model's axle residuals alternate.
+
+    The adhesion nuisance acts on the whole vehicle and cannot produce it; the null campaign of the
+    same tests has no such pattern.
+    """
+    bias_lt, loss_lt = _base_bias(camps["load_transfer"])
+    bias_0, loss_0 = _base_bias(camps["null"])
+    def lead_trail(c):  # trailing minus leading axle of each bogie
+        return np.array([c[1] - c[0], c[3] - c[2]])
+
+    for c, se, _share in bias_lt:
+        # the base model lets the (truly heavier) leading axle of each bogie slide more, the trailing
+        # one less: its leading axles come out slower than recorded, its trailing ones faster
+        assert (lead_trail(c) > 0).all(), c
+        assert lead_trail(c).mean() > 3 * np.sqrt(np.mean(se ** 2)), (c, se)
+    for c, se, _share in bias_0:
+        assert abs(lead_trail(c).mean()) < 3 * np.sqrt(np.mean(se ** 2)), (c, se)
+    assert min(loss_lt) > 3 * max(loss_0), (loss_lt, loss_0)
+
+
+@pytest.fixture(scope="module")
+def lt_diag(camps):
+    runs, _ = read_campaign(camps["load_transfer"])
+    d = Diagnosis(runs, (), ["load_transfer", "wheel_diameter"], opts())
+    return d, d.run()
+
+
+def test_load_transfer_is_identified_by_the_axle_pattern(lt_diag):
+    d, res = lt_diag
+    v = res["verdict"]
+    assert v["status"] == "identified" and v["effect"] == "load_transfer", v
+    g = v["by_evidence"]["a"]
+    assert g["significant"] and g["closed"] > 0.5, g
+    assert res["ranking"][1]["heldout_gap_closed"] < 0.5  # one diameter per bogie cannot alternate by axle
+
+
+def test_outside_vocabulary_leaves_the_pressure_gap_open(camps):
+    """A brake demand 10 % low: pad friction can mimic the lower force on the speeds, never the pressures."""
+    runs, _ = read_campaign(camps["outside"])
+    d = Diagnosis(runs, (), CANDS, opts())
+    res = d.run()
+    v = res["verdict"]
+    assert v["status"] == "unexplained", v
+    groups = d.group_closure(d.fits[d.ranked[0]]["parts"])
+    assert groups["p"]["significant"] and "p" in d.open_groups(groups), groups
+
+
+def test_group_rule_needs_every_significant_group_closed():
+    """An explanation must close a group that holds a fifth of the gap or is significant on its own."""
+    d = Diagnosis.__new__(Diagnosis)
+    d.opt, d.strata = opts(), None
+    n = 8
+    d.floor = np.full(n, 1.0)
+    d.parts_floor = {g: np.full(n, 0.1) for g in ("v", "p", "whole")}
+    d.parts_base = {"v": np.full(n, 0.12), "p": np.full(n, 0.4), "whole": np.full(n, 1.4)}
+    closed_all = {"v": np.full(n, 0.1), "p": np.full(n, 0.1), "whole": np.full(n, 0.1)}
+    left_p = {"v": np.full(n, 0.1), "p": np.full(n, 0.4), "whole": np.full(n, 0.1)}
+    g = d.group_closure(left_p)
+    assert g["p"]["share"] < d.opt.group_share and g["p"]["significant"]  # 0.3 of the floor, 19 % of the gap
+    assert not g["v"]["significant"]
+    assert d.open_groups(g) == ["p"]
+    assert d.open_groups(d.group_closure(closed_all)) == []
+
+
+def test_folds_and_bootstrap_are_stratified():
+    keys = [(False, "dry", 160.0), (False, "dry", 160.0), (False, "dry", 100.0)] + [(True, "", 80.0)] * 5
+    for seed in range(5):
+        f = _folds(keys, 4, seed)
+        assert f[0] != f[1]  # two runs of the same test are never held out together
+        assert sorted(np.bincount(f).tolist()) == [2, 2, 2, 2]
+    strata = np.array([0, 0, 0, 1, 1, 1, 1, 1])
+    num = np.array([1.0, 1, 1, 0, 0, 0, 0, 0])
+    lo_hi = _boot_ratio(num, np.ones(8), 500, 0, strata)[1]
+    assert lo_hi[0] == lo_hi[1] == 3 / 8  # the mix of dry and wet runs is kept in every resample
