@@ -490,7 +490,7 @@ def reset_vehicles_serial(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, mask, OV, OA)
 # ``W[F_x + e]``; per-vehicle values at ``U[U_x + j]``.  Lanes also hold copies
 # of their vehicle's constants and speeds, so the per-axle work of a physics
 # step is one loop over all lanes: one AVX vector for a single 4-axle vehicle.
-BLOCK = 16  # vehicles per block
+BLOCK = 8  # vehicles per block (8 measured faster than 4 or 16: a 43 KB scratch stays in L1)
 LS = BLOCK * MAX_AXLES  # stride of a lane field
 NO_EDGE = -1.0e9  # SA_TPREV of an axle that has seen no tooth edge yet
 (F_OM, F_P, F_N, F_EOWN, F_EOTH, F_DEP, F_ARC, F_TNOF, F_WD, F_LEVEL, F_PHASE, F_SLOT, F_VALVE,
