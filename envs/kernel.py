@@ -716,16 +716,17 @@ def _choked_flow(nl, dt, W):
     (constant) flow at high pressure ratios, falling to zero as the pressures
     meet; explicit Euler (rates are far below ``1/dt``), clipped at the ends.
     """
-    for e in range(nl):
+    for e in range(nl):  # one orifice per lane: the fill's when filling, else the vent's
         p = W[F_P + e]
         p_in = W[F_PINM + e]
-        b = W[F_B + e]
-        Pu_f = p_in + P_ATM
-        fill = min(p + W[F_KF + e] * Pu_f * orifice_psi((p + P_ATM) / Pu_f, b) * dt, max(p_in, p))
-        Pu_v = p + P_ATM
-        vent = max(p - W[F_KV + e] * Pu_v * orifice_psi(P_ATM / Pu_v, b) * dt, 0.0)
         st = W[F_STATE + e]
-        W[F_PCH + e] = fill if st > 0.0 else (vent if st < 0.0 else p)
+        filling = st > 0.0
+        Pu = p_in + P_ATM if filling else p + P_ATM
+        Pd = p + P_ATM if filling else P_ATM
+        flow = (W[F_KF + e] if filling else W[F_KV + e]) * Pu * orifice_psi(Pd / Pu, W[F_B + e]) * dt
+        fill = min(p + flow, max(p_in, p))
+        vent = max(p - flow, 0.0)
+        W[F_PCH + e] = fill if filling else (vent if st < 0.0 else p)
 
 
 @njit(inline="always", **_JIT)
@@ -820,20 +821,19 @@ def _edges(nl, dt, t0, W):
     linear over the step, so edge times are interpolated exactly.  ``t0`` is
     the step's start within the sensor window [s].
     """
-    for e in range(nl):
-        if W[F_SN + e] == 0.0:
-            continue
-        pitch = W[F_PITCH + e]
+    for e in range(nl):  # branch-free, so that it vectorises; lanes without the effect keep their values
+        sn = W[F_SN + e] > 0.0
+        pitch = W[F_PITCH + e] if sn else 1.0
         dth = W[F_DTH + e]
         phi0 = W[F_PHI + e]
         phi = phi0 + dth
         n = math.floor(phi / pitch)
-        if n >= 1.0:
-            if W[F_NEDGE + e] == 0.0:
-                W[F_TFIRST + e] = t0 + dt * (pitch - phi0) / dth
-            W[F_TLAST + e] = t0 + dt * (n * pitch - phi0) / dth
-            W[F_NEDGE + e] += n
-        W[F_PHI + e] = phi - n * pitch
+        hit = sn and n >= 1.0
+        sdth = max(dth, 1e-300)  # = dth wherever an edge passed (phi0 < pitch)
+        W[F_TFIRST + e] = t0 + dt * (pitch - phi0) / sdth if (hit and W[F_NEDGE + e] == 0.0) else W[F_TFIRST + e]
+        W[F_TLAST + e] = t0 + dt * (n * pitch - phi0) / sdth if hit else W[F_TLAST + e]
+        W[F_NEDGE + e] += n if hit else 0.0
+        W[F_PHI + e] = phi - n * pitch if sn else phi0
 
 
 @njit(inline="always", **_JIT)
@@ -972,7 +972,7 @@ def _fill_cells(k0, nb, nax, ahead, P, SEG, FOU, RE, RT, RC, RM, W, U):
 
 
 @njit(inline="always", **_JIT)
-def _sample_sensors(k0, nb, nax, ns, dt, TR, trace, W, U):
+def _sample_sensors(k0, nb, nax, ns, dt, TR, trace, W, U, Z, w):
     """At the end of a sensor window: each axle's speed sample (model.md §10).
 
     Base model: the exact mean circumferential speed over the window.  Effect
@@ -1008,9 +1008,7 @@ def _sample_sensors(k0, nb, nax, ns, dt, TR, trace, W, U):
             vm = min(vm, step / (T_s - W[F_TPREV + e]))
         W[F_TPREV + e] = (W[F_TLAST + e] if n >= 1.0 else W[F_TPREV + e]) - T_s if (n >= 1.0 or seen) else NO_EDGE
         W[F_NEDGE + e] = 0.0
-        sigma = U[U_NOISE + j]
-        if sigma > 0.0:
-            vm += sigma * gauss(int(U[U_SEED + j]), i, int(U[U_STEP + j]) // ns)
+        vm += U[U_NOISE + j] * Z[w * LS + e]  # zero without noise
         W[F_VS + e] = max(vm, 0.0)
     if trace:
         for j in range(nb):
@@ -1023,6 +1021,27 @@ def _sample_sensors(k0, nb, nax, ns, dt, TR, trace, W, U):
                     TR[k, n, TR_FIXED + i] = W[F_VS + i * nb + j]
                     TR[k, n, TR_FIXED + nax + i] = W[F_P + i * nb + j]
                 U[U_NTR + j] = n + 1
+
+
+@njit(inline="always", **_JIT)
+def _sensor_noise(nb, nax, ns, nw, sensor, W, U):
+    """The speed-sensor noise of each lane's ``nw`` samples in this cycle (effect ``sensor``): ``Z[w * LS + e]``.
+
+    Drawn before the physics steps (the normal numbers need libm, which slows
+    a loop it sits in); sample ``w`` of the cycle is the run's sample number
+    ``step // ns + w + 1``, so the numbers depend on the run alone.
+    """
+    Z = np.zeros((nw if sensor else 1) * LS)
+    if not sensor:
+        return Z
+    for j in range(nb):
+        if U[U_NOISE + j] > 0.0 and U[U_ACT + j] > 0.0:
+            seed = int(U[U_SEED + j])
+            n0 = int(U[U_STEP + j]) // ns + 1
+            for i in range(nax):
+                for w in range(nw):
+                    Z[w * LS + i * nb + j] = gauss(seed, i, n0 + w)
+    return Z
 
 
 @njit(inline="always", **_JIT)
@@ -1066,6 +1085,7 @@ def _cycle_block(b, bs, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA,
     W = np.empty(NF * LS)
     U = np.empty(NUF * BLOCK)
     _load_block(k0, nb, P, AX, SV, SA, levels, W, U)
+    Z = _sensor_noise(nb, nax, ns, nc // ns, sensor, W, U)
     for st in range(nc):
         if st % ns == 0:
             _fill_cells(k0, nb, nax, ns + 1, P, SEG, FOU, RE, RT, RC, RM, W, U)
@@ -1079,7 +1099,7 @@ def _cycle_block(b, bs, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA,
         _vehicles(nb, nax, dt, W, U)
         _enter_cells(k0, nb, nax, dt, P, SEG, FOU, RE, RT, RC, RM, W, U)
         if (st + 1) % ns == 0:
-            _sample_sensors(k0, nb, nax, ns, dt, TR, trace, W, U)
+            _sample_sensors(k0, nb, nax, ns, dt, TR, trace, W, U, Z, st // ns)
             _advance_slots(nl, nvs, W)
         _check_end(k0, nb, dt, SV, U)
         _broadcast(nb, nax, W, U, pad)
