@@ -87,6 +87,8 @@ class Options:
     log: object = None  # callable(str) for progress
 
 
+MERGE_TOL = 0.005  # [unit box] points of a fit closer than this (max norm) are one point
+
 GROUP_NAMES = {"v": "vehicle-speed", "w": "axle-speed", "p": "pressure", "a": "axle-pattern",
                "whole": "whole-run"}
 
@@ -445,35 +447,54 @@ class Diagnosis:
                                init=phi0, step0=0.1)
         folds = _folds(self.test_keys, opt.folds, opt.seed)
         K = int(folds.max()) + 1
-        # owner of each point: -1 data-independent (or from all runs, for the final fit only when it is
-        # data-driven), f: proposed from fold f's training runs; fold f chooses among -1 and f only
-        owner = [-1] * len(thetas)
-        if thetas0 is None and len(cands) == 1:
-            for f in range(K):  # data-driven starting points from the recorded signals (candidates.estimate)
-                est = estimate(cands[0], [D[i] for i in np.flatnonzero(folds != f)])
-                if est is not None:
-                    thetas = np.concatenate([thetas, est[None, :]])
-                    owner.append(f)
-        owner = np.array(owner)
+        # which folds may choose each point: every fold a data-independent one, fold f one placed from
+        # fold f's training runs only (an estimate or a surrogate proposal); a point that several folds
+        # place within MERGE_TOL of each other (in the unit box) is evaluated once, for all of them
+        allowed = np.ones((len(thetas), K), dtype=bool)
+        lo = np.concatenate([np.asarray(c.lo, float) for c in cands]) if dim else np.zeros(0)
+        span = np.concatenate([np.asarray(c.hi, float) - np.asarray(c.lo, float) for c in cands]) if dim else np.ones(0)
+
+        def place(points, owners, thetas, allowed):
+            """Merge fold-owned points: returns the new points and their fold masks (skips known ones)."""
+            new, masks = [], []
+            for th, f in zip(points, owners):
+                u = (th - lo) / span
+                if any(np.max(np.abs((t - lo) / span - u)) <= MERGE_TOL for t in thetas[allowed[:, f]]):
+                    continue
+                for k, t in enumerate(new):
+                    if np.max(np.abs((t - lo) / span - u)) <= MERGE_TOL:
+                        masks[k][f] = True
+                        break
+                else:
+                    new.append(np.asarray(th, float))
+                    masks.append(np.eye(K, dtype=bool)[f])
+            return new, masks
+
+        if thetas0 is None and len(cands) == 1:  # data-driven starting points (candidates.estimate)
+            ests = [(estimate(cands[0], [D[i] for i in np.flatnonzero(folds != f)]), f) for f in range(K)]
+            new, masks = place([e for e, _ in ests if e is not None], [f for e, f in ests if e is not None],
+                               thetas, allowed)
+            if new:
+                thetas = np.concatenate([thetas, np.array(new)])
+                allowed = np.concatenate([allowed, np.array(masks)])
         L, LS, PH = self._archive(cands, [split(t) for t in thetas], phi1)
         # surrogate rounds: each fold proposes the minimum of an RBF surrogate of its training gap over
         # the points it may use; the proposals are evaluated exactly and join the archive
         for _ in range(opt.refine_rounds if dim > 0 else 0):
-            extra, own = [], []
+            props, owners = [], []
             for f in range(K):
-                ok = (owner == -1) | (owner == f)
+                ok = allowed[:, f]
                 if ok.sum() <= dim + 2:
                     continue
                 loss = L[ok][:, folds != f].sum(axis=1)
-                th = self._refine(cands, thetas[ok], loss, int(np.argmin(loss)))
-                if not any(np.allclose(th, t, rtol=1e-4, atol=1e-9) for t in thetas[ok]):
-                    extra.append(th)
-                    own.append(f)
-            if not extra:
+                props.append(self._refine(cands, thetas[ok], loss, int(np.argmin(loss))))
+                owners.append(f)
+            new, masks = place(props, owners, thetas, allowed)
+            if not new:
                 break
-            Lx, LSx, PHx = self._archive(cands, [split(t) for t in extra], phi1)
-            thetas = np.concatenate([thetas, np.array(extra)])
-            owner = np.concatenate([owner, own])
+            Lx, LSx, PHx = self._archive(cands, [split(t) for t in new], phi1)
+            thetas = np.concatenate([thetas, np.array(new)])
+            allowed = np.concatenate([allowed, np.array(masks)])
             L = np.concatenate([L, Lx])
             LS = np.concatenate([LS, LSx])
             PH = np.concatenate([PH, PHx])
@@ -482,7 +503,7 @@ class Diagnosis:
         fold_params = []
         for f in range(K):
             tr = folds != f
-            ok = np.flatnonzero((owner == -1) | (owner == f))
+            ok = np.flatnonzero(allowed[:, f])
             j = int(ok[np.argmin(L[ok][:, tr].sum(axis=1))])
             held_j[folds == f] = j
             held_theta[folds == f] = thetas[j]

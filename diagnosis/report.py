@@ -181,19 +181,33 @@ def write_report(diag, res: dict, out: Path, refused: list, command: str = "") -
         p = res["pair"]
         L += ["", f"Pair {' + '.join(p['effects'])}: {p['heldout_gap_closed']:.3f} "
               f"({p['ci90'][0]:.3f}..{p['ci90'][1]:.3f})."]
+    best = diag.chosen() if getattr(diag, "ranked", None) else None
+    if best is not None:
+        from .core import GROUP_NAMES
+
+        name = "+".join(c.effect for c in best["cands"])
+        L += ["", f"Evidence groups (a group holding {diag.opt.group_share:.0%} of the gap, or significant on "
+              f"its own, must be closed at least {diag.opt.group_closed_min:.0%}):", "",
+              f"| group | share of the gap | own gap / floor (90 % CI) | significant | closed by {name} |",
+              "|---|---|---|---|---|"]
+        for g, v in diag.group_closure(best["parts"]).items():
+            L.append(f"| {GROUP_NAMES[g]} | {v['share']:.3f} | {v['gap_rel_floor']:.3f} ({_fmt(v['ci90'][0])}.."
+                     f"{_fmt(v['ci90'][1])}) | {'yes' if v['significant'] else 'no'} | {_fmt(v['closed'])} |")
     if figs.get("ranking"):
         L += ["", f"![ranking]({figs['ranking']})"]
     if figs.get("profiles"):
         L += ["", "## Speed profiles before and after", "", f"![speed profiles]({figs['profiles']})"]
     L += ["", "## Runs: nuisance and conditioning", "",
-          "| run | v0 | condition | mu_a | mu_b | open-loop spread % | closed-loop spread % | w_open | w_closed "
-          "| gap | floor |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+          "| run | v0 | condition | mu_a | mu_b | open-loop spread % / loss | closed-loop spread % / loss | w_open "
+          "| w_closed | gap | floor | axle pattern (modulation) [km/h] |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["per_run"]:
         nu = r["nuisance"] or {}
         c = r["conditioning"]
         L.append(f"| {Path(r['file']).name} | {r['v0_kmh']:g} | {r['condition'] or 'unknown'} | {_fmt(nu.get('mu_a'))} "
-                 f"| {_fmt(nu.get('mu_b'))} | {_fmt(c['open_loop_spread_pct'])} | {_fmt(c['closed_loop_spread_pct'])} "
-                 f"| {_fmt(c['w_open'])} | {_fmt(c['w_closed'])} | {_fmt(r['gap'])} | {_fmt(r['floor'])} |")
+                 f"| {_fmt(nu.get('mu_b'))} | {_fmt(c['open_loop_spread_pct'])} / {_fmt(c.get('open_loop_spread_loss'))} "
+                 f"| {_fmt(c['closed_loop_spread_pct'])} / {_fmt(c.get('closed_loop_spread_loss'))} "
+                 f"| {_fmt(c['w_open'])} | {_fmt(c['w_closed'])} | {_fmt(r['gap'])} | {_fmt(r['floor'])} "
+                 f"| {_fmt(r.get('axle_bias', {}).get('modulation'))} |")
     if refused:
         L += ["", "## Refused files", ""] + [f"- `{f}`: {e}" for f, e in refused]
     L += ["", "## Fitted configuration", "",
