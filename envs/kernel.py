@@ -282,33 +282,53 @@ def polach(w, inv_vv, mu, Q, c_eps, A):
 
     Polach (2005), seed 000 eq. 8, with the shape parameters of model.md §6
     linear in ``mu`` between the wet and dry sets.  ``inv_vv = 1 / max(v, v_eps)``.
+
+    Written over the common denominators so that one division serves all:
+    with ``D = Q f`` and ``X = c_eps |s|`` (so ``eps = X / D``),
+    ``1 + (k eps)^2 = (D^2 + k^2 X^2) / D^2`` and ``atan(k_S eps) = atan(k_S X / D)``
+    is reduced as a ratio (:func:`atan_reduce_ratio`).  Every denominator is
+    positive (``D >= Q mu_floor A > 0``) and their product stays far inside
+    the double range (below 1e60 for any load and slip).
     """
     s = w * inv_vv
     aw = abs(w)
-    a_s = abs(s)
     kA = min(max(2.8 * mu - 0.54, 0.30), 1.00)
     kS = min(max(1.2 * mu - 0.26, 0.10), 0.40)
     B = min(max(1.6 * mu - 0.28, 0.20), 0.60)
     ex = exp_neg(B * aw)
     f = mu * ((1.0 - A) * ex + A)
     fp = -mu * (1.0 - A) * B * ex  # df/d|w|
-    inv_qf = 1.0 / (Q * f)
-    eps = c_eps * a_s * inv_qf
-    ke = kA * eps
-    ks = kS * eps
-    a1 = 1.0 + ke * ke
-    a2 = 1.0 + ks * ks
-    num, den, base = atan_reduce(ks)
-    inv = 1.0 / (a1 * a2 * den)  # one division serves 1/a1, 1/a2 and the atan argument
-    inv_a1 = inv * a2 * den
-    inv_a2 = inv * a1 * den
-    g = ke * inv_a1 + base + atan_small(num * inv * a1 * a2)
-    gp = kA * (1.0 - ke * ke) * inv_a1 * inv_a1 + kS * inv_a2
+    D = Q * f
+    X = c_eps * abs(s)
+    D2 = D * D
+    yA = kA * X
+    yS = kS * X
+    d1 = D2 + yA * yA  # 1 + (kA eps)^2 = d1 / D^2
+    d2 = D2 + yS * yS  # 1 + (kS eps)^2 = d2 / D^2
+    num, den, base = atan_reduce_ratio(yS, D)
+    R = 1.0 / (D * d1 * d2 * den)
+    inv_D = R * d1 * d2 * den
+    inv_d1 = R * D * d2 * den
+    inv_d2 = R * D * d1 * den
+    q = num * (R * D * d1 * d2)  # num / den
+    g = yA * D * inv_d1 + base + atan_small(q)
+    gp = kA * (D2 - yA * yA) * D2 * inv_d1 * inv_d1 + kS * D2 * inv_d2
     sgn = 1.0 if s > 0.0 else (-1.0 if s < 0.0 else 0.0)
     psi = sgn * TWO_OVER_PI * f * g
-    deps = c_eps * inv_qf * inv_vv - eps * fp * Q * inv_qf  # d eps / d|w|
+    deps = (c_eps * inv_vv - X * fp * Q * inv_D) * inv_D  # d eps / d|w|
     dF = Q * TWO_OVER_PI * (fp * g + f * gp * deps)
     return psi, dF
+
+
+@njit(inline="always", **_JIT)
+def atan_reduce_ratio(y, x):
+    """:func:`atan_reduce` of ``y / x`` (``y >= 0``, ``x > 0``) without dividing: ``atan(y/x) = base + atan(num/den)``."""
+    hi = y > _TAN_3PI_8 * x
+    mid = y > _TAN_PI_8 * x
+    num = -x if hi else (y - x if mid else y)
+    den = y if hi else (y + x if mid else x)
+    base = 0.5 * math.pi if hi else (0.25 * math.pi if mid else 0.0)
+    return num, den, base
 
 
 @njit(**_JIT)
@@ -505,10 +525,10 @@ NF = 84
 (U_X, U_V, U_PIN, U_ACT, U_SUMF, U_DVP, U_IM, U_C0, U_C1, U_C2, U_FGRAD, U_DRAG, U_DRAGN, U_STEP,
  U_ERES, U_EGRAD, U_DX, U_NTR, U_PMAX, U_AIN, U_AINH, U_VEPS, U_TWDN, U_WDREL, U_TREST, U_DXC,
  U_PINR, U_ARL, U_PL, U_XT, U_VT, U_FC, U_TC, U_TCM, U_TCK, U_TCC, U_TCD, U_GG, U_LT, U_MC, U_MB,
- U_MW, U_HGC, U_HGB, U_HB, U_HT, U_LI, U_LP, U_QS, U_PF, U_PFDV, U_PFNV, U_SEED, U_NOISE, U_TCA, U_ACT0) = (
-    f * BLOCK for f in range(56))
-U_PT = 56 * BLOCK  # the pad-friction table: U[U_PT + (a * PF_NN + b) * BLOCK + j]
-NUF = 56 + PF_NV * PF_NN  # U_TWDN: the safety timer in sensor samples; U_AINH: exp(-dt / (2 tau_in));
+ U_MW, U_HGC, U_HGB, U_HB, U_HT, U_LI, U_LP, U_QS, U_PF, U_PFDV, U_PFNV, U_SEED, U_NOISE, U_TCA, U_ACT0, U_XNX, U_PINB) = (
+    f * BLOCK for f in range(58))
+U_PT = 58 * BLOCK  # the pad-friction table: U[U_PT + (a * PF_NN + b) * BLOCK + j]
+NUF = 58 + PF_NV * PF_NN  # U_XNX: where the next axle enters a cell; U_TWDN: the safety timer in sensor samples; U_AINH: exp(-dt / (2 tau_in));
 #                           U_ARL: relay decay over dt; U_GG: g * gradient; U_QS: static axle load
 
 _SA_TO_F = ((SA_OM, F_OM), (SA_P, F_P), (SA_N, F_N), (SA_EOWN, F_EOWN), (SA_EOTH, F_EOTH),
@@ -607,6 +627,8 @@ def _load_block(k0, nb, P, AX, SV, SA, levels, W, U):
                 W[F_LEVEL + e] = lv
                 W[F_PHASE + e] = 0.0
                 W[F_SLOT + e] = 0.0
+    for j in range(nb):
+        _next_entry(j, nb, nax, W, U)
     _broadcast(nb, nax, W, U, True)
 
 
@@ -623,10 +645,10 @@ def _broadcast(nb, nax, W, U, pad):
     """
     for j in range(nb):
         U[U_SUMF + j] = 1.0 / max(U[U_V + j], U[U_VEPS + j])  # (scratch use: 1 / max(v, v_eps))
-    for j in range(nb):
         pin_mid = U[U_PMAX + j] - (U[U_PMAX + j] - U[U_PIN + j]) * U[U_AINH + j]  # mid-step p_in
-        pin = U[U_PINR + j] if U[U_PL + j] > 0.0 else pin_mid  # after the relay valve (pneumatic_lag)
-        if pad:
+        U[U_PINB + j] = U[U_PINR + j] if U[U_PL + j] > 0.0 else pin_mid  # after the relay valve (pneumatic_lag)
+    if pad:
+        for j in range(nb):
             a = min(U[U_V + j] * U[U_PFDV + j], U[U_PFNV + j] - 1.0)
             ia = min(int(a), int(U[U_PFNV + j]) - 2)
             t = a - ia
@@ -636,12 +658,13 @@ def _broadcast(nb, nax, W, U, pad):
                 mu_b = lo + (hi - lo) * t
                 for i in range(nax):
                     W[F_PF0 + b * LS + i * nb + j] = mu_b
-        for i in range(nax):
+    for i in range(nax):  # axle-major, so that each copy is one contiguous run of lanes
+        for j in range(nb):
             e = i * nb + j
             W[F_V + e] = U[U_V + j]
             W[F_IVV + e] = U[U_SUMF + j]
             W[F_DVP + e] = U[U_DVP + j]
-            W[F_PINM + e] = pin
+            W[F_PINM + e] = U[U_PINB + j]
             W[F_ACT + e] = U[U_ACT + j]
 
 
@@ -742,12 +765,16 @@ def _advance_slots(nl, nvs, W):
 
 
 @njit(inline="always", **_JIT)
-def _axles(nl, dt, W):
+def _axles(nl, dt, W, full):
     """One physics step of every lane: cylinder, clamp, adhesion, wheel, energies, cleaning.
 
     The wheel is integrated semi-implicitly with the vehicle's speed change
     of the previous step standing in for this step's (it enters only the
-    linearisation, a second-order effect).
+    linearisation, a second-order effect).  ``full`` is a constant at each
+    call site: without it (no vehicle of the block has ``pad_friction``,
+    ``pneumatic_lag`` or ``sensor``) the loop leaves out the pad-friction
+    interpolation (``mu_p`` is the table's constant), the orifice pressure
+    and the rotation the tooth wheel needs, which those effects alone read.
     """
     for e in range(nl):
         act = W[F_ACT + e]
@@ -757,7 +784,7 @@ def _axles(nl, dt, W):
         p_in = W[F_PINM + e]
         p_lin = (p_in + (p_old - p_in) * W[F_AF + e]) if state > 0.0 else (
             p_old * W[F_AV + e] if state < 0.0 else p_old)
-        p_new = W[F_PCH + e] if W[F_PL + e] > 0.0 else p_lin  # pneumatic_lag: the orifice law
+        p_new = W[F_PCH + e] if (full and W[F_PL + e] > 0.0) else p_lin  # pneumatic_lag: the orifice law
         p_new = p_new if act > 0.0 else p_old
         W[F_AIR + e] += max(p_new - p_old, 0.0) * W[F_AIRG + e]
         W[F_P + e] = p_new
@@ -766,7 +793,7 @@ def _axles(nl, dt, W):
                           W[F_HYST + e])
         W[F_N + e] = Ncl
         mu_p = pad_mu(Ncl * W[F_IDN + e], W[F_PF0 + e], W[F_PF1 + e], W[F_PF2 + e], W[F_PF3 + e],
-                      W[F_HOT + e] * W[F_EPAD + e], W[F_HFL + e])
+                      W[F_HOT + e] * W[F_EPAD + e], W[F_HFL + e]) if full else W[F_PF0 + e]
         Mb = Ncl * W[F_NDRB + e] * mu_p
         # --- adhesion (model.md §6-7) ---
         muc = W[F_MUC + e]
@@ -790,7 +817,8 @@ def _axles(nl, dt, W):
         v_mid = v + 0.5 * dv
         brake_work = (r * F_lin - W[F_JDT + e] * dom) * om_mid * dt * act
         W[F_EBR + e] += brake_work
-        W[F_EPAD + e] += brake_work
+        if full:  # the pads' heat: only where hot pads act, so that the state does not depend on the block
+            W[F_EPAD + e] += brake_work if W[F_HOT + e] > 0.0 else 0.0
         W[F_ESL + e] += F0 * (v_mid - r * om_mid) * dt * act
         s = w * ivv
         W[F_SL + e] = s
@@ -801,7 +829,8 @@ def _axles(nl, dt, W):
         W[F_EOTH + e] *= dec
         W[F_DEP + e] = W[F_DEP + e] * dec + en * v_mid * W[F_DTDX + e]
         # --- sensor arc (at the radius the sensor assumes), lock, outputs ---
-        W[F_DTH + e] = om_mid * dt * act
+        if full:
+            W[F_DTH + e] = om_mid * dt * act
         W[F_ARC + e] += W[F_RS + e] * om_mid * dt
         locked = (om_new * r < LOCK_SPEED) and act > 0.0
         W[F_TL + e] += dt if locked else 0.0
@@ -837,7 +866,7 @@ def _edges(nl, dt, t0, W):
 
 
 @njit(inline="always", **_JIT)
-def _vehicles(nb, nax, dt, W, U):
+def _vehicles(nb, nax, dt, W, U, coupled, lag, load):
     """One physics step of every vehicle (model.md §8): translation, resistance, gradient, demand.
 
     Effects: ``train_coupling`` adds the coupler force between the vehicle and
@@ -847,30 +876,43 @@ def _vehicles(nb, nax, dt, W, U):
     explicit step; ``load_transfer`` sets the next step's axle loads from this
     step's deceleration and rail forces (seed 004 eq. 1, :func:`axle_loads`);
     ``pneumatic_lag`` passes ``p_in`` through the relay's first-order lag.
+
+    Only blocks with a vehicle that has an effect run its loop (``coupled``,
+    ``lag``, ``load``); the translation itself is one branch-free loop over
+    the block's vehicles.
     """
     for j in range(nb):
         U[U_SUMF + j] = 0.0
     for i in range(nax):
         for j in range(nb):
             U[U_SUMF + j] += W[F_F0 + i * nb + j]
-    for j in range(nb):
+    if coupled:
+        for j in range(nb):
+            F_c = 0.0
+            if U[U_TC + j] > 0.0 and U[U_ACT + j] > 0.0:
+                v = U[U_V + j]
+                F_c = U[U_TCK + j] * (U[U_XT + j] - U[U_X + j]) + U[U_TCC + j] * (U[U_VT + j] - v)
+                vt = U[U_VT + j]
+                demand = U[U_PIN + j] / U[U_PMAX + j]
+                mu_sum = 0.0
+                for i in range(nax):
+                    mu_sum += W[F_MU + i * nb + j]
+                a_rest = min(U[U_TCD + j] * demand, U[U_TCA + j] * mu_sum)
+                vt_new = max(vt - dt * (a_rest + U[U_GG + j] + F_c * U[U_TCM + j]), 0.0)
+                U[U_XT + j] += 0.5 * (vt + vt_new) * dt
+                U[U_VT + j] = vt_new
+            U[U_FC + j] = F_c
+    if lag:  # relay valve: first-order lag, input (the mid-step p_in) held over the step
+        for j in range(nb):
+            p_max = U[U_PMAX + j]
+            pin_mid = p_max - (p_max - U[U_PIN + j]) * U[U_AINH + j]
+            relay = pin_mid + (U[U_PINR + j] - pin_mid) * U[U_ARL + j]
+            U[U_PINR + j] = relay if (U[U_PL + j] > 0.0 and U[U_ACT + j] > 0.0) else U[U_PINR + j]
+    for j in range(nb):  # branch-free: vectorises over the block
         act = U[U_ACT + j]
         v = U[U_V + j]
         F_res = U[U_C0 + j] + U[U_C1 + j] * v + U[U_C2 + j] * v * v
-        F_c = 0.0
-        if U[U_TC + j] > 0.0 and act > 0.0:
-            F_c = U[U_TCK + j] * (U[U_XT + j] - U[U_X + j]) + U[U_TCC + j] * (U[U_VT + j] - v)
-            vt = U[U_VT + j]
-            demand = U[U_PIN + j] / U[U_PMAX + j]
-            mu_sum = 0.0
-            for i in range(nax):
-                mu_sum += W[F_MU + i * nb + j]
-            a_rest = min(U[U_TCD + j] * demand, U[U_TCA + j] * mu_sum)
-            vt_new = max(vt - dt * (a_rest + U[U_GG + j] + F_c * U[U_TCM + j]), 0.0)
-            U[U_XT + j] += 0.5 * (vt + vt_new) * dt
-            U[U_VT + j] = vt_new
-        U[U_FC + j] = F_c
-        braked = max(v - dt * (U[U_SUMF + j] + F_res + U[U_FGRAD + j] - F_c) * U[U_IM + j], 0.0)
+        braked = max(v - dt * (U[U_SUMF + j] + F_res + U[U_FGRAD + j] - U[U_FC + j]) * U[U_IM + j], 0.0)
         v_new = v if (U[U_DRAG + j] > 0.0 or act == 0.0) else braked
         a = act * 0.5 * (v + v_new) * dt
         U[U_ERES + j] += F_res * a
@@ -880,21 +922,21 @@ def _vehicles(nb, nax, dt, W, U):
         U[U_DVP + j] = v_new - v
         U[U_V + j] = v_new
         p_max = U[U_PMAX + j]
-        pin_mid = p_max - (p_max - U[U_PIN + j]) * U[U_AINH + j]
         p_in = p_max - (p_max - U[U_PIN + j]) * U[U_AIN + j]  # seed 002 eq. 1, exact
         U[U_PIN + j] = p_in if act > 0.0 else U[U_PIN + j]
-        if U[U_PL + j] > 0.0 and act > 0.0:  # relay valve: first-order lag, input held over the step
-            U[U_PINR + j] = pin_mid + (U[U_PINR + j] - pin_mid) * U[U_ARL + j]
         U[U_STEP + j] += act
-        if U[U_LT + j] > 0.0 and act > 0.0:
-            vdot = (v_new - v) / dt
-            Twa = -0.5 * (W[F_F0 + j] + W[F_F0 + nb + j])  # rail force on each front wheelset, along motion
-            Twp = -0.5 * (W[F_F0 + 2 * nb + j] + W[F_F0 + 3 * nb + j])
-            q1, q2, q3, q4 = axle_loads(U[U_MC + j], U[U_MB + j], U[U_MW + j], U[U_HGC + j], U[U_HGB + j],
-                                        U[U_HB + j], U[U_HT + j], U[U_LI + j], U[U_LP + j], vdot, Twa, Twp, F_c)
-            q_min = 0.01 * U[U_QS + j]  # a wheel never lifts off in this quasi-static model
-            W[F_Q + j], W[F_Q + nb + j] = max(q1, q_min), max(q2, q_min)
-            W[F_Q + 2 * nb + j], W[F_Q + 3 * nb + j] = max(q3, q_min), max(q4, q_min)
+    if load:
+        for j in range(nb):
+            if U[U_LT + j] > 0.0 and U[U_ACT + j] > 0.0:
+                vdot = U[U_DVP + j] / dt
+                Twa = -0.5 * (W[F_F0 + j] + W[F_F0 + nb + j])  # rail force on each front wheelset, along motion
+                Twp = -0.5 * (W[F_F0 + 2 * nb + j] + W[F_F0 + 3 * nb + j])
+                q1, q2, q3, q4 = axle_loads(U[U_MC + j], U[U_MB + j], U[U_MW + j], U[U_HGC + j], U[U_HGB + j],
+                                            U[U_HB + j], U[U_HT + j], U[U_LI + j], U[U_LP + j], vdot, Twa, Twp,
+                                            U[U_FC + j])
+                q_min = 0.01 * U[U_QS + j]  # a wheel never lifts off in this quasi-static model
+                W[F_Q + j], W[F_Q + nb + j] = max(q1, q_min), max(q2, q_min)
+                W[F_Q + 2 * nb + j], W[F_Q + 3 * nb + j] = max(q3, q_min), max(q4, q_min)
 
 
 @njit(inline="always", **_JIT)
@@ -907,9 +949,9 @@ def _enter_cells(k0, nb, nax, dt, P, SEG, FOU, RE, RT, RC, RM, W, U):
     Axles move less than a cell per step (checked when the run is packed).
     """
     for j in range(nb):
-        if U[U_ACT + j] == 0.0:
-            continue
         x = U[U_X + j]
+        if U[U_ACT + j] == 0.0 or x < U[U_XNX + j]:  # no axle of the vehicle reached its next cell
+            continue
         for i in range(nax):
             e = i * nb + j
             if x - W[F_D + e] < W[F_NEXT + e]:
@@ -939,6 +981,20 @@ def _enter_cells(k0, nb, nax, dt, P, SEG, FOU, RE, RT, RC, RM, W, U):
                 W[F_DEP + e] = 0.0
             W[F_CELL + e] = c
             W[F_NEXT + e] = (c + 1.0) * dxc
+        _next_entry(j, nb, nax, W, U)
+
+
+@njit(inline="always", **_JIT)
+def _next_entry(j, nb, nax, W, U):
+    """``U_XNX``: a vehicle position below which no axle of vehicle ``j`` has reached its next cell.
+
+    Lowered by a margin far above the rounding of ``x - d`` (positions are
+    below 1e6 m), so that skipping a vehicle is exact; the per-axle test decides.
+    """
+    xn = W[F_NEXT + j] + W[F_D + j]
+    for i in range(1, nax):
+        xn = min(xn, W[F_NEXT + i * nb + j] + W[F_D + i * nb + j])
+    U[U_XNX + j] = xn - 1e-6
 
 
 @njit(inline="always", **_JIT)
@@ -1069,12 +1125,15 @@ def _cycle_block(b, bs, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA,
     k0 = b * bs
     nb = min(bs, N - k0)
     nl = nax * nb
-    lag = sensor = pad = running = False
+    lag = sensor = pad = coupled = load = running = False
     for k in range(k0, k0 + nb):  # effects whose loops only run where a vehicle has them
         lag = lag or P[k, FX_LAG] > 0.0
         sensor = sensor or P[k, FX_SENSOR] > 0.0
         pad = pad or P[k, FX_PAD] > 0.0
+        coupled = coupled or P[k, FX_COUPLING] > 0.0
+        load = load or P[k, FX_LOAD] > 0.0
         running = running or SV[k, SV_DONE] == 0.0
+    full = lag or sensor or pad
     if not running:  # every run of the block is over: nothing moves, no increments
         for k in range(k0, k0 + nb):
             OV[k, :] = 0.0
@@ -1093,10 +1152,13 @@ def _cycle_block(b, bs, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA,
         if lag:
             _dead_time(nl, W)
             _choked_flow(nl, dt, W)
-        _axles(nl, dt, W)
+        if full:
+            _axles(nl, dt, W, True)
+        else:
+            _axles(nl, dt, W, False)
         if sensor:
             _edges(nl, dt, (st % ns) * dt, W)
-        _vehicles(nb, nax, dt, W, U)
+        _vehicles(nb, nax, dt, W, U, coupled, lag, load)
         _enter_cells(k0, nb, nax, dt, P, SEG, FOU, RE, RT, RC, RM, W, U)
         if (st + 1) % ns == 0:
             _sample_sensors(k0, nb, nax, ns, dt, TR, trace, W, U, Z, st // ns)
@@ -1155,6 +1217,9 @@ def step_cycle_serial(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, T
     if bad >= 0:
         return bad
     N = AX.shape[0]
+    if N == 1:  # the single env: blocks of one, so that LLVM drops the per-vehicle loops
+        _cycle_block(0, 1, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace)
+        return -1
     for b in range((N + BLOCK - 1) // BLOCK):
         _cycle_block(b, BLOCK, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace)
     return -1
