@@ -402,13 +402,16 @@ def pattern_len(level):
 
 
 @njit(inline="always", **_JIT)
-def orifice_psi(r, b):
-    """ISO 6358 flow function of a pressure ratio ``r = P_down / P_up``: 1 when choked (``r <= b``)."""
-    z = (r - b) / (1.0 - b)
+def orifice_psi(r, b, inv_1mb):
+    """ISO 6358 flow function of a pressure ratio ``r = P_down / P_up``: 1 when choked (``r <= b``).
+
+    ``inv_1mb = 1 / (1 - b)``, the critical ratio's constant (kept per lane).
+    """
+    z = (r - b) * inv_1mb
     return 1.0 if r <= b else math.sqrt(max(0.0, 1.0 - z * z))
 
 
-@njit(**_JIT)
+@njit(inline="always", **_JIT)
 def axle_loads(m_c, m_b, m_w, h_gc, h_gb, h_b, h_t, i_dist, p_dist, vdot, T_wa, T_wp, T_t):
     """Vertical wheel-rail loads [N] of axles 1-4 by seed 004 eq. 1 (quasi-static load transfer).
 
@@ -435,15 +438,24 @@ def _mix64(z):
     return z ^ (z >> np.uint64(31))
 
 
-@njit(**_JIT)
-def gauss(seed, axle, index):
-    """A standard normal number determined by ``(seed, axle, index)`` (Box-Muller)."""
+@njit(inline="always", **_JIT)
+def gauss_pair(seed, axle, pair):
+    """Two independent standard normal numbers determined by ``(seed, axle, pair)`` (Box-Muller, both outputs)."""
     z = _mix64(np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(axle) * np.uint64(0xD1B54A32D192ED03)
-               + np.uint64(index) + np.uint64(1))
+               + np.uint64(pair) + np.uint64(1))
     u1 = (float(z >> np.uint64(11)) + 0.5) * (1.0 / 9007199254740992.0)
     z2 = _mix64(z + np.uint64(0x9E3779B97F4A7C15))
     u2 = float(z2 >> np.uint64(11)) * (1.0 / 9007199254740992.0)
-    return math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
+    rad = math.sqrt(-2.0 * math.log(u1))
+    th = 2.0 * math.pi * u2
+    return rad * cos_poly(th), rad * cos_poly(th - 0.5 * math.pi)
+
+
+@njit(**_JIT)
+def gauss(seed, axle, index):
+    """The standard normal number ``index`` of ``(seed, axle)``: numbers ``2m`` and ``2m + 1`` are :func:`gauss_pair` ``m``."""
+    c, s = gauss_pair(seed, axle, index // 2)
+    return c if index % 2 == 0 else s
 
 
 @njit(inline="always", **_JIT)
@@ -519,16 +531,17 @@ NO_EDGE = -1.0e9  # SA_TPREV of an axle that has seen no tooth edge yet
  F_MUMAX, F_REC, F_HYST, F_AF, F_AV, F_DEC, F_OWNG, F_DTDX, F_R2, F_IDN, F_HOT, F_HFL, F_PL, F_KF,
  F_KV, F_B, F_DEAD, F_SN, F_PITCH, F_EDGE,
  F_V, F_IVV, F_DVP, F_PINM, F_ACT, F_PF0, F_PF1, F_PF2, F_PF3,
- F_F0, F_PSI, F_MU, F_SL, F_AIR, F_ESL, F_EBR, F_TL, F_TL30, F_NV, F_WDON, F_DVMAX, F_PCH, F_DTH,
- F_NEDGE, F_TFIRST, F_TLAST) = (f * LS for f in range(84))
-NF = 84
+ F_F0, F_PSI, F_MU, F_SL, F_AIR, F_ESL, F_EBR, F_TL, F_TL30, F_NV, F_WDON, F_DVMAX, F_PCH, F_DTH, F_IB, F_IPITCH, F_WDREL, F_TWDN,
+ F_NEDGE, F_TFIRST, F_TLAST) = (f * LS for f in range(88))
+NF = 88
 (U_X, U_V, U_PIN, U_ACT, U_SUMF, U_DVP, U_IM, U_C0, U_C1, U_C2, U_FGRAD, U_DRAG, U_DRAGN, U_STEP,
  U_ERES, U_EGRAD, U_DX, U_NTR, U_PMAX, U_AIN, U_AINH, U_VEPS, U_TWDN, U_WDREL, U_TREST, U_DXC,
  U_PINR, U_ARL, U_PL, U_XT, U_VT, U_FC, U_TC, U_TCM, U_TCK, U_TCC, U_TCD, U_GG, U_LT, U_MC, U_MB,
  U_MW, U_HGC, U_HGB, U_HB, U_HT, U_LI, U_LP, U_QS, U_PF, U_PFDV, U_PFNV, U_SEED, U_NOISE, U_TCA, U_ACT0, U_XNX, U_PINB) = (
     f * BLOCK for f in range(58))
 U_PT = 58 * BLOCK  # the pad-friction table: U[U_PT + (a * PF_NN + b) * BLOCK + j]
-NUF = 58 + PF_NV * PF_NN  # U_XNX: where the next axle enters a cell; U_TWDN: the safety timer in sensor samples; U_AINH: exp(-dt / (2 tau_in));
+U_MUB = U_PT + PF_NV * PF_NN * BLOCK  # its column at the vehicle speed: U[U_MUB + b * BLOCK + j]
+NUF = 58 + (PF_NV + 1) * PF_NN  # U_XNX: where the next axle enters a cell; U_TWDN: the safety timer in sensor samples; U_AINH: exp(-dt / (2 tau_in));
 #                           U_ARL: relay decay over dt; U_GG: g * gradient; U_QS: static axle load
 
 _SA_TO_F = ((SA_OM, F_OM), (SA_P, F_P), (SA_N, F_N), (SA_EOWN, F_EOWN), (SA_EOTH, F_EOTH),
@@ -590,7 +603,7 @@ def _load_block(k0, nb, P, AX, SV, SA, levels, W, U):
         U[U_NOISE + j] = Pk[P_SN_NOISE] * Pk[FX_SENSOR]
         dec = math.exp(-dt / Pk[P_TREST])
         p_max = Pk[P_PMAX]
-        psi0 = orifice_psi(P_ATM / (p_max + P_ATM), Pk[P_PL_B]) if pl > 0.0 else 1.0
+        psi0 = orifice_psi(P_ATM / (p_max + P_ATM), Pk[P_PL_B], 1.0 / (1.0 - Pk[P_PL_B])) if pl > 0.0 else 1.0
         for i in range(nax):
             e = i * nb + j
             for f_sa, f_w in _SA_TO_F:
@@ -618,9 +631,12 @@ def _load_block(k0, nb, P, AX, SV, SA, levels, W, U):
             W[F_IDN + e] = 1.0 / Pk[P_PF_DN]
             W[F_HOT + e], W[F_HFL + e] = Pk[P_PF_HOT] * Pk[FX_PAD], Pk[P_PF_FLOOR]
             W[F_PL + e], W[F_B + e], W[F_DEAD + e] = pl, Pk[P_PL_B], Pk[P_PL_DEAD]
+            W[F_IB + e] = 1.0 / (1.0 - Pk[P_PL_B])
             W[F_KF + e] = p_max / (Pk[P_TF] * (p_max + P_ATM) * psi0)  # choked-flow gains (class docstring)
             W[F_KV + e] = p_max / (Pk[P_TV] * (p_max + P_ATM) * psi0)
             W[F_SN + e], W[F_PITCH + e], W[F_EDGE + e] = Pk[FX_SENSOR], Pk[P_SN_PITCH], Pk[P_SN_EDGE]
+            W[F_IPITCH + e] = 1.0 / Pk[P_SN_PITCH] if Pk[FX_SENSOR] > 0.0 else 1.0
+            W[F_WDREL + e], W[F_TWDN + e] = U[U_WDREL + j], U[U_TWDN + j]
             W[F_NEDGE + e] = W[F_TFIRST + e] = W[F_TLAST + e] = 0.0
             lv = float(levels[k, i])
             if lv != W[F_LEVEL + e] and act > 0.0:  # a new level restarts its pattern (model.md §4)
@@ -655,9 +671,11 @@ def _broadcast(nb, nax, W, U, pad):
             for b in range(PF_NN):
                 lo = U[U_PT + (ia * PF_NN + b) * BLOCK + j]
                 hi = U[U_PT + ((ia + 1) * PF_NN + b) * BLOCK + j]
-                mu_b = lo + (hi - lo) * t
-                for i in range(nax):
-                    W[F_PF0 + b * LS + i * nb + j] = mu_b
+                U[U_MUB + b * BLOCK + j] = lo + (hi - lo) * t
+        for b in range(PF_NN):
+            for i in range(nax):
+                for j in range(nb):
+                    W[F_PF0 + b * LS + i * nb + j] = U[U_MUB + b * BLOCK + j]
     for i in range(nax):  # axle-major, so that each copy is one contiguous run of lanes
         for j in range(nb):
             e = i * nb + j
@@ -696,60 +714,28 @@ def _valves(nl, nb, W, U):
     sensor rate ``T_s`` (our choice: the timer is ECU software; at 10 ms the
     release overshoots 0.9 p_in by at most 0.3 %).  With ``pneumatic_lag`` a
     changed command waits ``dead_time`` before the valve follows
-    (:func:`_dead_time`).
+    (in :func:`_axles`).
     """
-    for e in range(nl):
-        j = e % nb
+    for e in range(nl):  # branch-free, lane constants only: vectorises
         act = W[F_ACT + e] > 0.0
         new_slot = W[F_SLOT + e] == 0.0
         st = valve_state(W[F_LEVEL + e], W[F_PHASE + e])
         valve = st if new_slot else W[F_VALVE + e]
         W[F_VALVE + e] = valve
         W[F_NV + e] += 1.0 if (new_slot and st < 0.0 and act) else 0.0
-        release = W[F_P + e] >= U[U_WDREL + j] * W[F_PINM + e]
-        wd = 1.0 if (W[F_TNOF + e] > U[U_TWDN + j] or (W[F_WD + e] > 0.0 and not release)) else 0.0
+        release = W[F_P + e] >= W[F_WDREL + e] * W[F_PINM + e]
+        wd = 1.0 if (W[F_TNOF + e] > W[F_TWDN + e] or (W[F_WD + e] > 0.0 and not release)) else 0.0
         W[F_WD + e] = wd
         W[F_WDON + e] = max(W[F_WDON + e], wd)
         state = 1.0 if wd > 0.0 else valve
         lag = W[F_PL + e] > 0.0
         changed = lag and state != W[F_PEND + e]
-        W[F_DEADN + e] = W[F_DEAD + e] if changed else W[F_DEADN + e]
+        c = 1.0 if changed else 0.0  # exact blends (a select of two loads does not vectorise)
+        W[F_DEADN + e] = W[F_DEAD + e] * c + W[F_DEADN + e] * (1.0 - c)
         W[F_PEND + e] = state
-        W[F_STATE + e] = W[F_STATE + e] if lag else state
+        ln = 1.0 if lag else 0.0
+        W[F_STATE + e] = W[F_STATE + e] * ln + state * (1.0 - ln)
         W[F_TNOF + e] = 0.0 if state > 0.0 else W[F_TNOF + e] + (1.0 if act else 0.0)
-
-
-@njit(inline="always", **_JIT)
-def _dead_time(nl, W):
-    """Effect ``pneumatic_lag``: the valve takes up a changed command exactly ``dead_time`` later."""
-    for e in range(nl):
-        lag = W[F_PL + e] > 0.0
-        n = W[F_DEADN + e]
-        W[F_STATE + e] = W[F_PEND + e] if (lag and n <= 0.0) else W[F_STATE + e]
-        W[F_DEADN + e] = n - 1.0 if (lag and n > 0.0 and W[F_ACT + e] > 0.0) else n
-
-
-@njit(inline="always", **_JIT)
-def _choked_flow(nl, dt, W):
-    """Effect ``pneumatic_lag``: fill and vent through orifices (ISO 6358), into ``F_PCH``.
-
-    Fill from ``p_in``: ``dp/dt = K_F P_u psi(P_d / P_u)`` with absolute
-    ``P_u = p_in + p_atm``, ``P_d = p + p_atm``; vent to atmosphere:
-    ``dp/dt = -K_V P_u psi(p_atm / P_u)`` with ``P_u = p + p_atm``.  Choked
-    (constant) flow at high pressure ratios, falling to zero as the pressures
-    meet; explicit Euler (rates are far below ``1/dt``), clipped at the ends.
-    """
-    for e in range(nl):  # one orifice per lane: the fill's when filling, else the vent's
-        p = W[F_P + e]
-        p_in = W[F_PINM + e]
-        st = W[F_STATE + e]
-        filling = st > 0.0
-        Pu = p_in + P_ATM if filling else p + P_ATM
-        Pd = p + P_ATM if filling else P_ATM
-        flow = (W[F_KF + e] if filling else W[F_KV + e]) * Pu * orifice_psi(Pd / Pu, W[F_B + e]) * dt
-        fill = min(p + flow, max(p_in, p))
-        vent = max(p - flow, 0.0)
-        W[F_PCH + e] = fill if filling else (vent if st < 0.0 else p)
 
 
 @njit(inline="always", **_JIT)
@@ -774,14 +760,14 @@ def _axles(nl, dt, W, full):
     call site: without it (no vehicle of the block has ``pad_friction``,
     ``pneumatic_lag`` or ``sensor``) the loop leaves out the pad-friction
     interpolation (``mu_p`` is the table's constant), the orifice pressure
-    and the rotation the tooth wheel needs, which those effects alone read.
+    and the tooth wheel, which those effects alone need.
     """
     for e in range(nl):
         act = W[F_ACT + e]
-        # --- cylinder (model.md §3): exact exponential update with p_in held ---
         state = W[F_STATE + e]
         p_old = W[F_P + e]
         p_in = W[F_PINM + e]
+        # --- cylinder (model.md §3): exact exponential update with p_in held ---
         p_lin = (p_in + (p_old - p_in) * W[F_AF + e]) if state > 0.0 else (
             p_old * W[F_AV + e] if state < 0.0 else p_old)
         p_new = W[F_PCH + e] if (full and W[F_PL + e] > 0.0) else p_lin  # pneumatic_lag: the orifice law
@@ -843,6 +829,42 @@ def _axles(nl, dt, W, full):
 
 
 @njit(inline="always", **_JIT)
+def _lag(nl, dt, W):
+    """Effect ``pneumatic_lag``: the valve's dead time and the orifice flow, into ``F_PCH``.
+
+    The valve takes up a changed command exactly ``dead_time`` later.  The
+    cylinder fills and vents through orifices (ISO 6358): from ``p_in``,
+    ``dp/dt = K_F P_u psi(P_d / P_u)`` with absolute ``P_u = p_in + p_atm``,
+    ``P_d = p + p_atm``; to atmosphere, ``dp/dt = -K_V P_u psi(p_atm / P_u)``
+    with ``P_u = p + p_atm``: choked (constant) flow at high pressure ratios,
+    falling to zero as the pressures meet; explicit Euler (rates are far below
+    ``1/dt``), clipped at the ends.  One orifice per lane: the fill's when
+    filling, else the vent's.
+    """
+    for e in range(nl):
+        lag = W[F_PL + e] > 0.0
+        n = W[F_DEADN + e]
+        take = 1.0 if (lag and n <= 0.0) else 0.0
+        st0 = W[F_STATE + e]
+        st = st0 + (W[F_PEND + e] - st0) * take  # small integers: exact (a select of two loads does not vectorise)
+        W[F_STATE + e] = st
+        W[F_DEADN + e] = n - 1.0 if (lag and n > 0.0 and W[F_ACT + e] > 0.0) else n
+        p = W[F_P + e]
+        p_in = W[F_PINM + e]
+        filling = st > 0.0
+        Pu = p_in + P_ATM if filling else p + P_ATM
+        Pd = p + P_ATM if filling else P_ATM
+        b = W[F_B + e]
+        z = (Pd - b * Pu) * W[F_IB + e]  # Pu * psi(Pd / Pu) = sqrt(Pu^2 - z^2) unchoked: no division
+        Pu_psi = Pu if Pd <= b * Pu else math.sqrt(max(0.0, Pu * Pu - z * z))
+        fl = 1.0 if filling else 0.0
+        flow = (W[F_KF + e] * fl + W[F_KV + e] * (1.0 - fl)) * Pu_psi * dt  # exact blend, as above
+        fill = min(p + flow, max(p_in, p))
+        vent = max(p - flow, 0.0)
+        W[F_PCH + e] = fill if filling else (vent if st < 0.0 else p)
+
+
+@njit(inline="always", **_JIT)
 def _edges(nl, dt, t0, W):
     """Effect ``sensor``: tooth edges passed in this step, with their times inside the window.
 
@@ -856,11 +878,11 @@ def _edges(nl, dt, t0, W):
         dth = W[F_DTH + e]
         phi0 = W[F_PHI + e]
         phi = phi0 + dth
-        n = math.floor(phi / pitch)
+        n = math.floor(phi * W[F_IPITCH + e])
         hit = sn and n >= 1.0
-        sdth = max(dth, 1e-300)  # = dth wherever an edge passed (phi0 < pitch)
-        W[F_TFIRST + e] = t0 + dt * (pitch - phi0) / sdth if (hit and W[F_NEDGE + e] == 0.0) else W[F_TFIRST + e]
-        W[F_TLAST + e] = t0 + dt * (n * pitch - phi0) / sdth if hit else W[F_TLAST + e]
+        idt = dt / max(dth, 1e-300)  # dth > 0 wherever an edge passed (phi0 < pitch)
+        W[F_TFIRST + e] = t0 + (pitch - phi0) * idt if (hit and W[F_NEDGE + e] == 0.0) else W[F_TFIRST + e]
+        W[F_TLAST + e] = t0 + (n * pitch - phi0) * idt if hit else W[F_TLAST + e]
         W[F_NEDGE + e] += n if hit else 0.0
         W[F_PHI + e] = phi - n * pitch if sn else phi0
 
@@ -886,22 +908,23 @@ def _vehicles(nb, nax, dt, W, U, coupled, lag, load):
     for i in range(nax):
         for j in range(nb):
             U[U_SUMF + j] += W[F_F0 + i * nb + j]
-    if coupled:
+    if coupled:  # branch-free over the block; uncoupled vehicles keep F_c = 0 and the train's state
         for j in range(nb):
-            F_c = 0.0
-            if U[U_TC + j] > 0.0 and U[U_ACT + j] > 0.0:
-                v = U[U_V + j]
-                F_c = U[U_TCK + j] * (U[U_XT + j] - U[U_X + j]) + U[U_TCC + j] * (U[U_VT + j] - v)
-                vt = U[U_VT + j]
-                demand = U[U_PIN + j] / U[U_PMAX + j]
-                mu_sum = 0.0
-                for i in range(nax):
-                    mu_sum += W[F_MU + i * nb + j]
-                a_rest = min(U[U_TCD + j] * demand, U[U_TCA + j] * mu_sum)
-                vt_new = max(vt - dt * (a_rest + U[U_GG + j] + F_c * U[U_TCM + j]), 0.0)
-                U[U_XT + j] += 0.5 * (vt + vt_new) * dt
-                U[U_VT + j] = vt_new
-            U[U_FC + j] = F_c
+            U[U_FC + j] = 0.0  # (scratch use: the sum of the axles' mu)
+        for i in range(nax):
+            for j in range(nb):
+                U[U_FC + j] += W[F_MU + i * nb + j]
+        for j in range(nb):
+            on = U[U_TC + j] > 0.0 and U[U_ACT + j] > 0.0
+            v = U[U_V + j]
+            vt = U[U_VT + j]
+            F_c = U[U_TCK + j] * (U[U_XT + j] - U[U_X + j]) + U[U_TCC + j] * (vt - v)
+            demand = U[U_PIN + j] / U[U_PMAX + j]
+            a_rest = min(U[U_TCD + j] * demand, U[U_TCA + j] * U[U_FC + j])
+            vt_new = max(vt - dt * (a_rest + U[U_GG + j] + F_c * U[U_TCM + j]), 0.0)
+            U[U_XT + j] = U[U_XT + j] + 0.5 * (vt + vt_new) * dt if on else U[U_XT + j]
+            U[U_VT + j] = vt_new if on else vt
+            U[U_FC + j] = F_c if on else 0.0
     if lag:  # relay valve: first-order lag, input (the mid-step p_in) held over the step
         for j in range(nb):
             p_max = U[U_PMAX + j]
@@ -926,17 +949,19 @@ def _vehicles(nb, nax, dt, W, U, coupled, lag, load):
         U[U_PIN + j] = p_in if act > 0.0 else U[U_PIN + j]
         U[U_STEP + j] += act
     if load:
-        for j in range(nb):
-            if U[U_LT + j] > 0.0 and U[U_ACT + j] > 0.0:
-                vdot = U[U_DVP + j] / dt
-                Twa = -0.5 * (W[F_F0 + j] + W[F_F0 + nb + j])  # rail force on each front wheelset, along motion
-                Twp = -0.5 * (W[F_F0 + 2 * nb + j] + W[F_F0 + 3 * nb + j])
-                q1, q2, q3, q4 = axle_loads(U[U_MC + j], U[U_MB + j], U[U_MW + j], U[U_HGC + j], U[U_HGB + j],
-                                            U[U_HB + j], U[U_HT + j], U[U_LI + j], U[U_LP + j], vdot, Twa, Twp,
-                                            U[U_FC + j])
-                q_min = 0.01 * U[U_QS + j]  # a wheel never lifts off in this quasi-static model
-                W[F_Q + j], W[F_Q + nb + j] = max(q1, q_min), max(q2, q_min)
-                W[F_Q + 2 * nb + j], W[F_Q + 3 * nb + j] = max(q3, q_min), max(q4, q_min)
+        for j in range(nb):  # branch-free over the block (vectorises); other vehicles keep their loads
+            on = U[U_LT + j] > 0.0 and U[U_ACT + j] > 0.0
+            vdot = U[U_DVP + j] / dt
+            Twa = -0.5 * (W[F_F0 + j] + W[F_F0 + nb + j])  # rail force on each front wheelset, along motion
+            Twp = -0.5 * (W[F_F0 + 2 * nb + j] + W[F_F0 + 3 * nb + j])
+            q1, q2, q3, q4 = axle_loads(U[U_MC + j], U[U_MB + j], U[U_MW + j], U[U_HGC + j], U[U_HGB + j],
+                                        U[U_HB + j], U[U_HT + j], U[U_LI + j], U[U_LP + j], vdot, Twa, Twp,
+                                        U[U_FC + j])
+            q_min = 0.01 * U[U_QS + j]  # a wheel never lifts off in this quasi-static model
+            W[F_Q + j] = max(q1, q_min) if on else W[F_Q + j]
+            W[F_Q + nb + j] = max(q2, q_min) if on else W[F_Q + nb + j]
+            W[F_Q + 2 * nb + j] = max(q3, q_min) if on else W[F_Q + 2 * nb + j]
+            W[F_Q + 3 * nb + j] = max(q4, q_min) if on else W[F_Q + 3 * nb + j]
 
 
 @njit(inline="always", **_JIT)
@@ -1095,8 +1120,12 @@ def _sensor_noise(nb, nax, ns, nw, sensor, W, U):
             seed = int(U[U_SEED + j])
             n0 = int(U[U_STEP + j]) // ns + 1
             for i in range(nax):
+                c = s = 0.0
                 for w in range(nw):
-                    Z[w * LS + i * nb + j] = gauss(seed, i, n0 + w)
+                    n = n0 + w
+                    if w == 0 or n % 2 == 0:  # one Box-Muller pair serves samples 2m and 2m + 1
+                        c, s = gauss_pair(seed, i, n // 2)
+                    Z[w * LS + i * nb + j] = c if n % 2 == 0 else s
     return Z
 
 
@@ -1150,8 +1179,7 @@ def _cycle_block(b, bs, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA,
             _fill_cells(k0, nb, nax, ns + 1, P, SEG, FOU, RE, RT, RC, RM, W, U)
             _valves(nl, nb, W, U)
         if lag:
-            _dead_time(nl, W)
-            _choked_flow(nl, dt, W)
+            _lag(nl, dt, W)
         if full:
             _axles(nl, dt, W, True)
         else:
