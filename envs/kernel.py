@@ -30,6 +30,19 @@ errors are below 1e-13 (relative) and 1e-15 (absolute).  The rail profile's
 cosines are :func:`cos_poly` and are evaluated once per rail cell, outside
 the physics step (:func:`_fill_cells`).  Results of a vehicle
 do not depend on the block it is in: every operation is element-wise.
+
+What keeps the loops vectorised (each checked with LLVM's vectoriser
+remarks): no modulo or per-vehicle index inside a lane loop (per-vehicle
+constants the valves need are copied into lanes); no choice between two
+*loads* (``W[a] if c else W[b]`` becomes a pointer select that LLVM will not
+vectorise: such choices are exact 0/1 blends, ``W[a] * c + W[b] * (1 - c)``);
+no libm call.  Work only some vehicles need is left out of a block where
+none has it (the effects' passes).  A batch of one is stepped as a block of
+one, so that LLVM drops the per-vehicle loops of length one.  Compile time
+grows with every inlined copy of the cycle (numba re-optimises called
+functions inside each caller, so separate functions do not help): there are
+two, the block of one in :func:`step_cycle_serial` and the block of
+:data:`BLOCK` in each stepper.
 """
 
 from __future__ import annotations
@@ -751,16 +764,15 @@ def _advance_slots(nl, nvs, W):
 
 
 @njit(inline="always", **_JIT)
-def _axles(nl, dt, W, full):
+def _axles(nl, dt, W):
     """One physics step of every lane: cylinder, clamp, adhesion, wheel, energies, cleaning.
 
     The wheel is integrated semi-implicitly with the vehicle's speed change
     of the previous step standing in for this step's (it enters only the
-    linearisation, a second-order effect).  ``full`` is a constant at each
-    call site: without it (no vehicle of the block has ``pad_friction``,
-    ``pneumatic_lag`` or ``sensor``) the loop leaves out the pad-friction
-    interpolation (``mu_p`` is the table's constant), the orifice pressure
-    and the tooth wheel, which those effects alone need.
+    linearisation, a second-order effect).  The parts of the effects
+    (pad friction over clamping force, the orifice pressure, the tooth wheel's
+    rotation) run in every block: a copy of the loop without them was 5 %
+    faster for the base model but doubled the compile time.
     """
     for e in range(nl):
         act = W[F_ACT + e]
@@ -770,7 +782,7 @@ def _axles(nl, dt, W, full):
         # --- cylinder (model.md §3): exact exponential update with p_in held ---
         p_lin = (p_in + (p_old - p_in) * W[F_AF + e]) if state > 0.0 else (
             p_old * W[F_AV + e] if state < 0.0 else p_old)
-        p_new = W[F_PCH + e] if (full and W[F_PL + e] > 0.0) else p_lin  # pneumatic_lag: the orifice law
+        p_new = W[F_PCH + e] if W[F_PL + e] > 0.0 else p_lin  # pneumatic_lag: the orifice law
         p_new = p_new if act > 0.0 else p_old
         W[F_AIR + e] += max(p_new - p_old, 0.0) * W[F_AIRG + e]
         W[F_P + e] = p_new
@@ -779,7 +791,7 @@ def _axles(nl, dt, W, full):
                           W[F_HYST + e])
         W[F_N + e] = Ncl
         mu_p = pad_mu(Ncl * W[F_IDN + e], W[F_PF0 + e], W[F_PF1 + e], W[F_PF2 + e], W[F_PF3 + e],
-                      W[F_HOT + e] * W[F_EPAD + e], W[F_HFL + e]) if full else W[F_PF0 + e]
+                      W[F_HOT + e] * W[F_EPAD + e], W[F_HFL + e])
         Mb = Ncl * W[F_NDRB + e] * mu_p
         # --- adhesion (model.md §6-7) ---
         muc = W[F_MUC + e]
@@ -803,8 +815,7 @@ def _axles(nl, dt, W, full):
         v_mid = v + 0.5 * dv
         brake_work = (r * F_lin - W[F_JDT + e] * dom) * om_mid * dt * act
         W[F_EBR + e] += brake_work
-        if full:  # the pads' heat: only where hot pads act, so that the state does not depend on the block
-            W[F_EPAD + e] += brake_work if W[F_HOT + e] > 0.0 else 0.0
+        W[F_EPAD + e] += brake_work if W[F_HOT + e] > 0.0 else 0.0  # the pads' heat, where hot pads act
         W[F_ESL + e] += F0 * (v_mid - r * om_mid) * dt * act
         s = w * ivv
         W[F_SL + e] = s
@@ -815,8 +826,7 @@ def _axles(nl, dt, W, full):
         W[F_EOTH + e] *= dec
         W[F_DEP + e] = W[F_DEP + e] * dec + en * v_mid * W[F_DTDX + e]
         # --- sensor arc (at the radius the sensor assumes), lock, outputs ---
-        if full:
-            W[F_DTH + e] = om_mid * dt * act
+        W[F_DTH + e] = om_mid * dt * act
         W[F_ARC + e] += W[F_RS + e] * om_mid * dt
         locked = (om_new * r < LOCK_SPEED) and act > 0.0
         W[F_TL + e] += dt if locked else 0.0
@@ -1162,7 +1172,6 @@ def _cycle_block(b, bs, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA,
         coupled = coupled or P[k, FX_COUPLING] > 0.0
         load = load or P[k, FX_LOAD] > 0.0
         running = running or SV[k, SV_DONE] == 0.0
-    full = lag or sensor or pad
     if not running:  # every run of the block is over: nothing moves, no increments
         for k in range(k0, k0 + nb):
             OV[k, :] = 0.0
@@ -1180,10 +1189,7 @@ def _cycle_block(b, bs, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA,
             _valves(nl, nb, W, U)
         if lag:
             _lag(nl, dt, W)
-        if full:
-            _axles(nl, dt, W, True)
-        else:
-            _axles(nl, dt, W, False)
+        _axles(nl, dt, W)
         if sensor:
             _edges(nl, dt, (st % ns) * dt, W)
         _vehicles(nb, nax, dt, W, U, coupled, lag, load)

@@ -41,6 +41,25 @@ def test_every_effect_off_is_bit_identical_to_the_base_model():
             traces_equal(x, y)
 
 
+def test_a_block_mixing_effects_gives_each_vehicle_its_own_run():
+    """The kernel leaves effect work out of blocks where no vehicle has it; mixed blocks must not leak.
+
+    One batch (one block) with the base model, every effect and single effects
+    side by side, against each run alone (a block of one, where only its own
+    effects run), bit for bit.
+    """
+    run = RunSpec(v0_kmh=140, condition="low")
+    cfgs = [ModelConfig(effects=frozenset()), ModelConfig(effects=EFFECTS), cfg_with(),
+            cfg_with("pad_friction"), cfg_with("pneumatic_lag"), cfg_with("sensor", "load_transfer")]
+    seq = []
+    lv = random_levels(21)
+    batch = run_plant(Plant.build([run] * len(cfgs), cfgs, trace=True),
+                      lambda p, c: seq[c] if c < len(seq) else seq.append(lv(p, c).copy()) or seq[c])
+    for k, cfg in enumerate(cfgs):
+        alone = run_plant(Plant.build([run], cfg, trace=True), lambda p, c: seq[c][k:k + 1])[0]
+        traces_equal(batch[k], alone)
+
+
 # --- load transfer (seed 004 eq. 1) -------------------------------------------------------
 
 def test_axle_loads_match_seed_004_eq_1_by_hand():
