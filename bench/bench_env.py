@@ -4,9 +4,10 @@
 
 1. ``gym.make("wsp/Coach-v0")`` step time against ``gym.make("CartPole-v1")``
    (both with their registered wrappers, random actions drawn beforehand,
-   resets included), with the bare kernel step of one vehicle for reference;
+   resets included), with the bare kernel step of one vehicle and the bare
+   physics of ``bench/bare_physics.py`` for one vehicle for reference;
 2. the native vector env (observations and rewards) at ``N = 4096`` in
-   env-steps/s, next to the bare kernel at the same ``N``;
+   env-steps/s, next to the bare kernel and the bare physics at the same ``N``;
 3. SB3 PPO fps through the adapter at 8 and 64 envs next to PPO on
    CartPole-v1 in a DummyVecEnv of 8 envs.
 
@@ -24,6 +25,8 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import bare_physics  # noqa: E402  (bench/ is the script's directory)
 
 
 def _best(fn, reps: int) -> float:
@@ -70,6 +73,7 @@ def single_env(n_steps: int, reps: int) -> dict:
             step(p.P, p.AX, p.SEG, p.FOU, p.SV, p.SA, p.RE, p.RT, p.RC, p.RM, c.levels, p.OV, p.OA, p.TR, p.trace)
 
     out["kernel (1 vehicle)"] = _best(bare, reps) / n_steps * 1e6
+    out["bare physics (1 vehicle)"] = 1e6 / bare_physics.rate(1, max(n_steps // 10, 20))
     return out
 
 
@@ -96,7 +100,8 @@ def vector_env(n: int, n_steps: int, reps: int) -> dict:
 
     vec.reset(seed=0)
     t_k = _best(bare, reps)
-    return {"vector env": n * n_steps / t_env, "bare kernel": n * n_steps / t_k}
+    return {"vector env": n * n_steps / t_env, "bare kernel": n * n_steps / t_k,
+            "bare physics": bare_physics.rate(n, n_steps)}
 
 
 def ppo_fps(timesteps: int) -> dict:
@@ -140,11 +145,13 @@ def main(argv=None) -> int:
     s = single_env(steps, reps)
     coach, cart = s["wsp/Coach-v0"], s["CartPole-v1"]
     print(f"single env step: wsp/Coach-v0 {coach:.1f} us, CartPole-v1 {cart:.1f} us, ratio {coach / cart:.1f}x "
-          f"(target <= 1.5x); bare kernel, 1 vehicle: {s['kernel (1 vehicle)']:.1f} us")
+          f"(target <= 1.5x); bare kernel, 1 vehicle: {s['kernel (1 vehicle)']:.1f} us; "
+          f"bare physics, 1 vehicle: {s['bare physics (1 vehicle)']:.1f} us")
     n = 64 if a.quick else a.n
     v = vector_env(n, 3 if a.quick else 15, reps)
     print(f"native vector env, N = {n}: {v['vector env'] / 1e6:.3f} M env-steps/s with observations and rewards "
-          f"(target >= 0.8 M/s); bare kernel {v['bare kernel'] / 1e6:.3f} M/s")
+          f"(target >= 0.8 M/s); bare kernel {v['bare kernel'] / 1e6:.3f} M/s; "
+          f"bare physics {v['bare physics'] / 1e6:.3f} M/s")
     if not a.skip_ppo:
         for k, val in ppo_fps(512 if a.quick else 8192).items():
             print(f"SB3 PPO fps, {k}: {val:.0f}")

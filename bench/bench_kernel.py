@@ -2,9 +2,12 @@
 
 One env-step = one 100 ms ECU cycle of one vehicle (100 physics steps of 1 ms),
 base model with ``adhesion_recovery`` on, coach on ``low`` with smooth noise,
-no WSP; then the same with every effect of model.md §9 on.  Gymnasium's
-``CartPole-v1`` ``step()`` time is printed alongside so that the figures can
-be compared as ratios on a noisy machine.
+no WSP; then the same with every effect of model.md §9 on.  Two references
+run in the same process, so that the figures can be read as ratios on a
+noisy machine: gymnasium's ``CartPole-v1`` ``step()`` time, and the bare
+physics of ``bench/bare_physics.py`` (cylinder, clamp, Polach, wheel and
+translation in the kernel's layout, nothing else: what the machine can do at
+all) at the same N, timed alternately with the kernel.
 
     python bench/bench_kernel.py [--cycles 40] [--sizes 1,64,4096]
 """
@@ -21,6 +24,8 @@ from envs.effects import EFFECTS
 from envs.params import ModelConfig
 from envs.plant import Plant, RunSpec
 from envs.rail import condition
+
+import bare_physics  # noqa: E402  (bench/ is the script's directory)
 
 
 def cartpole_step_us(n: int = 20_000) -> float:
@@ -65,11 +70,15 @@ def main() -> None:
     cp = cartpole_step_us()
     print(f"CartPole-v1 step: {cp:.2f} us  ({1e6 / cp / 1e6:.3f} M steps/s)")
     for N in (int(s) for s in a.sizes.split(",")):
-        r = kernel_rate(N, a.cycles)
+        r, ref = 0.0, 0.0
+        for _ in range(2):  # alternately, so that both see the same machine
+            r, ref = max(r, kernel_rate(N, a.cycles)), max(ref, bare_physics.rate(N, a.cycles))
         print(f"kernel N={N:5d}: {r / 1e6:7.3f} M env-steps/s  ({1e6 / r:8.3f} us per env-step, "
-              f"{r * cp / 1e6:6.1f}x CartPole steps/s)")
+              f"{r * cp / 1e6:6.1f}x CartPole steps/s); bare physics {ref / 1e6:.3f} M/s, kernel = {r / ref:.0%} of it")
     N = max(int(s) for s in a.sizes.split(","))
-    base, full = kernel_rate(N, a.cycles), kernel_rate(N, a.cycles, EFFECTS)
+    base = full = 0.0
+    for _ in range(2):  # alternately, as above
+        base, full = max(base, kernel_rate(N, a.cycles)), max(full, kernel_rate(N, a.cycles, EFFECTS))
     print(f"all effects of model.md §9 on, N={N}: {full / 1e6:.3f} M env-steps/s = {full / base:.0%} of the base "
           f"model's {base / 1e6:.3f} M/s (target >= 70 %)")
 
