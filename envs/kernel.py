@@ -550,11 +550,11 @@ NF = 88
 (U_X, U_V, U_PIN, U_ACT, U_SUMF, U_DVP, U_IM, U_C0, U_C1, U_C2, U_FGRAD, U_DRAG, U_DRAGN, U_STEP,
  U_ERES, U_EGRAD, U_DX, U_NTR, U_PMAX, U_AIN, U_AINH, U_VEPS, U_TWDN, U_WDREL, U_TREST, U_DXC,
  U_PINR, U_ARL, U_PL, U_XT, U_VT, U_FC, U_TC, U_TCM, U_TCK, U_TCC, U_TCD, U_GG, U_LT, U_MC, U_MB,
- U_MW, U_HGC, U_HGB, U_HB, U_HT, U_LI, U_LP, U_QS, U_PF, U_PFDV, U_PFNV, U_SEED, U_NOISE, U_TCA, U_ACT0, U_XNX, U_PINB) = (
-    f * BLOCK for f in range(58))
-U_PT = 58 * BLOCK  # the pad-friction table: U[U_PT + (a * PF_NN + b) * BLOCK + j]
+ U_MW, U_HGC, U_HGB, U_HB, U_HT, U_LI, U_LP, U_QS, U_PF, U_PFDV, U_PFNV, U_SEED, U_NOISE, U_TCA, U_ACT0, U_XNX, U_PINB,
+ U_FILL) = (f * BLOCK for f in range(59))
+U_PT = 59 * BLOCK  # the pad-friction table: U[U_PT + (a * PF_NN + b) * BLOCK + j]
 U_MUB = U_PT + PF_NV * PF_NN * BLOCK  # its column at the vehicle speed: U[U_MUB + b * BLOCK + j]
-NUF = 58 + (PF_NV + 1) * PF_NN  # U_XNX: where the next axle enters a cell; U_TWDN: the safety timer in sensor samples; U_AINH: exp(-dt / (2 tau_in));
+NUF = 59 + (PF_NV + 1) * PF_NN  # U_FILL: the last rail cell described (_fill_cells); U_XNX: where the next axle enters a cell; U_TWDN: the safety timer in sensor samples; U_AINH: exp(-dt / (2 tau_in));
 #                           U_ARL: relay decay over dt; U_GG: g * gradient; U_QS: static axle load
 
 _SA_TO_F = ((SA_OM, F_OM), (SA_P, F_P), (SA_N, F_N), (SA_EOWN, F_EOWN), (SA_EOTH, F_EOTH),
@@ -658,6 +658,12 @@ def _load_block(k0, nb, P, AX, SV, SA, levels, W, U):
                 W[F_SLOT + e] = 0.0
     for j in range(nb):
         _next_entry(j, nb, nax, W, U)
+        # the cells described so far: every cell up to one past the leading axle's (the last window's
+        # fill reached further); at onset none, so the first fill covers all the axles from the last one
+        lo = hi = W[F_CELL + j]
+        for i in range(1, nax):
+            lo, hi = min(lo, W[F_CELL + i * nb + j]), max(hi, W[F_CELL + i * nb + j])
+        U[U_FILL + j] = lo if U[U_STEP + j] == 0.0 else hi
     _broadcast(nb, nax, W, U, True)
 
 
@@ -1034,7 +1040,7 @@ def _next_entry(j, nb, nax, W, U):
 
 @njit(inline="always", **_JIT)
 def _fill_cells(k0, nb, nax, ahead, P, SEG, FOU, RE, RT, RC, RM, W, U):
-    """The rail cells each axle can reach in the next ``ahead - 1`` steps get their ``mu_min``.
+    """The rail cells any axle can reach in the next ``ahead - 1`` steps get their ``mu_min``.
 
     A cell is described once per vehicle, when it first comes within reach of
     any axle, as the ring record ``(RC, RM)`` with no deposit yet (``RE = 0``,
@@ -1043,23 +1049,31 @@ def _fill_cells(k0, nb, nax, ahead, P, SEG, FOU, RE, RT, RC, RM, W, U):
     physics step (in it, the code alone slowed the whole step down) and
     evaluates each cell once instead of once per axle.  Axles move less than
     a cell per step (checked when the run is packed), so ``ahead = T_s / dt + 1``
-    cells, refilled every sensor window, always cover what they reach.
+    cells past the leading axle, refilled every sensor window, always cover
+    what they reach.  The cells are described as one run from ``U_FILL + 1``
+    (the last one described): the trailing axles' reach lies inside it, and
+    the ring holds the whole vehicle's span (checked when the run is packed),
+    so only the leading axle's few new cells are looked at per window.
     """
     for j in range(nb):
         if U[U_ACT + j] == 0.0:
             continue
         k = k0 + j
         dxc = U[U_DXC + j]
-        for i in range(nax):
-            c0 = W[F_CELL + i * nb + j]
-            for n in range(1, ahead + 1):
-                c = c0 + n
-                slot = int(c) & (RING - 1)
-                if RC[k, slot] != c:
-                    RM[k, slot] = mu_profile((c + 0.5) * dxc, P[k], SEG[k], FOU[k])
-                    RC[k, slot] = c
-                    RE[k, slot] = 0.0
-                    RT[k, slot] = 0.0
+        top = W[F_CELL + j]
+        for i in range(1, nax):
+            top = max(top, W[F_CELL + i * nb + j])
+        top += ahead
+        c = U[U_FILL + j] + 1.0
+        while c <= top:
+            slot = int(c) & (RING - 1)
+            if RC[k, slot] != c:
+                RM[k, slot] = mu_profile((c + 0.5) * dxc, P[k], SEG[k], FOU[k])
+                RC[k, slot] = c
+                RE[k, slot] = 0.0
+                RT[k, slot] = 0.0
+            c += 1.0
+        U[U_FILL + j] = max(U[U_FILL + j], top)
 
 
 @njit(inline="always", **_JIT)
