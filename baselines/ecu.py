@@ -74,3 +74,69 @@ class RefSpeed:
         self.t = obs.t.copy()
         self.fresh[:] = False
         return self.v
+
+
+class SlideActivation:
+    """Per-axle activation and release of a WSP, batched: passive (plain braking) until a real slide shows.
+
+    A real WSP does not regulate on dry rail: its ECU watches each axle and
+    only intervenes once the slide or the wheel's deceleration shows the axle
+    leaving the adhesion peak.  The published fuzzy WSP controllers (Barna,
+    "Matlab Simulink Model of a Braked Rail Vehicle and Its Applications", §4)
+    give only the fuzzy block; MSG1 here has the same passive/active split,
+    and this class gives it to the fuzzy controller.  Our logic (the constants are ours,
+    all tuned by :mod:`baselines.tune`):
+
+    - an axle becomes **active** when its slide ``sigma >= max(c_on, q_on * v_ref)``
+      [km/h] or its circumferential acceleration ``a < a_on`` [m/s^2];
+    - an active axle counts **quiet** time while ``sigma`` is back below that
+      threshold and ``a >= a_on``; after ``t_release`` [s] of it the axle is
+      passive again (quiet time restarts at any non-quiet cycle).
+
+    The thresholds sit well above what the speed sensor's noise makes of a
+    rolling wheel (0.05 km/h per 10 ms sample: about 0.1 km/h of slide and
+    0.2 m/s^2 of acceleration; ``tests/test_fuzzy.py`` checks both sides).
+    :meth:`update` returns the mask of axles that are active this cycle and
+    the mask of those that have just become so (a controller resets its
+    memory there).
+
+    >>> import numpy as np
+    >>> act = SlideActivation(c_on=2.0, q_on=0.03, a_on=-3.0, t_release=1.0)
+    >>> act.reset(1, 2)
+    >>> on, new = act.update(np.array([[0.1, 4.0]]), np.array([[-0.2, -1.0]]), np.array([100.0]), np.array([0.1]))
+    >>> on.tolist(), new.tolist()
+    ([[False, True]], [[False, True]])
+    """
+
+    def __init__(self, c_on=2.0, q_on=0.03, a_on=-3.0, t_release=1.0):
+        self.c_on, self.q_on, self.a_on, self.t_release = c_on, q_on, a_on, t_release
+
+    def reset(self, n: int, n_axles: int) -> None:
+        """Start ``n`` new runs: every axle passive."""
+        self.n = n
+        self._c, self._q, self._a, self._t_rel = (column(x, n) for x in (self.c_on, self.q_on, self.a_on,
+                                                                          self.t_release))
+        self.active = np.zeros((n, n_axles), dtype=bool)
+        self.quiet = np.zeros((n, n_axles))
+
+    def reset_some(self, mask: np.ndarray) -> None:
+        """Restart the rows in ``mask`` (passive again)."""
+        m = np.asarray(mask, dtype=bool)
+        self.active[m] = False
+        self.quiet[m] = 0.0
+
+    def threshold(self, v_ref_kmh: np.ndarray) -> np.ndarray:
+        """[km/h] the activating slide at reference speed ``v_ref_kmh`` ``(n,)``, shape ``(n, 1)``."""
+        return np.maximum(self._c, self._q * np.asarray(v_ref_kmh, dtype=float).reshape(self.n, 1))
+
+    def update(self, sigma_kmh: np.ndarray, acc: np.ndarray, v_ref_kmh: np.ndarray,
+               dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Advance by one cycle of ``dt`` [s] ``(n,)``; return ``(active, newly_active)``, each ``(n, n_axles)``."""
+        slide = (sigma_kmh >= self.threshold(v_ref_kmh)) | (acc < self._a)
+        new = ~self.active & slide
+        self.active |= new
+        quiet = self.active & ~slide
+        self.quiet = np.where(quiet, self.quiet + np.asarray(dt, dtype=float).reshape(self.n, 1), 0.0)
+        self.active &= self.quiet < self._t_rel - 1e-9  # summed cycles land a rounding below t_release
+        self.quiet = np.where(self.active, self.quiet, 0.0)
+        return self.active.copy(), new

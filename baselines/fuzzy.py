@@ -18,7 +18,13 @@ How we read the sources (controllers.md §3):
 - output: seven triangular terms centred at the levels ``-3..3`` (half-width
   1) on the universe ``[-3, 3]``, centroid defuzzification, rounded to the
   nearest level (seed 002 §4: "an integer in the range from -3 to 3"); the
-  level is a pressure *change*, so the controller is a PI on pressure.
+  level is a pressure *change*, so the controller is a PI on pressure;
+- activation (ours, :class:`baselines.ecu.SlideActivation`): an axle is
+  passive (+3, plain braking) until its slide passes ``max(c_on, q_on * v_ref)``
+  or its deceleration passes ``a_on``, and passive again after ``t_release``
+  of quiet; the fuzzy block acts only on active axles and starts each
+  activation with ``de = 0``.  So the controller is silent on dry rail and
+  does not answer the speed sensor's noise.
 
 Run time: :func:`surface` evaluates that Mamdani system once on a
 ``GRID x GRID`` grid of the scaled inputs; :class:`Fuzzy` looks the nearest
@@ -26,8 +32,8 @@ grid point up (numpy fancy indexing over the whole batch).  ``tests/test_fuzzy.p
 checks the surface against an independent slow Mamdani implementation.
 
 Constants that are ours (the sources give none): the grid, ``e_scale``,
-``de_scale``, the slide target ``sigma_target(v) = max(c_t, q_t * v)`` and the
-reference-speed slopes; all are tuned by :mod:`baselines.tune`
+``de_scale``, the slide target ``sigma_target(v) = max(c_t, q_t * v)``, the
+activation constants and the reference-speed slopes; all are tuned by :mod:`baselines.tune`
 (``baselines/data/tuned.json``).
 
 >>> lv = surface()
@@ -43,7 +49,7 @@ from functools import lru_cache
 import numpy as np
 
 from .base import Controller, EcuObs
-from .ecu import KMH, RefSpeed, column
+from .ecu import KMH, RefSpeed, SlideActivation, column
 
 GRID = 100  # grid points per scaled input on [-1, 1] (even: no grid point lies on a rounding tie)
 N_OUT = 1201  # points of the output universe [-3, 3] for the centroid (step 0.005)
@@ -120,6 +126,10 @@ class FuzzyParams:
     de_scale: float = 1.5  # [km/h per cycle] error difference mapped to +-1
     c_t: float = 3.0  # [km/h] floor of the slide target
     q_t: float = 0.06  # [-] slide target slope: sigma_target = max(c_t, q_t * v_ref)
+    c_on: float = 2.0  # [km/h] floor of the activating slide (SlideActivation)
+    q_on: float = 0.03  # [-] slope of the activating slide in v_ref [km/h]
+    a_on: float = -3.0  # [m/s^2] circumferential deceleration that activates an axle
+    t_release: float = 1.0  # [s] quiet time before an active axle is passive again
     a_dec: float = 2.0  # [m/s^2] reference-speed estimator, model.md §10
     a_acc: float = 0.5  # [m/s^2]
 
@@ -131,7 +141,8 @@ class FuzzyParams:
 class Fuzzy(Controller):
     """Mamdani fuzzy PI WSP per axle, run time by the precomputed control surface.
 
-    Attributes after :meth:`act`: ``e`` and ``de`` [km/h, km/h per cycle].
+    Attributes after :meth:`act`: ``e`` and ``de`` [km/h, km/h per cycle],
+    ``active`` (the axles the fuzzy block drives this cycle).
     """
 
     name = "fuzzy"
@@ -147,24 +158,32 @@ class Fuzzy(Controller):
         self.ref = RefSpeed(p.a_dec, p.a_acc)
         self.ref.reset(n)
         self._k = [column(v, n) for v in (p.e_scale, p.de_scale, p.c_t, p.q_t)]
+        self.activation = SlideActivation(p.c_on, p.q_on, p.a_on, p.t_release)
+        self.activation.reset(n, n_axles)
         self.e = np.zeros((n, n_axles))
         self.de = np.zeros((n, n_axles))
+        self.active = np.zeros((n, n_axles), dtype=bool)
+        self._t = np.zeros(n)
         self.fresh = np.ones(n, dtype=bool)
 
     def reset_some(self, mask: np.ndarray) -> None:
         """Restart the runs in ``mask``."""
         m = np.asarray(mask, dtype=bool)
         self.ref.reset_some(m)
+        self.activation.reset_some(m)
         self.fresh |= m
 
     def act(self, obs: EcuObs) -> np.ndarray:
-        """Levels from the control surface at the scaled slide error and its difference."""
+        """Levels from the control surface at the scaled slide error and its difference; +3 where passive."""
         e_scale, de_scale, c_t, q_t = self._k
         v_ref = self.ref.update(obs)
+        dt = np.where(self.fresh, 0.0, np.maximum(obs.t - self._t, 0.0))
+        self._t = obs.t.copy()
         sigma = (v_ref[:, None] - obs.v_meas) / KMH
+        active, new = self.activation.update(sigma, obs.acc, v_ref / KMH, dt)
         target = np.maximum(c_t, q_t * (v_ref[:, None] / KMH))
         e = target - sigma
-        de = np.where(self.fresh[:, None], 0.0, e - self.e)
-        self.e, self.de = e, de
+        de = np.where(self.fresh[:, None] | new, 0.0, e - self.e)
+        self.e, self.de, self.active = e, de, active
         self.fresh[:] = False
-        return lookup(e / e_scale, de / de_scale)
+        return np.where(active, lookup(e / e_scale, de / de_scale), 3).astype(np.int64)

@@ -15,10 +15,20 @@ better), per run ``k`` of the tuning set, against no WSP on the same run::
       + W_SLIDE * mean( sum_i t(v - omega_i r > SLIDE_LIMIT_KMH) )   [axle-s] wheel protection
       + W_AIR   * mean( air_k / air_none_k )               relative air (model.md §11)
       + W_UNFINISHED * share of stop runs not at standstill within the time limit
+      + W_VIOLATION * share of runs that break a suite criterion
+
+The last term makes the suite's pass/fail criteria constraints of the
+tuning, not only small weights: a run breaks a criterion when it is a dry
+run (``dry_run``: no contamination at all) on which the WSP is not silent
+(any vented slot or any cycle below +3 on any axle, suite.md §2), when any
+axle locks above 30 km/h (drag runs: locks at all), when its slide speed
+exceeds 30 km/h on any axle for longer than :data:`SLIDE_TOLERANCE_S`, or
+when a stop does not finish.  One such run in a tuning set of 128 costs
+about 8 % of stopping distance, more than any tuning gains on the rest.
 
 The weights are ours: one axle-second of lock above 30 km/h costs as much
 as a stop 100 % longer (locks are what the suite fails on, suite.md §2); a
-slide speed above 30 km/h (tread damage risk, suite.md §3) costs a tenth of
+slide speed above 30 km/h (tread damage risk, suite.md §3) costs 0.3 of
 that; air is a tie-breaker (relative air 3 costs as much as 1.5 % distance).
 
 >>> from envs.plant import Plant, RunSpec
@@ -40,9 +50,11 @@ from .base import Controller, EcuObs
 
 KMH = 1.0 / 3.6
 W_LOCK = 1.0  # [1 / axle-s] lock above 30 km/h
-W_SLIDE = 0.1  # [1 / axle-s] slide speed above SLIDE_LIMIT_KMH
+W_SLIDE = 0.3  # [1 / axle-s] slide speed above SLIDE_LIMIT_KMH
 W_AIR = 0.005  # [-] per unit of relative air
 W_UNFINISHED = 2.0  # [-] per unfinished stop (share)
+W_VIOLATION = 10.0  # [-] per run that breaks a suite criterion (share of the set)
+SLIDE_TOLERANCE_S = 1.0  # [axle-s] slide-speed time above the limit that a run may spend before it counts as broken
 SLIDE_LIMIT_KMH = 30.0  # [km/h] wheel-protection limit on the slide speed v - omega r (suite.md §3)
 GM_SPEED_KMH = 60.0  # [km/h] GM counts from brake onset down to this speed (suite.md §3, seed 004 eq. 6)
 GM_SLIDE = 0.10  # [-] GM counts time with slide above this
@@ -64,6 +76,8 @@ class Totals:
     gm_t_s: np.ndarray  # [s] (n,) time with v > GM_SPEED_KMH
     air_nl: np.ndarray  # [NL] (n,) whole vehicle
     vent_slots: np.ndarray  # valve slots in V
+    wsp_cycles: np.ndarray  # ECU cycles commanded below +3 (hold or release) while the run lasts
+    dry_run: np.ndarray  # bool (n,): a dry rail with no contamination anywhere (the WSP must be silent)
 
     @property
     def gm_pct(self) -> np.ndarray:
@@ -81,15 +95,16 @@ def rollout(plant, controller: Controller, max_time_s: float = MAX_TIME_S, seed:
     n, nax = plant.n, plant.n_axles
     controller.reset(n, nax, seed)
     z = lambda: np.zeros((n, nax))
-    lock, lock30, hi, gm_hi, nvent = z(), z(), z(), z(), z()
+    lock, lock30, hi, gm_hi, nvent, nwsp = z(), z(), z(), z(), z(), z()
     gm_t, air = np.zeros(n), np.zeros(n)
     Tc = plant.T_c
     for _ in range(int(np.ceil(max_time_s / Tc))):
         if plant.done.all():
             break
         active = ~plant.done
-        lv = controller.act(EcuObs.from_plant(plant, privileged=controller.privileged))
-        plant.step(np.asarray(lv, dtype=np.int64))
+        lv = np.asarray(controller.act(EcuObs.from_plant(plant, privileged=controller.privileged)), dtype=np.int64)
+        nwsp += active[:, None] & (lv < 3)
+        plant.step(lv)
         lock += plant.d_lock_time
         lock30 += plant.d_lock_time_30
         nvent += plant.d_vent_slots
@@ -104,7 +119,16 @@ def rollout(plant, controller: Controller, max_time_s: float = MAX_TIME_S, seed:
     drag = np.array([r.kind == "drag" for r in plant.runs])
     return Totals(stop_m=np.where(done, plant.stop_distance, plant.x), time_s=np.where(done, plant.stop_time, plant.t),
                   finished=done, drag=drag, lock_s=lock, lock30_s=lock30, slide_hi_s=hi, gm_hi_s=gm_hi,
-                  gm_t_s=gm_t, air_nl=air, vent_slots=nvent)
+                  gm_t_s=gm_t, air_nl=air, vent_slots=nvent, wsp_cycles=nwsp,
+                  dry_run=np.array([is_dry_run(r) for r in plant.runs]))
+
+
+def is_dry_run(run) -> bool:
+    """Whether ``run`` brakes on a dry rail with no contamination anywhere (where a WSP must stay silent)."""
+    from envs.rail import Contamination, condition
+
+    c = run.condition if isinstance(run.condition, Contamination) else condition(run.condition)
+    return not c.segments and c.mu_min >= c.mu_max
 
 
 def score_parts(tot: Totals, ref: Totals) -> dict[str, np.ndarray]:
@@ -112,9 +136,14 @@ def score_parts(tot: Totals, ref: Totals) -> dict[str, np.ndarray]:
     stop = ~tot.drag
     dist = np.where(stop, tot.stop_m / np.maximum(ref.stop_m, 1e-9), np.nan)
     lock = np.where(stop, tot.lock30_s.sum(axis=1), tot.lock_s.sum(axis=1))
-    return {"distance": dist, "lock": lock, "slide": tot.slide_hi_s.sum(axis=1),
+    slide = tot.slide_hi_s.sum(axis=1)
+    unfinished = stop & ~tot.finished
+    loud = tot.dry_run & ((tot.vent_slots.sum(axis=1) > 0) | (tot.wsp_cycles.sum(axis=1) > 0))
+    broken = loud | (lock > 0.0) | (tot.slide_hi_s.max(axis=1) > SLIDE_TOLERANCE_S) | unfinished
+    return {"distance": dist, "lock": lock, "slide": slide,
             "air": tot.air_nl / np.maximum(ref.air_nl, 1e-9),
-            "unfinished": np.where(stop, (~tot.finished).astype(float), np.nan)}
+            "unfinished": np.where(stop, unfinished.astype(float), np.nan),
+            "violation": broken.astype(float)}
 
 
 def score(tot: Totals, ref: Totals) -> dict[str, float]:
@@ -124,7 +153,8 @@ def score(tot: Totals, ref: Totals) -> dict[str, float]:
              "lock": W_LOCK * float(p["lock"].mean()),
              "slide": W_SLIDE * float(p["slide"].mean()),
              "air": W_AIR * float(p["air"].mean()),
-             "unfinished": W_UNFINISHED * float(np.nanmean(p["unfinished"]))}
+             "unfinished": W_UNFINISHED * float(np.nanmean(p["unfinished"])),
+             "violation": W_VIOLATION * float(p["violation"].mean())}
     return {"score": sum(terms.values()), **terms}
 
 

@@ -5,11 +5,18 @@
 - the tuning set is ``envs.conditions.draw_runs(TUNE_SEED, N_TUNE, "coach")``,
   the env's own randomisation (dry rails with and without sudden patches,
   contaminated rails with ``mu_min`` 0.02-0.15, patches, steps, noise, v0 up
-  to 176 km/h, both brake modes, gradients, a few drag tests); a held-out set
-  drawn with ``HOLDOUT_SEED`` is scored too, never tuned on;
+  to 176 km/h, both brake modes, gradients, a few drag tests), plus
+  ``N_HARD`` runs drawn from :data:`HARD_RANGES` (very low adhesion,
+  ``mu_min`` 0.02-0.05 at 90-176 km/h, with patches and sudden changes: the
+  stops where a WSP locks axles, which the env's draw holds only a few of)
+  and ``N_DRY`` runs from :data:`DRY_RANGES` (dry rail, no patch: where a WSP
+  must stay silent), each from its own seed; a held-out set drawn the same
+  way from ``HOLDOUT_SEED`` is scored too, never tuned on.  The suite's
+  runs are never in either set: the suite stays the held-out judge;
 - the objective is :func:`baselines.score.score` (stopping distance relative
-  to no WSP on the same run, penalties for locks above 30 km/h, slide speed
-  above 30 km/h, air);
+  to no WSP on the same run, air, and the suite's criteria as constraints:
+  any activity on a dry run, any lock above 30 km/h, slide speed above
+  30 km/h);
 - every candidate of a CMA generation runs in one :class:`envs.plant.Plant`
   together (``popsize x N_TUNE`` rows, each controller constant a per-row
   array), so a generation costs one batched braking of the whole set;
@@ -36,11 +43,12 @@ import math
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import fields
+from dataclasses import fields, replace
 
 import cma
 import numpy as np
 
+from envs.conditions import DEFAULT_RANGES, draw_runs
 from envs.plant import Plant, RunSpec
 
 from . import score as sc
@@ -54,7 +62,18 @@ TUNE_SEED = 20_240  # seed of the tuning set (envs.conditions.draw_runs)
 HOLDOUT_SEED = 20_241  # seed of the held-out set
 N_TUNE = 96  # runs in the tuning set
 N_HOLDOUT = 96  # runs in the held-out set
+N_HARD = 32  # very-low-adhesion runs added to each set (HARD_RANGES)
+N_DRY = 8  # plain dry runs added to each set (DRY_RANGES)
+HARD_SEED_OFFSET = 1_000  # the hard runs of set seed s are drawn with seed s + this
+DRY_SEED_OFFSET = 2_000  # the dry runs likewise
 PRESET = "coach"
+
+
+#: Very low adhesion at speed, with patches and sudden changes (the EN5-like stops; ours).
+HARD_RANGES = replace(DEFAULT_RANGES, p_dry=0.0, mu_min=(0.02, 0.05), mu_max=(0.15, 0.22), v0_min_kmh=90.0, p_drag=0.0,
+                      p_patch=0.5, p_step=0.4, p_mode_P=0.2)
+#: Dry rail without patches: a WSP must stay silent on every one (ours).
+DRY_RANGES = replace(DEFAULT_RANGES, p_dry=1.0, p_dry_patch=0.0, v0_min_kmh=60.0, p_drag=0.0)
 
 # The reference speed may never fall slower than the coach brakes on dry rail (about 1.5 m/s^2 in R),
 # or it lags the vehicle there and a controller vents on a dry stop (where a WSP must be silent).
@@ -68,12 +87,14 @@ SPACES: dict[str, list[tuple[str, float, float, bool]]] = {
              ("da3", 0.05, 3.0, True), ("da4", 0.1, 6.0, True),
              ("t_quiet", 0.2, 8.0, True), ("a_dec", A_DEC_MIN, 3.0, False)],
     "fuzzy": [("e_scale", 0.05, 40.0, True), ("de_scale", 0.05, 10.0, True),
-              ("c_t", 0.3, 20.0, True), ("q_t", 0.001, 0.4, True), ("a_dec", A_DEC_MIN, 3.0, False)],
+              ("c_t", 0.3, 20.0, True), ("q_t", 0.001, 0.4, True), ("a_dec", A_DEC_MIN, 3.0, False),
+              ("c_on", 0.5, 10.0, True), ("q_on", 0.005, 0.15, True), ("a_on", -8.0, -1.6, False),
+              ("t_release", 0.2, 8.0, True)],
     "oracle": [("k", 1.0, 30.0, True), ("kp", 3.0, 60.0, True), ("kd", 0.1, 60.0, True),
                ("c_E", 0.0, 6.0, False)],
 }
 CLASSES = {"msg1": (Msg1, Msg1Params), "fuzzy": (Fuzzy, FuzzyParams), "oracle": (Oracle, OracleParams)}
-GENERATIONS = {"msg1": 18, "fuzzy": 14, "oracle": 12}  # CMA generations of a full run
+GENERATIONS = {"msg1": 24, "fuzzy": 20, "oracle": 12}  # CMA generations of a full run
 
 
 def _to_unit(val: float, lo: float, hi: float, log: bool) -> float:
@@ -122,11 +143,23 @@ def params_of(name: str, values: dict, repeat: int = 1):
     return cls(**kw)
 
 
-def tuning_set(seed: int = TUNE_SEED, n: int = N_TUNE, preset: str = PRESET):
-    """Return the runs and model configs of a tuning (or held-out) set, from the env's randomisation."""
-    from envs.conditions import draw_runs
-    pairs = draw_runs(seed, n, preset=preset)
+def tuning_set(seed: int = TUNE_SEED, n: int = N_TUNE, preset: str = PRESET, n_hard: int = N_HARD,
+               n_dry: int = N_DRY):
+    """Return the runs and model configs of a tuning (or held-out) set, from the env's randomisation.
+
+    ``n`` runs of the env's own draw, then ``n_hard`` from :data:`HARD_RANGES`
+    and ``n_dry`` from :data:`DRY_RANGES` (see the module docstring).
+    """
+    pairs = (draw_runs(seed, n, preset=preset) + draw_runs(seed + HARD_SEED_OFFSET, n_hard, preset, HARD_RANGES)
+             + draw_runs(seed + DRY_SEED_OFFSET, n_dry, preset, DRY_RANGES))
     return [r for r, _ in pairs], [c for _, c in pairs]
+
+
+def set_record(seed: int, n: int, n_hard: int, n_dry: int) -> dict:
+    """What ``tuned.json`` records of a tuning or held-out set (enough to draw it again)."""
+    return {"source": "baselines.tune.tuning_set (envs.conditions.draw_runs)", "preset": PRESET, "seed": seed,
+            "n": n, "n_hard": n_hard, "hard_seed": seed + HARD_SEED_OFFSET, "n_dry": n_dry,
+            "dry_seed": seed + DRY_SEED_OFFSET}
 
 
 class Evaluator:
@@ -235,6 +268,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1, help="CMA seed")
     ap.add_argument("--generations", type=int, default=None, help="CMA generations (default: GENERATIONS)")
     ap.add_argument("--from-tuned", action="store_true", help="start from the constants already in the output file")
+    ap.add_argument("--start-from", default=None, metavar="TUNED_JSON",
+                    help="start each search from the constants recorded in this file (a fresh record, unlike "
+                         "--from-tuned: its scores are not carried over)")
     a = ap.parse_args(argv)
     if a.report:
         rows = report()
@@ -248,17 +284,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     if bad:
         print(f"error: --only {bad}: expected some of {sorted(SPACES)}", file=sys.stderr)
         return 2
-    n_tune, n_hold = (16, 16) if a.quick else (N_TUNE, N_HOLDOUT)
-    runs, cfgs = tuning_set(TUNE_SEED, n_tune)
-    h_runs, h_cfgs = tuning_set(HOLDOUT_SEED, n_hold)
+    n_tune, n_hold, n_hard, n_dry = (16, 16, 4, 2) if a.quick else (N_TUNE, N_HOLDOUT, N_HARD, N_DRY)
+    runs, cfgs = tuning_set(TUNE_SEED, n_tune, n_hard=n_hard, n_dry=n_dry)
+    h_runs, h_cfgs = tuning_set(HOLDOUT_SEED, n_hold, n_hard=n_hard, n_dry=n_dry)
     out_path = a.out if a.out else (None if a.quick else str(TUNED_PATH))
     data = load_tuned(out_path) if out_path else {}
     data.setdefault("controllers", {})
-    data["tuning_set"] = {"source": "envs.conditions.draw_runs", "preset": PRESET, "seed": TUNE_SEED, "n": n_tune}
-    data["holdout_set"] = {"source": "envs.conditions.draw_runs", "preset": PRESET, "seed": HOLDOUT_SEED,
-                           "n": n_hold}
+    data["tuning_set"] = set_record(TUNE_SEED, n_tune, n_hard, n_dry)
+    data["holdout_set"] = set_record(HOLDOUT_SEED, n_hold, n_hard, n_dry)
     data["score"] = {"definition": "baselines.score.score", "W_LOCK": sc.W_LOCK, "W_SLIDE": sc.W_SLIDE,
-                     "W_AIR": sc.W_AIR, "W_UNFINISHED": sc.W_UNFINISHED, "SLIDE_LIMIT_KMH": sc.SLIDE_LIMIT_KMH,
+                     "W_AIR": sc.W_AIR, "W_UNFINISHED": sc.W_UNFINISHED, "W_VIOLATION": sc.W_VIOLATION,
+                     "SLIDE_TOLERANCE_S": sc.SLIDE_TOLERANCE_S, "SLIDE_LIMIT_KMH": sc.SLIDE_LIMIT_KMH,
                      "MAX_TIME_S": sc.MAX_TIME_S}
     cmd = "python -m baselines.tune " + " ".join(argv if argv is not None else sys.argv[1:])
     if "command" in data:
@@ -268,7 +304,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         gens = a.generations or (3 if a.quick else GENERATIONS[name])
         prev = data["controllers"].get(name) if a.from_tuned else None
         start = load_params_from(name, prev["params"]) if prev else None
+        if a.start_from and not prev:
+            start = load_params_from(name, load_tuned(a.start_from)["controllers"][name]["params"])
         entry = tune_one(name, runs, cfgs, gens, seed=a.seed, start=start)
+        if a.start_from and not prev:
+            entry["start"] = {"from": a.start_from, "params": start.to_dict()}
         if prev:  # the search went on from an earlier one: keep the better, and the first initial score
             if prev["tuning_score"]["score"] < entry["tuning_score"]["score"] and _inside(name, start):
                 entry.update({k: prev[k] for k in ("params", "tuning_score")})

@@ -159,3 +159,55 @@ def test_controller_is_cheap_next_to_the_plant(name):
         plant.step(lv)
         t_act, t_step = t_act + t1 - t0, t_step + time.perf_counter() - t1
     assert t_act < t_step
+
+
+@lru_cache(maxsize=None)
+def _random_set(kind: str):
+    """Eight randomised runs the tuning never saw (seed 7): plain dry rail, or very low adhesion at speed."""
+    from baselines.tune import DRY_RANGES, HARD_RANGES
+    from envs.conditions import draw_runs
+    pairs = draw_runs(7, 8, "coach", DRY_RANGES if kind == "dry" else HARD_RANGES)
+    return [r for r, _ in pairs], [c for _, c in pairs]
+
+
+@pytest.mark.parametrize("name", ["msg1", "fuzzy", "oracle"])
+def test_tuned_baseline_is_silent_on_random_dry_runs(name):
+    """On randomised dry runs (speeds, gradients, both modes) a tuned baseline never holds or vents."""
+    from baselines.score import is_dry_run
+    runs, cfgs = _random_set("dry")
+    assert all(is_dry_run(r) for r in runs)
+    tot = rollout(Plant.build(runs, cfgs), make(name))
+    assert tot.finished.all()
+    assert tot.vent_slots.sum() == 0 and tot.wsp_cycles.sum() == 0
+
+
+@pytest.mark.parametrize("name", ["msg1", "fuzzy", "oracle"])
+def test_tuned_baseline_never_locks_above_30_on_random_very_low_runs(name):
+    """On randomised very-low-adhesion stops (mu_min 0.02-0.05, patches, steps) no axle locks above 30 km/h."""
+    runs, cfgs = _random_set("very_low")
+    ref = rollout(Plant.build(runs, cfgs), NoWsp())
+    assert (ref.lock30_s.sum(axis=1) > 1.0).all()  # unprotected, these runs lock
+    tot = rollout(Plant.build(runs, cfgs), make(name))
+    assert tot.finished.all()
+    assert tot.lock30_s.max() == 0.0, tot.lock30_s.sum(axis=1)
+
+
+def test_score_counts_a_broken_criterion_as_a_violation():
+    """A dry run with one held cycle, or a lock above 30 km/h, is a violation; plain braking on dry is not."""
+    from baselines.base import Controller
+    from baselines.score import W_VIOLATION, score_parts
+
+    class HoldOnce(Controller):
+        def act(self, obs):
+            lv = np.full((obs.n, obs.n_axles), 3, dtype=np.int64)
+            lv[:, 0] = np.where(np.abs(obs.t - 1.0) < 1e-9, 0, 3)
+            return lv
+
+    runs = [RunSpec(v0_kmh=60, condition="dry"), RunSpec(v0_kmh=80, condition="low")]
+    ref = rollout(Plant.build(runs), NoWsp())
+    assert score_parts(ref, ref)["violation"].tolist() == [0.0, 1.0]  # no WSP locks on low
+    dry_ref = rollout(Plant.build(runs[:1]), NoWsp())
+    held = rollout(Plant.build(runs[:1]), HoldOnce())
+    assert held.wsp_cycles.sum() == 1 and held.vent_slots.sum() == 0
+    assert score_parts(held, dry_ref)["violation"].tolist() == [1.0]
+    assert score(held, dry_ref)["violation"] == pytest.approx(W_VIOLATION)

@@ -113,3 +113,82 @@ def test_controller_directions():
 def test_surface_symmetry(x, y):
     """The system is odd: level(-x, -y) = -level(x, y)."""
     assert int(fuzzy.lookup(np.array(x), np.array(y))) == -int(fuzzy.lookup(np.array(-x), np.array(-y)))
+
+
+# --- the activation logic (baselines.ecu.SlideActivation) ------------------------------------------------------
+
+from baselines.ecu import SlideActivation  # noqa: E402
+
+T_C = 0.1  # [s] ECU cycle
+
+
+def _drive(act, sigma, acc, v_kmh=100.0):
+    """Feed per-cycle (n_cycles, n_axles) slide and acceleration to a fresh one-vehicle activation."""
+    sigma, acc = np.atleast_2d(sigma), np.atleast_2d(acc)
+    act.reset(1, sigma.shape[1])
+    on = []
+    for k in range(sigma.shape[0]):
+        a, _ = act.update(sigma[k][None, :], acc[k][None, :], np.array([v_kmh]), np.array([T_C]))
+        on.append(a[0].copy())
+    return np.array(on)
+
+
+def test_activation_triggers_on_a_slide_step_and_releases_after_quiet():
+    """A step in slide above the threshold activates the axle that cycle; quiet for t_release releases it."""
+    act = SlideActivation(c_on=2.0, q_on=0.03, a_on=-3.0, t_release=1.0)
+    n = 40
+    sigma = np.zeros((n, 2))
+    sigma[10:15, 1] = 5.0  # 5 km/h > max(2, 0.03 * 100) = 3 km/h on axle 1, for 0.5 s
+    acc = np.full((n, 2), -1.2)
+    on = _drive(act, sigma, acc)
+    assert not on[:10].any() and not on[:, 0].any()
+    assert on[10:15, 1].all()
+    # quiet from cycle 15: after 10 quiet cycles (1.0 s) the axle is passive again
+    quiet_cycles = np.flatnonzero(~on[15:, 1])
+    assert quiet_cycles[0] == 9, on[:, 1]  # active during cycles 15..23 (0.9 s quiet), passive at 24
+    assert not on[24:, 1].any()
+
+
+def test_activation_triggers_on_deceleration_and_a_short_break_restarts_the_quiet_time():
+    """A deceleration below a_on activates; one non-quiet cycle restarts the quiet count."""
+    act = SlideActivation(c_on=2.0, q_on=0.03, a_on=-3.0, t_release=1.0)
+    acc = np.full((40, 1), -1.0)
+    acc[5] = -4.0
+    acc[12] = -3.5  # 7 quiet cycles, then another slide sign
+    on = _drive(act, np.zeros((40, 1)), acc)[:, 0]
+    assert not on[:5].any() and on[5:12].all()
+    assert on[12:22].all() and not on[23:].any()
+
+
+def test_activation_stays_passive_under_the_sensor_noise():
+    """Noise of the size the speed sensor makes (0.05 km/h per 10 ms sample) never activates an axle.
+
+    The ECU's speed is a 10 ms sample, its acceleration the difference of two over one
+    cycle: a std of 0.05 km/h on the speed gives sqrt(2) * 0.05 / 3.6 / 0.1 = 0.2 m/s^2
+    on the acceleration.  Over 30 minutes of cycles at four sigma and more the thresholds
+    of the tuned fuzzy controller must not be crossed.
+    """
+    from baselines.registry import load_params
+
+    p = load_params("fuzzy")
+    act = SlideActivation(p.c_on, p.q_on, p.a_on, p.t_release)
+    rng = np.random.default_rng(5)
+    n, nax = 18_000, 4
+    v_noise = 0.05 * rng.standard_normal((n + 1, nax))  # [km/h] one sample per cycle and axle
+    sigma = v_noise.max(axis=1, keepdims=True)[1:] - v_noise[1:]  # v_ref follows the fastest axle
+    acc = -1.5 + np.diff(v_noise, axis=0) / 3.6 / T_C  # [m/s^2] a dry braking's deceleration plus noise
+    for v_kmh in (20.0, 120.0):
+        assert not _drive(act, sigma, acc, v_kmh).any()
+    assert _drive(act, sigma + max(p.c_on, p.q_on * 120.0) + 0.1, acc, 120.0).any()  # the same, shifted, does
+
+
+def test_fuzzy_passive_axles_brake_plainly_and_active_ones_regulate():
+    """On ``low`` the tuned fuzzy controller activates and vents; before the first slide it commands +3."""
+    from baselines.registry import make
+    from envs.plant import RunSpec
+    from envs.simulate import simulate
+
+    tr = simulate(RunSpec(v0_kmh=120, condition="low"), controller=make("fuzzy"))[0]
+    first = int(np.flatnonzero((tr.level < 3).any(axis=1))[0])
+    assert first > 0 and (tr.level[:first] == 3).all()
+    assert tr.vent_slots.sum() > 0
