@@ -1,14 +1,28 @@
-"""A model trained by ``train.py`` as a :class:`baselines.base.Controller` (``evaluate.py --policy PATH.zip``).
+"""A model trained by ``train.py`` as a :class:`baselines.base.Controller` (``evaluate.py --policy PATH``).
 
-:func:`load_policy` reads, next to the SB3 ``.zip``:
+:func:`load_policy` takes a run folder or its ``model.zip`` and reads, from
+data only (nothing in the files is run):
 
 - ``env.json`` (written by :func:`agents.train.train`, see :func:`env_record`):
   the env the model was trained on: ``env_id``, ``preset``, ``obs_mode``,
   ``history``, ``n_axles``, ``algo``, ``continuous``, ``normalize``.  A run
   folder of an older ``train.py`` has no ``env.json``; its ``config.yaml``
   (``env_id``, ``algo``, ``normalize``, ``env_kwargs``) is resolved instead;
-- ``vecnormalize.pkl`` when ``normalize`` is true: the observation statistics,
-  applied as they are (never updated).
+- ``model.zip`` through :mod:`agents.safe_zip`: its JSON ``data`` record
+  (policy class and ``policy_kwargs``) and the weights of ``policy.pth``
+  (``torch.load(weights_only=True)``); the SB3 policy is rebuilt from the
+  spaces of ``env.json`` and those settings, and the weights must fit it
+  exactly;
+- ``vecnormalize.json`` when ``normalize`` is true (:func:`vecnormalize_record`):
+  the observation statistics, applied as SB3's ``VecNormalize.normalize_obs``
+  applies them (:class:`ObsNormalizer`, never updated).
+
+A file that can be read only by unpickling it (a ``data`` pickle that refers
+to anything but arrays, spaces and SB3's own classes, a ``.pth`` that holds
+more than tensors, ``policy_kwargs`` that JSON cannot hold, a run folder with
+only ``vecnormalize.pkl``) is refused unless ``trust_pickle=True``
+(``evaluate.py --trust-pickle``), which loads the zip with SB3's ``load`` and
+unpickles ``vecnormalize.pkl``: that runs code stored in the files.
 
 Every ECU cycle the controller turns the suite's :class:`baselines.base.EcuObs`
 into exactly the env's observation: it copies the ECU fields into arrays
@@ -16,19 +30,21 @@ laid out like the plant's and calls the env's own
 :func:`envs.observation.write_obs` (history blocks shifted, newest first, all
 filled with the onset view at a run's first cycle), so the scaling, clipping and
 history are the env's code, not a copy of it.  It then normalises, runs the
-model deterministically and maps the action back to levels: ``MultiDiscrete``
+policy deterministically and maps the action back to levels: ``MultiDiscrete``
 index ``k + 3`` is level ``k``; SAC's ``Box(-1, 1)`` goes through
 :func:`envs.sb3_vec.continuous_to_index`, the mapping its training wrapper used.
 
 Anything that does not fit (no ``env.json``, a missing or wrong field, an
-``obs_mode="privileged"`` model, which needs values no ECU has, an observation
-or action space other than the recorded env's, a missing ``vecnormalize.pkl``,
-a file SB3 cannot load) raises ``ValueError`` naming the file and the field.
+``obs_mode="privileged"`` model, which needs values no ECU has, weights of
+another observation or action size than the recorded env's, missing
+normalisation statistics, a file that is not an SB3 zip) raises
+``ValueError`` naming the file and the field.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import pickle
 from pathlib import Path
 
@@ -40,7 +56,9 @@ from envs.observation import obs_size, write_obs
 
 ENV_FILE = "env.json"
 LEGACY_FILE = "config.yaml"
-VECNORM_FILE = "vecnormalize.pkl"
+VECNORM_FILE = "vecnormalize.pkl"  # SB3's pickle: read only with trust_pickle
+VECNORM_JSON = "vecnormalize.json"  # the same statistics as data (vecnormalize_record)
+MODEL_FILE = "model.zip"
 ALGOS = ("ppo", "sac")
 _FIELDS = {"env_id": str, "preset": str, "obs_mode": str, "history": int, "n_axles": int, "algo": str,
            "continuous": bool, "normalize": bool}
@@ -137,15 +155,16 @@ def _plain_arrays(n: int, n_axles: int):
     return P, SV, SA, OA
 
 
-class SB3Policy(Controller):
-    """A trained SB3 model acting on ECU observations (build it with :func:`load_policy`)."""
+class EnvObsController(Controller):
+    """A controller that acts on the env's observation, built each cycle from the suite's :class:`EcuObs`.
+
+    Subclasses implement :meth:`act` on :meth:`observe`'s output.
+    """
 
     privileged = False
 
-    def __init__(self, model, record: dict, vecnormalize=None, name: str = "policy", v_scale: float = 1.0):
-        self.model = model
+    def __init__(self, record: dict, name: str = "policy", v_scale: float = 1.0):
         self.record = record
-        self.vecnormalize = vecnormalize
         self.name = name
         self.n_axles_model = int(record["n_axles"])
         self.history = int(record["history"])
@@ -191,6 +210,19 @@ class SB3Policy(Controller):
         self._fresh[:] = False
         return self._obs.copy()  # the buffer itself holds the history
 
+
+class SB3Policy(EnvObsController):
+    """A trained SB3 policy acting on ECU observations (build it with :func:`load_policy`).
+
+    ``model`` is anything with SB3's ``predict(obs, deterministic=True)``: the
+    rebuilt policy (data-only loading) or the SB3 model (``trust_pickle``).
+    """
+
+    def __init__(self, model, record: dict, vecnormalize=None, name: str = "policy", v_scale: float = 1.0):
+        super().__init__(record, name, v_scale)
+        self.model = model
+        self.vecnormalize = vecnormalize
+
     def act(self, obs: EcuObs) -> np.ndarray:
         """Levels ``(n, n_axles)`` in -3..3: the model's deterministic action on the env's observation."""
         o = self.observe(obs)
@@ -200,6 +232,11 @@ class SB3Policy(Controller):
         idx = continuous_levels(action) if self.continuous else np.asarray(action, dtype=np.int64)
         return idx.reshape(self.n, self.n_axles) - 3
 
+    @property
+    def policy(self):
+        """The torch policy (an SB3 ``BasePolicy``)."""
+        return getattr(self.model, "policy", self.model)
+
 
 def continuous_levels(action) -> np.ndarray:
     """Level indices 0..6 of SAC's ``Box(-1, 1)`` actions (the continuous wrapper's mapping)."""
@@ -208,31 +245,196 @@ def continuous_levels(action) -> np.ndarray:
     return continuous_to_index(action)
 
 
-def load_policy(path: str | Path, torch_threads: int | None = 1) -> SB3Policy:
-    """The controller of the SB3 model ``path`` (a ``.zip`` of ``train.py``'s run folder); see the module docstring.
+class ObsNormalizer:
+    """SB3 ``VecNormalize.normalize_obs`` from stored statistics: ``clip((obs - mean) / sqrt(var + eps), +-clip)``.
 
-    ``torch_threads`` sets torch's CPU threads (one by default, as ``train.py``;
-    ``None`` leaves them).
+    Computed in float64 and rounded to float32, as SB3 does, so the result is
+    bit for bit SB3's.  ``std`` holds ``sqrt(var + epsilon)`` (float64).
     """
+
+    def __init__(self, mean, var, clip_obs: float, epsilon: float, count: float | None = None):
+        self.mean = np.asarray(mean, dtype=np.float64)
+        self.var = np.asarray(var, dtype=np.float64)
+        self.clip_obs = float(clip_obs)
+        self.epsilon = float(epsilon)
+        self.count = None if count is None else float(count)
+        self.std = np.sqrt(self.var + self.epsilon)
+
+    def normalize_obs(self, obs: np.ndarray) -> np.ndarray:
+        """The normalised observation (float32)."""
+        return np.clip((obs - self.mean) / np.sqrt(self.var + self.epsilon), -self.clip_obs,
+                       self.clip_obs).astype(np.float32)
+
+    @classmethod
+    def of(cls, vecnormalize) -> "ObsNormalizer":
+        """The statistics of an SB3 ``VecNormalize`` (or of an :class:`ObsNormalizer`)."""
+        if isinstance(vecnormalize, cls):
+            return vecnormalize
+        rms = vecnormalize.obs_rms
+        return cls(rms.mean, rms.var, vecnormalize.clip_obs, vecnormalize.epsilon, float(rms.count))
+
+
+def vecnormalize_record(vecnormalize) -> dict:
+    """What ``vecnormalize.json`` holds: ``mean``, ``var``, ``count``, ``clip_obs``, ``epsilon`` (floats, exact).
+
+    Python's float repr round-trips, so the JSON statistics normalise bit for
+    bit as the pickled ``VecNormalize`` does.
+    """
+    n = ObsNormalizer.of(vecnormalize)
+    if not getattr(vecnormalize, "norm_obs", True):
+        raise ValueError("VecNormalize with norm_obs=False: no observation statistics to write")
+    return {"norm_obs": True, "shape": list(n.mean.shape), "mean": n.mean.tolist(), "var": n.var.tolist(),
+            "count": n.count, "clip_obs": n.clip_obs, "epsilon": n.epsilon}
+
+
+def write_vecnormalize_json(vecnormalize, path: str | Path) -> Path:
+    """Write :func:`vecnormalize_record` of ``vecnormalize`` to ``path``."""
+    path = Path(path)
+    path.write_text(json.dumps(vecnormalize_record(vecnormalize)) + "\n")
+    return path
+
+
+def read_vecnormalize_json(path: str | Path, shape: tuple) -> ObsNormalizer:
+    """The checked statistics of ``vecnormalize.json`` at ``path`` for observations of ``shape``."""
+    path = Path(path)
+    try:
+        rec = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: cannot be read as JSON ({e})") from None
+    if not isinstance(rec, dict):
+        raise ValueError(f"{path}: expected a JSON object with mean, var, count, clip_obs, epsilon")
+    if rec.get("norm_obs", True) is not True:
+        raise ValueError(f"{path}: field 'norm_obs' = {rec.get('norm_obs')!r}: expected true")
+    for key in ("mean", "var"):
+        val = rec.get(key)
+        if not (isinstance(val, list) and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in val)):
+            raise ValueError(f"{path}: field {key!r} is missing or not a list of numbers")
+        if (len(val),) != tuple(shape):
+            raise ValueError(f"{path}: observation statistics of shape ({len(val)},) (field {key!r}), "
+                             f"expected {tuple(shape)}")
+        if not all(math.isfinite(x) for x in val):
+            raise ValueError(f"{path}: field {key!r} holds a value that is not finite")
+    if any(x < 0 for x in rec["var"]):
+        raise ValueError(f"{path}: field 'var' holds a negative variance")
+    for key in ("clip_obs", "epsilon"):
+        val = rec.get(key)
+        if not (isinstance(val, (int, float)) and not isinstance(val, bool) and math.isfinite(val) and val > 0):
+            raise ValueError(f"{path}: field {key!r} = {val!r}: expected a positive number")
+    return ObsNormalizer(rec["mean"], rec["var"], rec["clip_obs"], rec["epsilon"], rec.get("count"))
+
+
+def model_path(path: str | Path) -> Path:
+    """The ``model.zip`` of ``path``: the file itself, or ``model.zip`` in a run folder (or a ``policies/`` folder)."""
+    p = Path(path)
+    if p.is_dir():
+        z = p / MODEL_FILE
+        if not z.is_file():
+            raise ValueError(f"{z}: missing; a policy folder holds {MODEL_FILE} and {ENV_FILE} "
+                             "(the run folder train.py writes)")
+        return z
+    return p
+
+
+def spaces_of(rec: dict, core) -> tuple:
+    """``(observation_space, action_space)`` of the env recorded in ``rec`` (``core``: its :class:`EpisodeBatch`)."""
     from gymnasium import spaces
 
-    from envs.batch import EpisodeBatch
+    n = rec["n_axles"]
+    osp = spaces.Box(core.obs_low, core.obs_high, dtype=np.float32)
+    asp = (spaces.Box(-1.0, 1.0, (n,), dtype=np.float32) if rec["continuous"]
+           else spaces.MultiDiscrete(np.full(n, 7, dtype=np.int64)))
+    return osp, asp
 
-    p = Path(path)
-    rec, rec_path = read_env_record(p)
+
+# policy_kwargs a data-only load rebuilds (anything else, e.g. another activation or feature extractor, is refused)
+_PLAIN_KWARGS = {"ppo": {"net_arch", "ortho_init", "log_std_init", "share_features_extractor", "use_sde",
+                         "normalize_images"},
+                 "sac": {"net_arch", "log_std_init", "n_critics", "share_features_extractor", "use_sde",
+                         "clip_mean", "normalize_images"}}
+_POLICY_CLASS = {"ppo": ("stable_baselines3.common.policies", "ActorCriticPolicy"),
+                 "sac": ("stable_baselines3.sac.policies", "SACPolicy")}
+_TRUST = ("pass --trust-pickle (evaluate.py) or trust_pickle=True only for a file you trust: "
+          "unpickling runs code stored in it")
+
+
+def _readable(entry, field: str):
+    """The readable copy SB3 keeps next to a pickled object's bytes (``entry[field]``, a repr string), or None."""
+    if isinstance(entry, dict) and isinstance(entry.get(field), str):
+        return entry[field]
+    return None
+
+
+def _policy_from_data(p: Path, rec: dict, rec_path: Path, osp, asp):
+    """The SB3 policy of ``model.zip`` ``p`` rebuilt from data (see the module docstring)."""
+    import re
+
+    from .safe_zip import NeedsPickle, read_zip
+
+    algo = rec["algo"]
+    kind = f"SB3 {algo.upper()}"
+    data, state, _ = read_zip(p, kind)
+    mod, cls_name = _POLICY_CLASS[algo]
+    pc = data.get("policy_class")
+    init = _readable(pc, "__init__") or ""
+    m = re.match(r"<function (\w+)\.__init__", init)
+    got = (_readable(pc, "__module__"), m.group(1) if m else None)
+    if got != (mod, cls_name):
+        raise ValueError(f"{p}: cannot be loaded as an {kind} model: its policy class is "
+                         f"{got[0]}.{got[1]}, but {rec_path.name} ('algo' {algo!r}) expects {mod}.{cls_name}")
+    kwargs = data.get("policy_kwargs") or {}
+    if not isinstance(kwargs, dict) or ":serialized:" in kwargs:
+        raise NeedsPickle(f"{p}: its 'policy_kwargs' are a pickle (an activation or extractor class JSON cannot "
+                          "hold), so the policy cannot be rebuilt from data")
+    extra = sorted(set(kwargs) - _PLAIN_KWARGS[algo])
+    if extra:
+        raise NeedsPickle(f"{p}: its 'policy_kwargs' set {extra}, which a data-only load does not rebuild")
+    if kwargs.get("use_sde") or data.get("use_sde"):
+        raise ValueError(f"{p}: a model trained with use_sde (gSDE) is not supported")
+    space = data.get("observation_space")
+    shape = space.get("_shape") if isinstance(space, dict) else None
+    want = osp.shape
+    if isinstance(shape, list) and tuple(shape) != want:
+        raise ValueError(f"{p}: the model observes Box of shape {tuple(shape)}, but {rec_path.name} "
+                         f"('n_axles' {rec['n_axles']}, 'history' {rec['history']}, 'obs_mode' "
+                         f"{rec['obs_mode']!r}) gives Box of shape {want}")
+    for key, ref in (("low", osp.low), ("high", osp.high)):
+        text = _readable(data.get("observation_space"), key)
+        if text is None or "..." in text:  # numpy summarises long arrays: nothing to compare
+            continue
+        try:
+            val = np.array(text.strip().strip("[]").split(), dtype=np.float32)
+        except ValueError:
+            continue
+        if val.shape == ref.shape and not np.array_equal(val, ref):
+            raise ValueError(f"{p}: the model's observation bounds differ from the env's of {rec_path.name}: "
+                             "it was trained on another observation layout")
+    if algo == "ppo":
+        from stable_baselines3.common.policies import ActorCriticPolicy as Cls
+    else:
+        from stable_baselines3.sac.policies import SACPolicy as Cls
     try:
-        core = EpisodeBatch(1, preset=rec["preset"], obs_mode=rec["obs_mode"], history=rec["history"])
+        policy = Cls(osp, asp, lambda _: 0.0, **kwargs)
     except Exception as e:
-        raise ValueError(f"{rec_path}: the env of 'preset' {rec['preset']!r}, 'history' {rec['history']} "
-                         f"cannot be built: {type(e).__name__}: {e}") from None
-    if core.n_axles != rec["n_axles"]:
-        raise ValueError(f"{rec_path}: field 'n_axles' = {rec['n_axles']}, but preset {rec['preset']!r} "
-                         f"has {core.n_axles} axles")
-    import torch
+        raise ValueError(f"{p}: its 'policy_kwargs' {kwargs} do not build an {Cls.__name__}: "
+                         f"{type(e).__name__}: {e}") from None
+    try:
+        policy.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        lines = [x.strip() for x in str(e).splitlines() if x.strip()]
+        raise ValueError(f"{p}: the weights of 'policy.pth' do not fit an {Cls.__name__} of {rec_path.name}'s "
+                         f"spaces (observation {want}, action {asp}) with 'policy_kwargs' {kwargs}: "
+                         f"{' '.join(lines[1:3])[:300]}") from None
+    policy.set_training_mode(False)
+    for t in policy.parameters():
+        t.requires_grad_(False)
+    return policy
+
+
+def _model_from_pickle(p: Path, rec: dict, rec_path: Path, core):
+    """The SB3 model of ``p`` through SB3's ``load`` (unpickles; only with trust_pickle), checked against the env."""
+    from gymnasium import spaces
     from stable_baselines3 import PPO, SAC
 
-    if torch_threads is not None:
-        torch.set_num_threads(max(1, int(torch_threads)))
     cls = {"ppo": PPO, "sac": SAC}[rec["algo"]]
     try:
         model = cls.load(str(p), device="cpu")
@@ -256,19 +458,71 @@ def load_policy(path: str | Path, torch_threads: int | None = 1) -> SB3Policy:
         what = f"MultiDiscrete([7] * {n}) ('continuous' false)"
     if not ok:
         raise ValueError(f"{p}: the model acts in {asp}, but {rec_path.name} says {what}")
+    return model
+
+
+def load_policy(path: str | Path, torch_threads: int | None = 1, trust_pickle: bool = False) -> SB3Policy:
+    """The controller of the model at ``path`` (a run folder or its ``model.zip``); see the module docstring.
+
+    ``torch_threads`` sets torch's CPU threads (one by default, as ``train.py``;
+    ``None`` leaves them).  ``trust_pickle`` lets SB3 unpickle the zip and
+    ``vecnormalize.pkl`` (runs code stored in them): only for files you trust.
+    """
+    from envs.batch import EpisodeBatch
+
+    from .safe_zip import NeedsPickle
+
+    p = model_path(path)
+    rec, rec_path = read_env_record(p)
+    try:
+        core = EpisodeBatch(1, preset=rec["preset"], obs_mode=rec["obs_mode"], history=rec["history"])
+    except Exception as e:
+        raise ValueError(f"{rec_path}: the env of 'preset' {rec['preset']!r}, 'history' {rec['history']} "
+                         f"cannot be built: {type(e).__name__}: {e}") from None
+    if core.n_axles != rec["n_axles"]:
+        raise ValueError(f"{rec_path}: field 'n_axles' = {rec['n_axles']}, but preset {rec['preset']!r} "
+                         f"has {core.n_axles} axles")
+    if not p.is_file():
+        raise ValueError(f"{p}: no such file")
+    import torch
+
+    if torch_threads is not None:
+        torch.set_num_threads(max(1, int(torch_threads)))
+    want = (core.obs.shape[1],)
+    if trust_pickle:
+        model = _model_from_pickle(p, rec, rec_path, core)
+    else:
+        osp, asp = spaces_of(rec, core)
+        try:
+            model = _policy_from_data(p, rec, rec_path, osp, asp)
+        except NeedsPickle as e:
+            raise NeedsPickle(f"{e}; refused without unpickling it: {_TRUST}") from None
     vecnorm = None
     if rec["normalize"]:
-        vecnorm = _load_vecnormalize(p.parent / VECNORM_FILE, rec_path, want)
+        vecnorm = _load_normalizer(p.parent, rec_path, want, trust_pickle)
     return SB3Policy(model, rec, vecnorm, name=p.stem, v_scale=core.v_scale)
 
 
+def _load_normalizer(folder: Path, rec_path: Path, shape: tuple, trust_pickle: bool) -> ObsNormalizer:
+    """The observation statistics of a run folder: ``vecnormalize.json``, else (trusted) ``vecnormalize.pkl``."""
+    from .safe_zip import NeedsPickle
+
+    js, pk = folder / VECNORM_JSON, folder / VECNORM_FILE
+    if js.is_file():
+        return read_vecnormalize_json(js, shape)
+    if not pk.is_file():
+        raise ValueError(f"{js}: missing, but {rec_path.name} has 'normalize' true "
+                         "(the model was trained on normalised observations)")
+    if not trust_pickle:
+        raise NeedsPickle(f"{js}: missing; the run folder has only {VECNORM_FILE}, a pickle, which is refused: "
+                          f"{_TRUST} (an older train.py wrote only the pickle)")
+    return ObsNormalizer.of(_load_vecnormalize(pk, rec_path, shape))
+
+
 def _load_vecnormalize(path: Path, rec_path: Path, shape: tuple):
-    """The VecNormalize statistics of ``path``, frozen (no updates), checked against the observation ``shape``."""
+    """The VecNormalize of the pickle ``path`` (trusted only), checked against the observation ``shape``."""
     from stable_baselines3.common.vec_env import VecNormalize
 
-    if not path.is_file():
-        raise ValueError(f"{path}: missing, but {rec_path.name} has 'normalize' true "
-                         "(the model was trained on normalised observations)")
     try:
         with path.open("rb") as fh:
             vn = pickle.load(fh)
@@ -285,4 +539,22 @@ def _load_vecnormalize(path: Path, rec_path: Path, shape: tuple):
     return vn
 
 
-__all__ = ["ENV_FILE", "SB3Policy", "VECNORM_FILE", "env_record", "load_policy", "read_env_record"]
+def git_commit(root: str | Path | None = None) -> str:
+    """The commit of the checkout at ``root`` (this repository by default), ``+dirty`` when files differ; or ``unknown``."""
+    import subprocess
+
+    root = Path(root) if root is not None else Path(__file__).resolve().parent.parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
+        if head.returncode != 0:
+            return "unknown"
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, timeout=10)
+        return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+__all__ = ["ENV_FILE", "EnvObsController", "MODEL_FILE", "ObsNormalizer", "SB3Policy", "VECNORM_FILE",
+           "VECNORM_JSON", "env_record", "git_commit", "load_policy", "model_path", "read_env_record",
+           "read_vecnormalize_json", "vecnormalize_record", "write_vecnormalize_json"]

@@ -8,7 +8,8 @@ leaves out; loaded with ``yaml.safe_load``), and writes a run folder::
 
     <out>/<env>_<algo>_<seed>_<time>/
         model.zip          the SB3 model
-        vecnormalize.pkl   observation normalisation statistics (when normalize)
+        vecnormalize.pkl   observation normalisation statistics (when normalize), SB3's pickle
+        vecnormalize.json  the same statistics as data: what agents.policy.load_policy reads
         env.json           the env as built (id, preset, obs_mode, history, n_axles, algo, ...):
                            what agents.policy.load_policy (evaluate.py --policy) reads
         config.yaml        the hyperparameters used (after merging)
@@ -123,9 +124,10 @@ def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None
     run_dir = Path(out) / f"{env_id.replace('/', '_')}_{algo}_{seed}_{stamp}"
     run_dir.mkdir(parents=True, exist_ok=False)
     (run_dir / "config.yaml").write_text(yaml.safe_dump({"env_id": env_id, "algo": algo, **hp}, sort_keys=False))
-    from .policy import ENV_FILE, env_record
+    from .policy import ENV_FILE, VECNORM_JSON, env_record, git_commit, write_vecnormalize_json
 
     rec = env_record(env_id, algo, hp.get("env_kwargs") or {}, bool(hp.get("normalize")))
+    rec["commit"] = git_commit()  # the code trained with (exported policies carry it)
     if (rec["obs_size"],) != venv.observation_space.shape:  # the record describes the env trained on
         raise ValueError(f"env record {rec} does not match the training env's {venv.observation_space}")
     (run_dir / ENV_FILE).write_text(json.dumps(rec, indent=1) + "\n")
@@ -140,6 +142,7 @@ def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None
     model.save(run_dir / "model.zip")
     if hp.get("normalize"):
         venv.save(str(run_dir / "vecnormalize.pkl"))
+        write_vecnormalize_json(venv, run_dir / VECNORM_JSON)  # loaded without unpickling
     (run_dir / "train.yaml").write_text(yaml.safe_dump({"wall_s": round(wall, 2), "timesteps": int(model.num_timesteps),
                                                         "fps": round(model.num_timesteps / max(wall, 1e-9), 1)}))
     venv.close()

@@ -25,7 +25,7 @@ import pytest
 import yaml
 
 import envs  # noqa: F401
-from agents.policy import ENV_FILE, VECNORM_FILE, load_policy, read_env_record
+from agents.policy import ENV_FILE, VECNORM_FILE, VECNORM_JSON, load_policy, read_env_record
 from agents.train import train
 from envs.suite.cli import main
 from envs.suite.programme import load_suite
@@ -128,6 +128,7 @@ def test_the_legacy_config_yaml_gives_the_same_record(runs, tmp_path):
     d = tmp_path / "old"
     shutil.copytree(runs["ppo_norm"], d)
     rec = json.loads((d / ENV_FILE).read_text())
+    assert len(rec.pop("commit")) >= 40  # train.py records the code it trained with; config.yaml cannot
     (d / ENV_FILE).unlink()
     got, path = read_env_record(d / "model.zip")
     assert path.name == "config.yaml" and got == rec
@@ -163,7 +164,7 @@ def _write(name, data: bytes):
 
 def _foreign_vecnormalize(runs):
     def f(d: Path):
-        shutil.copy(runs["ppo_norm"] / VECNORM_FILE, d / VECNORM_FILE)  # statistics of a history-2 observation
+        shutil.copy(runs["ppo_norm"] / VECNORM_JSON, d / VECNORM_JSON)  # statistics of a history-2 observation
         _edit("normalize", True)(d)
     return f
 
@@ -178,9 +179,10 @@ BAD = [
     ("wrong axles", _edit("n_axles", 2), [ENV_FILE, "field 'n_axles' = 2", "4 axles"]),
     ("wrong algo", _edit("algo", "sac"), [ENV_FILE, "field 'continuous' = False"]),
     ("wrong algo and continuous", lambda d: (_edit("algo", "sac")(d), _edit("continuous", True)(d)),
-     ["cannot be loaded as an SB3 SAC model"]),
-    ("no vecnormalize.pkl", _edit("normalize", True), [VECNORM_FILE, "missing", "'normalize' true"]),
-    ("broken model", _write("model.zip", b"PK\x03\x04 not a zip at all"), ["cannot be loaded as an SB3 PPO model"]),
+     ["cannot be loaded as an SB3 SAC model", "ActorCriticPolicy", "expects stable_baselines3.sac.policies.SACPolicy"]),
+    ("no vecnormalize.json", _edit("normalize", True), [VECNORM_JSON, "missing", "'normalize' true"]),
+    ("broken model", _write("model.zip", b"PK\x03\x04 not a zip at all"),
+     ["cannot be loaded as an SB3 PPO model", "not a readable zip"]),
 ]
 
 
@@ -199,7 +201,7 @@ def test_foreign_statistics_and_a_vehicle_of_other_axles_are_refused(runs, tmp_p
     d = tmp_path / "run"
     shutil.copytree(runs["ppo"], d)
     _foreign_vecnormalize(runs)(d)
-    with pytest.raises(ValueError, match=r"vecnormalize.pkl: observation statistics of shape \(54,\).*\(81,\)"):
+    with pytest.raises(ValueError, match=r"vecnormalize.json: observation statistics of shape \(54,\).*\(81,\)"):
         load_policy(d / "model.zip")
     ctrl = load_policy(runs["ppo"] / "model.zip")
     with pytest.raises(ValueError, match="trained on 4 axles"):

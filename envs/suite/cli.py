@@ -4,7 +4,7 @@ With no arguments: the baselines ``none,msg1,fuzzy,oracle`` through the coach
 programme, 10 repetitions each, seed 0, the nominal model, into
 ``out/evaluation`` (``results.json``, ``report.md``, ``figures/``).
 
-    python evaluate.py [--controllers none,msg1,fuzzy,oracle] [--policy PATH ...]
+    python evaluate.py [--controllers none,msg1,fuzzy,oracle] [--policy [NAME=]PATH ...] [--trust-pickle]
                        [--suite coach] [--tests T06,T07] [--reps N] [--seed S]
                        [--out DIR] [--effects a,-b | none] [--no-figures] [--threads auto|N] [--quiet]
 
@@ -31,9 +31,13 @@ def _parser() -> argparse.ArgumentParser:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--controllers", default=DEFAULT_CONTROLLERS,
                     help=f"baselines, comma-separated (default {DEFAULT_CONTROLLERS}); '' for policies only")
-    ap.add_argument("--policy", action="append", default=[], metavar="PATH",
-                    help="a policy to evaluate too: a .py file defining a Controller subclass 'Policy', or an SB3 "
-                         ".zip (through agents.policy.load_policy); repeatable; named by the file's stem")
+    ap.add_argument("--policy", action="append", default=[], metavar="[NAME=]PATH",
+                    help="a policy to evaluate too: a .py file defining a Controller subclass 'Policy', an SB3 run "
+                         "folder or .zip (agents.policy.load_policy, data only), or an exported .onnx; repeatable; "
+                         "named NAME, else by the file's stem")
+    ap.add_argument("--trust-pickle", action="store_true",
+                    help="let SB3 unpickle a policy zip and vecnormalize.pkl that cannot be read as data "
+                         "(this runs code stored in the files: only for files you trust)")
     ap.add_argument("--suite", default="coach", help="programme name (envs/data/suite_<name>.yaml) or a YAML path")
     ap.add_argument("--tests", default=None, help="test ids, comma-separated (default: the whole programme)")
     ap.add_argument("--reps", type=int, default=None, help="repetitions per test (default: the suite's, 10)")
@@ -101,9 +105,10 @@ def _prepare(a) -> dict:
         raise ValueError(f"--controllers: a controller is named twice in {names}")
     ctrls: dict = {n: CONTROLLERS[n] for n in names}
     for p in a.policy:
-        name, ctrl = load_policy(p)
+        name, ctrl = load_policy(p, trust_pickle=a.trust_pickle)
         if name in ctrls or name in CONTROLLERS:
-            raise ValueError(f"--policy {p!r}: its name {name!r} (the file's stem) clashes with a controller's")
+            raise ValueError(f"--policy {p!r}: its name {name!r} clashes with a controller's or another "
+                             "policy's; name it with --policy NAME=PATH")
         ctrls[name] = ctrl
     if not ctrls:
         raise ValueError("nothing to evaluate: give --controllers or --policy")

@@ -1,23 +1,44 @@
-"""Load a trained or hand-written policy for the suite (``evaluate.py --policy PATH``).
+"""Load a trained, exported or hand-written policy for the suite (``evaluate.py --policy [NAME=]PATH``).
 
-Two kinds of file:
+Kinds of ``PATH``:
 
 - a Python file defining a :class:`baselines.base.Controller` subclass named
-  ``Policy`` (built with no arguments);
-- an SB3 ``.zip``: handed to ``agents.policy.load_policy(path)``, which must
-  return a :class:`baselines.base.Controller` (the agents package owns how a
-  model, its normalisation statistics and its action mapping become one).
+  ``Policy`` (built with no arguments): this runs the file, by intent;
+- an SB3 run folder of ``train.py`` or its ``model.zip``: handed to
+  ``agents.policy.load_policy``, which reads the model as data only (weights
+  and JSON records, nothing unpickled) unless ``trust_pickle`` is given;
+- an exported ONNX policy (``.onnx``, ``python -m agents.export``): handed to
+  ``agents.export.onnx.load_onnx_policy`` (onnxruntime; an ONNX file holds
+  no code).
 
-The policy's name in the results is the file's stem.  Anything that cannot be
-loaded raises ``ValueError`` with the reason, before any simulation.
+The policy's name in the results is ``NAME`` when given (``NAME=PATH``, so two
+runs' ``model.zip`` can be compared in one call), else the file's stem (a
+folder's name).  Anything that cannot be loaded raises ``ValueError`` with the
+reason, before any simulation.
+
+>>> split_policy_arg("ppo_a=runs/a/model.zip")
+('ppo_a', 'runs/a/model.zip')
+>>> split_policy_arg("runs/a/model.zip")
+(None, 'runs/a/model.zip')
 """
 
 from __future__ import annotations
 
 import importlib
 import importlib.util
+import re
 import sys
 from pathlib import Path
+
+_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_.+-]*")
+
+
+def split_policy_arg(arg: str) -> tuple[str | None, str]:
+    """``(NAME, PATH)`` of ``NAME=PATH``, ``(None, arg)`` when ``arg`` names no policy (or is an existing path)."""
+    name, sep, rest = str(arg).partition("=")
+    if sep and rest and _NAME.fullmatch(name) and not Path(arg).exists():
+        return name, rest
+    return None, str(arg)
 
 
 def _check(obj, where: str):
@@ -26,20 +47,41 @@ def _check(obj, where: str):
     return obj
 
 
-def load_policy(path: str | Path):
-    """``(name, controller)`` for the policy file ``path`` (see the module docstring)."""
+def _agents_fn(module: str, fn_name: str, where: str, what: str):
+    try:
+        mod = importlib.import_module(module)
+    except ModuleNotFoundError as e:
+        if e.name is None or not module.startswith(e.name):
+            raise ValueError(f"{where}: {module} cannot be imported: {e}") from None
+        raise ValueError(f"{where}: {what} needs {module}, which this checkout does not have; pass a .py file "
+                         "defining a Controller subclass 'Policy' instead") from None
+    fn = getattr(mod, fn_name, None)
+    if not callable(fn):
+        raise ValueError(f"{where}: {module} has no {fn_name}(path) -> Controller")
+    return fn
+
+
+def load_policy(arg: str | Path, trust_pickle: bool = False):
+    """``(name, controller)`` for ``--policy`` ``arg`` (``[NAME=]PATH``, see the module docstring)."""
     from baselines.base import Controller
 
+    name, path = split_policy_arg(str(arg))
     p = Path(path)
-    where = f"--policy {str(path)!r}"
-    if not p.is_file():
+    where = f"--policy {str(arg)!r}"
+    if p.is_dir():
+        name = name or p.name
+        if not (p / "model.zip").is_file():
+            raise ValueError(f"{where}: the folder has no model.zip (a run folder of train.py holds model.zip "
+                             "and env.json)")
+        p = p / "model.zip"
+    elif not p.is_file():
         raise ValueError(f"{where}: no such file")
     try:
         with p.open("rb") as fh:
             fh.read(1)
     except OSError as e:
         raise ValueError(f"{where}: cannot be read ({e.strerror or e})") from None
-    name = p.stem
+    name = name or p.stem
     if p.suffix == ".py":
         mod_name = f"_wsp_policy_{abs(hash(str(p.resolve())))}"
         try:
@@ -58,20 +100,20 @@ def load_policy(path: str | Path):
             raise ValueError(f"{where}: Policy() failed: {type(e).__name__}: {e}") from None
         return name, _check(ctrl, where)
     if p.suffix == ".zip":
+        fn = _agents_fn("agents.policy", "load_policy", where, "an SB3 .zip")
         try:
-            mod = importlib.import_module("agents.policy")
-        except ModuleNotFoundError as e:
-            if e.name not in ("agents", "agents.policy"):
-                raise ValueError(f"{where}: agents.policy cannot be imported: {e}") from None
-            raise ValueError(f"{where}: an SB3 .zip needs agents/policy.py with load_policy(path) -> Controller, "
-                             "which this checkout does not have; pass a .py file defining a Controller "
-                             "subclass 'Policy' instead") from None
-        fn = getattr(mod, "load_policy", None)
-        if not callable(fn):
-            raise ValueError(f"{where}: agents/policy.py has no load_policy(path) -> Controller")
+            ctrl = fn(str(p), trust_pickle=trust_pickle)
+        except Exception as e:
+            raise ValueError(f"{where}: agents.policy.load_policy failed: {type(e).__name__}: {e}") from None
+        ctrl.name = name
+        return name, _check(ctrl, where)
+    if p.suffix == ".onnx":
+        fn = _agents_fn("agents.export.onnx", "load_onnx_policy", where, "an exported .onnx policy")
         try:
             ctrl = fn(str(p))
         except Exception as e:
-            raise ValueError(f"{where}: agents.policy.load_policy failed: {type(e).__name__}: {e}") from None
+            raise ValueError(f"{where}: {type(e).__name__}: {e}") from None
+        ctrl.name = name
         return name, _check(ctrl, where)
-    raise ValueError(f"{where}: expected a .py file (a Controller subclass 'Policy') or an SB3 .zip")
+    raise ValueError(f"{where}: expected a .py file (a Controller subclass 'Policy'), an SB3 run folder or "
+                     ".zip, or an exported .onnx")
