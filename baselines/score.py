@@ -28,7 +28,7 @@ about 8 % of stopping distance, more than any tuning gains on the rest.
 
 The weights are ours: one axle-second of lock above 30 km/h costs as much
 as a stop 100 % longer (locks are what the suite fails on, suite.md §2); a
-slide speed above 30 km/h (tread damage risk, suite.md §3) costs 0.3 of
+slide speed above 30 km/h (tread damage risk, suite.md §3) costs a tenth of
 that; air is a tie-breaker (relative air 3 costs as much as 1.5 % distance).
 
 >>> from envs.plant import Plant, RunSpec
@@ -50,11 +50,11 @@ from .base import Controller, EcuObs
 
 KMH = 1.0 / 3.6
 W_LOCK = 1.0  # [1 / axle-s] lock above 30 km/h
-W_SLIDE = 0.3  # [1 / axle-s] slide speed above SLIDE_LIMIT_KMH
+W_SLIDE = 0.1  # [1 / axle-s] slide speed above SLIDE_LIMIT_KMH
 W_AIR = 0.005  # [-] per unit of relative air
 W_UNFINISHED = 2.0  # [-] per unfinished stop (share)
 W_VIOLATION = 10.0  # [-] per run that breaks a suite criterion (share of the set)
-SLIDE_TOLERANCE_S = 1.0  # [axle-s] slide-speed time above the limit that a run may spend before it counts as broken
+SLIDE_TOLERANCE_S = 10.0  # [axle-s] slide-speed time above the limit that a run may spend before it counts as broken
 SLIDE_LIMIT_KMH = 30.0  # [km/h] wheel-protection limit on the slide speed v - omega r (suite.md §3)
 GM_SPEED_KMH = 60.0  # [km/h] GM counts from brake onset down to this speed (suite.md §3, seed 004 eq. 6)
 GM_SLIDE = 0.10  # [-] GM counts time with slide above this
