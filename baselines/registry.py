@@ -52,6 +52,7 @@ def load_params(name: str, path: Path | str | None = None):
 
 def make(name: str, path: Path | str | None = None) -> Controller:
     """Build baseline ``name`` with its tuned constants."""
+    name = canonical(name)
     if name == "none":
         return NoWsp()
     if name == "msg1":
@@ -66,3 +67,20 @@ def make(name: str, path: Path | str | None = None) -> Controller:
 CONTROLLERS: dict[str, Callable[[], Controller]] = {
     name: (lambda name=name: make(name)) for name in ("none", "msg1", "fuzzy", "oracle")
 }
+
+#: Other names users write for a baseline (the README calls the fuzzy controller "fuzzy PI").
+ALIASES: dict[str, str] = {"fuzzy_pi": "fuzzy"}
+
+
+def canonical(name: str) -> str:
+    """The :data:`CONTROLLERS` name of ``name`` (an alias is resolved; an unknown name is returned as is).
+
+    >>> canonical("fuzzy_pi"), canonical("msg1")
+    ('fuzzy', 'msg1')
+    """
+    return ALIASES.get(name, name)
+
+
+def choices() -> list[str]:
+    """Every accepted controller name, each once: the baselines, then the aliases."""
+    return sorted(CONTROLLERS) + sorted(set(ALIASES) - set(CONTROLLERS))

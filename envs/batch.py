@@ -25,7 +25,7 @@ import numpy as np
 
 from . import kernel
 from .conditions import make_conditions
-from .effects import parse_effects
+from .effects import model_effects
 from .layout import (
     AX_RT,
     OA_MU,
@@ -84,7 +84,7 @@ class EpisodeBatch:
         self.preset = preset
         self.vehicle = get_preset(preset)
         self.conditions = make_conditions(conditions, preset)
-        self.effects = None if effects is None else parse_effects(effects, where="effects")
+        self.effects = None if effects is None else model_effects(effects, where="effects")
         self.obs_mode, self.history = obs_mode, int(history)
         self.privileged = obs_mode == "privileged"
         self.reward_cfg = reward_config(reward)

@@ -49,7 +49,7 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 
 from .effect_params import draw_effect_params
-from .effects import NOMINAL, parse_effects
+from .effects import NOMINAL, model_effects, parse_effects
 from .params import ModelConfig, RecoveryParams, preset
 from .plant import RunSpec
 from .rail import MAX_SEGMENTS, Contamination, condition
@@ -324,7 +324,7 @@ def make_conditions(spec=None, preset: str = "coach") -> Conditions:
                 raise ValueError(f"conditions: unknown run field(s) {bad}; expected some of "
                                  f"{sorted(names | fixed_keys | {'brake_mode'})}")
             if "effects" in extra:
-                extra["effects"] = frozenset(extra["effects"])
+                extra["effects"] = model_effects(extra["effects"], where="conditions.effects")
             run = RunSpec(**d)
             if isinstance(run.condition, dict):
                 from .rail import contamination_from_dict

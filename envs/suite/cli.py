@@ -22,6 +22,8 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from ..effects import EFFECTS_HELP
+
 DEFAULT_CONTROLLERS = "none,msg1,fuzzy,oracle"
 DEFAULT_OUT = "out/evaluation"
 
@@ -43,9 +45,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--reps", type=int, default=None, help="repetitions per test (default: the suite's, 10)")
     ap.add_argument("--seed", type=int, default=0, help="campaign seed (default 0)")
     ap.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})")
-    ap.add_argument("--effects", default=None,
-                    help="effects added to the nominal model, comma-separated; '-name' removes one; 'none' for the "
-                         "base model (default: the nominal model, adhesion_recovery and lever_hysteresis)")
+    ap.add_argument("--effects", default=None, help=EFFECTS_HELP)
     ap.add_argument("--no-figures", action="store_true", help="write results.json and report.md only")
     ap.add_argument("--threads", default="auto",
                     help="numba threads: a number, or 'auto' (fewer on a loaded machine; default)")
@@ -87,7 +87,7 @@ def choose_threads(spec: str) -> int:
 
 def _prepare(a) -> dict:
     """Check every argument and load what they name; raises ValueError before any simulation."""
-    from baselines.registry import CONTROLLERS
+    from baselines.registry import CONTROLLERS, canonical, choices
 
     from .policy import load_policy
     from .programme import load_suite, suite_effects
@@ -97,10 +97,10 @@ def _prepare(a) -> dict:
     if tests is not None and not tests:
         raise ValueError("--tests: no test ids given")
     suite.select(tests)
-    names = _split(a.controllers) or []
+    names = [canonical(n) for n in _split(a.controllers) or []]  # an alias runs (and reports) as its baseline
     bad = [n for n in names if n not in CONTROLLERS]
     if bad:
-        raise ValueError(f"--controllers: unknown controller(s) {bad}; expected some of {sorted(CONTROLLERS)}")
+        raise ValueError(f"--controllers: unknown controller(s) {bad}; expected some of {choices()}")
     if len(set(names)) != len(names):
         raise ValueError(f"--controllers: a controller is named twice in {names}")
     ctrls: dict = {n: CONTROLLERS[n] for n in names}

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from ..effects import EFFECTS, NOMINAL, parse_effects
+from ..effects import NOMINAL, model_effects
 from ..layout import pack_vehicle
 from ..params import ModelConfig, preset
 from ..plant import RunSpec
@@ -191,26 +191,17 @@ class Suite:
 
 
 def suite_effects(spec: str | None, where: str = "--effects") -> frozenset:
-    """The effects of a campaign: the nominal model plus (or minus) those named (suite.md: ``--effects`` adds).
+    """The effects of a campaign: :func:`envs.effects.model_effects` (the nominal model plus those named).
 
     ``None`` or ``""``: the nominal model; ``"none"``: the base model (no
     effect); ``"a,b,-c"``: the nominal model with ``a`` and ``b`` added and
-    ``c`` removed.  Unknown or unimplemented names raise ``ValueError``.
+    ``c`` removed; ``"none,a"``: exactly ``a``.  Unknown or unimplemented
+    names raise ``ValueError``.
 
     >>> sorted(suite_effects("-lever_hysteresis"))
     ['adhesion_recovery']
     """
-    if spec is None or not spec.strip():
-        return NOMINAL
-    if spec.strip() == "none":
-        return frozenset()
-    names = [x.strip() for x in spec.split(",") if x.strip()]
-    drop = {n[1:] for n in names if n.startswith("-")}
-    add = parse_effects([n for n in names if not n.startswith("-")], where)
-    bad = sorted(drop - set(EFFECTS))
-    if bad:
-        raise ValueError(f"{where}: unknown effect(s) {bad}; expected names from {list(EFFECTS)}")
-    return frozenset((NOMINAL | add) - drop)
+    return model_effects(spec, where)
 
 
 def rep_rng(seed: int, test_id: str, k: int) -> np.random.Generator:
@@ -346,10 +337,12 @@ def load_suite(name_or_path: str | Path) -> Suite:
         path = DATA_DIR / f"suite_{s}.yaml"
         if not path.is_file():
             raise ValueError(f"unknown suite {s!r}; expected one of {available_suites()} or a YAML file path")
+    from ..textfile import TextFileError, read_text
+
     try:
-        data = yaml.safe_load(path.read_text())
-    except OSError as e:
-        raise ValueError(f"suite file {str(path)!r} cannot be read: {e.strerror or e}") from None
+        data = yaml.safe_load(read_text(path))
+    except TextFileError as e:
+        raise ValueError(f"suite file {e.path!r}: {e.fault}") from None
     except yaml.YAMLError as e:
         raise ValueError(f"suite file {str(path)!r} is not valid YAML: {e}") from None
     return suite_from_dict(data, source=path.name)
