@@ -1,6 +1,6 @@
 """``python diagnose.py``: diagnose a campaign, or run the withheld-effect benchmark.
 
-    python diagnose.py --runs DIR [--base-effects LIST] [--candidates LIST] --out DIR [--seed N]
+    python diagnose.py --runs DIR [--base-effects none|none,a,b] [--candidates LIST] --out DIR [--seed N]
     python diagnose.py --benchmark --out DIR [--bench-runs 8] [--scenarios a,b] [--jobs 1] [--seed N]
 
 Bad files are named and left out (data.md §1).  Runs of different presets
@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.effects import EFFECTS, parse_effects
-from envs.recorded import RecordedRunError, read_campaign
+from envs.effects import EFFECTS, model_effects, parse_effects
+from envs.recorded import DATA_SUFFIXES, RecordedRunError, read_campaign
 
 MIN_RUNS = 2
 
@@ -71,13 +71,13 @@ def diagnose_folder(runs_dir, out, base_effects=(), candidates=None, seed: int =
                         "time_s": round(time.perf_counter() - t0, 1)}
         log(f"{key}: {res['verdict']['status']} {res['verdict'].get('effect') or ''} "
             f"({time.perf_counter() - t0:.0f} s) -> {sub}")
-    if len(groups) != 1:
+    if len(groups) != 1 or "folder" not in next(iter(results.values())):
+        # several presets, or none diagnosed: the list of what was read and refused is still written
         top = {"mixed_presets": len(groups) > 1, "presets": results,
                "refused": [{"file": f, "error": e} for f, e in refused]}
         write_json(out / "diagnosis.json", top)
         return top
-    return json.loads((out / "diagnosis.json").read_text()) if "folder" in next(iter(results.values())) else {
-        "presets": results, "refused": [{"file": f, "error": e} for f, e in refused]}
+    return json.loads((out / "diagnosis.json").read_text())
 
 
 # ------------------------------------------------------------------ benchmark
@@ -191,7 +191,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Command line (module doc)."""
     ap = argparse.ArgumentParser(prog="python diagnose.py", description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", help="campaign folder (data.md §1)")
-    ap.add_argument("--base-effects", default="", help="effects the base model has, comma-separated ('' = none)")
+    ap.add_argument("--base-effects", default="none",
+                    help="the model the gap is measured from, in --effects' words: 'none' (default) is the base "
+                         "model, 'none,a,b' exactly a and b, 'a,b' the nominal model plus a and b")
     ap.add_argument("--candidates", default=None, help="effects to try (default: every effect not in the base)")
     ap.add_argument("--out", required=True, help="output folder")
     ap.add_argument("--seed", type=int, default=0)
@@ -208,7 +210,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 0
         if not a.runs:
             ap.error("--runs DIR is required (or --benchmark)")
-        base = parse_effects(a.base_effects, "--base-effects")
+        base = model_effects(a.base_effects, "--base-effects")
         cands = None if a.candidates is None else sorted(parse_effects(a.candidates, "--candidates"),
                                                          key=EFFECTS.index)
         if cands is not None and set(cands) & base:
@@ -219,9 +221,27 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if "verdict" not in res and not any("folder" in v for v in res.get("presets", {}).values()):
-        print("error: nothing could be diagnosed", file=sys.stderr)
+        print(f"error: nothing could be diagnosed: {nothing_diagnosed(a.runs, res)}", file=sys.stderr)
         return 2
     return 0
+
+
+def nothing_diagnosed(runs_dir, res: dict) -> str:
+    """Why a campaign gave no diagnosis, in words that say what was looked for and what was found."""
+    folder = Path(runs_dir)
+    data = sorted(p.name for p in folder.iterdir() if p.is_file() and p.suffix in DATA_SUFFIXES)
+    looked = (f"looked in {folder} for recorded runs, NAME.csv or NAME.parquet each with its NAME.json sidecar "
+              "(docs/recorded_runs.md)")
+    if not data:
+        others = sorted(p.name for p in folder.iterdir())
+        found = "the folder is empty" if not others else \
+            f"found only {len(others)} other file(s) or folder(s), e.g. {others[:3]}"
+        return f"{looked}; {found}"
+    refused = res.get("refused", [])
+    if len(refused) == len(data):
+        return f"{looked}; all {len(data)} data file(s) were refused (reasons above and in diagnosis.json)"
+    return (f"{looked}; {len(data) - len(refused)} run(s) read, but no preset has the {MIN_RUNS} runs "
+            "held-out scoring needs (see diagnosis.json)")
 
 
 if __name__ == "__main__":

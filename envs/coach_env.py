@@ -30,13 +30,50 @@ def _to_levels(action, out):
     return -1
 
 
+#: The keys ``CoachEnv.reset(options=...)`` understands.
+RESET_OPTIONS = ("run", "config")
+
+
+def check_options(options, allowed: tuple[str, ...], where: str) -> None:
+    """Refuse ``options`` that are not a dict or hold keys outside ``allowed`` (a typo would be ignored)."""
+    if options is None:
+        return
+    if not isinstance(options, dict):
+        raise ValueError(f"{where}(options={options!r}): expected a dict with keys from {list(allowed)}")
+    bad = sorted(set(options) - set(allowed), key=str)
+    if bad:
+        raise ValueError(f"{where}(options=...): unknown key(s) {bad}; expected some of {list(allowed)}")
+
+
+def dtype_fault(a: np.ndarray, name: str) -> str:
+    """Why ``a`` (not of an integer dtype) is no action: its first NaN or non-integer entry by index, or its dtype.
+
+    Actions are never cast: a float that is silently rounded or a NaN cast to
+    an integer would hide a bug in the policy that produced it.
+
+    >>> dtype_fault(np.array([6.0, np.nan]), "action")
+    'action[1] = nan is not an integer level index 0..6 (dtype float64; actions are never cast)'
+    >>> dtype_fault(np.array([[6.0, 6.0]]), "actions")
+    'actions have dtype float64, expected integers (index k + 3 of level k in -3..3)'
+    """
+    if a.dtype.kind in "fc":
+        with np.errstate(invalid="ignore"):
+            bad = ~np.isfinite(a) | (a != np.round(a))
+        if bad.any():
+            j = np.unravel_index(int(np.flatnonzero(bad.reshape(-1))[0]), a.shape)
+            return (f"{name}[{', '.join(str(int(i)) for i in j)}] = {a[j]} is not an integer level index 0..6 "
+                    f"(dtype {a.dtype}; actions are never cast)")
+    verb = "has" if name == "action" else "have"
+    return f"{name} {verb} dtype {a.dtype}, expected integers (index k + 3 of level k in -3..3)"
+
+
 def check_action(action, n_axles: int) -> np.ndarray:
     """Return ``action`` as an integer array of shape ``(n_axles,)``; raise ``ValueError`` naming what is wrong."""
     a = action if type(action) is np.ndarray else np.asarray(action)
     if a.shape != (n_axles,):
         raise ValueError(f"action has shape {a.shape}, expected ({n_axles},): one index 0..6 per axle")
     if a.dtype.kind not in "iu":
-        raise ValueError(f"action has dtype {a.dtype}, expected integers (index k + 3 of level k in -3..3)")
+        raise ValueError(dtype_fault(a, "action"))
     return a
 
 
@@ -63,7 +100,8 @@ class CoachEnv(gym.Env):
     ``3`` = H (hold), ``2`` = U1 (V H H), ``1`` = U2 (V H), ``0`` = U3 (vent).
     A new level restarts its pattern; ``all 6`` is a plain braking without WSP.
     The WSP safety timer forces fill after 5 s without it (``info["watchdog"]``).
-    A wrong shape, a non-integer dtype or a value outside 0..6 raises
+    A wrong shape, a non-integer dtype (the first NaN or fractional value is
+    named; actions are never cast) or a value outside 0..6 raises
     ``ValueError``.
 
     ## Observation Space
@@ -193,8 +231,11 @@ class CoachEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """Start a braking: draw its run (or take ``options["run"]``/``options["config"]``)."""
+        check_options(options, RESET_OPTIONS, "reset")
         super().reset(seed=seed)
         runs = None
+        if options and "config" in options and "run" not in options:
+            raise ValueError("reset(options={'config': ...}) needs options['run'] too: the run to simulate with it")
         if options and "run" in options:
             from .params import ModelConfig
 

@@ -193,10 +193,9 @@ def effect_params(name: str, overrides: dict | None = None, where: str = "effect
 def load_effect_params(path: str | Path) -> dict:
     """Read ``{effect: {field: value}}`` from a YAML or JSON file; bad content raises ``ValueError`` naming it."""
     p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as e:
-        raise ValueError(f"{p}: cannot read effect parameters ({e.strerror})") from None
+    from .textfile import read_text
+
+    text = read_text(p)  # a ValueError naming the file when it is unreadable or not UTF-8
     try:
         if p.suffix.lower() == ".json":
             data = json.loads(text)
@@ -236,3 +235,17 @@ def to_dict(params: dict) -> dict:
     """Plain ``{effect: {field: value}}`` of a parameter set (for JSON files)."""
     return {name: {f.name: (list(v) if isinstance(v := getattr(obj, f.name), tuple) else v)
                    for f in fields(obj)} for name, obj in params.items()}
+
+
+def params_set(cfg) -> dict:
+    """The effect parameters of a :class:`envs.params.ModelConfig` that differ from the defaults.
+
+    Plain ``{effect: {field: value}}`` (:func:`to_dict`) of the effects that are
+    on: what a JSON output prints as the model's ``effect_params``.
+    """
+    from .params import ModelConfig
+
+    given = dict(cfg.effect_params)
+    if cfg.recovery != ModelConfig().recovery:
+        given["adhesion_recovery"] = cfg.recovery
+    return to_dict({k: v for k, v in given.items() if k in cfg.effects})

@@ -20,12 +20,16 @@ missing or ill-typed sidecar key, unknown preset, bad vehicle override,
 unknown condition, missing header or column, a row of the wrong length, an
 empty or non-numeric cell, NaN or inf, time not strictly increasing, a gap
 between samples longer than 0.1 s (rate below 10 Hz), an axle count that is
-not the preset's, ``cmd`` not an integer in -3..3.  Every sample's NaN is an
+not the preset's, ``cmd`` not an integer in -3..3, a physically impossible
+speed (below -2 km/h, or above 1.25 times the larger of ``V_max`` and ``v0``)
+or cylinder pressure (below -20 kPa, or above 1.25 times the preset's
+``p_max`` in R plus 20 kPa), a file that is not UTF-8 text (a UTF-8
+byte-order mark, which spreadsheets write, is accepted).  Every sample's NaN is an
 error, optional columns included: a column with holes should be left out.
 
 :func:`write_run` saves a simulated :class:`envs.simulate.RunTrace` as a
-recorded run: the sensor-rate rows when the trace has them (else the cycle
-rows); ``cmd`` at time ``t`` is the level applied in the ECU cycle that starts
+recorded run: the sensor-rate rows (a trace without them, ``trace=False``, is
+refused: it would not validate on replay); ``cmd`` at time ``t`` is the level applied in the ECU cycle that starts
 at or before ``t`` (cycle ``c`` covers ``[c T_c, (c+1) T_c)``), so the cmd at
 ``t = k T_c`` is exactly the level of cycle ``k`` and a replay reproduces the
 run.  Precision: 6 decimals for ``t`` [s], speeds [km/h], ``x`` [m] and ``a``,
@@ -36,6 +40,7 @@ validation metrics resolve.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import re
@@ -47,6 +52,7 @@ import numpy as np
 from .params import KMH, VehicleParams, preset
 from .plant import RunSpec
 from .rail import CONDITIONS
+from .textfile import TextFileError, read_text
 
 MIN_RATE_HZ = 10.0  # [Hz] data.md §1
 MAX_GAP_S = 1.0 / MIN_RATE_HZ  # [s] longest allowed sample interval
@@ -56,6 +62,13 @@ DATA_SUFFIXES = (".csv", ".parquet")
 KNOWN_KEYS = ("vehicle", "vehicle_overrides", "test", "kind", "v0_kmh", "brake_mode",
               "gradient_permille", "condition", "notes", "drag_s")
 REQUIRED_KEYS = ("vehicle", "kind", "v0_kmh", "brake_mode")
+# Physically possible values (beyond them a file is refused, not replayed).  The tolerances are wide
+# against measurement noise (a speed sensor reads a little below zero at standstill, a pressure
+# transducer a few kPa off) and narrow against a wrong unit, sign or column.
+SPEED_TOL_KMH = 2.0  # [km/h] a speed below -this is impossible
+OVERSPEED = 1.25  # [-] a speed above this times max(V_max, v0) is impossible in a braking
+PRESSURE_TOL_KPA = 20.0  # [kPa] a cylinder gauge pressure below -this is impossible
+OVERPRESSURE = 1.25  # [-] a pressure above this times the preset's p_max in R (plus the tolerance) too
 _AXLE_COL = re.compile(r"^(v|p|cmd)([1-9][0-9]*)$")
 
 
@@ -207,13 +220,21 @@ def parse_meta(d: object, file: str | Path = "<sidecar>") -> RunMeta:
     return meta
 
 
+def _text_of(path: Path) -> str:
+    """The file as text: UTF-8, with or without the byte-order mark a spreadsheet writes."""
+    try:
+        return read_text(path)
+    except TextFileError as e:
+        raise RecordedRunError(path, e.fault) from None
+
+
 def read_meta(path: str | Path) -> RunMeta:
-    """Read and check the sidecar of data file ``path``."""
+    """Read and check the sidecar of data file ``path`` (UTF-8, a byte-order mark allowed)."""
     side = sidecar_path(path)
     if not side.is_file():
         raise RecordedRunError(path, f"missing sidecar {side.name}")
     try:
-        d = json.loads(side.read_text())
+        d = json.loads(_text_of(side))
     except json.JSONDecodeError as e:
         raise RecordedRunError(side, f"bad JSON at line {e.lineno}, column {e.colno}: {e.msg}") from None
     return parse_meta(d, side)
@@ -221,8 +242,11 @@ def read_meta(path: str | Path) -> RunMeta:
 
 # --- the columns --------------------------------------------------------------------
 def _read_csv(path: Path) -> tuple[list[str], dict[str, list[str]]]:
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
+    text = _text_of(path)
+    try:
+        rows = list(csv.reader(io.StringIO(text, newline="")))
+    except csv.Error as e:  # a NUL byte, an unterminated quote at the end: not a CSV table
+        raise RecordedRunError(path, f"not a CSV table ({e})") from None
     if not rows or not any(c.strip() for c in rows[0]):
         raise RecordedRunError(path, "empty file: a header row is required")
     header = [c.strip() for c in rows[0]]
@@ -326,6 +350,25 @@ def _check_cmd(path, name: str, a: np.ndarray, line: bool) -> None:
                                column=name, line=line)
 
 
+def _check_range(path, name: str, a: np.ndarray, lo: float, hi: float, unit: str, why: str, line: bool) -> None:
+    j = _first_bad((a < lo) | (a > hi))
+    if j is not None:
+        raise RecordedRunError(path, f"{a[j]:g} {unit} is physically impossible: expected {lo:g}..{hi:g} {unit} "
+                                     f"({why})", row=j + 1, column=name, line=line)
+
+
+def _check_physics(path, meta: RunMeta, veh: VehicleParams, num: dict, groups: dict, line: bool) -> None:
+    """Refuse speeds and pressures no braking can have (see :data:`SPEED_TOL_KMH` and the rest)."""
+    v_hi = OVERSPEED * max(veh.v_max_kmh, meta.v0_kmh)
+    why = f"speeds lie between standstill and {OVERSPEED:g} x max(V_max {veh.v_max_kmh:g}, v0 {meta.v0_kmh:g})"
+    for name in ["v"] + groups["v"]:
+        _check_range(path, name, num[name], -SPEED_TOL_KMH, v_hi, "km/h", why, line)
+    p_hi = OVERPRESSURE * veh.p_max_R / KPA + PRESSURE_TOL_KPA
+    why = f"cylinder gauge pressures lie between 0 and the preset's {veh.p_max_R / KPA:g} kPa in R"
+    for name in groups["p"] or []:
+        _check_range(path, name, num[name], -PRESSURE_TOL_KPA, p_hi, "kPa", why, line)
+
+
 def _build(path: Path, meta: RunMeta, header: list[str], raw: dict, numbers, line: bool) -> RecordedRun:
     """Check the columns against the sidecar and convert them to SI."""
     if len(set(header)) != len(header):
@@ -343,6 +386,7 @@ def _build(path: Path, meta: RunMeta, header: list[str], raw: dict, numbers, lin
         num[name] = numbers(path, name, raw[name])
         _check_finite(path, name, num[name], line)
     _check_time(path, num["t"], line)
+    _check_physics(path, meta, veh, num, groups, line)
     for name in groups["cmd"] or []:
         _check_cmd(path, name, num[name], line)
 
@@ -446,8 +490,11 @@ def _columns(rec: RecordedRun) -> dict[str, tuple[np.ndarray, str]]:
 
 
 def save_run(path: str | Path, rec: RecordedRun) -> Path:
-    """Write ``rec`` to ``path`` (``.csv`` or ``.parquet``) and its sidecar ``.json``."""
+    """Write ``rec`` to ``path`` (``.csv`` or ``.parquet``) and its sidecar ``.json`` (parents created)."""
     path = Path(path)
+    if path.suffix not in DATA_SUFFIXES:
+        raise ValueError(f"{path}: expected a .csv or .parquet file name")
+    path.parent.mkdir(parents=True, exist_ok=True)
     cols = _columns(rec)
     if path.suffix == ".csv":
         data = np.column_stack([c for c, _ in cols.values()])
@@ -474,6 +521,17 @@ def write_run(path: str | Path, trace, run: RunSpec, vehicle: str = "coach", veh
     ``vehicle``/``vehicle_overrides`` name the preset the trace was simulated
     with; ``effects`` (the model's effect set) is kept in the sidecar as
     ``simulated_effects``; other keyword arguments become sidecar keys.
+    Missing parent folders are created.
+
+    The trace must hold the sensor-rate rows (``simulate(..., trace=True)``):
+    a replay is traced at the sensor rate, and the ECU's cycle rows (0.1 s)
+    resolve a slide so coarsely that the AS bands of a replay against the very
+    model that wrote them differ by tens of per cent, so such a file would not
+    validate; it is refused with a ``ValueError`` saying so.
     """
+    if trace.ts_t is None:
+        raise ValueError(f"{path}: the trace holds only the ECU-cycle rows (every 0.1 s); a recorded run is "
+                         "written at the sensor rate so that its replay validates: simulate with trace=True")
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     meta = meta_for(run, vehicle, vehicle_overrides, test, notes, effects, **extra)
     return save_run(path, from_trace(trace, meta))

@@ -99,12 +99,17 @@ class RewardConfig:
         for k, val in (weights or {}).items():
             if k not in DEFAULT_WEIGHTS:
                 raise ValueError(f"reward weight {k!r}: expected some of {list(PARTS)}")
+            if isinstance(val, bool) or not isinstance(val, (int, float, np.integer, np.floating)):
+                raise ValueError(f"reward weight {k}={val!r}: expected a number >= 0")
             val = float(val)
-            if not np.isfinite(val):
-                raise ValueError(f"reward weight {k}={val} must be finite")
+            if not np.isfinite(val) or val < 0.0:
+                # each part is a cost; a negative weight would pay the agent for slides, locks or air
+                raise ValueError(f"reward weight {k}={val}: expected a finite number >= 0 (each part is a cost)")
             w[k] = val
         cfg = replace(cls(), weights=w, **limits)
-        if not (0 < cfg.s_lim and 0 <= cfg.dv_floor_kmh <= cfg.dv_cap_kmh):
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+                   for v in (cfg.s_lim, cfg.dv_floor_kmh, cfg.dv_cap_kmh)) \
+                or not (0 < cfg.s_lim and 0 <= cfg.dv_floor_kmh <= cfg.dv_cap_kmh):
             raise ValueError(f"slide limit s_lim={cfg.s_lim}, dv_floor_kmh={cfg.dv_floor_kmh}, "
                              f"dv_cap_kmh={cfg.dv_cap_kmh}: need s_lim > 0 and 0 <= floor <= cap")
         return cfg

@@ -32,12 +32,23 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
+from .coach_env import dtype_fault
 from .vector_env import CoachVectorEnv
 
 
-def continuous_to_index(u: np.ndarray) -> np.ndarray:
-    """Level indices 0..6 (int64) of continuous actions in [-1, 1] (values outside are clipped)."""
-    return np.clip(np.rint((np.asarray(u, dtype=np.float64) + 1.0) * 3.0), 0, 6).astype(np.int64)
+def continuous_to_index(u: np.ndarray, name: str = "action") -> np.ndarray:
+    """Level indices 0..6 (int64) of continuous actions in [-1, 1] (finite values outside are clipped).
+
+    A NaN or infinite entry raises ``ValueError`` naming it (``name[i]``): cast
+    to an integer it would become a meaningless index.
+    """
+    x = np.asarray(u, dtype=np.float64)
+    bad = ~np.isfinite(x)
+    if bad.any():
+        j = np.unravel_index(int(np.flatnonzero(bad.reshape(-1))[0]), x.shape)
+        raise ValueError(f"{name}[{', '.join(str(int(i)) for i in j)}] = {x[j]} is not a number in [-1, 1] "
+                         "(continuous action of level index round(3 (u + 1)))")
+    return np.clip(np.rint((x + 1.0) * 3.0), 0, 6).astype(np.int64)
 
 
 def index_to_continuous(index: np.ndarray) -> np.ndarray:
@@ -106,10 +117,13 @@ class Sb3VecEnv(VecEnv):
 
     def step_async(self, actions: np.ndarray) -> None:
         """Store the actions of the next step (index arrays, or [-1, 1] values when continuous)."""
+        a = np.reshape(actions, self._actions.shape)
         if self.continuous:
-            self._actions[...] = continuous_to_index(np.reshape(actions, self._actions.shape))
+            self._actions[...] = continuous_to_index(a, "actions")
+        elif a.dtype.kind not in "iu":  # never cast: 5.5 or NaN would silently become some level
+            raise ValueError(dtype_fault(a, "actions"))
         else:
-            self._actions[...] = np.reshape(actions, self._actions.shape)
+            self._actions[...] = a
 
     def step_wait(self) -> VecEnvStepReturn:
         """Step the vector env; finished envs carry ``terminal_observation`` and ``TimeLimit.truncated``."""

@@ -38,6 +38,10 @@ from gymnasium.vector.utils import batch_space
 from numba import njit
 
 from .batch import EpisodeBatch
+from .coach_env import check_options, dtype_fault
+
+#: The keys ``CoachVectorEnv.reset(options=...)`` understands.
+RESET_OPTIONS = ("reset_mask", "runs")
 
 
 @njit(cache=True)
@@ -113,6 +117,7 @@ class CoachVectorEnv(VectorEnv):
         ``options["runs"]`` may give a ``(RunSpec, ModelConfig)`` (or ``None``)
         per sub-env instead of a draw.
         """
+        check_options(options, RESET_OPTIONS, "reset")
         n = self.num_envs
         if seed is not None or self._rngs is None:
             if seed is None or isinstance(seed, (int, np.integer)):
@@ -148,7 +153,7 @@ class CoachVectorEnv(VectorEnv):
         if a.shape != (self.num_envs, self.n_axles):
             raise ValueError(f"actions have shape {a.shape}, expected {(self.num_envs, self.n_axles)}")
         if a.dtype.kind not in "iu":
-            raise ValueError(f"actions have dtype {a.dtype}, expected integers (index k + 3 of level k in -3..3)")
+            raise ValueError(dtype_fault(a, "actions"))
         bad = _to_levels2d(a, self.core.levels)
         if bad >= 0:
             k, i = divmod(bad, self.n_axles)

@@ -1,0 +1,45 @@
+"""Reading a user's text file (a recorded run, a sidecar, an effect-parameter or suite file).
+
+Every such file is UTF-8.  A spreadsheet's byte-order mark is dropped; a file
+that is not UTF-8 (binary, or Latin-1 text with a degree sign) or cannot be
+read raises :class:`TextFileError`, a ``ValueError`` whose one-line message
+names the file and the first bad byte, so a command line can print it and
+exit with status 2.
+
+>>> import tempfile, pathlib
+>>> p = pathlib.Path(tempfile.mkdtemp()) / "x.csv"
+>>> _ = p.write_bytes(b"\\xef\\xbb\\xbft,v\\n")
+>>> read_text(p)
+'t,v\\n'
+>>> _ = p.write_bytes("t,v\\n0,12\\xb0".encode("latin-1"))
+>>> read_text(p)
+Traceback (most recent call last):
+...
+envs.textfile.TextFileError: ...x.csv: not UTF-8 text (byte 0xb0 at byte 8): save it as UTF-8 (a binary file or Latin-1 text is refused)
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class TextFileError(ValueError):
+    """A text file that cannot be read as UTF-8; ``fault`` is the message without the file name."""
+
+    def __init__(self, path, fault: str):
+        self.path, self.fault = str(path), fault
+        super().__init__(f"{self.path}: {fault}")
+
+
+def read_text(path: str | Path) -> str:
+    """The contents of ``path`` decoded as UTF-8 (byte-order mark dropped); :class:`TextFileError` if not."""
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except OSError as e:
+        raise TextFileError(p, f"cannot be read ({e.strerror or e})") from None
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise TextFileError(p, f"not UTF-8 text (byte 0x{raw[e.start]:02x} at byte {e.start}): save it as UTF-8 "
+                               "(a binary file or Latin-1 text is refused)") from None
