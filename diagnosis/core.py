@@ -99,10 +99,10 @@ def _log(opt: Options, msg: str) -> None:
 
 
 def _controller(d: RunData) -> str | None:
-    from baselines.registry import CONTROLLERS
+    from baselines.registry import CONTROLLERS, canonical
 
     name = d.run.meta.extra.get("controller")
-    return name if isinstance(name, str) and name in CONTROLLERS else None
+    return canonical(name) if isinstance(name, str) and canonical(name) in CONTROLLERS else None
 
 
 def _scaled(cont, f: float):
@@ -731,6 +731,23 @@ class Diagnosis:
             "per_run": runs, "timing_s": {k: round(v, 2) for k, v in self.timing.items()},
         }
         return out
+
+    def fitted_model(self) -> Model:
+        """The model the verdict hands over: the base effects plus the identified ones with their fitted parameters."""
+        params = self.fitted_params()
+        return Model(frozenset(self.base) | set(params), params)
+
+    def fitted_contaminations(self) -> list:
+        """Per run, the adhesion the fitted model was scored with: a :class:`envs.rail.Contamination`
+        for a run of unknown condition (its nuisance, and the fitted ``mu_max`` of adhesion recovery),
+        ``None`` where the sidecar names the condition (the replay uses that condition itself)."""
+        best = self.chosen()
+        if best is not None and self.verdict()["status"] == "identified":
+            phis = best["phi_all"]
+            mm = _mumax(best["cands"], self._split_thetas(best["cands"], best["theta_all"]), 1)[0]
+        else:
+            phis, mm = self.phi_base, None
+        return [None if known(d) else contamination(d, phis[i], mm) for i, d in enumerate(self.datas)]
 
     def fitted_params(self) -> dict:
         """``{effect: parameter object}`` of the verdict's model fitted on all runs (empty if none)."""

@@ -4,7 +4,8 @@ The fitted configuration is ``fitted_effect_params.json`` (``{effect:
 {parameter: value}}`` from :func:`envs.effect_params.to_dict`, the file
 ``python -m envs.replay RUN --effects ... --effect-params`` accepts; empty
 when nothing was identified) and ``fitted_config.json`` (the effects to turn
-on, the nuisance of each run, the replay command).
+on, the nuisance of each run, and per run the command that replays it on
+the fitted model with the adhesion its fit estimated, ``OUT/replay/NAME.adhesion.json``).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from envs.effect_params import to_dict
+from envs.effects import effects_spec
 from envs.params import KMH
 
 from .evidence import PHASES, SPEED_BANDS, band_label
@@ -211,9 +213,46 @@ def write_report(diag, res: dict, out: Path, refused: list, command: str = "") -
     if refused:
         L += ["", "## Refused files", ""] + [f"- `{f}`: {e}" for f, e in refused]
     L += ["", "## Fitted configuration", "",
-          "`fitted_effect_params.json` (for `python -m envs.replay RUN.csv --effects ... --effect-params`) and "
-          "`fitted_config.json`. Method: docs/diagnosis.md.", ""]
+          "`fitted_effect_params.json` and `fitted_config.json`, whose `runs` give each run's replay command "
+          "(`python -m envs.replay RUN.csv --effects none,... --effect-params ... --adhesion ...`: the fitted "
+          "model and, for a run of unknown condition, the adhesion its fit estimated). Method: docs/diagnosis.md.",
+          ""]
     (out / "report.md").write_text("\n".join(L))
+
+
+def replay_command(run: str | Path, effects, params_file: Path, adhesion_file: Path | None = None) -> str:
+    """The ``python -m envs.replay`` command of a run on the fitted model (the effects given as the full set)."""
+    import shlex
+
+    cmd = (f"python -m envs.replay {shlex.quote(str(run))} --effects {effects_spec(effects)} "
+           f"--effect-params {shlex.quote(str(params_file))}")
+    if adhesion_file is not None:
+        cmd += f" --adhesion {shlex.quote(str(adhesion_file))}"
+    return cmd
+
+
+def _replay_runs(diag, out: Path, effects) -> dict:
+    """Per run: the adhesion file the fit used (runs of unknown condition) and the command that replays it.
+
+    The command carries everything the fit used: the vehicle and test come from
+    the run's own sidecar, the model from ``--effects`` and ``--effect-params``,
+    and a run of unknown adhesion gets the contamination its fit estimated
+    (``OUT/replay/NAME.adhesion.json``), never the replay's default condition.
+    """
+    from dataclasses import asdict
+
+    rows = {}
+    for d, cont in zip(diag.datas, diag.fitted_contaminations()):
+        path = d.run.path if d.run.path else Path(f"{d.run.name}.csv")
+        adh = None
+        if cont is not None:
+            adh = out / "replay" / f"{path.stem}.adhesion.json"
+            adh.parent.mkdir(parents=True, exist_ok=True)
+            write_json(adh, asdict(cont))
+        rows[path.name] = {"adhesion_file": None if adh is None else str(adh),
+                           "condition": d.run.meta.condition,
+                           "replay": replay_command(path, effects, out / "fitted_effect_params.json", adh)}
+    return rows
 
 
 def write_all(diag, res: dict, out: Path, refused: list, command: str = "") -> dict:
@@ -229,7 +268,7 @@ def write_all(diag, res: dict, out: Path, refused: list, command: str = "") -> d
     nuis = {Path(r["file"]).name: r["nuisance"] for r in res["per_run"]}
     write_json(out / "fitted_config.json", {
         "effects": eff, "effect_params": to_dict(params), "nuisance": nuis,
-        "replay": f"python -m envs.replay RUN.csv --effects {','.join(eff) or 'none'} "
-                  f"--effect-params {out / 'fitted_effect_params.json'}"})
+        "replay": replay_command("RUN.csv", eff, out / "fitted_effect_params.json"),
+        "runs": _replay_runs(diag, out, eff)})
     write_report(diag, res, out, refused, command)
     return res

@@ -1,6 +1,6 @@
 """Replay a recorded run open loop on the model and print the EN 15595 validation metrics.
 
-``python -m envs.replay RUN.csv [--effects a,b|none] [--effect-params FILE] [--json]``
+``python -m envs.replay RUN.csv [--effects a,-b|none,a] [--effect-params FILE] [--adhesion FILE] [--json]``
 
 The recorded test (sidecar: preset and ``vehicle_overrides``, ``v0_kmh``,
 brake mode, gradient, condition, kind ``stop`` or ``drag``) is simulated with
@@ -13,11 +13,13 @@ recording by :func:`envs.validation.validate`.
 
 Choices:
 
-- ``--effects`` names exactly the effects that are on (default: the nominal
-  model of model.md §9; ``none``: the base model);
+- ``--effects`` is the nominal model plus the effects named, ``-name``
+  removes one, ``none`` is the base model and ``none,a,b`` exactly ``a`` and
+  ``b`` (:func:`envs.effects.model_effects`, the same for every entry point);
 - a recording with ``condition: null`` (adhesion not known) is replayed on
   :data:`DEFAULT_CONDITION` (``low``, the suite's wet-rail condition), and the
-  output says so (``condition_assumed: true`` and a ``note``);
+  output says so (``condition_assumed: true`` and a ``note``), unless
+  ``--adhesion FILE`` gives the rail (what ``diagnose.py`` estimated for it);
 - ``--effect-params FILE`` (YAML or JSON ``{effect: {parameter: value}}``,
   :mod:`envs.effect_params`): parameters of effects that are on;
 - exit status 0 whenever the replay ran (``validated`` says whether it
@@ -31,15 +33,18 @@ import json
 import math
 import sys
 from collections.abc import Iterable, Sequence
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
 
 from .effect_params import effect_params as effect_params_of
 from .effect_params import load_effect_params as effect_params_file
-from .effects import parse_effects
+from .effect_params import params_set
+from .effects import EFFECTS_HELP, model_effects
 from .params import ModelConfig
 from .plant import Plant
+from .rail import Contamination
 from .recorded import RecordedRun, RecordedRunError, from_trace, read_run
 from .simulate import DEFAULT_MAX_TIME_S, run_plant
 
@@ -76,15 +81,49 @@ def checked_effect_params(effect_params: dict, effects: Iterable[str]) -> dict:
 
 def config_for(run: RecordedRun, effects=None, effect_params: dict | None = None) -> ModelConfig:
     """Build the model configuration a replay of ``run`` uses (its vehicle, the chosen effects)."""
-    eff = parse_effects(effects)
+    eff = model_effects(effects)
     base = ModelConfig(vehicle=run.meta.vehicle_params(), effects=eff)
     return base.with_effect_params(checked_effect_params(effect_params or {}, eff))
 
 
+def load_adhesion(path: str | Path) -> Contamination:
+    """Read an ``--adhesion`` file: a rail's contamination as JSON or YAML (``mu_min``, ``mu_max``, ``segments``, ...).
+
+    The keys are the fields of :class:`envs.rail.Contamination`; ``diagnose.py``
+    writes one per run of unknown adhesion (``OUT/replay/NAME.adhesion.json``).
+    """
+    from .rail import contamination_from_dict
+    from .textfile import read_text
+
+    p = Path(path)
+    text = read_text(p)
+    try:
+        if p.suffix.lower() == ".json":
+            data = json.loads(text)
+        else:
+            import yaml
+
+            data = yaml.safe_load(text)
+    except Exception as e:  # noqa: BLE001 - any parse error is the file's fault
+        raise ValueError(f"{p}: not valid {'JSON' if p.suffix.lower() == '.json' else 'YAML'}: {e}") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{p}: expected a mapping of contamination fields {{mu_min, mu_max, segments, ...}}")
+    try:
+        return contamination_from_dict(data, where=str(p))
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{p}: {e}" if str(p) not in str(e) else str(e)) from None
+
+
 def simulate_recorded(run: RecordedRun, cfg: ModelConfig, condition_default: str = DEFAULT_CONDITION,
-                      max_time_s: float = DEFAULT_MAX_TIME_S) -> RecordedRun:
-    """Simulate ``run``'s test with its cmd open loop; the result as a :class:`RecordedRun`."""
-    plant = Plant.build([run.run_spec(condition_default)], cfg, trace=True)
+                      max_time_s: float = DEFAULT_MAX_TIME_S, adhesion: Contamination | None = None) -> RecordedRun:
+    """Simulate ``run``'s test with its cmd open loop; the result as a :class:`RecordedRun`.
+
+    ``adhesion`` (a contamination) replaces the rail of the sidecar's condition.
+    """
+    spec = run.run_spec(condition_default)
+    if adhesion is not None:
+        spec = replace(spec, condition=adhesion)
+    plant = Plant.build([spec], cfg, trace=True)
     sched = cmd_schedule(run, plant.T_c, int(np.ceil(max_time_s / plant.T_c)) + 1)
 
     def levels(_plant: Plant, cycle: int) -> np.ndarray:
@@ -108,23 +147,33 @@ def _clean(x):
 
 
 def replay(run: RecordedRun, effects=None, effect_params: dict | None = None,
-           condition_default: str = DEFAULT_CONDITION) -> dict:
+           condition_default: str = DEFAULT_CONDITION, adhesion: Contamination | None = None,
+           adhesion_source: str | None = None) -> dict:
     """Replay ``run`` open loop with ``effects`` (``None`` = nominal) and return the validation metrics.
 
-    The dict has the keys of :func:`envs.validation.validate` plus ``file``,
-    ``test``, ``vehicle``, ``effects``, ``condition``, ``condition_assumed``
-    and ``note`` (null unless the condition was assumed).
+    ``adhesion`` (a :class:`envs.rail.Contamination`, e.g. a diagnosis's estimate
+    from ``--adhesion FILE``, named by ``adhesion_source``) replaces the rail of
+    the sidecar's condition.  The dict has the keys of
+    :func:`envs.validation.validate` plus ``file``, ``test``, ``vehicle``,
+    ``effects``, ``effect_params`` (those set), ``condition``,
+    ``condition_assumed``, ``adhesion`` and ``note`` (null unless the condition
+    was assumed or given).
     """
     from .validation import validate
 
     cfg = config_for(run, effects, effect_params)
-    sim = simulate_recorded(run, cfg, condition_default)
-    assumed = run.meta.condition is None
-    cond = condition_default if assumed else run.meta.condition
+    sim = simulate_recorded(run, cfg, condition_default, adhesion=adhesion)
+    assumed = run.meta.condition is None and adhesion is None
+    if adhesion is not None:
+        cond = None
+        note = f"adhesion given ({adhesion_source or 'a contamination'}), not the sidecar's condition"
+    else:
+        cond = condition_default if assumed else run.meta.condition
+        note = f"adhesion condition unknown (null in the sidecar): replayed on {cond!r}" if assumed else None
     head = {"file": str(run.path) if run.path else None, "test": run.meta.test, "vehicle": run.meta.vehicle,
-            "effects": sorted(cfg.effects), "condition": cond, "condition_assumed": assumed,
-            "note": (f"adhesion condition unknown (null in the sidecar): replayed on {cond!r}" if assumed else None),
-            "cmd_recorded": run.cmd is not None}
+            "effects": sorted(cfg.effects), "effect_params": params_set(cfg), "condition": cond,
+            "condition_assumed": assumed, "adhesion": None if adhesion is None else asdict(adhesion),
+            "note": note, "cmd_recorded": run.cmd is not None}
     return _clean({**head, **validate(run, sim)})
 
 
@@ -145,13 +194,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Command line: replay one recorded run, print its validation metrics (text or ``--json``)."""
     ap = argparse.ArgumentParser(prog="python -m envs.replay", description=__doc__.split("\n\n")[0])
     ap.add_argument("run", help="recorded run: NAME.csv or NAME.parquet with NAME.json beside it")
-    ap.add_argument("--effects", default=None, help="effects on, comma-separated, or 'none' (default: nominal)")
+    ap.add_argument("--effects", default=None, help=EFFECTS_HELP)
     ap.add_argument("--effect-params", default=None, help="YAML/JSON file of effect parameters")
+    ap.add_argument("--adhesion", default=None, metavar="FILE",
+                    help="JSON/YAML contamination of the rail (mu_min, mu_max, segments, ...) replacing the sidecar's "
+                         "condition, e.g. a run's estimate that diagnose.py wrote (OUT/replay/NAME.adhesion.json)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     a = ap.parse_args(argv)
     try:
         run = read_run(a.run)
-        out = replay(run, a.effects, load_effect_params(a.effect_params))
+        adh = None if a.adhesion is None else load_adhesion(a.adhesion)
+        out = replay(run, a.effects, load_effect_params(a.effect_params), adhesion=adh, adhesion_source=a.adhesion)
     except (RecordedRunError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -113,6 +113,13 @@ def test_bad_file_and_mixed_presets(camps, tmp_path):
     for f in ("csv", "json"):
         shutil.copy(camp / f"run01.{f}", camp / f"other.{f}")
     (camp / "other.json").write_text(json.dumps(side))
+    # the trailer's cylinders fill to 270 kPa, not the coach's 385: scaled, or the file is physically impossible
+    rows = [r.split(",") for r in (camp / "other.csv").read_text().splitlines()]
+    pcols = [j for j, h in enumerate(rows[0]) if h.startswith("p")]
+    for r in rows[1:]:
+        for j in pcols:
+            r[j] = f"{float(r[j]) * 270 / 385:.4f}"
+    (camp / "other.csv").write_text("\n".join(",".join(r) for r in rows) + "\n")
     out = tmp_path / "out"
     top = diagnose_folder(camp, out, (), ["sensor"], options=opts(), log=lambda m: None)
     assert top["mixed_presets"] is True
@@ -125,18 +132,35 @@ def test_bad_file_and_mixed_presets(camps, tmp_path):
     assert (out / "coach" / "report.md").exists() and (out / "coach" / "heatmap.png").exists()
 
 
-def test_fitted_configuration_is_accepted_by_replay(pad_diag, camps, tmp_path):
+def test_fitted_configuration_is_accepted_by_replay(pad_diag, camps, tmp_path, capsys):
+    """Each run's replay command in fitted_config.json reproduces the fit's own simulation of that run."""
+    import shlex
+
+    from diagnosis.engine import replay_open
     from diagnosis.report import write_all
+    from envs.metrics import stopping_distance
+    from envs.rail import condition
     from envs.replay import main as replay_main
 
     d, res = pad_diag
     write_all(d, res, tmp_path, [])
     cfg = json.loads((tmp_path / "fitted_config.json").read_text())
     assert "pad_friction" in cfg["effects"]
-    run = sorted(Path(camps["pad_friction"]).glob("*.csv"))[-1]
-    rc = replay_main([str(run), "--effects", ",".join(cfg["effects"]),
-                      "--effect-params", str(tmp_path / "fitted_effect_params.json"), "--json"])
-    assert rc == 0
+    model, conts = d.fitted_model(), d.fitted_contaminations()
+    assert sorted(model.effects) == cfg["effects"]
+    unknown = 0
+    for data, cont in zip(d.datas, conts):
+        row = cfg["runs"][data.run.path.name]
+        words = shlex.split(row["replay"])
+        assert words[:3] == ["python", "-m", "envs.replay"] and replay_main(words[3:] + ["--json"]) == 0
+        out = json.loads(capsys.readouterr().out)
+        assert out["effects"] == cfg["effects"] and out["condition_assumed"] is False
+        rail = condition(data.run.meta.condition) if cont is None else cont
+        unknown += cont is not None
+        assert (row["adhesion_file"] is None) == (cont is None)
+        own = replay_open([Job(data, model.config(data.run), rail)], trace=True)[0]
+        assert out["distance_sim_m"] == pytest.approx(stopping_distance(own.t, own.v_ms, own.x_m), rel=1e-9)
+    assert unknown >= 1  # the campaign has runs of unknown adhesion, which the default 'low' would not fit
 
 
 def _base_bias(folder):
