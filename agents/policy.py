@@ -353,7 +353,7 @@ _PLAIN_KWARGS = {"ppo": {"net_arch", "ortho_init", "log_std_init", "share_featur
                          "clip_mean", "normalize_images"}}
 _POLICY_CLASS = {"ppo": ("stable_baselines3.common.policies", "ActorCriticPolicy"),
                  "sac": ("stable_baselines3.sac.policies", "SACPolicy")}
-_TRUST = ("pass --trust-pickle (evaluate.py) or trust_pickle=True only for a file you trust: "
+_TRUST = ("pass --trust-pickle (trust_pickle=True) only for a file you trust: "
           "unpickling runs code stored in it")
 
 

@@ -8,7 +8,7 @@ Kinds of ``PATH``:
   ``agents.policy.load_policy``, which reads the model as data only (weights
   and JSON records, nothing unpickled) unless ``trust_pickle`` is given;
 - an exported ONNX policy (``.onnx``, ``python -m agents.export``): handed to
-  ``agents.export.onnx.load_onnx_policy`` (onnxruntime; an ONNX file holds
+  ``agents.export.onnx_policy.load_onnx_policy`` (onnxruntime; an ONNX file holds
   no code).
 
 The policy's name in the results is ``NAME`` when given (``NAME=PATH``, so two
@@ -108,7 +108,7 @@ def load_policy(arg: str | Path, trust_pickle: bool = False):
         ctrl.name = name
         return name, _check(ctrl, where)
     if p.suffix == ".onnx":
-        fn = _agents_fn("agents.export.onnx", "load_onnx_policy", where, "an exported .onnx policy")
+        fn = _agents_fn("agents.export.onnx_policy", "load_onnx_policy", where, "an exported .onnx policy")
         try:
             ctrl = fn(str(p))
         except Exception as e:

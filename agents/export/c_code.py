@@ -1,0 +1,503 @@
+"""The C99 export: one dependency-free source and header, compiled and measured with the system's C compiler.
+
+:func:`c_sources` writes ``wsp_policy.h`` and ``wsp_policy.c``: the weights
+as ``static const float`` arrays (the normalisation statistics as ``static
+const double``), no heap, no library but ``tanhf`` (where an activation is
+tanh), and:
+
+``int wsp_policy_step(const float *obs, int8_t *levels)``
+    one ECU cycle: ``obs`` is the cycle's block of the env's ``ecu``
+    observation (``WSP_BLOCK_SIZE`` = 6 n + 3 float32, scaled as the env
+    scales it, table in the header); the history of ``WSP_HISTORY`` blocks is
+    internal state (shifted, newest first, and filled with the first block
+    after a reset, as the env does).  Writes one level per axle (-3..3) and
+    returns 0, or on a non-finite input writes +3 (plain braking, the WSP's
+    fail-safe) and returns 1 without touching the history;
+``void wsp_policy_reset(void)``
+    the next step starts a new run (fills the history);
+``void wsp_policy_ecu_block(const double *raw, float *obs)``
+    the block of the raw ECU signals (``WSP_RAW_SIZE`` = 4 n + 3, SI units),
+    computed in double exactly as ``envs.observation.write_obs`` does, so a
+    controller fed the raw signals observes bit for bit what the env's
+    policy observes;
+``int wsp_policy_forward(const float *obs_full, float *net_out, int8_t *levels)``
+    stateless: the whole observation (``WSP_OBS_SIZE``, all blocks) to the
+    network's outputs and levels (parity checks);
+``wsp_policy_state`` with ``wsp_policy_init``, ``wsp_policy_step_r`` and ``wsp_policy_step_raw_r``
+    the same with caller-owned state, one per vehicle (SIL harness, FMU).
+
+Why the history is state and the block an input: an ECU keeps its own past,
+and copying float32 values is exact, so the C history is bit for bit the
+env's.  The block stays float32 as the issue's interface asks; the raw path
+(``wsp_policy_ecu_block``) takes doubles, because scaling float32 speeds
+would round before the division the env does in double, and one such ulp can
+flip a near-tied level and with it the rest of the run.
+
+Summation is in the order of the loops (no ``-ffast-math``, no FMA
+contraction: ISO C mode turns contraction off), so the C results do not depend
+on the optimisation level; they differ from torch's float32 sums only by
+rounding (about 1e-7 of the values).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .layout import block_entries, raw_entries
+from .source import Source
+
+CFLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-O2"]
+BASENAME = "wsp_policy"
+# the chain of calls of one wsp_policy_step (for the stack figure)
+STEP_CHAIN = ("wsp_policy_step", "wsp_policy_step_r", "wsp_policy_forward", "wsp_dense", "wsp_activate", "wsp_head")
+
+
+def _f32(x: float) -> str:
+    """A C float literal that reads back as exactly the float32 ``x``."""
+    s = np.format_float_scientific(np.float32(x), unique=True, trim="-", exp_digits=2)
+    return s.replace("+", "") + "f"
+
+
+def _f64(x: float) -> str:
+    """A C double literal that reads back as exactly ``x``."""
+    s = repr(float(x))
+    return s if any(c in s for c in ".en") else s + ".0"
+
+
+def _array(ctype: str, name: str, values, fmt, per_line: int = 6) -> str:
+    vals = [fmt(v) for v in np.asarray(values).ravel()]
+    lines = [", ".join(vals[i:i + per_line]) for i in range(0, len(vals), per_line)]
+    return f"static const {ctype} {name}[{len(vals)}] = {{\n    " + ",\n    ".join(lines) + "\n};\n"
+
+
+def _header(src: Source) -> str:
+    n, B, H = src.n_axles, src.block_size, src.history
+    rows = []
+    for k, e in enumerate(block_entries(n, src.v_scale)):
+        rows.append(f" *   [{k:3d}] {e['name']:<14} {e['definition']:<42} [{e['unit']}] in [{e['low']:g}, {e['high']:g}]")
+    raws = [f" *   [{k:3d}] {e['name']:<14} {e['definition']:<50} [{e['unit']}]"
+            for k, e in enumerate(raw_entries(n))]
+    out_what = "7 logits per axle" if src.head == "argmax" else "the squashed action u in [-1, 1] per axle"
+    m = src.meta
+    return f"""/* {BASENAME}.h: a WSP policy exported by python -m agents.export (do not edit).
+ *
+ * Source run {m.get('source_run')} (model.zip sha256 {m.get('source_model_sha256', '')[:16]}..., commit
+ * {m.get('source_commit')}); env {src.record['env_id']}, preset {src.record['preset']}, {src.record['algo']}.
+ * ECU cycle {src.ecu_cycle_s:g} s: call wsp_policy_step once per cycle.
+ *
+ * Block of one cycle (WSP_BLOCK_SIZE float32, value = clip(quantity / scale, low, high); V_s = {src.v_scale!r} m/s):
+{chr(10).join(rows)}
+ *
+ * Raw ECU signals (WSP_RAW_SIZE double, for wsp_policy_ecu_block and the FMU):
+{chr(10).join(raws)}
+ *
+ * Levels: one int8_t per axle, -3..3 (U3 = vent fast ... P3 = full pressure).
+ * Network output (wsp_policy_forward): {out_what}.
+ */
+#ifndef WSP_POLICY_H
+#define WSP_POLICY_H
+
+#include <stdint.h>
+
+#define WSP_N_AXLES {n}
+#define WSP_HISTORY {H}
+#define WSP_BLOCK_SIZE {B}
+#define WSP_OBS_SIZE {H * B}
+#define WSP_RAW_SIZE {src.raw_size}
+#define WSP_NET_OUT_SIZE {src.out_size}
+#define WSP_ECU_CYCLE_S {_f64(src.ecu_cycle_s)}
+#define WSP_OK 0
+#define WSP_BAD_INPUT 1
+
+/* The policy's state for one vehicle: the history of blocks, newest first. */
+typedef struct wsp_policy_state {{
+    float obs[WSP_OBS_SIZE];
+    int32_t started; /* 0 until the first step after a reset */
+}} wsp_policy_state;
+
+void wsp_policy_init(wsp_policy_state *state);
+int wsp_policy_step_r(wsp_policy_state *state, const float *obs, int8_t *levels);
+int wsp_policy_step_raw_r(wsp_policy_state *state, const double *raw, int8_t *levels);
+
+void wsp_policy_reset(void);
+int wsp_policy_step(const float *obs, int8_t *levels);
+
+void wsp_policy_ecu_block(const double *raw, float *obs);
+int wsp_policy_forward(const float *obs_full, float *net_out, int8_t *levels);
+
+/* Sizes, for hosts that load the compiled library (SIL): n_axles, history, block, raw, obs, net_out, state bytes. */
+void wsp_policy_dims(int32_t *dims);
+
+#endif /* WSP_POLICY_H */
+"""
+
+
+def _source(src: Source) -> str:
+    n, B, H = src.n_axles, src.block_size, src.history
+    width = max([src.obs_size] + [layer.n_out for layer in src.layers])
+    parts = [f"""/* {BASENAME}.c: the policy of {BASENAME}.h (generated; do not edit).
+ *
+ * Dependency-free C99: no heap{', tanhf from libm' if any(layer.activation == 'tanh' for layer in src.layers) or src.head == 'squash' else ', no libm'}.
+ * Compile as ISO C (gcc -std=c99 ...): floating-point contraction (FMA) stays off, so sums run in loop order.
+ * No -ffast-math: the code relies on IEEE float and double arithmetic, and on x != x for NaN.
+ */
+#include "{BASENAME}.h"
+""" + ("#include <math.h>\n" if any(layer.activation == "tanh" for layer in src.layers) or src.head == "squash"
+       else "") + f"""
+#define WSP_WIDTH {width} /* the widest layer (or the input) */
+#define WSP_V_SCALE {_f64(src.v_scale)} /* [m/s] V_s of the preset */
+#define WSP_SIGMA_PER_MPS {_f64(3.6 / 30.0)} /* km/h per m/s over the slide scale of 30 km/h */
+"""]
+    if src.mean is not None:
+        parts.append(f"#define WSP_CLIP_OBS {_f64(src.clip_obs)}\n\n")
+        parts.append("/* normalisation: (obs - mean) / std in double, std = sqrt(var + epsilon) */\n")
+        parts.append(_array("double", "wsp_mean", src.mean, _f64, 4))
+        parts.append(_array("double", "wsp_std", src.std, _f64, 4))
+    for k, layer in enumerate(src.layers):
+        parts.append(f"\n/* layer {k}: {layer.n_in} -> {layer.n_out}, {layer.activation or 'linear'}; "
+                     "weights row-major (out, in) */\n")
+        parts.append(_array("float", f"wsp_w{k}", layer.weight, _f32))
+        parts.append(_array("float", f"wsp_b{k}", layer.bias, _f32))
+    parts.append("""
+/* y = W x + b, the sum in loop order, the bias added last (as a GEMM does) */
+static void wsp_dense(const float *w, const float *b, const float *x, int n_in, int n_out, float *y)
+{
+    int o, i;
+    for (o = 0; o < n_out; ++o) {
+        const float *row = w + (long)o * n_in;
+        float acc = 0.0f;
+        for (i = 0; i < n_in; ++i) {
+            acc += row[i] * x[i];
+        }
+        y[o] = acc + b[o];
+    }
+}
+""")
+    acts = {layer.activation for layer in src.layers} - {None}
+    parts.append("\nstatic void wsp_activate(float *x, int n, int kind)\n{\n    int i;\n")
+    parts.append("    for (i = 0; i < n; ++i) {\n")
+    if "tanh" in acts:
+        parts.append("        if (kind == 1) {\n            x[i] = tanhf(x[i]);\n        }\n")
+    if "relu" in acts:
+        parts.append("        if (kind == 2) {\n            x[i] = x[i] > 0.0f ? x[i] : 0.0f;\n        }\n")
+    parts.append("    }\n" + ("    (void)x;\n    (void)kind;\n" if not acts else "") + "}\n")
+    if src.head == "argmax":
+        parts.append(f"""
+/* PPO: level = argmax of the axle's 7 logits - 3 (the first on a tie, as numpy and torch) */
+static void wsp_head(float *y, int8_t *levels)
+{{
+    int a, k;
+    for (a = 0; a < {n}; ++a) {{
+        const float *v = y + 7 * a;
+        int best = 0;
+        for (k = 1; k < 7; ++k) {{
+            if (v[k] > v[best]) {{
+                best = k;
+            }}
+        }}
+        levels[a] = (int8_t)(best - 3);
+    }}
+}}
+""")
+    else:
+        parts.append(f"""
+/* SAC: u = tanh(mu); SB3's unscaling in float32 (-1 + 0.5 (u + 1) 2), then the continuous wrapper's
+   index rint(3 (x + 1)) in double (round half to even), clipped to 0..6; level = index - 3 */
+static void wsp_head(float *y, int8_t *levels)
+{{
+    int a;
+    for (a = 0; a < {n}; ++a) {{
+        float u = tanhf(y[a]);
+        float s = u + 1.0f;
+        double e;
+        int k;
+        s = 0.5f * s;
+        s = s * 2.0f;
+        s = -1.0f + s;
+        y[a] = u;
+        e = ((double)s + 1.0) * 3.0;
+        if (!(e > 0.0)) {{
+            k = 0;
+        }} else if (e >= 6.0) {{
+            k = 6;
+        }} else {{
+            double f;
+            k = (int)e;
+            f = e - (double)k;
+            if (f > 0.5 || (f == 0.5 && (k & 1))) {{
+                k += 1;
+            }}
+        }}
+        levels[a] = (int8_t)(k - 3);
+    }}
+}}
+""")
+    norm = ""
+    if src.mean is not None:
+        norm = """        double z = ((double)obs_full[i] - wsp_mean[i]) / wsp_std[i];
+        if (z < -WSP_CLIP_OBS) {
+            z = -WSP_CLIP_OBS;
+        }
+        if (z > WSP_CLIP_OBS) {
+            z = WSP_CLIP_OBS;
+        }
+        a[i] = (float)z;
+"""
+    else:
+        norm = "        a[i] = obs_full[i];\n"
+    calls = []
+    cur, other = "a", "b"
+    for k, layer in enumerate(src.layers):
+        kind = {"tanh": 1, "relu": 2}.get(layer.activation or "", 0)
+        calls.append(f"    wsp_dense(wsp_w{k}, wsp_b{k}, {cur}, {layer.n_in}, {layer.n_out}, {other});\n")
+        if kind:
+            calls.append(f"    wsp_activate({other}, {layer.n_out}, {kind});\n")
+        cur, other = other, cur
+    parts.append(f"""
+int wsp_policy_forward(const float *obs_full, float *net_out, int8_t *levels)
+{{
+    float a[WSP_WIDTH];
+    float b[WSP_WIDTH];
+    int i;
+    for (i = 0; i < WSP_OBS_SIZE; ++i) {{
+{norm}    }}
+{''.join(calls)}    wsp_head({cur}, levels);
+    if (net_out) {{
+        for (i = 0; i < WSP_NET_OUT_SIZE; ++i) {{
+            net_out[i] = {cur}[i];
+        }}
+    }}
+    return WSP_OK;
+}}
+
+void wsp_policy_init(wsp_policy_state *state)
+{{
+    int i;
+    for (i = 0; i < WSP_OBS_SIZE; ++i) {{
+        state->obs[i] = 0.0f;
+    }}
+    state->started = 0;
+}}
+
+int wsp_policy_step_r(wsp_policy_state *state, const float *obs, int8_t *levels)
+{{
+    int i, j;
+    for (i = 0; i < WSP_BLOCK_SIZE; ++i) {{
+        if (!(obs[i] - obs[i] == 0.0f)) {{ /* NaN or infinite */
+            for (j = 0; j < WSP_N_AXLES; ++j) {{
+                levels[j] = 3;
+            }}
+            return WSP_BAD_INPUT;
+        }}
+    }}
+    if (state->started) {{ /* shift the history by one block, oldest out */
+        for (i = (WSP_HISTORY - 1) * WSP_BLOCK_SIZE - 1; i >= 0; --i) {{
+            state->obs[i + WSP_BLOCK_SIZE] = state->obs[i];
+        }}
+    }}
+    for (i = 0; i < WSP_BLOCK_SIZE; ++i) {{
+        state->obs[i] = obs[i];
+    }}
+    if (!state->started) {{ /* a run's first cycle: every block is the onset view */
+        for (j = 1; j < WSP_HISTORY; ++j) {{
+            for (i = 0; i < WSP_BLOCK_SIZE; ++i) {{
+                state->obs[j * WSP_BLOCK_SIZE + i] = obs[i];
+            }}
+        }}
+        state->started = 1;
+    }}
+    return wsp_policy_forward(state->obs, 0, levels);
+}}
+
+/* min(max(x, lo), hi) as the env's _clip */
+static double wsp_clip(double x, double lo, double hi)
+{{
+    double y = lo > x ? lo : x;
+    return hi < y ? hi : y;
+}}
+
+void wsp_policy_ecu_block(const double *raw, float *obs)
+{{
+    const int n = WSP_N_AXLES;
+    const double vref = raw[4 * n];
+    const double inv_ref = 1.0 / (0.5 > vref ? 0.5 : vref);
+    int i;
+    for (i = 0; i < n; ++i) {{
+        const double vi = raw[i];
+        const double sig = vref - vi;
+        obs[i] = (float)wsp_clip(vi / WSP_V_SCALE, -0.1, 1.5);
+        obs[n + i] = (float)wsp_clip(raw[n + i] / 10.0, -5.0, 5.0);
+        obs[2 * n + i] = (float)wsp_clip(sig * inv_ref, -1.0, 1.0);
+        obs[3 * n + i] = (float)wsp_clip(sig * WSP_SIGMA_PER_MPS, -6.0, 6.0);
+        obs[4 * n + i] = (float)(raw[2 * n + i] / 3.0);
+        obs[5 * n + i] = (float)(raw[3 * n + i] / 2.0);
+    }}
+    obs[6 * n] = (float)wsp_clip(vref / WSP_V_SCALE, -0.1, 1.5);
+    obs[6 * n + 1] = (float)wsp_clip(raw[4 * n + 1] / 1.0, 0.0, 1.0);         /* demand / p_max, p_max = 1 */
+    obs[6 * n + 2] = (float)wsp_clip(raw[4 * n + 2] * 1.0 / 100.0, 0.0, 10.0); /* cycles * dt / 100, dt = t */
+}}
+
+int wsp_policy_step_raw_r(wsp_policy_state *state, const double *raw, int8_t *levels)
+{{
+    float block[WSP_BLOCK_SIZE];
+    wsp_policy_ecu_block(raw, block);
+    return wsp_policy_step_r(state, block, levels);
+}}
+
+static wsp_policy_state wsp_default_state = {{{{0.0f}}, 0}};
+
+void wsp_policy_reset(void)
+{{
+    wsp_policy_init(&wsp_default_state);
+}}
+
+int wsp_policy_step(const float *obs, int8_t *levels)
+{{
+    return wsp_policy_step_r(&wsp_default_state, obs, levels);
+}}
+
+void wsp_policy_dims(int32_t *dims)
+{{
+    dims[0] = WSP_N_AXLES;
+    dims[1] = WSP_HISTORY;
+    dims[2] = WSP_BLOCK_SIZE;
+    dims[3] = WSP_RAW_SIZE;
+    dims[4] = WSP_OBS_SIZE;
+    dims[5] = WSP_NET_OUT_SIZE;
+    dims[6] = (int32_t)sizeof(wsp_policy_state);
+}}
+""")
+    del B, H
+    return "".join(parts)
+
+
+def c_sources(src: Source) -> tuple[str, str]:
+    """``(header, source)`` texts of the C export of ``src`` (see the module docstring)."""
+    return _header(src), _source(src)
+
+
+def write_c(src: Source, out_dir: str | Path) -> tuple[Path, Path]:
+    """Write ``wsp_policy.h`` and ``wsp_policy.c`` into ``out_dir``; return their paths."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    h, c = c_sources(src)
+    hp, cp = out / f"{BASENAME}.h", out / f"{BASENAME}.c"
+    hp.write_text(h)
+    cp.write_text(c)
+    return hp, cp
+
+
+def compiler() -> str:
+    """The C compiler (``$CC``, else gcc or cc); ``ValueError`` when there is none."""
+    for cand in (os.environ.get("CC"), "gcc", "cc"):
+        if cand and shutil.which(cand):
+            return cand
+    raise ValueError("no C compiler found (set CC, or install gcc)")
+
+
+def _run(cmd: list[str], what: str) -> None:
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    if p.returncode != 0:
+        raise ValueError(f"{what} failed ({' '.join(cmd)}):\n{(p.stderr or p.stdout).strip()[:4000]}")
+
+
+def build_shared(sources: list[Path], out: Path, include: list[Path] = (), isystem: list[Path] = ()) -> Path:
+    """Compile ``sources`` with :data:`CFLAGS` into the shared library ``out`` (``-lm`` linked)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cmd = [compiler(), *CFLAGS, "-fPIC", "-shared", *[f"-I{p}" for p in include],
+           *[a for p in isystem for a in ("-isystem", str(p))], *map(str, sources), "-o", str(out), "-lm"]
+    _run(cmd, "compiling the C export")
+    return out
+
+
+def footprint(src: Source, c_file: Path) -> dict:
+    """Weight bytes, multiply-accumulates per cycle, the stack of one step (gcc ``-fstack-usage``) and the state."""
+    weights = sum(layer.weight.size + layer.bias.size for layer in src.layers) * 4
+    norm = 0 if src.mean is None else 2 * src.obs_size * 8
+    stack = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        obj = Path(tmp) / "p.o"
+        _run([compiler(), *CFLAGS, "-fstack-usage", "-c", str(c_file), "-o", str(obj)], "compiling the C export")
+        su = obj.with_suffix(".su")
+        if su.is_file():
+            for line in su.read_text().splitlines():
+                m = re.match(r".*:(\w+)\s+(\d+)\s+(\w+)", line)
+                if m:
+                    stack[m.group(1)] = int(m.group(2))
+    chain = sum(stack.get(f, 0) for f in STEP_CHAIN)  # upper bound: functions inlined into others count 0
+    return {"weight_bytes": int(weights), "normalisation_bytes": int(norm), "macs_per_cycle": src.macs(),
+            "activations_per_cycle": sum(layer.n_out for layer in src.layers if layer.activation == "tanh")
+            + (src.n_axles if src.head == "squash" else 0),
+            "stack_bytes_step": int(chain), "stack_by_function": stack, "state_bytes": src.obs_size * 4 + 4}
+
+
+_BENCH = r"""
+#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <time.h>
+#include "wsp_policy.h"
+
+int main(void)
+{
+    float obs[WSP_BLOCK_SIZE];
+    int8_t levels[WSP_N_AXLES];
+    struct timespec t0, t1;
+    long k, reps = %(reps)d;
+    int i, sum = 0;
+    double s;
+    for (i = 0; i < WSP_BLOCK_SIZE; ++i) {
+        obs[i] = 0.01f * (float)(i %% 7);
+    }
+    wsp_policy_reset();
+    for (k = 0; k < 1000; ++k) {
+        sum += wsp_policy_step(obs, levels);
+    }
+    clock_gettime(CLOCK_MONOTONIC, &t0);
+    for (k = 0; k < reps; ++k) {
+        obs[0] = 0.001f * (float)(k & 255);
+        sum += wsp_policy_step(obs, levels) + levels[0];
+    }
+    clock_gettime(CLOCK_MONOTONIC, &t1);
+    s = (double)(t1.tv_sec - t0.tv_sec) + 1e-9 * (double)(t1.tv_nsec - t0.tv_nsec);
+    printf("%%.6g %%d\n", 1e6 * s / (double)reps, sum);
+    return 0;
+}
+"""
+
+
+def bench_step(c_dir: Path, reps: int = 20000) -> float:
+    """[us] Mean time of one ``wsp_policy_step`` on this machine (a C program compiled with :data:`CFLAGS`)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        main = Path(tmp) / "bench.c"
+        exe = Path(tmp) / "bench"
+        main.write_text(_BENCH % {"reps": int(reps)})
+        _run([compiler(), *CFLAGS, f"-I{c_dir}", str(main), str(c_dir / f"{BASENAME}.c"), "-o", str(exe), "-lm"],
+             "compiling the step benchmark")
+        t0 = time.perf_counter()
+        p = subprocess.run([str(exe)], capture_output=True, text=True, timeout=300)
+        if p.returncode != 0:
+            raise ValueError(f"the step benchmark failed: {p.stderr.strip()[:500]}")
+        del t0
+        return float(p.stdout.split()[0])
+
+
+def mcu_estimate_ms(fp: dict, mhz: float = 100.0, cycles_per_mac: float = 4.0, cycles_per_tanh: float = 200.0,
+                    cycles_per_norm: float = 300.0, obs_size: int = 0) -> float:
+    """[ms] A rough step time on a small MCU: ``cycles_per_mac`` per MAC (float32 FPU, flash wait states),
+    ``cycles_per_tanh`` per ``tanhf``, ``cycles_per_norm`` per normalised input (software double); an estimate
+    for sizing, not a measurement."""
+    cycles = fp["macs_per_cycle"] * cycles_per_mac + fp["activations_per_cycle"] * cycles_per_tanh
+    cycles += (obs_size if fp["normalisation_bytes"] else 0) * cycles_per_norm
+    return cycles / (mhz * 1e3)
+
+
+__all__ = ["BASENAME", "CFLAGS", "bench_step", "build_shared", "c_sources", "compiler", "footprint",
+           "mcu_estimate_ms", "write_c"]

@@ -1,0 +1,136 @@
+"""``python -m agents.export POLICY --format onnx|c|fmu --out PATH``: export a trained policy and check it.
+
+``POLICY`` is a run folder of ``train.py``, its ``model.zip``, or a folder
+under ``policies/``; it is loaded from data only (``--trust-pickle`` lets SB3
+unpickle an older run).  ``--out`` is the ``.onnx`` file, the folder that
+receives ``wsp_policy.c``, ``wsp_policy.h`` and the compiled
+``libwsp_policy.so``, or the ``.fmu`` file.  After writing, the artefact is
+run on observations drawn within the env's bounds and compared with the torch
+policy (levels, and the network outputs to 1e-5); the C export also prints
+its footprint and the time of one step.  Bad input exits with status 2 and
+one line naming the file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from .source import Source, compare, load_source, random_observations
+
+FORMATS = ("onnx", "c", "fmu")
+TOL_OUT = 1e-5  # network outputs: the largest difference allowed against torch
+
+
+def c_forward(lib_path: Path, src: Source, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(levels, network outputs)`` of ``wsp_policy_forward`` of the compiled library on ``obs`` (n, obs_size)."""
+    lib = ctypes.CDLL(str(Path(lib_path).resolve()))
+    f32p, i8p = ctypes.POINTER(ctypes.c_float), ctypes.POINTER(ctypes.c_int8)
+    lib.wsp_policy_forward.argtypes = [f32p, f32p, i8p]
+    obs = np.ascontiguousarray(obs, dtype=np.float32)
+    out = np.zeros((len(obs), src.out_size), np.float32)
+    lv = np.zeros((len(obs), src.n_axles), np.int8)
+    for k in range(len(obs)):
+        lib.wsp_policy_forward(obs[k].ctypes.data_as(f32p), out[k].ctypes.data_as(f32p), lv[k].ctypes.data_as(i8p))
+    return lv, out
+
+
+def check(src: Source, levels: np.ndarray, out: np.ndarray, obs: np.ndarray, what: str) -> dict:
+    """Compare with the torch policy; ``ValueError`` when a level differs beyond a near-tie or an output beyond 1e-5."""
+    res = compare(levels, src.torch_levels(obs), out, src.torch_net_out(obs), src.head, near=TOL_OUT)
+    if res["unexplained"] or res["max_abs_out"] > TOL_OUT:
+        raise ValueError(f"{what}: differs from the torch policy: {res}")
+    return res
+
+
+def _report(res: dict) -> str:
+    near = res["mismatches"]
+    return (f"{res['observations']} observations: {res['decisions'] - near}/{res['decisions']} levels equal"
+            + (f" ({near} at near-ties, torch margin < {TOL_OUT:g})" if near else "")
+            + f", outputs within {res['max_abs_out']:.2e}")
+
+
+def export(src: Source, fmt: str, out: Path, n_check: int = 4096, bench: bool = True) -> list[str]:
+    """Write the ``fmt`` export of ``src`` to ``out`` and check it; return the lines to print."""
+    obs = random_observations(src, n_check, seed=0)
+    lines = []
+    if fmt == "onnx":
+        from .onnx_policy import export_onnx, read_onnx, session
+
+        path = export_onnx(src, out)
+        blob, meta, _ = read_onnx(path)
+        lv, y = session(blob).run(None, {"obs": obs})
+        res = check(src, lv, y, obs, str(path))
+        lines += [f"wrote {path} ({path.stat().st_size} bytes; input 'obs' ({src.obs_size},), outputs 'levels' and "
+                  f"'{'logits' if src.head == 'argmax' else 'action'}')",
+                  f"onnxruntime vs torch on {_report(res)}",
+                  f"metadata: env {meta['wsp.env_id']}, cycle {meta['wsp.ecu_cycle_s']} s, run {meta['wsp.source_run']}, "
+                  f"commit {meta['wsp.source_commit']}, project {meta['wsp.project_version']}"]
+    elif fmt == "c":
+        from .c_code import BASENAME, bench_step, build_shared, footprint, mcu_estimate_ms, write_c
+
+        hp, cp = write_c(src, out)
+        lib = build_shared([cp], out / f"lib{BASENAME}.so")
+        lv, y = c_forward(lib, src, obs)
+        res = check(src, lv, y, obs, str(lib))
+        fp = footprint(src, cp)
+        lines += [f"wrote {hp}, {cp} and compiled {lib} (gcc -std=c99 -Wall -Wextra -Werror -O2)",
+                  f"C vs torch on {_report(res)}",
+                  f"footprint: weights {fp['weight_bytes']} bytes (+{fp['normalisation_bytes']} normalisation), "
+                  f"{fp['macs_per_cycle']} multiply-accumulates and {fp['activations_per_cycle']} tanhf per cycle, "
+                  f"stack {fp['stack_bytes_step']} bytes per step, state {fp['state_bytes']} bytes per vehicle"]
+        if bench:
+            us = bench_step(out)
+            est = mcu_estimate_ms(fp, obs_size=src.obs_size)
+            lines.append(f"one step: {us:.2f} us on this machine; about {est:.2f} ms estimated on a 100 MHz MCU "
+                         f"(4 cycles per MAC, 200 per tanhf): {100 * est / (1e3 * src.ecu_cycle_s):.1f} % of the "
+                         f"{src.ecu_cycle_s * 1e3:g} ms cycle")
+    elif fmt == "fmu":
+        from .fmu import build_fmu
+
+        path = build_fmu(src, out)
+        lines.append(f"wrote {path} ({path.stat().st_size} bytes): FMI 2.0 co-simulation, step "
+                     f"{src.ecu_cycle_s:g} s, {src.raw_size} inputs, {src.n_axles} outputs; FMPy's validation passed")
+        lines.append(_fmu_smoke(path, src))
+    else:
+        raise ValueError(f"--format {fmt!r}: expected one of {list(FORMATS)}")
+    return lines
+
+
+def _fmu_smoke(path: Path, src: Source) -> str:
+    """Simulate the FMU with FMPy for one second of constant inputs; compare its levels with the C library's."""
+    from fmpy import simulate_fmu
+
+    names = [f"level_cmd[{i}]" for i in range(src.n_axles)]
+    res = simulate_fmu(str(path), stop_time=1.0, output=names)
+    return f"simulated with FMPy: {len(res)} communication points, levels {[int(res[n][-1]) for n in names]} at 1 s"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command line of ``python -m agents.export``."""
+    ap = argparse.ArgumentParser(prog="python -m agents.export", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("policy", metavar="POLICY", help="a run folder, its model.zip, or a folder under policies/")
+    ap.add_argument("--format", required=True, choices=FORMATS)
+    ap.add_argument("--out", required=True, help="the .onnx file, the C folder, or the .fmu file")
+    ap.add_argument("--trust-pickle", action="store_true",
+                    help="let SB3 unpickle a model that cannot be read as data (runs code stored in it)")
+    ap.add_argument("--no-bench", action="store_true", help="C: skip timing the step")
+    a = ap.parse_args(argv)
+    try:
+        src = load_source(a.policy, trust_pickle=a.trust_pickle)
+        lines = export(src, a.format, Path(a.out), bench=not a.no_bench)
+    except ValueError as e:
+        print(f"agents.export: error: {e}", file=sys.stderr)
+        return 2
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,270 @@
+"""The policy to export: a trained model loaded from data, taken apart into what every artefact computes.
+
+:func:`load_source` resolves ``POLICY`` (a run folder, its ``model.zip``, or a
+folder under ``policies/``), loads it as :func:`agents.policy.load_policy`
+does (no unpickling unless ``trust_pickle``) and reads off:
+
+- the normalisation ``clip((obs - mean) / std, +-clip_obs)`` in float64 (``std = sqrt(var + epsilon)``), or none;
+- the dense layers of the actor (float32 ``W`` as torch stores it, ``(out, in)``, and ``b``), each with its activation;
+- the head: ``argmax`` (PPO: 7 logits per axle, level = index - 3) or
+  ``squash`` (SAC: ``u = tanh(mu)``, SB3's unscaling, then the continuous
+  wrapper's bins, level = ``rint(3 (u + 1))`` - 3).
+
+Only what SB3's ``MlpPolicy`` builds is accepted (``Linear`` with ``Tanh`` or
+``ReLU``, a flattening feature extractor); anything else raises ``ValueError``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..policy import SB3Policy, load_policy, model_path
+
+FORMAT = "wsp-policy/1"  # the metadata's format version
+ACTIVATIONS = ("tanh", "relu")
+
+
+@dataclass
+class Layer:
+    """``y = act(W x + b)``: ``weight`` float32 ``(out, in)``, ``bias`` float32 ``(out,)``, ``activation`` or None."""
+
+    weight: np.ndarray
+    bias: np.ndarray
+    activation: str | None = None
+
+    @property
+    def n_in(self) -> int:
+        """Inputs."""
+        return int(self.weight.shape[1])
+
+    @property
+    def n_out(self) -> int:
+        """Outputs."""
+        return int(self.weight.shape[0])
+
+
+@dataclass
+class Source:
+    """A loaded policy and the parts every export computes (see the module docstring)."""
+
+    ctrl: SB3Policy
+    record: dict
+    model_file: Path
+    layers: list[Layer]
+    head: str  # "argmax" (PPO) or "squash" (SAC)
+    mean: np.ndarray | None  # float64 (obs_size,), None without normalisation
+    std: np.ndarray | None
+    clip_obs: float | None
+    v_scale: float  # [m/s] V_s of the preset
+    ecu_cycle_s: float  # [s]
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def n_axles(self) -> int:
+        """Axles of the vehicle."""
+        return int(self.record["n_axles"])
+
+    @property
+    def history(self) -> int:
+        """Blocks in the observation."""
+        return int(self.record["history"])
+
+    @property
+    def block_size(self) -> int:
+        """Values per block: ``6 n + 3``."""
+        return 6 * self.n_axles + 3
+
+    @property
+    def raw_size(self) -> int:
+        """Raw ECU signals per cycle: ``4 n + 3``."""
+        return 4 * self.n_axles + 3
+
+    @property
+    def obs_size(self) -> int:
+        """Values of the observation: ``history`` blocks."""
+        return self.history * self.block_size
+
+    @property
+    def out_size(self) -> int:
+        """Network outputs: 7 logits per axle (argmax) or one action per axle (squash)."""
+        return 7 * self.n_axles if self.head == "argmax" else self.n_axles
+
+    def macs(self) -> int:
+        """Multiply-accumulates of one forward pass."""
+        return sum(layer.n_in * layer.n_out for layer in self.layers)
+
+    def torch_net_out(self, obs: np.ndarray) -> np.ndarray:
+        """The torch policy's outputs on raw observations ``obs`` (n, obs_size): logits (PPO) or ``tanh(mu)`` (SAC).
+
+        Normalised as the controller normalises, then the SB3 modules
+        themselves: an independent path from the export's.
+        """
+        import torch
+
+        o = obs if self.ctrl.vecnormalize is None else self.ctrl.vecnormalize.normalize_obs(obs)
+        pol = self.ctrl.policy
+        with torch.no_grad():
+            x = torch.as_tensor(np.asarray(o, dtype=np.float32))
+            if self.head == "argmax":
+                feat = pol.extract_features(x, pol.pi_features_extractor)
+                y = pol.action_net(pol.mlp_extractor.forward_actor(feat))
+            else:
+                y = pol.actor(x, deterministic=True)
+        return y.numpy()
+
+    def torch_levels(self, obs: np.ndarray) -> np.ndarray:
+        """The levels ``(n, n_axles)`` the native controller's path gives (normalise, SB3 ``predict``, level mapping)."""
+        from ..policy import continuous_levels
+
+        o = obs if self.ctrl.vecnormalize is None else self.ctrl.vecnormalize.normalize_obs(obs)
+        action, _ = self.ctrl.model.predict(o, deterministic=True)
+        idx = continuous_levels(action) if self.head == "squash" else np.asarray(action, dtype=np.int64)
+        return idx.reshape(len(obs), self.n_axles) - 3
+
+
+def _layers(seq, where: str) -> list[Layer]:
+    """Dense layers of a torch ``Sequential`` of ``Linear``, ``Tanh`` and ``ReLU``."""
+    import torch.nn as nn
+
+    out: list[Layer] = []
+    for m in seq:
+        if isinstance(m, nn.Linear):
+            w = m.weight.detach().cpu().numpy().astype(np.float32)
+            b = (m.bias.detach().cpu().numpy() if m.bias is not None else np.zeros(w.shape[0])).astype(np.float32)
+            out.append(Layer(np.ascontiguousarray(w), np.ascontiguousarray(b)))
+        elif isinstance(m, (nn.Tanh, nn.ReLU)):
+            if not out or out[-1].activation is not None:
+                raise ValueError(f"{where}: an activation {type(m).__name__} that follows no linear layer")
+            out[-1].activation = "tanh" if isinstance(m, nn.Tanh) else "relu"
+        else:
+            raise ValueError(f"{where}: a layer {type(m).__name__}, which the export does not know "
+                             "(SB3's MlpPolicy: Linear with Tanh or ReLU)")
+    return out
+
+
+def _check_extractor(ext, where: str) -> None:
+    from stable_baselines3.common.torch_layers import FlattenExtractor
+
+    if type(ext) is not FlattenExtractor:
+        raise ValueError(f"{where}: feature extractor {type(ext).__name__}; the export takes SB3's FlattenExtractor")
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def load_source(policy: str | Path, trust_pickle: bool = False) -> Source:
+    """The :class:`Source` of ``policy`` (a run folder, its ``model.zip``, a folder under ``policies/``)."""
+    from envs.batch import EpisodeBatch
+
+    zp = model_path(policy)
+    ctrl = load_policy(zp, trust_pickle=trust_pickle)
+    rec = ctrl.record
+    pol = ctrl.policy
+    where = str(zp)
+    if rec["algo"] == "ppo":
+        _check_extractor(pol.pi_features_extractor, where)
+        layers = _layers(pol.mlp_extractor.policy_net, where) + _layers([pol.action_net], where)
+        head = "argmax"
+    else:
+        actor = pol.actor
+        _check_extractor(actor.features_extractor, where)
+        if getattr(actor, "use_sde", False):
+            raise ValueError(f"{where}: an actor with gSDE; the export takes use_sde=False")
+        layers = _layers(actor.latent_pi, where) + _layers([actor.mu], where)
+        head = "squash"
+    n = int(rec["n_axles"])
+    core = EpisodeBatch(1, preset=rec["preset"], obs_mode="ecu", history=int(rec["history"]))
+    d = int(core.obs.shape[1])
+    if layers[0].n_in != d or layers[-1].n_out != (7 * n if head == "argmax" else n):
+        raise ValueError(f"{where}: the network maps {layers[0].n_in} inputs to {layers[-1].n_out} outputs; "
+                         f"the env of its env.json has {d} inputs and {n} axles")
+    if layers[-1].activation is not None:
+        raise ValueError(f"{where}: the output layer has an activation {layers[-1].activation}")
+    for k, layer in enumerate(layers):
+        if not (np.all(np.isfinite(layer.weight)) and np.all(np.isfinite(layer.bias))):
+            raise ValueError(f"{where}: layer {k} holds weights that are not finite")
+    vn = ctrl.vecnormalize
+    mean = std = clip = None
+    if vn is not None:
+        mean = np.asarray(vn.mean, dtype=np.float64)
+        std = np.sqrt(np.asarray(vn.var, dtype=np.float64) + float(vn.epsilon))  # what normalize_obs divides by
+        clip = float(vn.clip_obs)
+    from ..policy import git_commit
+
+    run_dir = zp.parent
+    meta = {"source_run": run_dir.name, "source_model": str(zp), "source_model_sha256": _sha256(zp),
+            "source_commit": str(rec.get("commit", "unknown")), "export_commit": git_commit()}
+    return Source(ctrl=ctrl, record=rec, model_file=zp, layers=layers, head=head, mean=mean, std=std,
+                  clip_obs=clip, v_scale=float(core.v_scale), ecu_cycle_s=float(core.T_c), meta=meta)
+
+
+def random_observations(src: Source, n: int, seed: int = 0) -> np.ndarray:
+    """``n`` observations (float32) drawn uniformly within the env's bounds; levels and phases on their grid."""
+    from envs.observation import bounds
+
+    lo, hi = bounds(src.n_axles, src.history, False)
+    rng = np.random.default_rng(seed)
+    obs = rng.uniform(lo, hi, size=(n, lo.size)).astype(np.float32)
+    B, na = src.block_size, src.n_axles
+    for j in range(src.history):
+        obs[:, j * B + 4 * na: j * B + 5 * na] = rng.integers(-3, 4, size=(n, na)) / 3.0
+        obs[:, j * B + 5 * na: j * B + 6 * na] = rng.integers(0, 3, size=(n, na)) / 2.0
+    return obs
+
+
+def margins(net_out: np.ndarray, head: str) -> np.ndarray:
+    """How far each axle's decision is from flipping ``(n, n_axles)``, in the network's output units.
+
+    ``argmax``: the best logit minus the second best; ``squash``: the distance
+    of ``u`` to the nearest edge of its level's bin (edges at ``-1 + (k + 1/2) / 3``).
+    Rounding differences between implementations (float32 sums in another
+    order: about 1e-7 of the values) can flip a level only where this is
+    about as small.
+    """
+    y = np.asarray(net_out, dtype=np.float64)
+    if head == "argmax":
+        z = np.sort(y.reshape(len(y), -1, 7), axis=2)
+        return z[:, :, -1] - z[:, :, -2]
+    e = (y + 1.0) * 3.0
+    edge = np.abs(e - (np.floor(e) + 0.5)) / 3.0
+    return np.where((e <= 0.5) | (e >= 5.5), np.maximum(edge, np.abs(np.clip(e, 0.5, 5.5) - e) / 3.0), edge)
+
+
+def compare(levels: np.ndarray, ref_levels: np.ndarray, net_out: np.ndarray, ref_out: np.ndarray, head: str,
+            near: float = 1e-5) -> dict:
+    """Parity figures of an implementation against the torch policy on the same observations.
+
+    ``mismatches``: levels that differ; ``unexplained``: those whose torch
+    decision margin (:func:`margins`) exceeds ``near`` (a real difference, not
+    a near-tie); ``max_abs_out``: the largest difference of the network outputs.
+    """
+    lv, ref = np.asarray(levels, dtype=np.int64), np.asarray(ref_levels, dtype=np.int64)
+    m = margins(ref_out, head)
+    bad = lv != ref
+    return {"observations": int(len(ref)), "decisions": int(ref.size), "mismatches": int(bad.sum()),
+            "unexplained": int((bad & (m > near)).sum()),
+            "max_abs_out": float(np.max(np.abs(np.asarray(net_out, np.float64) - np.asarray(ref_out, np.float64)))),
+            "min_margin": float(m.min())}
+
+
+def project_version() -> str:
+    """This package's version (``wsp-gym``)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("wsp-gym")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+__all__ = ["ACTIVATIONS", "FORMAT", "Layer", "Source", "compare", "load_source", "margins", "project_version",
+           "random_observations"]
