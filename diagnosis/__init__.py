@@ -1,4 +1,4 @@
-"""The sim-to-real gap diagnosis (data.md §2): where the gap lies, which unmodelled effect causes it.
+"""The sim-to-real gap diagnosis (docs/diagnosis.md): where the gap lies, which unmodelled effect causes it.
 
 Modules:
 

@@ -10,7 +10,7 @@ physical range where it has none; every other parameter keeps its default.
   unknown (shared by the campaign: it is the rail, not the run);
 - ``load_transfer``: the carbody's centre-of-gravity height ``h_gc``
   1.3-2.3 m and the carbody-bogie pivot height ``h_b`` 0.6-1.1 m, the two
-  heights that set the transfer (seed 004 eq. 1): between the bogies
+  heights that set the transfer (HIL-WSP rig eq. 1): between the bogies
   ``m_c a (h_gc - h_b) / i``, within a bogie ``(2 T h_b + m_b a (h_gb - h_b)) / p``,
   where the rail force term ``2 T h_b`` is ~10 times the bogie-mass term, so
   ``h_gb`` (default 0.6 m) is left alone: fitted, it could move the
@@ -21,7 +21,7 @@ physical range where it has none; every other parameter keeps its default.
   factor at 120 km/h stays 1, so a pure level change of the brake force is
   *not* reachable) and ``hot_per_MJ`` 0-0.03.  Two amplitudes, because the
   low-speed rise of a pad's friction and its high-speed fall are of
-  independent size (seed 003 fig. 13 shows the curve, not a law tying them);
+  independent size (Pugi 2013 fig. 13 shows the curve, not a law tying them);
   with one, the fit has to trade the high-speed part that decides a 160 km/h
   dry stop against the low-speed part that decides wet modulation, and the
   hot-pad term then compensates along a valley;

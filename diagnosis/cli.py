@@ -3,7 +3,7 @@
     python diagnose.py --runs DIR [--base-effects none|none,a,b] [--candidates LIST] --out DIR [--seed N]
     python diagnose.py --benchmark --out DIR [--bench-runs 8] [--scenarios a,b] [--jobs 1] [--seed N]
 
-Bad files are named and left out (data.md §1).  Runs of different presets
+Bad files are named and left out (docs/data.md §1).  Runs of different presets
 (vehicle name and ``vehicle_overrides``) are diagnosed per preset, each in
 ``OUT/<preset>/``; ``OUT/diagnosis.json`` then lists the presets and their
 verdicts.  A preset with fewer than :data:`MIN_RUNS` runs is refused (the
@@ -190,7 +190,7 @@ def _bench_md(path: Path, s: dict, cols) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line (module doc)."""
     ap = argparse.ArgumentParser(prog="python diagnose.py", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--runs", help="campaign folder (data.md §1)")
+    ap.add_argument("--runs", help="campaign folder (docs/data.md §1)")
     ap.add_argument("--base-effects", default="none",
                     help="the model the gap is measured from, in --effects' words: 'none' (default) is the base "
                          "model, 'none,a,b' exactly a and b, 'a,b' the nominal model plus a and b")
@@ -231,7 +231,7 @@ def nothing_diagnosed(runs_dir, res: dict) -> str:
     folder = Path(runs_dir)
     data = sorted(p.name for p in folder.iterdir() if p.is_file() and p.suffix in DATA_SUFFIXES)
     looked = (f"looked in {folder} for recorded runs, NAME.csv or NAME.parquet each with its NAME.json sidecar "
-              "(docs/recorded_runs.md)")
+              "(docs/data.md)")
     if not data:
         others = sorted(p.name for p in folder.iterdir())
         found = "the folder is empty" if not others else \

@@ -1,4 +1,4 @@
-"""The diagnosis of a campaign against a base model (data.md §2): where, which effect, how far it shrinks.
+"""The diagnosis of a campaign against a base model (docs/diagnosis.md): where, which effect, how far it shrinks.
 
 Steps (docs/diagnosis.md gives the reasons):
 
@@ -548,7 +548,7 @@ class Diagnosis:
 
     # ------------------------------------------------------------------ all
     def run(self) -> dict:
-        """Run the whole diagnosis; returns the result dict (data.md §2 keys and more)."""
+        """Run the whole diagnosis; returns the result dict (docs/data.md §4 keys and more)."""
         opt = self.opt
         t0 = time.perf_counter()
         self._base()
@@ -674,7 +674,7 @@ class Diagnosis:
         return {"status": "unexplained", "effect": None, "reason": reason, "where": desc}
 
     def result(self) -> dict:
-        """The ``diagnosis.json`` content (data.md §2 keys plus evidence details)."""
+        """The ``diagnosis.json`` content (docs/data.md §4 keys plus evidence details)."""
         ranking = []
         for e in self.ranked:
             f = self.fits[e]

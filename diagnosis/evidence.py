@@ -229,7 +229,7 @@ def _theory(veh, mode: str, v0_kmh: float, grad: float) -> float:
 def en_summary(real, sim) -> dict:
     """The EN 15595 validation metrics of ``sim`` against ``real`` (suite.md §4) that the diagnosis keeps.
 
-    The dry-rail check (seed 000 §5.1.1) is that of :func:`envs.validation.validate` with the
+    The dry-rail check (HIL-bench 2020 §5.1.1) is that of :func:`envs.validation.validate` with the
     theoretical distance of each test computed once.
     """
     m = validate(real, sim, dry=False)

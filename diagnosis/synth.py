@@ -39,9 +39,9 @@ from envs.rail import Contamination, condition
 from envs.recorded import RecordedRun, from_trace, meta_for, save_run
 from envs.simulate import controller_levels, run_plant
 
-NOISE_V_KMH = 0.2  # [km/h] radar speed noise (seed 003 table 3: +-1 km/h accuracy, mostly bias)
+NOISE_V_KMH = 0.2  # [km/h] radar speed noise (Pugi 2013 table 3: +-1 km/h accuracy, mostly bias)
 NOISE_W_KMH = 0.1  # [km/h] axle speed noise
-NOISE_P_KPA = 2.0  # [kPa] pressure transducer noise (seed 003 table 3: 0.5 % of 12 bar is the accuracy)
+NOISE_P_KPA = 2.0  # [kPa] pressure transducer noise (Pugi 2013 table 3: 0.5 % of 12 bar is the accuracy)
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ What a random draw covers (all bounds are fields of :class:`Ranges`):
 
 - rail family: ``dry`` (``mu_min = mu_max`` around 0.30), optionally with
   sudden patches of very low adhesion (the ``sudden`` test), or
-  ``contaminated`` with a base ``mu_min`` over 0.02-0.15 (seed 002 §5.3.1:
+  ``contaminated`` with a base ``mu_min`` over 0.02-0.15 (Barna §5.3.1:
   adhesion between 0.02 and 0.15) and ``mu_max`` over 0.15-0.30, optionally
   with patches of very low adhesion (the ``soap_patch`` test) and sudden
   changes to another level over a long stretch;
@@ -26,7 +26,7 @@ What a random draw covers (all bounds are fields of :class:`Ranges`):
   :data:`envs.effect_params.RANGES`;
 - the speed at brake onset up to ``V_max + 10 %`` (the suite's ``T04``/``T09``
   run at 176 km/h for a 160 km/h coach), the brake mode ``R``/``P``, the
-  gradient within ±50 ‰ (seed 002 §5.3.1), and now and then a drag test.
+  gradient within ±50 ‰ (Barna §5.3.1), and now and then a drag test.
 
 Every draw uses only the generator it is given (the env's ``np_random``), so a
 seed fixes the run bit for bit.
@@ -70,7 +70,7 @@ class Ranges:
     p_dry: float = 0.25  # [-] share of dry-rail episodes (WSP must stay silent)
     dry_mu: tuple[float, float] = (0.25, 0.35)  # [-] mu_min = mu_max of a dry rail (suite: 0.30)
     p_dry_patch: float = 0.4  # [-] a dry episode gets sudden very-low patches (suite `sudden`)
-    mu_min: tuple[float, float] = (0.02, 0.15)  # [-] base mu_min of a contaminated rail (seed 002 §5.3.1)
+    mu_min: tuple[float, float] = (0.02, 0.15)  # [-] base mu_min of a contaminated rail (Barna §5.3.1)
     mu_max: tuple[float, float] = (0.15, 0.30)  # [-] clean-rail friction of a contaminated rail
     mu_gap: float = 0.05  # [-] mu_max is at least mu_min + mu_gap
     # --- patches of very low adhesion (soap, oil, leaves) -------------------------
@@ -95,7 +95,7 @@ class Ranges:
     v0_max_rel: float = 1.1  # [-] highest v0 of a stop as a fraction of V_max (suite: 176 km/h = 1.1 * 160)
     p_mode_P: float = 0.25  # [-] share of brake mode P (else R)
     p_flat: float = 0.4  # [-] share of level track (else the gradient range)
-    gradient_permille: tuple[float, float] = (-50.0, 50.0)  # [per mille] + uphill (seed 002 §5.3.1)
+    gradient_permille: tuple[float, float] = (-50.0, 50.0)  # [per mille] + uphill (Barna §5.3.1)
     p_drag: float = 0.05  # [-] share of drag tests (hauled at constant v0, suite T12)
     drag_v0_rel: tuple[float, float] = (0.3, 0.8)  # [-] drag speed as a fraction of V_max (T12: 100 km/h)
     drag_s: tuple[float, float] = (10.0, 25.0)  # [s] drag duration (T12: 20 s)

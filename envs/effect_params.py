@@ -25,7 +25,7 @@ from .params import RecoveryParams
 
 @dataclass(frozen=True)
 class LoadTransferParams:
-    """Quasi-static vertical load transfer, seed 004 eq. 1 (two bogies of two axles).
+    """Quasi-static vertical load transfer, HIL-WSP rig eq. 1 (two bogies of two axles).
 
     Bogie and axle distances come from the vehicle's axle offsets.  Masses and
     heights are ours, typical of a UIC coach (the masses add up to ``m``
@@ -42,28 +42,28 @@ class LoadTransferParams:
 
 @dataclass(frozen=True)
 class PadFrictionParams:
-    """Pad friction ``mu_p(v, N)`` from a table, times a hot-pad factor (seed 003 fig. 13, seed 004 §3.2).
+    """Pad friction ``mu_p(v, N)`` from a table, times a hot-pad factor (Pugi 2013 fig. 13, HIL-WSP rig §3.2).
 
     The table is ``mu_p * speed_factor[a] * force_factor[b]`` on uniform grids
     of vehicle speed (``0 .. dv_kmh * (len - 1)``) and clamping force
     (``0 .. dN * (len - 1)``), interpolated bilinearly and held outside.  The
-    shape follows seed 003 fig. 13: friction falls with speed (about 25 % from
+    shape follows Pugi 2013 fig. 13: friction falls with speed (about 25 % from
     standstill to 120 km/h) and is higher at lower clamping force.  Hot pads:
     ``mu_p *= max(hot_floor, 1 - hot_per_MJ * E_pad)`` with ``E_pad`` the work
     dissipated in that axle's pads since onset [MJ].
     """
 
     dv_kmh: float = 40.0  # [km/h] speed grid step (8 points: 0..280 km/h)
-    speed_factor: tuple[float, ...] = (1.25, 1.12, 1.04, 1.00, 0.97, 0.95, 0.94, 0.94)  # [-] seed 003 fig. 13 shape
+    speed_factor: tuple[float, ...] = (1.25, 1.12, 1.04, 1.00, 0.97, 0.95, 0.94, 0.94)  # [-] Pugi 2013 fig. 13 shape
     dN: float = 20_000.0  # [N] clamping-force grid step (4 points: 0..60 kN)
-    force_factor: tuple[float, ...] = (1.08, 1.03, 1.00, 0.97)  # [-] seed 003 fig. 13: VOM above CE
+    force_factor: tuple[float, ...] = (1.08, 1.03, 1.00, 0.97)  # [-] Pugi 2013 fig. 13: VOM above CE
     hot_per_MJ: float = 0.01  # [1/MJ] loss of friction per MJ dissipated in the pads, ours
     hot_floor: float = 0.6  # [-] the hot-pad factor never falls below this, ours
 
 
 @dataclass(frozen=True)
 class PneumaticLagParams:
-    """Valve dead time, choked-flow fill and vent, relay-valve lag (seeds 001, 004 §3.4).
+    """Valve dead time, choked-flow fill and vent, relay-valve lag (WSP Simulink model; HIL-WSP rig §3.4).
 
     Flow through the fill and vent orifices follows the ISO 6358 law: mass
     flow ``~ P_up * psi(P_down / P_up)`` with ``psi = 1`` below the critical
@@ -74,14 +74,14 @@ class PneumaticLagParams:
     first-order lag.
     """
 
-    dead_time_s: float = 0.020  # [s] solenoid valve dead time on a state change, seed 001 §2.4 (ours: 20 ms)
+    dead_time_s: float = 0.020  # [s] solenoid valve dead time on a state change, WSP Simulink model §2.4 (ours: 20 ms)
     b_crit: float = 0.45  # [-] critical pressure ratio of the orifices (0.528 ideal nozzle), ours
     relay_tau_s: float = 0.15  # [s] relay-valve lag on p_in, ours
 
 
 @dataclass(frozen=True)
 class SensorParams:
-    """Tooth-wheel speed sensor (seed 001 §2.4.1).
+    """Tooth-wheel speed sensor (WSP Simulink model §2.4.1).
 
     ``teeth`` per revolution; each sample is the speed from the edges seen in
     the window (with ``edge_timing``: (edges - 1) tooth pitches over the time
@@ -102,7 +102,7 @@ class WheelDiameterParams:
 
     The wheels roll on these; speeds the ECU and a recording see are computed
     with the nominal radius.  Default: one bogie half worn (920 mm new, 850 mm
-    worn limit, seed 003 table 1).
+    worn limit, Pugi 2013 table 1).
     """
 
     diameters_mm: tuple[float, ...] = (920.0, 920.0, 885.0, 885.0)  # [mm]
@@ -110,13 +110,13 @@ class WheelDiameterParams:
 
 @dataclass(frozen=True)
 class TrainCouplingParams:
-    """The vehicle coupled to a lumped rest of train (seed 000 eq. 7, seed 003 §5.1).
+    """The vehicle coupled to a lumped rest of train (HIL-bench 2020 eq. 7, Pugi 2013 §5.1).
 
     A spring-damper coupler between the vehicle and a mass ``rest_mass`` that
     brakes with ``min(rest_decel * p_in / p_max, adhesion_use * g * mean mu)``
     (same brake-demand build-up; its own WSP keeps it within the adhesion);
     its mode is ``sqrt(k / m_eff) / (2 pi)`` with ``m_eff = m M / (m + M)``:
-    1.5 Hz by default (seed 003 §5.1 observed 1-2 Hz).
+    1.5 Hz by default (Pugi 2013 §5.1 observed 1-2 Hz).
     """
 
     rest_mass: float = 400_000.0  # [kg] rest of train (8 coaches), ours
@@ -124,7 +124,7 @@ class TrainCouplingParams:
     c: float = 2_550.0  # [N s/m] coupler damping: 10 % of critical, ours
     rest_decel: float = 1.2  # [m/s^2] braking deceleration of the rest at full demand, ours
     adhesion_use: float = 0.8  # [-] the rest brakes at most with this share of g * the mean mu this vehicle
-    #                            sees (seed 004 §3.1: limited by a weighted mean adhesion), ours
+    #                            sees (HIL-WSP rig §3.1: limited by a weighted mean adhesion), ours
 
 
 #: effect name -> its parameter class (the effects of model.md §9 that have parameters)

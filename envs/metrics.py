@@ -1,4 +1,4 @@
-"""Metrics of one braking run computed from its time series (suite.md §3, seed 000 eqs. 11-12).
+"""Metrics of one braking run computed from its time series (suite.md §3, HIL-bench 2020 eqs. 11-12).
 
 Pure numpy on plain arrays, so the same functions serve a recorded run, a
 simulated trace and the suite.  Conventions, in every function:
@@ -35,8 +35,8 @@ from .params import KMH
 #: Slide bands of AS(n) [%]: lower edges; band ``b`` is ``[edge_b, edge_{b+1})``, the last is ``>= 40``.
 AS_EDGES_PCT: tuple[float, ...] = (0.0, 5.0, 10.0, 20.0, 30.0, 40.0)
 AS_LABELS: tuple[str, ...] = ("0-5", "5-10", "10-20", "20-30", "30-40", ">=40")
-AS_END_SPEED = 15.0 * KMH  # [m/s] AS(n) window ends at 15 km/h, seed 000 eq. 12
-GM_END_SPEED = 60.0 * KMH  # [m/s] GM window ends at 60 km/h, seed 004 eq. 6
+AS_END_SPEED = 15.0 * KMH  # [m/s] AS(n) window ends at 15 km/h, HIL-bench 2020 eq. 12
+GM_END_SPEED = 60.0 * KMH  # [m/s] GM window ends at 60 km/h, HIL-WSP rig eq. 6
 GM_SLIDE_PCT = 10.0  # [%] GM counts the time above this slide
 LOCK_SPEED = 2.0 * KMH  # [m/s] an axle is locked below this circumferential speed, suite.md §3
 LOCK_SPLIT_SPEED = 30.0 * KMH  # [m/s] lock events are split at this vehicle speed
@@ -62,7 +62,7 @@ def _check(t: np.ndarray, v: np.ndarray, v_axles: np.ndarray | None = None):
 
 
 def slide_pct(v: np.ndarray, v_axles: np.ndarray) -> np.ndarray:
-    """Relative slide ``s_i = |v - v_i| / v * 100`` [%] per sample and axle (seed 000 eq. 11).
+    """Relative slide ``s_i = |v - v_i| / v * 100`` [%] per sample and axle (HIL-bench 2020 eq. 11).
 
     ``v`` [m/s] shape ``(n,)``, ``v_axles`` [m/s] shape ``(n, n_axles)``; the
     denominator is floored at :data:`SLIDE_V_FLOOR` so a standstill stays finite.
@@ -103,7 +103,7 @@ def hold_weights(t: np.ndarray, t_start: float, t_end: float) -> np.ndarray:
 
 
 def as_bands(t: np.ndarray, v: np.ndarray, v_axles: np.ndarray, v_end: float = AS_END_SPEED) -> np.ndarray:
-    """AS(n) [%] per axle and slide band, shape ``(n_axles, 6)`` (seed 000 eq. 12, suite.md §3).
+    """AS(n) [%] per axle and slide band, shape ``(n_axles, 6)`` (HIL-bench 2020 eq. 12, suite.md §3).
 
     The share of the time from brake onset (``t = 0``, or the first sample if
     later) until the vehicle speed reaches ``v_end`` [m/s] (default 15 km/h)
@@ -133,7 +133,7 @@ class GM(NamedTuple):
 
 def gm(t: np.ndarray, v: np.ndarray, v_axles: np.ndarray, v_end: float = GM_END_SPEED,
        slide_limit_pct: float = GM_SLIDE_PCT) -> GM:
-    """GM [%] (seed 004 eq. 6): share of the time from onset down to ``v_end`` [m/s] with slide > 10 %.
+    """GM [%] (HIL-WSP rig eq. 6): share of the time from onset down to ``v_end`` [m/s] with slide > 10 %.
 
     Per axle and the mean over axles; the window and weighting as in :func:`as_bands`.
     """

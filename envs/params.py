@@ -41,7 +41,7 @@ class TimeParams:
 
 @dataclass(frozen=True)
 class AdhesionParams:
-    """Polach (2005) creep-force law as quoted by seed 000 eq. 8 (model.md §6)."""
+    """Polach (2005) creep-force law as quoted by HIL-bench 2020 eq. 8 (model.md §6)."""
 
     G: float = 8.4e10  # [Pa] shear modulus
     a: float = 6e-3  # [m] contact half-axis
@@ -58,11 +58,11 @@ class AdhesionParams:
 
 @dataclass(frozen=True)
 class RecoveryParams:
-    """Energetic adhesion recovery (model.md §7, seed 004 eqs. 2-5)."""
+    """Energetic adhesion recovery (model.md §7, HIL-WSP rig eqs. 2-5)."""
 
-    t_rest: float = 3.0  # [s] restoration / conditioning time constant, seed 004 eq. 4
-    E_min: float = 1_000.0  # [J/m] energy below which the rail is not cleaned, seed 004 eq. 5
-    E_lim: float = 7_500.0  # [J/m] energy above which the rail is clean, seed 004 eq. 5
+    t_rest: float = 3.0  # [s] restoration / conditioning time constant, HIL-WSP rig eq. 4
+    E_min: float = 1_000.0  # [J/m] energy below which the rail is not cleaned, HIL-WSP rig eq. 5
+    E_lim: float = 7_500.0  # [J/m] energy above which the rail is clean, HIL-WSP rig eq. 5
     dx_c: float = 0.5  # [m] rail cell length
 
 
@@ -84,20 +84,20 @@ class VehicleParams:
     name: str = "coach"
     m: float = 48_000.0  # [kg] vehicle mass incl. wheelsets, model.md §12
     axle_offsets: tuple[float, ...] = (0.0, 2.5, 19.0, 21.5)  # [m] behind axle 1, model.md §2
-    r: float = 0.46  # [m] wheel radius (920 mm wheels), seed 003 table 1
-    J: float = 127.0  # [kg m^2] axle inertia (0.6 t rotating mass * r^2), seed 003 table 2
+    r: float = 0.46  # [m] wheel radius (920 mm wheels), Pugi 2013 table 1
+    J: float = 127.0  # [kg m^2] axle inertia (0.6 t rotating mass * r^2), Pugi 2013 table 2
     n_d: float = 2.0  # [-] discs per axle, model.md §12
-    r_b: float = 0.243  # [m] brake radius, seed 003 table 1 trailer bogie
-    A_k: float = 506.7e-4  # [m^2] piston area, seed 003 table 1
-    F_f: float = 1300.0  # [N] piston return-spring force, seed 003 table 1
-    eta: float = 0.95  # [-] caliper efficiency eta_s * eta_r, seed 002 eqs. 5-6
-    i_p: float = 2.69  # [-] caliper ratio, seed 003 table 1 trailer bogie
-    mu_p: float = 0.35  # [-] pad friction (nominal constant), seed 002 eq. 7
-    p_max_R: float = 385e3  # [Pa] cylinder pressure in brake mode R, seed 002 §5.3
+    r_b: float = 0.243  # [m] brake radius, Pugi 2013 table 1 trailer bogie
+    A_k: float = 506.7e-4  # [m^2] piston area, Pugi 2013 table 1
+    F_f: float = 1300.0  # [N] piston return-spring force, Pugi 2013 table 1
+    eta: float = 0.95  # [-] caliper efficiency eta_s * eta_r, Barna eqs. 5-6
+    i_p: float = 2.69  # [-] caliper ratio, Pugi 2013 table 1 trailer bogie
+    mu_p: float = 0.35  # [-] pad friction (nominal constant), Barna eq. 7
+    p_max_R: float = 385e3  # [Pa] cylinder pressure in brake mode R, Barna §5.3
     p_max_P: float = 280e3  # [Pa] cylinder pressure in brake mode P, model.md §12
-    tau_in: float = 1.0 / 0.75  # [s] brake-demand build-up, seed 002 eq. 1
-    T_F: float = 0.40  # [s] dump-valve fill time constant, seed 002 §5.2.2.1
-    T_V: float = 0.30  # [s] dump-valve vent time constant, seed 002 §5.2.2.1
+    tau_in: float = 1.0 / 0.75  # [s] brake-demand build-up, Barna eq. 1
+    T_F: float = 0.40  # [s] dump-valve fill time constant, Barna §5.2.2.1
+    T_V: float = 0.30  # [s] dump-valve vent time constant, Barna §5.2.2.1
     V_c: float = 4.0  # [L] cylinder-and-pipe volume per axle circuit, model.md §11
     c0: float = 700.0  # [N] running resistance, model.md §8
     c1: float = 8.0  # [N s/m]
@@ -179,7 +179,7 @@ class ModelConfig:
         return replace(self, recovery=rec, effect_params={**self.effect_params, **rest})
 
 
-# ``emu_trailer``: the EMU V250 trailer coach T2 of seed 003.  Tables 1-2: 920 mm
+# ``emu_trailer``: the EMU V250 trailer coach T2 of Pugi 2013.  Tables 1-2: 920 mm
 # wheels, 3 discs/axle at r_b 243 mm, mu_p 0.42, caliper ratio 2.69, CN load
 # 15.3/15.4 t per axle of bogies 3-4, 0.6 t rotating mass per axle.  Seed 003
 # gives no cylinder pressure (a load-sensing relay valve sets it); ours: 270 kPa

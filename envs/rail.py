@@ -33,7 +33,7 @@ class Contamination:
     """A contamination profile: ``mu_min(x)`` and ``mu_max`` (model.md §7)."""
 
     mu_min: float = 0.30  # [-] default contaminated-rail friction
-    mu_max: float = 0.30  # [-] clean-rail friction, seed 004 eq. 5
+    mu_max: float = 0.30  # [-] clean-rail friction, HIL-WSP rig eq. 5
     segments: tuple[tuple[float, float, float], ...] = ()  # (start_m, end_m, mu_min) [m, m, -]
     noise_std: float = 0.0  # [-] relative std of the smooth noise on mu_min
     noise_corr_m: float = 10.0  # [m] correlation length of the noise

@@ -1,4 +1,4 @@
-"""Recorded braking runs: read, check and write (data.md §1).
+"""Recorded braking runs: read, check and write (docs/data.md §1).
 
 A recorded run is ``NAME.csv`` (or ``NAME.parquet``, same columns) plus the
 JSON sidecar ``NAME.json`` in the same folder.  Columns, in the file's units:
@@ -8,7 +8,7 @@ JSON sidecar ``NAME.json`` in the same folder.  Columns, in the file's units:
 
 :class:`RecordedRun` holds everything in SI (``v_ms``, ``v_axles_ms``,
 ``p_pa``, ...); the file units appear only in this module.  The sidecar is
-kept as :class:`RunMeta`: the keys of data.md §1 as fields, any other key in
+kept as :class:`RunMeta`: the keys of docs/data.md §1 as fields, any other key in
 :attr:`RunMeta.extra` (kept, never used).  One key of our own is read when
 present: ``drag_s`` [s], the duration of a drag test (default: the recorded
 duration).
@@ -54,7 +54,7 @@ from .plant import RunSpec
 from .rail import CONDITIONS
 from .textfile import TextFileError, read_text
 
-MIN_RATE_HZ = 10.0  # [Hz] data.md §1
+MIN_RATE_HZ = 10.0  # [Hz] docs/data.md §1
 MAX_GAP_S = 1.0 / MIN_RATE_HZ  # [s] longest allowed sample interval
 GAP_TOL_S = 1e-6  # [s] round-off allowed on that interval
 KPA = 1e3  # [Pa per kPa]
@@ -90,7 +90,7 @@ class RecordedRunError(ValueError):
 
 @dataclass(frozen=True)
 class RunMeta:
-    """The JSON sidecar of a recorded run (data.md §1); unknown keys in ``extra``."""
+    """The JSON sidecar of a recorded run (docs/data.md §1); unknown keys in ``extra``."""
 
     vehicle: str = "coach"  # preset name
     vehicle_overrides: dict = field(default_factory=dict)

@@ -30,7 +30,7 @@ while its slide speed ``v - omega r`` exceeds
     dv_lim(v) = clip(s_lim * v, dv_floor, dv_cap),  s_lim = 0.25, dv_floor = 10 km/h, dv_cap = 30 km/h
 
 ``dv_cap`` is the 30 km/h wheel/vehicle speed difference above which treads
-are damaged (seed 002 §2); ``s_lim`` makes the limit relative below 120 km/h;
+are damaged (Barna §2); ``s_lim`` makes the limit relative below 120 km/h;
 the floor keeps the last metres of a stop, where slide is noisy and its energy
 small, from dominating (the suite allows locks below 30 km/h).  The cost grows
 from zero at the limit, so a controller whose slide only touches the limit
@@ -90,7 +90,7 @@ class RewardConfig:
     weights: dict = field(default_factory=lambda: dict(DEFAULT_WEIGHTS))
     s_lim: float = 0.25  # [-] relative slide limit
     dv_floor_kmh: float = 10.0  # [km/h] lowest slide-speed limit
-    dv_cap_kmh: float = 30.0  # [km/h] highest slide-speed limit (seed 002 §2)
+    dv_cap_kmh: float = 30.0  # [km/h] highest slide-speed limit (Barna §2)
 
     @classmethod
     def from_weights(cls, weights: dict | None = None, **limits) -> "RewardConfig":

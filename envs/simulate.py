@@ -3,7 +3,7 @@
 ``python -m envs.simulate --preset coach --v0 120 --mode R --condition dry --json``
 runs one braking (no WSP unless ``--controller`` names another) and prints its
 metrics and the model it used; ``--record RUN.csv`` also writes it as a
-recorded run (docs/recorded_runs.md) that ``python -m envs.replay`` validates.
+recorded run (docs/data.md) that ``python -m envs.replay`` validates.
 
 >>> from envs.plant import RunSpec
 >>> tr = simulate(RunSpec(v0_kmh=50, condition="dry"))[0]

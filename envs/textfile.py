@@ -12,10 +12,11 @@ exit with status 2.
 >>> read_text(p)
 't,v\\n'
 >>> _ = p.write_bytes("t,v\\n0,12\\xb0".encode("latin-1"))
->>> read_text(p)
-Traceback (most recent call last):
-...
-envs.textfile.TextFileError: ...x.csv: not UTF-8 text (byte 0xb0 at byte 8): save it as UTF-8 (a binary file or Latin-1 text is refused)
+>>> try:
+...     read_text(p)
+... except TextFileError as e:
+...     print(e.fault)
+not UTF-8 text (byte 0xb0 at byte 8): save it as UTF-8 (a binary file or Latin-1 text is refused)
 """
 
 from __future__ import annotations

@@ -1,23 +1,23 @@
-"""EN 15595 simulator validation: a simulated run against a recorded one (suite.md §4, seed 000 §5.1).
+"""EN 15595 simulator validation: a simulated run against a recorded one (suite.md §4, HIL-bench 2020 §5.1).
 
 :func:`validate` compares two :class:`envs.recorded.RecordedRun` (the
 simulation is turned into one with :func:`envs.recorded.from_trace`, so both
 sides go through the very same metric code) and returns a JSON-ready dict.
 The criteria, each computed by a small function here:
 
-- stopping distance, seed 000 eq. 9: ``|s_real - s_sim| / s_real * 100 < 5``.
+- stopping distance, HIL-bench 2020 eq. 9: ``|s_real - s_sim| / s_real * 100 < 5``.
   ``s`` is :func:`envs.metrics.stopping_distance` (the position at the first
   sample below 0.5 km/h, model.md §8's end of a stop test);
-- speed profile, seed 000 eq. 10: ``|v_real - v_sim| < 3 km/h`` at every
+- speed profile, HIL-bench 2020 eq. 10: ``|v_real - v_sim| < 3 km/h`` at every
   recorded sample from brake onset (``t >= 0``) until the recorded speed first
   reaches 15 km/h; the simulated speed is interpolated linearly onto the
   recorded times (held at its last value past its end);
-- amount of sliding, seed 000 eqs. 12-14: per axle ``n`` and band,
+- amount of sliding, HIL-bench 2020 eqs. 12-14: per axle ``n`` and band,
   ``|AS_real - AS_sim| / AS_real * 100``, averaged over axles, ``< 20`` in each
   band.  An axle with ``AS_real = 0`` in a band is reported (``None``), never
   divided, and the band's mean is over the other axles; a band where no axle
   of the recording has any time is ``None`` (suite.md §4).
-  **Guard (our choice; neither seed 000 nor the EN 15595 text quoted there
+  **Guard (our choice; neither HIL-bench 2020 nor the EN 15595 text quoted there
   sets a floor):** small bands are noise.  Seed 000 tables 3-5 show it
   already: axles with 0.5-1 % of the braking in a band get 40-52 % errors
   on a bench that matches elsewhere, and the band means pass (18.7 %, 19.0 %)
@@ -28,8 +28,8 @@ The criteria, each computed by a small function here:
   axle with ``AS_real > 0`` is still reported in ``as_error_pct`` and
   ``as_error_axle_pct``.  ``as_error_checked_pct`` is the per-band mean over
   the axles at or above the floor (``None`` where none is), and only it
-  decides ``as_ok``.  ``as_floor_pct=0`` restores the plain seed 000 rule;
-- dry rail, seed 000 §5.1.1 (only when the recording's condition is ``dry``
+  decides ``as_ok``.  ``as_floor_pct=0`` restores the plain HIL-bench 2020 rule;
+- dry rail, HIL-bench 2020 §5.1.1 (only when the recording's condition is ``dry``
   and it is a stop test): the simulated distance within 5 % of the
   theoretical one.  **Our choice of the theory:** the target deceleration is
   the full-application brake force at ``p_max`` of the brake mode, with no
@@ -53,15 +53,15 @@ import numpy as np
 from .metrics import AS_END_SPEED, AS_LABELS, as_bands, crossing_time, stopping_distance
 from .params import G_ACC, KMH, VehicleParams
 
-DISTANCE_LIMIT_PCT = 5.0  # [%] seed 000 eq. 9
-SPEED_LIMIT_KMH = 3.0  # [km/h] seed 000 eq. 10
-AS_LIMIT_PCT = 20.0  # [%] seed 000 eq. 14
-DRY_LIMIT_PCT = 5.0  # [%] seed 000 §5.1.1
+DISTANCE_LIMIT_PCT = 5.0  # [%] HIL-bench 2020 eq. 9
+SPEED_LIMIT_KMH = 3.0  # [km/h] HIL-bench 2020 eq. 10
+AS_LIMIT_PCT = 20.0  # [%] HIL-bench 2020 eq. 14
+DRY_LIMIT_PCT = 5.0  # [%] HIL-bench 2020 §5.1.1
 AS_FLOOR_PCT = 0.5  # [% of the AS window] our guard: smaller AS_real shares are reported, not checked
 
 
 def distance_error_pct(s_real: float, s_sim: float) -> float:
-    """``|s_real - s_sim| / s_real * 100`` [%] (seed 000 eq. 9); distances [m]."""
+    """``|s_real - s_sim| / s_real * 100`` [%] (HIL-bench 2020 eq. 9); distances [m]."""
     return abs(s_real - s_sim) / s_real * 100.0 if s_real > 0 else float("inf")
 
 
@@ -79,7 +79,7 @@ def speed_errors_kmh(t_real: np.ndarray, v_real: np.ndarray, t_sim: np.ndarray, 
 
 
 def as_errors(as_real: np.ndarray, as_sim: np.ndarray, floor_pct: float = AS_FLOOR_PCT) -> dict:
-    """Per-axle and per-band AS errors [%] (seed 000 eqs. 13-14) with the floor guard of the module doc.
+    """Per-axle and per-band AS errors [%] (HIL-bench 2020 eqs. 13-14) with the floor guard of the module doc.
 
     ``as_real``, ``as_sim``: AS(n) [%], shape ``(n_axles, n_bands)``.  Returns
     ``as_error_axle_pct`` (``None`` where ``AS_real = 0``), ``as_error_pct``
@@ -140,7 +140,7 @@ def build_up(veh: VehicleParams, mode: str, t: float) -> float:
 
 
 def theoretical_distance(veh: VehicleParams, mode: str, v0_kmh: float, gradient_permille: float = 0.0) -> float:
-    """[m] stopping distance from the target deceleration (seed 000 §5.1.1; our theory, see module doc).
+    """[m] stopping distance from the target deceleration (HIL-bench 2020 §5.1.1; our theory, see module doc).
 
     Integrates ``m_eff dv/dt = -F_b * build_up(t) - F_res(v) - m g grad`` from
     ``v0`` [km/h] to standstill; ``inf`` if the vehicle would never stop.

@@ -60,7 +60,7 @@ def test_a_block_mixing_effects_gives_each_vehicle_its_own_run():
         traces_equal(batch[k], alone)
 
 
-# --- load transfer (seed 004 eq. 1) -------------------------------------------------------
+# --- load transfer (HIL-WSP rig eq. 1) -------------------------------------------------------
 
 def test_axle_loads_match_seed_004_eq_1_by_hand():
     # m_c 36 t, m_b 3.2 t, m_w 1.4 t, h_gc 1.8, h_gb 0.6, h_b 0.8, h_t 1.06, i = 19 m, p = 2.5 m,
@@ -212,7 +212,7 @@ def test_coupler_mode_frequency_is_sqrt_k_over_m_eff():
     m_v = veh.m + 4 * veh.J / veh.r ** 2  # the wheelsets' inertia moves with the vehicle
     m_eff = m_v * tc["rest_mass"] / (m_v + tc["rest_mass"])
     assert f_peak == pytest.approx(math.sqrt(tc["k"] / m_eff) / (2 * math.pi), rel=0.02)
-    assert 1.0 < f_peak < 2.0  # seed 003 §5.1
+    assert 1.0 < f_peak < 2.0  # Pugi 2013 §5.1
 
 
 # --- robustness, parameters ---------------------------------------------------------------------------------------

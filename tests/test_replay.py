@@ -154,7 +154,7 @@ def test_as_errors_guard_and_undefined_bands():
     assert res["as_error_checked_pct"][3] is None  # 0.2 % of the time: reported, not checked
     assert res["as_ok"] == [False, True, False, None, None, None]
     assert res["as_error_axle_pct"][1][3] is None
-    assert as_errors(real, sim, floor_pct=0.0)["as_ok"][3] is False  # plain seed 000 rule
+    assert as_errors(real, sim, floor_pct=0.0)["as_ok"][3] is False  # plain HIL-bench 2020 rule
 
 
 def test_theoretical_distance_closed_form():

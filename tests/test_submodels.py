@@ -38,7 +38,7 @@ def run_levels(seq, run=None, cfg=None):
 
 
 def p_in(t):
-    """Brake demand pressure, seed 002 eq. 1."""
+    """Brake demand pressure, Barna eq. 1."""
     return VEH.p_max_R * (1.0 - math.exp(-t / VEH.tau_in))
 
 

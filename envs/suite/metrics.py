@@ -11,7 +11,7 @@ and below 30 km/h, vent slots, air and the largest slide speed are the
 kernel's totals at ``dt``; lock *events* (their number) and the time with a
 slide speed above 30 km/h come from the cycle samples.
 
-The initial-adhesion estimate (seed 004 §3.4, :func:`initial_adhesion`) is the
+The initial-adhesion estimate (HIL-WSP rig §3.4, :func:`initial_adhesion`) is the
 wheelset torque balance of model.md §5-6 solved for the adhesion coefficient,
 from the measured axle decelerations and cylinder pressures before the first
 WSP intervention::
@@ -52,7 +52,7 @@ from .programme import Criteria
 #: Valve pattern of each level (model.md §4): 1 F, 0 H, -1 V per slot.
 PATTERNS: dict[int, tuple[int, ...]] = {3: (1,), 2: (1, 0), 1: (1, 0, 0), 0: (0,), -1: (-1, 0, 0),
                                         -2: (-1, 0), -3: (-1,)}
-SLIDE_SPEED_LIMIT = 30.0 * KMH  # [m/s] slide speed above which tread damage is a risk, seed 002 §2
+SLIDE_SPEED_LIMIT = 30.0 * KMH  # [m/s] slide speed above which tread damage is a risk, Barna §2
 INIT_SLIDE_LIMIT = 0.10  # [-] ECU relative slide that ends the initial-adhesion window without WSP
 
 
@@ -148,7 +148,7 @@ def make_trace(t, v, wheel_speed, pressure=None, level=None, v_ref=None, v_meas=
 
 
 def initial_adhesion(tr: RunTrace, vehicle: VehicleParams | None = None) -> tuple[float, bool]:
-    """Initial adhesion estimate ``mu_0`` and whether the adhesion limited the brake (seed 004 §3.4).
+    """Initial adhesion estimate ``mu_0`` and whether the adhesion limited the brake (HIL-WSP rig §3.4).
 
     The torque balance of the module docstring, over the cycles before the
     first WSP intervention (or, without one, before an ECU slide above 10 %).

@@ -232,7 +232,7 @@ def write_report(results: dict, path: str | Path, figures: dict | None = None, c
     lines += ["## Pass/fail per controller", "",
               "A test passes when every repetition meets every criterion. Columns: mean ± std over the repetitions; "
               "lock time summed over the axles; vent slots summed over the axles; mu_0 the initial adhesion "
-              "estimated from the axle decelerations before the first WSP intervention (seed 004 §3.4).", ""]
+              "estimated from the axle decelerations before the first WSP intervention (HIL-WSP rig §3.4).", ""]
     for n in names:
         C = R["controllers"][n]
         lines += [f"### `{n}`", "",
