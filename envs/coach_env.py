@@ -147,7 +147,7 @@ class CoachEnv(gym.Env):
     ``mu_min`` in 0.02-0.15, patches, sudden changes, smooth noise,
     recovery constants, ``v0`` up to ``1.1 V_max``, mode R/P, gradient within
     ±50 ‰, drag tests.  ``reset(options={"run": RunSpec, "config": ModelConfig})``
-    runs one given episode instead.
+    runs one given episode instead; any other option key raises ``ValueError``.
 
     ## Episode End
 
@@ -167,7 +167,9 @@ class CoachEnv(gym.Env):
     - ``history``: number of ECU cycles in the observation (newest first).
     - ``reward``: a dict of weights (keys of :data:`envs.reward.PARTS`) and
       optionally ``s_lim``, ``dv_floor_kmh``, ``dv_cap_kmh``.
-    - ``effects``: effect names of model.md §9 (default: the conditions' nominal set).
+    - ``effects``: the model's effects in the words of model.md §9, a string or a list:
+      ``"pad_friction"`` is the nominal model plus it, ``"-lever_hysteresis"`` the nominal
+      model without it, ``"none,pad_friction"`` exactly it (default: the conditions' own set).
     - ``render_mode``: ``None`` or ``"rgb_array"`` (speeds, pressures, levels so far).
 
     ## Version History
