@@ -7,14 +7,29 @@ DummyVecEnv, no subprocesses) with the hyperparameters of
 leaves out; loaded with ``yaml.safe_load``), and writes a run folder::
 
     <out>/<env>_<algo>_<seed>_<time>/
-        model.zip          the SB3 model
+        model.zip          the SB3 model (the final one)
         vecnormalize.pkl   observation normalisation statistics (when normalize), SB3's pickle
         vecnormalize.json  the same statistics as data: what agents.policy.load_policy reads
-        env.json           the env as built (id, preset, obs_mode, history, n_axles, algo, ...):
+        env.json           the env as built (id, preset, obs_mode, history, n_axles, algo, ..., commit):
                            what agents.policy.load_policy (evaluate.py --policy) reads
         config.yaml        the hyperparameters used (after merging)
         args.yaml          the parsed arguments
         cmd.txt            the command line
+        train.yaml         wall time, env-steps, fps, the final low-adhesion check
+        eval.jsonl         one line per suite evaluation (agents.callbacks.SuiteEval)
+        best/              the policy with the best evaluation figure (a policy folder of its own)
+        checkpoints/       step_<N>/ policy folders and latest.json (what --resume reads)
+        tb/                TensorBoard logs (when tensorboard is installed)
+
+Every ``--eval-every`` env-steps the policy runs, deterministic, through a few
+low-adhesion suite tests on repetition seeds of their own, next to MSG1
+(:class:`agents.callbacks.SuiteEval`); ``--resume RUN`` continues an
+interrupted run from its newest checkpoint (weights, optimiser state and
+normalisation, all read as data; a SAC replay buffer is not kept, and the
+resumed run draws new episodes, so it is not bit-identical to an
+uninterrupted one); ``--init-from RUN`` starts from another run's policy
+(for example a distilled one, :mod:`agents.distill`), with
+``--critic-warmup N`` env-steps of critic-only updates first.
 
 >>> hp = load_hyperparams("wsp/Coach-v0", "ppo")
 >>> hp["policy"], hp["n_envs"] > 0
@@ -98,55 +113,213 @@ def set_action_prior(model, level: int, logit: float = 3.0) -> None:
             model.actor.mu.bias.fill_(float(np.arctanh(u)))
 
 
-def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None = None, n_envs: int | None = None,
-          seed: int = 0, out: str | Path = "runs", hyperparams: str | Path | None = None, verbose: int = 0,
-          argv: Sequence[str] | None = None, torch_threads: int = 1) -> Path:
-    """Train and write the run folder; return its path."""
-    import torch
-    from stable_baselines3 import PPO, SAC
+def start_run(out: str | Path, env_id: str, algo: str, seed: int, hp: dict, venv, args: dict,
+              argv: Sequence[str] | None = None, tag: str | None = None) -> Path:
+    """Create the run folder and write what describes it: ``config.yaml``, ``env.json``, ``args.yaml``, ``cmd.txt``."""
+    from .policy import ENV_FILE, env_record, git_commit
 
-    hp = load_hyperparams(env_id, algo, hyperparams)
-    if n_envs is not None:
-        hp["n_envs"] = int(n_envs)
-    if timesteps is not None:
-        hp["n_timesteps"] = int(timesteps)
-    algo_kwargs = {k: v for k, v in hp.items() if k not in _OWN_KEYS}
-    if algo == "ppo":  # a rollout must hold at least one minibatch
-        algo_kwargs["batch_size"] = min(int(algo_kwargs.get("batch_size", 64)),
-                                        int(algo_kwargs.get("n_steps", 2048)) * hp["n_envs"])
-    torch.set_num_threads(max(1, int(torch_threads)))  # small MLPs: more threads only contend with the kernel
-    venv = make_vec_env(env_id, algo, hp["n_envs"], seed, hp.get("env_kwargs") or {}, bool(hp.get("normalize")))
-    cls = {"ppo": PPO, "sac": SAC}[algo]
-    model = cls(hp.get("policy", "MlpPolicy"), venv, seed=seed, verbose=verbose, device="cpu", **algo_kwargs)
-    if hp.get("prior_level") is not None:
-        set_action_prior(model, hp["prior_level"], float(hp.get("prior_logit", 3.0)))
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    run_dir = Path(out) / f"{env_id.replace('/', '_')}_{algo}_{seed}_{stamp}"
+    run_dir = Path(out) / f"{env_id.replace('/', '_')}_{tag or algo}_{seed}_{stamp}"
     run_dir.mkdir(parents=True, exist_ok=False)
     (run_dir / "config.yaml").write_text(yaml.safe_dump({"env_id": env_id, "algo": algo, **hp}, sort_keys=False))
-    from .policy import ENV_FILE, VECNORM_JSON, env_record, git_commit, write_vecnormalize_json
-
     rec = env_record(env_id, algo, hp.get("env_kwargs") or {}, bool(hp.get("normalize")))
     rec["commit"] = git_commit()  # the code trained with (exported policies carry it)
     if (rec["obs_size"],) != venv.observation_space.shape:  # the record describes the env trained on
         raise ValueError(f"env record {rec} does not match the training env's {venv.observation_space}")
     (run_dir / ENV_FILE).write_text(json.dumps(rec, indent=1) + "\n")
-    args = {"env_id": env_id, "algo": algo, "timesteps": hp["n_timesteps"], "n_envs": hp["n_envs"], "seed": seed,
-            "out": str(out), "hyperparams": str(hyperparams or HYPERPARAMS), "torch_threads": int(torch_threads)}
     (run_dir / "args.yaml").write_text(yaml.safe_dump(args, sort_keys=False))
     cmd = list(argv) if argv is not None else sys.argv
     (run_dir / "cmd.txt").write_text(" ".join(shlex.quote(a) for a in cmd) + "\n")
+    return run_dir
+
+
+def _algo_kwargs(algo: str, hp: dict) -> dict:
+    kw = {k: v for k, v in hp.items() if k not in _OWN_KEYS}
+    if algo == "ppo":  # a rollout must hold at least one minibatch
+        kw["batch_size"] = min(int(kw.get("batch_size", 64)), int(kw.get("n_steps", 2048)) * hp["n_envs"])
+    return kw
+
+
+def _tensorboard_dir(run_dir: Path) -> str | None:
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError:  # TensorBoard logging is optional: without the package the run logs to eval.jsonl only
+        return None
+    return str(run_dir / "tb")
+
+
+def _load_statistics(venv, folder: Path) -> None:
+    """Put the normalisation statistics of policy folder ``folder`` into ``venv`` (a VecNormalize)."""
+    from .policy import VECNORM_JSON, read_vecnormalize_json
+
+    stats = read_vecnormalize_json(folder / VECNORM_JSON, venv.observation_space.shape)
+    venv.obs_rms.mean = stats.mean.copy()
+    venv.obs_rms.var = stats.var.copy()
+    venv.obs_rms.count = float(stats.count or 1.0)
+
+
+def _policy_weights(zip_path: Path) -> dict:
+    """The ``policy`` state dict of an SB3 zip, read as data (``torch.load(weights_only=True)``, no unpickling)."""
+    from stable_baselines3.common.save_util import load_from_zip_file
+
+    _, params, _ = load_from_zip_file(str(zip_path), device="cpu", load_data=False)
+    if "policy" not in params:
+        raise ValueError(f"{zip_path}: holds no policy weights (entries {sorted(params)})")
+    return params
+
+
+def init_from(model, venv, source: str | Path, env_id: str, algo: str) -> Path:
+    """Start ``model`` from the policy (weights and normalisation) of the run or policy folder ``source``.
+
+    The source must have been trained on the same env, algorithm and observation
+    layout; only the policy's weights are taken (a new optimiser, no counters).
+    """
+    from .policy import model_path, read_env_record
+
+    zp = model_path(source)
+    rec, rec_path = read_env_record(zp)
+    if rec["env_id"] != env_id or rec["algo"] != algo:
+        raise ValueError(f"{rec_path}: trained on {rec['env_id']} with {rec['algo']}, not {env_id} with {algo}")
+    if (int(rec.get("obs_size", -1)),) != venv.observation_space.shape:
+        raise ValueError(f"{rec_path}: 'obs_size' {rec.get('obs_size')} differs from the env's "
+                         f"{venv.observation_space.shape[0]} (other history or axle count)")
+    try:
+        model.set_parameters({"policy": _policy_weights(zp)["policy"]}, exact_match=False, device="cpu")
+    except (RuntimeError, KeyError) as e:
+        raise ValueError(f"{zp}: its policy does not fit this run's network ({type(e).__name__}: {e})") from None
+    if rec["normalize"]:
+        _load_statistics(venv, zp.parent)
+    return zp
+
+
+class FreezeActor:
+    """Keep the actor's weights fixed for the first ``steps`` env-steps (a critic warm-up after ``--init-from``)."""
+
+    def __init__(self, steps: int):
+        from stable_baselines3.common.callbacks import BaseCallback
+
+        outer = self
+
+        class _Cb(BaseCallback):
+            def _on_rollout_start(self) -> None:
+                outer.set(self.model, self.num_timesteps < outer.steps)
+
+            def _on_step(self) -> bool:
+                return True
+
+        self.steps = int(steps)
+        self.callback = _Cb()
+
+    @staticmethod
+    def set(model, frozen: bool) -> None:
+        """Freeze (or free) the actor's own layers of a PPO policy."""
+        pol = model.policy
+        for mod in (pol.action_net, pol.mlp_extractor.policy_net):
+            for prm in mod.parameters():
+                prm.requires_grad_(not frozen)
+
+
+def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None = None, n_envs: int | None = None,
+          seed: int = 0, out: str | Path = "runs", hyperparams: str | Path | None = None, verbose: int = 0,
+          argv: Sequence[str] | None = None, torch_threads: int = 1, eval_every: int | None = None,
+          checkpoint_every: int | None = None, progress: bool = False, init: str | Path | None = None,
+          critic_warmup: int = 0, resume: str | Path | None = None) -> Path:
+    """Train and write the run folder; return its path (see the module docstring).
+
+    ``resume``: an interrupted run folder; training goes on from its newest
+    checkpoint with its own configuration up to its total of env-steps.
+    """
+    import torch
+    from stable_baselines3 import PPO, SAC
+    from stable_baselines3.common.callbacks import CallbackList
+
+    from .callbacks import Checkpoints, Progress, SuiteEval, save_policy
+
+    done = 0
+    if resume is not None:
+        run_dir = Path(resume)
+        try:
+            cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
+            args = yaml.safe_load((run_dir / "args.yaml").read_text())
+            latest = json.loads((run_dir / "checkpoints" / "latest.json").read_text())
+        except (OSError, ValueError, yaml.YAMLError) as e:
+            raise ValueError(f"--resume {run_dir}: not a resumable run folder ({type(e).__name__}: {e})") from None
+        env_id, algo, seed = cfg.pop("env_id"), cfg.pop("algo"), int(args["seed"])
+        hp = cfg
+        done = int(latest["timesteps"])
+        ckpt = run_dir / "checkpoints" / latest["folder"]
+        eval_every = args.get("eval_every") if eval_every is None else eval_every
+        checkpoint_every = args.get("checkpoint_every") if checkpoint_every is None else checkpoint_every
+    else:
+        hp = load_hyperparams(env_id, algo, hyperparams)
+        if n_envs is not None:
+            hp["n_envs"] = int(n_envs)
+        if timesteps is not None:
+            hp["n_timesteps"] = int(timesteps)
+    total = int(hp["n_timesteps"])
+    eval_every = int(eval_every if eval_every is not None else max(total // 10, 1))
+    checkpoint_every = int(checkpoint_every if checkpoint_every is not None else max(total // 10, 1))
+    torch.set_num_threads(max(1, int(torch_threads)))  # small MLPs: more threads only contend with the kernel
+    # a resumed run draws new episodes: its env seed moves on with the steps already done
+    venv = make_vec_env(env_id, algo, hp["n_envs"], seed + done, hp.get("env_kwargs") or {},
+                        bool(hp.get("normalize")))
+    if resume is None:
+        args = {"env_id": env_id, "algo": algo, "timesteps": total, "n_envs": hp["n_envs"], "seed": seed,
+                "out": str(out), "hyperparams": str(hyperparams or HYPERPARAMS), "torch_threads": int(torch_threads),
+                "eval_every": eval_every, "checkpoint_every": checkpoint_every,
+                "init_from": None if init is None else str(init), "critic_warmup": int(critic_warmup)}
+        run_dir = start_run(out, env_id, algo, seed, hp, venv, args, argv)
+    cls = {"ppo": PPO, "sac": SAC}[algo]
+    model = cls(hp.get("policy", "MlpPolicy"), venv, seed=seed + done, verbose=verbose, device="cpu",
+                tensorboard_log=_tensorboard_dir(run_dir), **_algo_kwargs(algo, hp))
+    if resume is not None:
+        model.set_parameters(str(ckpt / "model.zip"), exact_match=True, device="cpu")  # weights and optimiser
+        if hp.get("normalize"):
+            _load_statistics(venv, ckpt)
+        model.num_timesteps = done
+    elif init is not None:
+        init_from(model, venv, init, env_id, algo)
+    elif hp.get("prior_level") is not None:
+        set_action_prior(model, hp["prior_level"], float(hp.get("prior_logit", 3.0)))
+    if algo == "sac" and total <= int(hp.get("learning_starts", 100)):
+        print(f"warning: --timesteps {total} <= learning_starts {hp.get('learning_starts', 100)}: SAC will not "
+              "update its policy in this run (the saved model is the untrained one)", file=sys.stderr)
+    evaluator = SuiteEval(run_dir, eval_every)
+    cbs = [Checkpoints(run_dir, checkpoint_every), evaluator]
+    warm = int(args.get("critic_warmup") or 0)
+    if algo == "ppo" and warm > done:
+        cbs.append(FreezeActor(warm).callback)
+    if progress:
+        cbs.append(Progress(total, evaluator))
     t0 = time.perf_counter()
-    model.learn(total_timesteps=int(hp["n_timesteps"]))
+    model.learn(total_timesteps=max(total - done, 0), callback=CallbackList(cbs), reset_num_timesteps=resume is None,
+                tb_log_name="tb")
     wall = time.perf_counter() - t0
-    model.save(run_dir / "model.zip")
-    if hp.get("normalize"):
-        venv.save(str(run_dir / "vecnormalize.pkl"))
-        write_vecnormalize_json(venv, run_dir / VECNORM_JSON)  # loaded without unpickling
-    (run_dir / "train.yaml").write_text(yaml.safe_dump({"wall_s": round(wall, 2), "timesteps": int(model.num_timesteps),
-                                                        "fps": round(model.num_timesteps / max(wall, 1e-9), 1)}))
+    if algo == "ppo":
+        FreezeActor.set(model, False)
+    save_policy(run_dir, model, venv)
+    final = evaluator.evaluate()  # the final policy through the same check; it may become the best
+    prev = yaml.safe_load((run_dir / "train.yaml").read_text()) if (run_dir / "train.yaml").is_file() else {}
+    wall_total = float(prev.get("wall_s", 0.0)) + wall if resume is not None else wall
+    (run_dir / "train.yaml").write_text(yaml.safe_dump({
+        "wall_s": round(wall_total, 2), "timesteps": int(model.num_timesteps),
+        "fps": round((model.num_timesteps - done) / max(wall, 1e-9), 1), "resumed_at": done if resume else None,
+        "final_check": final, "best_figure": evaluator.best}, sort_keys=False))
+    _report_check(final)
     venv.close()
     return run_dir
+
+
+def _report_check(fig: dict) -> None:
+    """Print what the trained policy does on the low-adhesion check, and warn where it learned nothing useful."""
+    from .callbacks import EVAL_REPS, EVAL_TESTS
+
+    print(f"low-adhesion check ({', '.join(EVAL_TESTS)}, {EVAL_REPS} repetitions): stopping distance "
+          f"{fig['ratio']:.3f} x MSG1's, {fig['failed_share']:.0%} of runs fail a criterion, "
+          f"{fig['vent_slots']} vent slots", file=sys.stderr)
+    if fig["vent_slots"] == 0:
+        print("warning: the policy never vents on low adhesion: it brakes like no WSP (train longer, or start "
+              "from a distilled policy: python -m agents.distill, then --init-from)", file=sys.stderr)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -160,7 +333,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--out", default="runs", help="folder that receives the run folder")
     ap.add_argument("--hyperparams", default=None, help=f"YAML of hyperparameters (default {HYPERPARAMS.name})")
     ap.add_argument("--torch-threads", type=int, default=1, help="torch CPU threads (default 1)")
-    ap.add_argument("-v", "--verbose", type=int, default=1)
+    ap.add_argument("--eval-every", type=int, default=None,
+                    help="env-steps between suite evaluations (default: a tenth of the run)")
+    ap.add_argument("--checkpoint-every", type=int, default=None,
+                    help="env-steps between checkpoints (default: a tenth of the run)")
+    ap.add_argument("--init-from", default=None, metavar="RUN",
+                    help="start from the policy of this run or policy folder (e.g. a distilled one)")
+    ap.add_argument("--critic-warmup", type=int, default=0,
+                    help="PPO: env-steps with the actor frozen at the start (after --init-from)")
+    ap.add_argument("--resume", default=None, metavar="RUN", help="continue an interrupted run from its last checkpoint")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ap.add_argument("-v", "--verbose", type=int, default=0)
     a = ap.parse_args(argv)
     import envs
 
@@ -170,7 +353,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         cmd = [sys.argv[0], *(argv if argv is not None else sys.argv[1:])]
         run_dir = train(a.env, a.algo, a.timesteps, a.n_envs, a.seed, a.out, a.hyperparams, a.verbose,
-                        argv=cmd, torch_threads=a.torch_threads)
+                        argv=cmd, torch_threads=a.torch_threads, eval_every=a.eval_every,
+                        checkpoint_every=a.checkpoint_every, progress=not a.no_progress, init=a.init_from,
+                        critic_warmup=a.critic_warmup, resume=a.resume)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -21,15 +21,22 @@ The last term makes the suite's pass/fail criteria constraints of the
 tuning, not only small weights: a run breaks a criterion when it is a dry
 run (``dry_run``: no contamination at all) on which the WSP is not silent
 (any vented slot or any cycle below +3 on any axle, suite.md §2), when any
-axle locks above 30 km/h (drag runs: locks at all), when its slide speed
-exceeds 30 km/h on any axle for longer than :data:`SLIDE_TOLERANCE_S`, or
-when a stop does not finish.  One such run in a tuning set of 128 costs
-about 8 % of stopping distance, more than any tuning gains on the rest.
+axle locks above 30 km/h (drag runs: locks at all), or when a stop does not
+finish.  One such run in a tuning set of 136 costs about 7 % of stopping
+distance, more than any tuning gains on the rest.  The time with a slide
+speed above 30 km/h stays a weighted term, not a constraint: as a
+constraint (more than 10 s on one axle breaks a run) it made the tuned
+MSG1 brake 15-20 % longer on the whole set, because on very low rails at
+speed (``mu_min`` 0.02-0.04) every controller of MSG1's form slides that
+fast for a while (docs/baselines.md).
 
 The weights are ours: one axle-second of lock above 30 km/h costs as much
-as a stop 100 % longer (locks are what the suite fails on, suite.md §2); a
-slide speed above 30 km/h (tread damage risk, suite.md §3) costs a tenth of
-that; air is a tie-breaker (relative air 3 costs as much as 1.5 % distance).
+as a stop 100 % longer (locks are what the suite fails on, suite.md §2); an
+axle-second of slide speed above 30 km/h (tread damage risk, suite.md §3)
+costs as much as 3 % of distance (at 0.1, with the very-low runs in the
+set, the tuned MSG1 traded 10 % longer stops on the whole set for a third of
+the slide time); air is a tie-breaker (relative air 3 costs as much as
+1.5 % distance).
 
 >>> from envs.plant import Plant, RunSpec
 >>> from envs.simulate import simulate
@@ -50,11 +57,10 @@ from .base import Controller, EcuObs
 
 KMH = 1.0 / 3.6
 W_LOCK = 1.0  # [1 / axle-s] lock above 30 km/h
-W_SLIDE = 0.1  # [1 / axle-s] slide speed above SLIDE_LIMIT_KMH
+W_SLIDE = 0.03  # [1 / axle-s] slide speed above SLIDE_LIMIT_KMH
 W_AIR = 0.005  # [-] per unit of relative air
 W_UNFINISHED = 2.0  # [-] per unfinished stop (share)
 W_VIOLATION = 10.0  # [-] per run that breaks a suite criterion (share of the set)
-SLIDE_TOLERANCE_S = 10.0  # [axle-s] slide-speed time above the limit that a run may spend before it counts as broken
 SLIDE_LIMIT_KMH = 30.0  # [km/h] wheel-protection limit on the slide speed v - omega r (suite.md §3)
 GM_SPEED_KMH = 60.0  # [km/h] GM counts from brake onset down to this speed (suite.md §3, seed 004 eq. 6)
 GM_SLIDE = 0.10  # [-] GM counts time with slide above this
@@ -139,7 +145,7 @@ def score_parts(tot: Totals, ref: Totals) -> dict[str, np.ndarray]:
     slide = tot.slide_hi_s.sum(axis=1)
     unfinished = stop & ~tot.finished
     loud = tot.dry_run & ((tot.vent_slots.sum(axis=1) > 0) | (tot.wsp_cycles.sum(axis=1) > 0))
-    broken = loud | (lock > 0.0) | (tot.slide_hi_s.max(axis=1) > SLIDE_TOLERANCE_S) | unfinished
+    broken = loud | (lock > 0.0) | unfinished
     return {"distance": dist, "lock": lock, "slide": slide,
             "air": tot.air_nl / np.maximum(ref.air_nl, 1e-9),
             "unfinished": np.where(stop, unfinished.astype(float), np.nan),

@@ -15,8 +15,8 @@
   runs are never in either set: the suite stays the held-out judge;
 - the objective is :func:`baselines.score.score` (stopping distance relative
   to no WSP on the same run, air, and the suite's criteria as constraints:
-  any activity on a dry run, any lock above 30 km/h, slide speed above
-  30 km/h);
+  any activity on a dry run, any lock above 30 km/h, an unfinished stop;
+  the time with slide speed above 30 km/h is weighted);
 - every candidate of a CMA generation runs in one :class:`envs.plant.Plant`
   together (``popsize x N_TUNE`` rows, each controller constant a per-row
   array), so a generation costs one batched braking of the whole set;
@@ -294,7 +294,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     data["holdout_set"] = set_record(HOLDOUT_SEED, n_hold, n_hard, n_dry)
     data["score"] = {"definition": "baselines.score.score", "W_LOCK": sc.W_LOCK, "W_SLIDE": sc.W_SLIDE,
                      "W_AIR": sc.W_AIR, "W_UNFINISHED": sc.W_UNFINISHED, "W_VIOLATION": sc.W_VIOLATION,
-                     "SLIDE_TOLERANCE_S": sc.SLIDE_TOLERANCE_S, "SLIDE_LIMIT_KMH": sc.SLIDE_LIMIT_KMH,
+                     "SLIDE_LIMIT_KMH": sc.SLIDE_LIMIT_KMH,
                      "MAX_TIME_S": sc.MAX_TIME_S}
     cmd = "python -m baselines.tune " + " ".join(argv if argv is not None else sys.argv[1:])
     if "command" in data:

@@ -1,0 +1,285 @@
+"""Distil a privileged teacher (the tuned oracle) into an ECU-only student: behaviour cloning, then DAgger.
+
+The oracle (:mod:`baselines.oracle`) regulates each axle's *true* slide to a
+tuned multiple of the adhesion peak: it knows the vehicle speed and the rail,
+which no ECU does.  The student is an ordinary ``train.py`` PPO policy (SB3
+``MlpPolicy`` on the env's ``ecu`` observation with its history blocks,
+``MultiDiscrete`` levels), so it is evaluated, fine-tuned with PPO
+(``train.py --init-from RUN``) and exported like any other run.
+
+The recipe (Ross, Gordon and Bagnell, "A Reduction of Imitation Learning and
+Structured Prediction to No-Regret Online Learning", 2011; privileged
+teachers as in Chen et al., "Learning by Cheating", 2019):
+
+1. **round 0, behaviour cloning**: the teacher brakes ``runs_per_round`` runs
+   of the env's randomisation (:func:`training_runs`); every ECU cycle of
+   every running vehicle gives a pair (the student's observation, the
+   teacher's levels);
+2. **rounds 1..R, DAgger**: the student brakes new runs, except a share
+   ``beta_k = beta0 ** k`` of the vehicles on which the teacher keeps driving;
+   the teacher labels every cycle it sees (its own state follows the same
+   observations, its levels are not applied where the student drives);
+3. after each round the student is trained on all pairs so far (cross-entropy
+   of the teacher's level per axle, Adam), and its agreement with the
+   teacher is measured on a held-out round of the teacher's own runs.
+
+Observation normalisation is fixed from round 0's observations (mean and
+variance, as SB3's ``VecNormalize`` would have found them) and saved with the
+model.  Training draws only the env's randomised runs, never the suite's.
+
+``python -m agents.distill --rounds 4 --runs-per-round 192 --seed 1 --out runs``
+writes a run folder like ``train.py``'s (``distill.yaml`` holds each round's
+figures).
+
+>>> cfg = DistillConfig(rounds=1)
+>>> [round(cfg.beta(k), 3) for k in range(3)]
+[1.0, 0.5, 0.25]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from baselines.base import Controller, EcuObs
+
+ENV_ID = "wsp/Coach-v0"
+
+
+@dataclass(frozen=True)
+class DistillConfig:
+    """Settings of a distillation (all ours; see the module docstring)."""
+
+    rounds: int = 4  # DAgger rounds after the behaviour-cloning round 0
+    runs_per_round: int = 192  # randomised runs braked per round
+    hard_share: float = 0.25  # share of each round's runs drawn from the very-low-adhesion ranges
+    beta0: float = 0.5  # share of teacher-driven vehicles in round k: beta0 ** k (round 0: all)
+    epochs: int = 12  # passes over all pairs after each round
+    batch_size: int = 4096  # pairs per gradient step
+    learning_rate: float = 1e-3  # Adam
+    history: int = 2  # history blocks of the student's observation
+    net_arch: tuple[int, ...] = (128, 128)  # hidden layers of the student (and of its PPO critic)
+    holdout_runs: int = 64  # teacher runs of the held-out agreement check
+
+    def beta(self, k: int) -> float:
+        """Share of teacher-driven vehicles in round ``k``."""
+        return 1.0 if k == 0 else float(self.beta0 ** k)
+
+
+def training_runs(seed: int, n: int, hard_share: float = 0.25, preset: str = "coach"):
+    """``n`` runs and configs: the env's own randomisation plus a share of very low adhesion at speed.
+
+    The very-low runs come from :data:`baselines.tune.HARD_RANGES` (the
+    EN5-like stops, rare in the env's draw); both parts draw from
+    generators of ``seed`` alone.
+    """
+    from baselines.tune import HARD_RANGES
+    from envs.conditions import draw_runs
+
+    n_hard = int(round(hard_share * n))
+    pairs = draw_runs(seed, n - n_hard, preset) + draw_runs(seed + 500_000, n_hard, preset, HARD_RANGES)
+    return [r for r, _ in pairs], [c for _, c in pairs]
+
+
+class EcuObserver:
+    """The env's ``ecu`` observation of a batch, built from :class:`EcuObs` each cycle (history advanced)."""
+
+    def __init__(self, n_axles: int, history: int, preset: str = "coach"):
+        from agents.policy import EnvObsController
+        from envs.batch import EpisodeBatch
+
+        core = EpisodeBatch(1, preset=preset, obs_mode="ecu", history=history)
+        rec = {"n_axles": n_axles, "history": history, "continuous": False, "preset": preset}
+        self._builder = EnvObsController(rec, name="observer", v_scale=core.v_scale)
+        self.size = int(core.obs.shape[1])
+
+    def reset(self, n: int, n_axles: int) -> None:
+        """Start ``n`` runs."""
+        self._builder.reset(n, n_axles)
+
+    def __call__(self, obs: EcuObs) -> np.ndarray:
+        """``(n, size)`` float32 observations of this cycle."""
+        return self._builder.observe(obs)
+
+
+class Student:
+    """The student's deterministic levels from raw observations (normalise, argmax per axle)."""
+
+    def __init__(self, policy, mean: np.ndarray, var: np.ndarray, clip: float = 10.0, eps: float = 1e-8):
+        self.policy, self.mean, self.var, self.clip = policy, mean, var, clip
+        self.std = np.sqrt(var + eps)
+
+    def normalise(self, o: np.ndarray) -> np.ndarray:
+        """VecNormalize's observation normalisation with frozen statistics."""
+        return np.clip((o - self.mean) / self.std, -self.clip, self.clip).astype(np.float32)
+
+    def logits(self, o: np.ndarray):
+        """Per-axle logits ``(n, n_axles, 7)`` (torch) of raw observations."""
+        import torch
+
+        with torch.no_grad():
+            x = torch.as_tensor(self.normalise(o))
+            lat = self.policy.mlp_extractor.forward_actor(self.policy.extract_features(x, self.policy.pi_features_extractor))
+            return self.policy.action_net(lat).reshape(len(o), -1, 7)
+
+    def levels(self, o: np.ndarray) -> np.ndarray:
+        """Levels ``(n, n_axles)`` in -3..3."""
+        return self.logits(o).argmax(dim=-1).numpy().astype(np.int64) - 3
+
+
+def collect(runs, configs, teacher: Controller, observer: EcuObserver, student: Student | None = None,
+            beta: float = 1.0, rng: np.random.Generator | None = None, max_time_s: float = 200.0):
+    """Brake ``runs``; return ``(obs, teacher_levels, stats)`` of every cycle of every running vehicle.
+
+    Vehicles in a share ``beta`` (drawn with ``rng``) are driven by the
+    teacher, the others by ``student``; with no student every vehicle is.
+    ``stats`` holds the teacher/student agreement on the student-driven cycles.
+    """
+    from envs.plant import Plant
+
+    plant = Plant.build(list(runs), list(configs))
+    plant.reset()
+    n, nax = plant.n, plant.n_axles
+    teacher.reset(n, nax)
+    observer.reset(n, nax)
+    rng = rng or np.random.default_rng(0)
+    by_teacher = np.ones(n, dtype=bool) if student is None else rng.random(n) < beta
+    xs, ys, agree, seen = [], [], 0, 0
+    for _ in range(int(np.ceil(max_time_s / plant.T_c))):
+        if plant.done.all():
+            break
+        active = ~plant.done
+        ecu = EcuObs.from_plant(plant, privileged=True)
+        o = observer(ecu)
+        y = np.asarray(teacher.act(ecu), dtype=np.int64)
+        lv = y
+        if student is not None:
+            s = student.levels(o)
+            mine = active & ~by_teacher
+            agree += int((s[mine] == y[mine]).sum())
+            seen += int(mine.sum()) * nax
+            lv = np.where(by_teacher[:, None], y, s)
+        xs.append(o[active])
+        ys.append(y[active])
+        plant.step(lv)
+    stats = {"cycles": int(sum(len(x) for x in xs)), "student_agreement": agree / seen if seen else None,
+             "finished": float(plant.done.mean())}
+    return np.concatenate(xs), np.concatenate(ys), stats
+
+
+def fit(policy, student: Student, obs: np.ndarray, levels: np.ndarray, epochs: int, batch_size: int,
+        optimizer, rng: np.random.Generator) -> float:
+    """Train ``policy``'s actor on (obs, levels) by cross-entropy; return the last epoch's mean loss."""
+    import torch
+
+    x_all = torch.as_tensor(student.normalise(obs))
+    y_all = torch.as_tensor(levels + 3, dtype=torch.long)
+    n = len(x_all)
+    loss_epoch = float("nan")
+    for _ in range(epochs):
+        perm = torch.as_tensor(rng.permutation(n))
+        total = 0.0
+        for i in range(0, n, batch_size):
+            idx = perm[i:i + batch_size]
+            lat = policy.mlp_extractor.forward_actor(policy.extract_features(x_all[idx], policy.pi_features_extractor))
+            logits = policy.action_net(lat).reshape(len(idx), -1, 7)
+            loss = torch.nn.functional.cross_entropy(logits.reshape(-1, 7), y_all[idx].reshape(-1))
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            total += loss.item() * len(idx)
+        loss_epoch = total / n
+    return loss_epoch
+
+
+def agreement(student: Student, obs: np.ndarray, levels: np.ndarray) -> float:
+    """Share of (cycle, axle) pairs where the student's level equals the teacher's."""
+    return float((student.levels(obs) == levels).mean())
+
+
+def distill(cfg: DistillConfig = DistillConfig(), seed: int = 1, out: str | Path = "runs", teacher: str = "oracle",
+            argv: Sequence[str] | None = None, log=print) -> Path:
+    """Run the recipe of the module docstring; write and return the run folder."""
+    import torch
+    from stable_baselines3 import PPO
+
+    from baselines.registry import make
+
+    from .callbacks import save_policy
+    from .train import make_vec_env, start_run
+
+    torch.set_num_threads(1)  # small MLPs: more threads only contend with the kernel (as train.py)
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    env_kwargs = {"history": cfg.history}
+    venv = make_vec_env(ENV_ID, "ppo", 8, seed, env_kwargs, normalize=True)
+    model = PPO("MlpPolicy", venv, seed=seed, device="cpu", policy_kwargs={"net_arch": list(cfg.net_arch)})
+    policy = model.policy
+    teach = make(teacher)
+    n_axles = venv.action_space.shape[0]
+    observer = EcuObserver(n_axles, cfg.history)
+    opt = torch.optim.Adam(policy.parameters(), lr=cfg.learning_rate)
+    h_runs, h_cfgs = training_runs(seed * 1000 + 999, cfg.holdout_runs, cfg.hard_share)
+    h_obs, h_lv, _ = collect(h_runs, h_cfgs, teach, observer)
+    X, Y, rounds = [], [], []
+    student = None
+    t0 = time.time()
+    for k in range(cfg.rounds + 1):
+        runs, cfgs = training_runs(seed * 1000 + k, cfg.runs_per_round, cfg.hard_share)
+        x, y, st = collect(runs, cfgs, teach, observer, student, cfg.beta(k), rng)
+        X.append(x)
+        Y.append(y)
+        if student is None:  # frozen normalisation from the teacher's own states
+            student = Student(policy, x.mean(axis=0).astype(np.float64), x.var(axis=0).astype(np.float64))
+        loss = fit(policy, student, np.concatenate(X), np.concatenate(Y), cfg.epochs, cfg.batch_size, opt, rng)
+        rec = {"round": k, "beta": cfg.beta(k), "pairs": int(sum(len(a) for a in X)), "loss": round(loss, 5),
+               "holdout_agreement": round(agreement(student, h_obs, h_lv), 5),
+               "on_policy_agreement": None if st["student_agreement"] is None else round(st["student_agreement"], 5),
+               "wall_s": round(time.time() - t0, 1)}
+        rounds.append(rec)
+        log(f"[distill] round {k}: {rec}")
+    venv.obs_rms.mean = student.mean.copy()
+    venv.obs_rms.var = student.var.copy()
+    venv.obs_rms.count = float(len(X[0]))
+    hp = {"policy": "MlpPolicy", "n_envs": 8, "normalize": True, "env_kwargs": env_kwargs,
+          "policy_kwargs": {"net_arch": list(cfg.net_arch)}}
+    args = {"recipe": "distill", "teacher": teacher, "seed": seed, "out": str(out), **asdict(cfg)}
+    run_dir = start_run(out, ENV_ID, "ppo", seed, hp, venv, args, argv, tag="distill")
+    save_policy(run_dir, model, venv)
+    import yaml
+
+    params = getattr(teach, "params", None)
+    (run_dir / "distill.yaml").write_text(yaml.safe_dump({"teacher": teacher, "config": asdict(cfg),
+                                                          "teacher_params": params.to_dict() if params else None,
+                                                          "rounds": rounds, "wall_s": round(time.time() - t0, 1)},
+                                                         sort_keys=False))
+    venv.close()
+    return run_dir
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command line (see the module docstring)."""
+    d = DistillConfig()
+    ap = argparse.ArgumentParser(prog="python -m agents.distill", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--teacher", default="oracle", help="baseline that labels (default: the tuned oracle)")
+    ap.add_argument("--rounds", type=int, default=d.rounds)
+    ap.add_argument("--runs-per-round", type=int, default=d.runs_per_round)
+    ap.add_argument("--epochs", type=int, default=d.epochs)
+    ap.add_argument("--history", type=int, default=d.history)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--out", default="runs")
+    a = ap.parse_args(argv)
+    cfg = DistillConfig(rounds=a.rounds, runs_per_round=a.runs_per_round, epochs=a.epochs, history=a.history)
+    cmd = [sys.argv[0], *(argv if argv is not None else sys.argv[1:])]
+    print(distill(cfg, a.seed, a.out, a.teacher, argv=cmd))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
