@@ -2,9 +2,9 @@
 
 How we read the sources (controllers.md §3):
 
-- triggered every ECU cycle (seed 002 §4: a triggered subsystem every 100 ms);
+- triggered every ECU cycle (Barna §4: a triggered subsystem every 100 ms);
   inputs per axle: the slide error ``e = sigma_target(v_ref) - sigma`` [km/h]
-  and its first difference ``de = e(k) - e(k-1)`` [km/h per cycle] (seed 001
+  and its first difference ``de = e(k) - e(k-1)`` [km/h per cycle] (the WSP Simulink model paper,
   §2.5: "wheels slide estimate and first order difference of wheel speeds";
   ``de`` equals ``T_c`` times the axle's acceleration relative to the
   reference speed's, plus the target's own change);
@@ -12,12 +12,12 @@ How we read the sources (controllers.md §3):
   ``y = clip(de / de_scale, -1, 1)``, and fuzzified with seven triangular
   terms NB NM NS ZE PS PM PB centred at ``-1, -2/3, ..., 1`` (half-width 1/3;
   clipping makes the outer terms shoulders);
-- rule base: Mac Vicar-Whelan (seed 002 §6.3; Yager & Filev 1995), output
+- rule base: Mac Vicar-Whelan (Barna §6.3; Yager & Filev 1995), output
   term ``clip(i + j - 3, 0, 6)`` for input terms ``i, j``; min for AND and for
   the implication, max for the aggregation (Mamdani);
 - output: seven triangular terms centred at the levels ``-3..3`` (half-width
   1) on the universe ``[-3, 3]``, centroid defuzzification, rounded to the
-  nearest level (seed 002 §4: "an integer in the range from -3 to 3"); the
+  nearest level (Barna §4: "an integer in the range from -3 to 3"); the
   level is a pressure *change*, so the controller is a PI on pressure;
 - activation (ours, :class:`baselines.ecu.SlideActivation`): an axle is
   passive (+3, plain braking) until its slide passes ``max(c_on, q_on * v_ref)``

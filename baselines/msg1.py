@@ -1,15 +1,15 @@
-"""MSG1: the knowledge-based WSP of Knorr-Bremse (Boiteux 1999), as seed 002 §6.3 table 1 gives it.
+"""MSG1: the knowledge-based WSP of Knorr-Bremse (Boiteux 1999), as Barna §6.3 table 1 gives it.
 
 How we read the source (controllers.md §2):
 
 - inputs per axle: the absolute slide ``sigma = v_ref - v_i`` [km/h] and the
   circumferential acceleration ``a_i`` [m/s^2] of the ECU (model.md §10);
 - three speed-dependent slide thresholds ``dsigma_k(v_ref) = max(c_k, q_k * v_ref)``
-  (seed 002 fig. 24 shows them only as curves; the max-of-constant-and-line
+  (Barna fig. 24 shows them only as curves; the max-of-constant-and-line
   form is ours) split the slide into the four rows of the decision table
-  (:data:`TABLE`, seed 002 table 1, verbatim);
+  (:data:`TABLE`, Barna table 1, verbatim);
 - the five columns are the phases of a slide cycle between the acceleration
-  thresholds ``a1 < a2 < a3 < a4`` (seed 002 fig. 25 pictures them only);
+  thresholds ``a1 < a2 < a3 < a4`` (Barna fig. 25 pictures them only);
   our state machine per axle (controllers.md §2):
 
   ======  ==========  ===========================================

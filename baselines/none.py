@@ -1,6 +1,6 @@
 """No WSP (controllers.md §1): level +3 on every axle at every cycle.
 
-The lower bound; shows what the wheels do unprotected (seed 002 §2: locking,
+The lower bound; shows what the wheels do unprotected (Barna §2: locking,
 longer stops).  It reads nothing and has no constants; the class lives in
 :mod:`baselines.base` as :class:`~baselines.base.NoWsp`.
 

@@ -1,6 +1,6 @@
 """Reference (oracle) controller: regulates each axle's true slide to ``k * s_B`` (controllers.md §4).
 
-How we read the source: the reference controllers of seed 002 §6.3
+How we read the source: the reference controllers of Barna §6.3
 (figs. 22-23) take two signals a real WSP never has, the true vehicle speed
 ``v_T`` and the optimal relative slide ``s_B`` of the current adhesion curve,
 and regulate the slide to it with the seven levels.  Ours, per axle and ECU
@@ -11,7 +11,7 @@ cycle, from the privileged fields of :class:`baselines.base.EcuObs`:
   coefficient ``mu_i`` (after adhesion recovery), the true speed ``v`` and the
   axle load ``Q_i`` (:func:`peak_slide`: golden-section search in ``log s``);
 - the target ``s* = k * s_B``: with adhesion recovery on, sliding beyond the
-  peak cleans the rail and shortens the stop (seed 004 §3.3 fig. 10), so
+  peak cleans the rail and shortens the stop (the HIL-WSP rig paper §3.3 fig. 10), so
   ``k`` is tuned, well above 1;
 - a cleaning floor (ours, off at ``c_E = 0``): on very low adhesion
   ``k * s_B`` dissipates too little to clean the rail (model.md §7: a
@@ -57,7 +57,7 @@ _GOLD = 0.5 * (math.sqrt(5.0) - 1.0)
 
 @njit(cache=True)
 def polach_psi(w, v, mu, Q, c_eps, v_eps, A):
-    """Adhesion coefficient ``psi`` of model.md §6 (Polach 2005, seed 000 eq. 8) at slip velocity ``w`` [m/s].
+    """Adhesion coefficient ``psi`` of model.md §6 (Polach 2005, the HIL-bench 2020 paper, eq. 8) at slip velocity ``w`` [m/s].
 
     The same law as the plant's :func:`envs.kernel.polach` (written here
     again so that the oracle does not depend on the kernel's call signature;

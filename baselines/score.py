@@ -62,7 +62,7 @@ W_AIR = 0.005  # [-] per unit of relative air
 W_UNFINISHED = 2.0  # [-] per unfinished stop (share)
 W_VIOLATION = 10.0  # [-] per run that breaks a suite criterion (share of the set)
 SLIDE_LIMIT_KMH = 30.0  # [km/h] wheel-protection limit on the slide speed v - omega r (suite.md §3)
-GM_SPEED_KMH = 60.0  # [km/h] GM counts from brake onset down to this speed (suite.md §3, seed 004 eq. 6)
+GM_SPEED_KMH = 60.0  # [km/h] GM counts from brake onset down to this speed (suite.md §3, the HIL-WSP rig paper eq. 6)
 GM_SLIDE = 0.10  # [-] GM counts time with slide above this
 MAX_TIME_S = 200.0  # [s] a run still going then is cut and counted unfinished
 

@@ -104,7 +104,7 @@ def test_tuned_oracle_stops_shortest_among_protected_stops(j, cond):
     """The tuned oracle stops at least as short as every baseline that protects the wheels as well as it does.
 
     Wheel protection: no lock above 30 km/h (suite.md §2) and the slide speed
-    ``v - omega r`` above 30 km/h (tread damage, seed 002 §2, suite.md §3) for
+    ``v - omega r`` above 30 km/h (tread damage, Barna §2, suite.md §3) for
     at most :data:`PROTECTION_S` per axle.  The oracle always protects the
     wheels.  On ``very_low`` sliding deep burns through the contaminant, so
     locked wheels, or a controller that lets its wheels slide at 60 km/h below
