@@ -12,7 +12,8 @@ prints, for each file, a Markdown table with one row per controller:
   mean per run over the low-adhesion stop tests (:data:`LOW_TESTS`);
 - ``s_low``: mean stopping distance over the low-adhesion stop tests;
 - ``ratio``: mean over those tests and repetitions of the paired ratio
-  ``s / s_baseline`` (same test, same repetition, so the same rail);
+  ``s / s_baseline`` (same test, same repetition, so the same rail), with
+  its 95 % Student-t interval over those pairs (``ratio_ci``);
 - ``air``: mean relative air over the low-adhesion stop tests.
 
 :func:`scorecard` returns the same figures as a dict per controller.
@@ -34,6 +35,17 @@ LOW_TESTS = ("T06", "T07", "T09", "EN5", "EN6", "EN12", "EN13", "P06", "SOAP", "
 
 def _runs(entry: dict, tid: str) -> list[dict]:
     return entry["tests"].get(tid, {}).get("runs", [])
+
+
+def _t_interval(x: Sequence[float], confidence: float = 0.95) -> list[float]:
+    """Two-sided Student-t interval of the mean of ``x`` (``[nan, nan]`` for fewer than two values)."""
+    from scipy import stats
+
+    a = np.asarray(x, dtype=float)
+    if a.size < 2:
+        return [float("nan"), float("nan")]
+    half = stats.t.ppf(0.5 + confidence / 2, a.size - 1) * a.std(ddof=1) / np.sqrt(a.size)
+    return [float(a.mean() - half), float(a.mean() + half)]
 
 
 def scorecard(results: dict, baseline: str = "msg1", low_tests: Sequence[str] = LOW_TESTS) -> dict[str, dict]:
@@ -64,6 +76,7 @@ def scorecard(results: dict, baseline: str = "msg1", low_tests: Sequence[str] = 
             else float("nan"),
             "s_low_m": float(np.mean([r["stopping_distance_m"] for r in runs_low])) if runs_low else float("nan"),
             "ratio": float(np.mean(ratios)) if ratios else float("nan"),
+            "ratio_ci": _t_interval(ratios),
             "air_rel_low": float(np.mean([r["air_rel"] for r in runs_low])) if runs_low else float("nan"),
             "failed": [t for t, e in tests.items() if not e["passed"]],
         }
@@ -73,11 +86,12 @@ def scorecard(results: dict, baseline: str = "msg1", low_tests: Sequence[str] = 
 def table(card: dict[str, dict], baseline: str = "msg1") -> str:
     """The scorecard as a Markdown table."""
     lines = [f"| controller | tests | silent (dry) | lock>30 events / axle-s | slide>30 [axle-s/run] | s_low [m] | "
-             f"s / s_{baseline} | air (low) | failed |", "|---|---|---|---|---|---|---|---|---|"]
+             f"s / s_{baseline} [95 % CI] | air (low) | failed |", "|---|---|---|---|---|---|---|---|---|"]
     for name, c in card.items():
         lines.append(f"| `{name}` | {c['tests_passed']}/{c['tests_run']} | {c['silent_dry']}/{c['dry_tests']} | "
                      f"{c['lock_events_above_30']} / {c['lock_above_30_s']:.1f} | {c['slide_above_30_s']:.2f} | "
-                     f"{c['s_low_m']:.1f} | {c['ratio']:.3f} | {c['air_rel_low']:.2f} | "
+                     f"{c['s_low_m']:.1f} | {c['ratio']:.3f} [{c['ratio_ci'][0]:.3f}, {c['ratio_ci'][1]:.3f}] | "
+                     f"{c['air_rel_low']:.2f} | "
                      f"{', '.join(c['failed']) or '–'} |")
     return "\n".join(lines)
 
