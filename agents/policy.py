@@ -473,6 +473,8 @@ def load_policy(path: str | Path, torch_threads: int | None = 1, trust_pickle: b
     from .safe_zip import NeedsPickle
 
     p = model_path(path)
+    if not p.is_file():
+        raise ValueError(f"{p}: no such file (expected a run folder or its {MODEL_FILE})")
     rec, rec_path = read_env_record(p)
     try:
         core = EpisodeBatch(1, preset=rec["preset"], obs_mode=rec["obs_mode"], history=rec["history"])
@@ -482,8 +484,6 @@ def load_policy(path: str | Path, torch_threads: int | None = 1, trust_pickle: b
     if core.n_axles != rec["n_axles"]:
         raise ValueError(f"{rec_path}: field 'n_axles' = {rec['n_axles']}, but preset {rec['preset']!r} "
                          f"has {core.n_axles} axles")
-    if not p.is_file():
-        raise ValueError(f"{p}: no such file")
     import torch
 
     if torch_threads is not None:
