@@ -2,6 +2,7 @@
 
 Tiny models are trained with train.py's own ``train`` (a few hundred steps,
 seconds; uniform initial policy, so the levels vary with the observation),
+loaded from data only (weights, JSON records; nothing unpickled),
 then run twice on the same suite repetitions: through ``load_policy`` in the
 suite runner (``run_plant``), and in ``gymnasium.make`` of the recorded env,
 with the model loaded by SB3 on its own, VecNormalize's statistics through
@@ -51,7 +52,8 @@ def runs(tmp_path_factory):
         d = tmp_path_factory.mktemp(key)
         algo = key.split("_")[0]
         (d / "hp.yaml").write_text(yaml.safe_dump({"default": {algo: hp}}))
-        out[key] = train("wsp/Coach-v0", algo, seed=1, out=d / "runs", hyperparams=d / "hp.yaml")
+        out[key] = train("wsp/Coach-v0", algo, seed=1, out=d / "runs", hyperparams=d / "hp.yaml", eval_every=10**9,
+                         checkpoint_every=10**9)  # no evaluations during these few steps (only train.py's final one)
     return out
 
 
@@ -239,3 +241,124 @@ def test_evaluate_a_trained_model_end_to_end(runs, tmp_path):
     _, _, ref_s = env_reference(d, run, cfg)
     assert got["stopping_distance_m"] == pytest.approx(ref_s, abs=0.01)  # results.json rounds
     assert "tiny_ppo" in (out / "report.md").read_text()
+
+
+# --- loading runs no code from the files (issue 17) -------------------------------------------------------------
+
+
+class _Payload:
+    """Unpickling this writes ``marker``: what a malicious pickle could do instead."""
+
+    def __init__(self, marker: Path):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (exec, (f"open({self.marker!r}, 'w').write('ran')",))
+
+
+def _rewrite_zip(src: Path, dst: Path, replace: dict) -> Path:
+    """A copy of the zip ``src`` at ``dst`` with the members of ``replace`` (name -> bytes) swapped."""
+    import zipfile
+
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w") as zout:
+        for item in zin.infolist():
+            zout.writestr(item, replace.get(item.filename, zin.read(item.filename)))
+    return dst
+
+
+def _with_data(run: Path, d: Path, edit) -> Path:
+    import zipfile
+
+    shutil.copytree(run, d)
+    data = json.loads(zipfile.ZipFile(run / "model.zip").read("data"))
+    edit(data)
+    (d / "model.zip").unlink()
+    return _rewrite_zip(run / "model.zip", d / "model.zip", {"data": json.dumps(data).encode()})
+
+
+def test_a_zip_whose_data_carry_a_payload_is_refused_without_running_it(runs, tmp_path, capsys):
+    import base64
+    import pickle
+
+    marker = tmp_path / "ran.txt"
+    blob = pickle.dumps(_Payload(marker))
+    pickle.loads(blob)  # the payload is live: unpickling it runs it
+    assert marker.read_text() == "ran"
+    marker.unlink()
+    evil = {":type:": "<class 'function'>", ":serialized:": base64.b64encode(blob).decode()}
+    zp = _with_data(runs["ppo"], tmp_path / "run", lambda data: data.__setitem__("lr_schedule", evil))
+    with pytest.raises(ValueError) as e:
+        load_policy(zp)
+    msg = str(e.value)
+    assert msg.startswith(str(zp)) and "'lr_schedule'" in msg and "builtins.exec" in msg and "--trust-pickle" in msg
+    assert main(["--policy", str(zp), "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert str(zp) in err and "builtins.exec" in err and len(err.strip().splitlines()) == 1
+    assert not marker.exists()  # nothing ran
+    load_policy(zp, trust_pickle=True)  # what --trust-pickle means: SB3 unpickles the payload, which runs
+    assert marker.read_text() == "ran"
+
+
+def test_a_policy_pth_that_holds_more_than_tensors_is_refused(runs, tmp_path):
+    import io
+
+    import torch
+
+    marker = tmp_path / "ran.txt"
+    buf = io.BytesIO()
+    torch.save({"mlp_extractor.policy_net.0.weight": _Payload(marker)}, buf)
+    d = tmp_path / "run"
+    shutil.copytree(runs["ppo"], d)
+    (d / "model.zip").unlink()
+    zp = _rewrite_zip(runs["ppo"] / "model.zip", d / "model.zip", {"policy.pth": buf.getvalue()})
+    with pytest.raises(ValueError, match=r"member 'policy.pth' holds more than tensors.*--trust-pickle"):
+        load_policy(zp)
+    assert not marker.exists()
+
+
+def test_policy_kwargs_that_only_a_pickle_holds_are_refused(runs, tmp_path):
+    import base64
+    import pickle
+
+    kw = {":type:": "<class 'dict'>", ":serialized:": base64.b64encode(pickle.dumps({"net_arch": [16]})).decode(),
+          "net_arch": [16]}
+    zp = _with_data(runs["ppo"], tmp_path / "run", lambda data: data.__setitem__("policy_kwargs", kw))
+    with pytest.raises(ValueError, match="'policy_kwargs' are a pickle"):
+        load_policy(zp)
+    assert load_policy(zp, trust_pickle=True).history == 3  # trusted: SB3 reads it
+
+
+def test_a_run_with_only_vecnormalize_pkl_needs_trust_and_then_acts_the_same(runs, tmp_path):
+    from envs.observation import bounds
+
+    d = tmp_path / "run"
+    shutil.copytree(runs["ppo_norm"], d)
+    (d / VECNORM_JSON).unlink()
+    with pytest.raises(ValueError, match=r"vecnormalize.json: missing; the run folder has only vecnormalize.pkl"):
+        load_policy(d)
+    old, new = load_policy(d, trust_pickle=True), load_policy(runs["ppo_norm"])
+    lo, hi = bounds(4, 2, False)
+    obs = np.random.default_rng(0).uniform(lo, hi, size=(2000, lo.size)).astype(np.float32)
+    a, b = old.vecnormalize.normalize_obs(obs), new.vecnormalize.normalize_obs(obs)
+    assert a.dtype == b.dtype == np.float32 and np.array_equal(a, b)  # the JSON statistics, bit for bit
+    assert np.array_equal(old.model.predict(a, deterministic=True)[0], new.model.predict(b, deterministic=True)[0])
+    stats = json.loads((runs["ppo_norm"] / VECNORM_JSON).read_text())
+    assert sorted(stats) == ["clip_obs", "count", "epsilon", "mean", "norm_obs", "shape", "var"]
+
+
+def test_evaluate_compares_two_runs_named_in_one_call(runs, tmp_path, capsys):
+    out = tmp_path / "out"
+    a, b = runs["ppo"], runs["ppo_norm"]
+    assert main(["--policy", str(a / "model.zip"), "--policy", str(b / "model.zip"), "--out", str(out),
+                 "--quiet"]) == 2  # both are "model"
+    err = capsys.readouterr().err
+    assert "clashes" in err and "NAME=PATH" in err
+    assert main(["--controllers", "", "--policy", f"h3={a}", "--policy", f"h2={b / 'model.zip'}", "--tests", "EN6",
+                 "--reps", "1", "--quiet", "--no-figures", "--out", str(out)]) == 0
+    r = json.loads((out / "results.json").read_text())
+    assert [n for n, c in r["controllers"].items() if c["role"] == "requested"] == ["h3", "h2"]
+    suite = load_suite("coach")
+    run, cfg = suite.repetition(suite.test("EN6"), 0, 0, suite.config(None).effects)
+    for name, d in (("h3", a), ("h2", b)):
+        got = r["controllers"][name]["tests"]["EN6"]["runs"][0]["stopping_distance_m"]
+        assert got == pytest.approx(env_reference(d, run, cfg)[2], abs=0.01)
