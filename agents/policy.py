@@ -540,7 +540,7 @@ def _load_vecnormalize(path: Path, rec_path: Path, shape: tuple):
 
 
 def git_commit(root: str | Path | None = None) -> str:
-    """The commit of the checkout at ``root`` (this repository by default), ``+dirty`` when files differ; or ``unknown``."""
+    """The commit of the checkout at ``root`` (default: this repository), ``+dirty`` when files differ."""
     import subprocess
 
     root = Path(root) if root is not None else Path(__file__).resolve().parent.parent

@@ -111,7 +111,7 @@ def _allowed(mod: str, attr: str) -> bool:
 
 
 def check_data(path: Path, data: dict) -> None:
-    """Refuse ``data`` (an SB3 zip's parsed record) when one of its pickles refers to code (see the module docstring)."""
+    """Refuse ``data`` (an SB3 zip's parsed record) when one of its pickles refers to code (module docstring)."""
     for key, val in data.items():
         if not (isinstance(val, dict) and ":serialized:" in val):
             continue

@@ -189,7 +189,8 @@ def identical(camp, ref: str, other: str) -> list[str]:
                 first = int(diff[0]) if diff.size else n
                 out.append(f"{i} rep {k}: levels differ from cycle {first} ({len(a.level)} vs {len(b.level)} cycles)")
             if a.stopping_distance_m != b.stopping_distance_m:
-                out.append(f"{i} rep {k}: stopping distance {b.stopping_distance_m!r} m, {ref} {a.stopping_distance_m!r} m")
+                out.append(f"{i} rep {k}: stopping distance {b.stopping_distance_m!r} m, "
+                           f"{ref} {a.stopping_distance_m!r} m")
     return out
 
 
@@ -231,7 +232,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                                 if not diffs else "; ".join(diffs)))
     for i in camp.tests:
         for k in range(camp.reps):
-            print(f"{i} rep {k}: " + ", ".join(f"{n} {camp.traces[(n, i, k)].stopping_distance_m:.6f} m" for n in ctrls))
+            dist = (f"{n} {camp.traces[(n, i, k)].stopping_distance_m:.6f} m" for n in ctrls)
+            print(f"{i} rep {k}: " + ", ".join(dist))
     return 1 if bad else 0
 
 

@@ -46,7 +46,6 @@ import re
 import shutil
 import subprocess
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -82,7 +81,8 @@ def _header(src: Source) -> str:
     n, B, H = src.n_axles, src.block_size, src.history
     rows = []
     for k, e in enumerate(block_entries(n, src.v_scale)):
-        rows.append(f" *   [{k:3d}] {e['name']:<14} {e['definition']:<42} [{e['unit']}] in [{e['low']:g}, {e['high']:g}]")
+        rows.append(f" *   [{k:3d}] {e['name']:<14} {e['definition']:<42} [{e['unit']}] "
+                    f"in [{e['low']:g}, {e['high']:g}]")
     raws = [f" *   [{k:3d}] {e['name']:<14} {e['definition']:<50} [{e['unit']}]"
             for k, e in enumerate(raw_entries(n))]
     out_what = "7 logits per axle" if src.head == "argmax" else "the squashed action u in [-1, 1] per axle"
@@ -143,15 +143,15 @@ void wsp_policy_dims(int32_t *dims);
 def _source(src: Source) -> str:
     n, B, H = src.n_axles, src.block_size, src.history
     width = max([src.obs_size] + [layer.n_out for layer in src.layers])
+    libm = any(layer.activation == "tanh" for layer in src.layers) or src.head == "squash"
     parts = [f"""/* {BASENAME}.c: the policy of {BASENAME}.h (generated; do not edit).
  *
- * Dependency-free C99: no heap{', tanhf from libm' if any(layer.activation == 'tanh' for layer in src.layers) or src.head == 'squash' else ', no libm'}.
+ * Dependency-free C99: no heap{', tanhf from libm' if libm else ', no libm'}.
  * Compile as ISO C (gcc -std=c99 ...): floating-point contraction (FMA) stays off, so sums run in loop order.
  * No -ffast-math: the code relies on IEEE float and double arithmetic, and on x != x for NaN.
  */
 #include "{BASENAME}.h"
-""" + ("#include <math.h>\n" if any(layer.activation == "tanh" for layer in src.layers) or src.head == "squash"
-       else "") + f"""
+""" + ("#include <math.h>\n" if libm else "") + f"""
 #define WSP_WIDTH {width} /* the widest layer (or the input) */
 #define WSP_V_SCALE {_f64(src.v_scale)} /* [m/s] V_s of the preset */
 #define WSP_SIGMA_PER_MPS {_f64(3.6 / 30.0)} /* km/h per m/s over the slide scale of 30 km/h */
@@ -375,7 +375,6 @@ void wsp_policy_dims(int32_t *dims)
     dims[6] = (int32_t)sizeof(wsp_policy_state);
 }}
 """)
-    del B, H
     return "".join(parts)
 
 
@@ -481,11 +480,9 @@ def bench_step(c_dir: Path, reps: int = 20000) -> float:
         main.write_text(_BENCH % {"reps": int(reps)})
         _run([compiler(), *CFLAGS, f"-I{c_dir}", str(main), str(c_dir / f"{BASENAME}.c"), "-o", str(exe), "-lm"],
              "compiling the step benchmark")
-        t0 = time.perf_counter()
         p = subprocess.run([str(exe)], capture_output=True, text=True, timeout=300)
         if p.returncode != 0:
             raise ValueError(f"the step benchmark failed: {p.stderr.strip()[:500]}")
-        del t0
         return float(p.stdout.split()[0])
 
 

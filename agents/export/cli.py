@@ -69,7 +69,8 @@ def export(src: Source, fmt: str, out: Path, n_check: int = 4096, bench: bool = 
         lines += [f"wrote {path} ({path.stat().st_size} bytes; input 'obs' ({src.obs_size},), outputs 'levels' and "
                   f"'{'logits' if src.head == 'argmax' else 'action'}')",
                   f"onnxruntime vs torch on {_report(res)}",
-                  f"metadata: env {meta['wsp.env_id']}, cycle {meta['wsp.ecu_cycle_s']} s, run {meta['wsp.source_run']}, "
+                  f"metadata: env {meta['wsp.env_id']}, cycle {meta['wsp.ecu_cycle_s']} s, "
+                  f"run {meta['wsp.source_run']}, "
                   f"commit {meta['wsp.source_commit']}, project {meta['wsp.project_version']}"]
     elif fmt == "c":
         from .c_code import BASENAME, bench_step, build_shared, footprint, mcu_estimate_ms, write_c
@@ -88,7 +89,8 @@ def export(src: Source, fmt: str, out: Path, n_check: int = 4096, bench: bool = 
             us = bench_step(out)
             est = mcu_estimate_ms(fp, obs_size=src.obs_size)
             lines.append(f"one step: {us:.2f} us on this machine; about {est:.2f} ms estimated on a 100 MHz MCU "
-                         f"(4 cycles per MAC, 200 per tanhf): {100 * est / (1e3 * src.ecu_cycle_s):.1f} % of the "
+                         f"(4 cycles per MAC, 200 per tanhf, 300 per normalised input): "
+                         f"{100 * est / (1e3 * src.ecu_cycle_s):.1f} % of the "
                          f"{src.ecu_cycle_s * 1e3:g} ms cycle")
     elif fmt == "fmu":
         from .fmu import build_fmu

@@ -44,7 +44,7 @@ _RAW_GLOBAL = (("v_ref", "ECU reference speed", "m/s"),
 
 
 def block_entries(n_axles: int, v_scale: float) -> list[dict]:
-    """One dict per entry of a block: ``name``, ``definition``, ``unit`` (of the quantity), ``scale``, ``low``, ``high``.
+    """One dict per entry of a block: ``name``, ``definition``, ``unit``, ``scale``, ``low``, ``high``.
 
     The entry's value is ``clip(quantity / scale, low, high)`` (``level`` and
     ``phase`` are not clipped; their bounds hold anyway).
@@ -56,7 +56,8 @@ def block_entries(n_axles: int, v_scale: float) -> list[dict]:
             out.append({"name": f"{name}[{i}]", "definition": what, "unit": unit,
                         "scale": float(v_scale if scale is None else scale)})
     for name, what, unit, scale in _GLOBAL:
-        out.append({"name": name, "definition": what, "unit": unit, "scale": float(v_scale if scale is None else scale)})
+        out.append({"name": name, "definition": what, "unit": unit,
+                    "scale": float(v_scale if scale is None else scale)})
     for e, a, b in zip(out, lo, hi):
         e["low"], e["high"] = float(a), float(b)
     return out

@@ -117,7 +117,7 @@ class Source:
         return y.numpy()
 
     def torch_levels(self, obs: np.ndarray) -> np.ndarray:
-        """The levels ``(n, n_axles)`` the native controller's path gives (normalise, SB3 ``predict``, level mapping)."""
+        """The levels ``(n, n_axles)`` of the native controller's path (normalise, SB3 ``predict``, level map)."""
         from ..policy import continuous_levels
 
         o = obs if self.ctrl.vecnormalize is None else self.ctrl.vecnormalize.normalize_obs(obs)
