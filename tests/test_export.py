@@ -391,3 +391,15 @@ def test_the_shipped_policy_exports_and_matches(folder, tmp_path):
 
     for fmt, out in (("onnx", tmp_path / "p.onnx"), ("c", tmp_path / "c"), ("fmu", tmp_path / "p.fmu")):
         assert export(src, fmt, out, bench=False)  # raises when a level or an output differs
+
+
+def test_sil_command_reports_identical_runs_and_fails_on_another_policy(exported, capsys):
+    from agents.sil import main as sil_main
+
+    e, other = exported["ppo"], exported["sac"]
+    args = [str(e["run"]), "--onnx", str(e["onnx"]), "--c", str(e["lib"]), "--tests", "EN6", "--reps", "1"]
+    assert sil_main(args) == 0
+    out = capsys.readouterr().out
+    assert "onnx: identical to torch" in out and "c: identical to torch" in out
+    assert sil_main([str(e["run"]), "--c", str(other["lib"]), "--tests", "EN6", "--reps", "1"]) == 1
+    assert "levels differ from cycle" in capsys.readouterr().out
