@@ -22,8 +22,9 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+from numba import njit
 
-from . import kernel
+from . import compile_notice
 from .conditions import make_conditions
 from .effects import model_effects
 from .layout import (
@@ -45,10 +46,34 @@ from .layout import (
 from .observation import bounds, obs_size, write_obs
 from .params import KMH, ModelConfig
 from .params import preset as get_preset
-from .plant import SERIAL_MAX, Plant, RunSpec
+from .plant import Plant, RunSpec
 from .reward import PARTS, RewardConfig, air_ref, compute_reward, distance_ref
 
 OBS_MODES = ("ecu", "privileged")
+
+
+@njit(cache=True)
+def to_levels(action, out):
+    """Write ``action - 3`` into ``out``; return the index of the first value outside 0..6, or -1."""
+    for i in range(action.shape[0]):
+        a = action[i]
+        if a < 0 or a > 6:
+            return i
+        out[i] = a - 3
+    return -1
+
+
+@njit(cache=True)
+def to_levels2d(actions, out):
+    """Write ``actions - 3`` into ``out``; return the flat index of the first value outside 0..6, or -1."""
+    n, m = actions.shape
+    for k in range(n):
+        for i in range(m):
+            a = actions[k, i]
+            if a < 0 or a > 6:
+                return k * m + i
+            out[k, i] = a - 3
+    return -1
 
 
 def reward_config(reward) -> RewardConfig:
@@ -91,10 +116,9 @@ class EpisodeBatch:
         self.n_axles = self.vehicle.n_axles
         cfg0 = ModelConfig(vehicle=self.vehicle)
         run0 = RunSpec(v0_kmh=min(120.0, self.vehicle.v_max_kmh))
-        self.plant = Plant.build([run0] * self.n, cfg0)
+        self.plant = Plant.build([run0] * self.n, cfg0, prepare=False)  # prepared below, with the env's functions
         self.T_c = self.plant.T_c
-        # small batches step in the calling thread, as Plant.step does
-        self.kernel_step = kernel.step_cycle if self.n > SERIAL_MAX else kernel.step_cycle_serial
+        self.kernel_step = self.plant._step  # the stepper Plant.step uses (envs.plant.steppers)
         self.v_scale = 1.1 * self.vehicle.v_max_kmh * KMH
         self.p_scale = self.vehicle.p_max_R
         self.obs_low, self.obs_high = bounds(self.n_axles, self.history, self.privileged)
@@ -109,6 +133,22 @@ class EpisodeBatch:
         self.levels = np.full((self.n, self.n_axles), 3, dtype=np.int64)
         self._all = np.ones(self.n, dtype=np.bool_)
         self._none = np.zeros(self.n, dtype=np.bool_)
+        self.prepare()
+
+    def prepare(self) -> None:
+        """Compile (or load from the cache) every numba function a reset and a step call, after one line on stderr."""
+        p = self.plant
+        calls = p.kernel_calls() + [
+            (write_obs, (p.P, p.SV, p.SA, p.OA, self._all, self._all, self.history, self.privileged, self.v_scale,
+                         self.p_scale, self.obs)),
+            (compute_reward, (p.SV, p.SA, p.OA, p.OV, self.prev, self._all, self.dref, self.aref, self.w, self.lim,
+                              self.T_c, self.parts, self.reward))]
+        if self.n == 1:
+            calls.append((to_levels, (self.levels[0], self.levels[0])))
+        else:
+            calls.append((to_levels2d, (self.levels, self.levels)))
+        which = "one vehicle" if self.n == 1 else f"{self.n} vehicles"
+        compile_notice.prepare(calls, what=f"the plant kernel and the env's observation and reward for {which}")
 
     # --- episodes ---------------------------------------------------------------------
     def load(self, k: int, run: RunSpec, cfg: ModelConfig) -> None:

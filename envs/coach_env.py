@@ -12,22 +12,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from numba import njit
-
-from .batch import EpisodeBatch
+from .batch import EpisodeBatch, to_levels
 from .layout import SV_DONE
 from .reward import PARTS
-
-
-@njit(cache=True)
-def _to_levels(action, out):
-    """Write ``action - 3`` into ``out``; return the index of the first value outside 0..6, or -1."""
-    for i in range(action.shape[0]):
-        a = action[i]
-        if a < 0 or a > 6:
-            return i
-        out[i] = a - 3
-    return -1
 
 
 #: The keys ``CoachEnv.reset(options=...)`` understands.
@@ -253,7 +240,7 @@ class CoachEnv(gym.Env):
     def step(self, action):
         """Advance one ECU cycle with one level index (0..6) per axle."""
         a = check_action(action, self.n_axles)
-        bad = _to_levels(a, self._levels)
+        bad = to_levels(a, self._levels)
         if bad >= 0:
             raise ValueError(f"action[{bad}] = {a[bad]} is outside 0..6 (index k + 3 of level k in -3..3)")
         if not self._started:

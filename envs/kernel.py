@@ -38,11 +38,18 @@ constants the valves need are copied into lanes); no choice between two
 vectorise: such choices are exact 0/1 blends, ``W[a] * c + W[b] * (1 - c)``);
 no libm call.  Work only some vehicles need is left out of a block where
 none has it (the effects' passes).  A batch of one is stepped as a block of
-one, so that LLVM drops the per-vehicle loops of length one.  Compile time
-grows with every inlined copy of the cycle (numba re-optimises called
-functions inside each caller, so separate functions do not help): there are
-two, the block of one in :func:`step_cycle_serial` and the block of
-:data:`BLOCK` in each stepper.
+one (:func:`step_cycle_one`), so that LLVM drops the per-vehicle loops of
+length one.
+
+Compile time (docs/model.md, "Compile time"): the helpers are
+``forceinline`` (LLVM's ``alwaysinline``), not numba's ``inline="always"``.
+Numba compiles each helper once and LLVM inlines its IR into the callers,
+so the vectorised loops are the same; numba's own inlining instead re-ran its
+front end on a helper at every call site and re-scanned the growing caller
+after each one, which cost 60 % of a 5-minute compile for two copies of the
+cycle.  Each stepper (:func:`step_cycle_one`, :func:`step_cycle_serial`,
+:func:`step_cycle`) holds one copy of the cycle and compiles on first use,
+so an entry point compiles only the steppers its batch sizes need.
 """
 
 from __future__ import annotations
@@ -227,7 +234,7 @@ _TAN_PI_8 = math.tan(math.pi / 8.0)
 _TAN_3PI_8 = math.tan(3.0 * math.pi / 8.0)
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def _poly10(z, c):
     """``sum(c[n] z^n, n = 0..10)`` by Estrin's scheme."""
     z2 = z * z
@@ -238,7 +245,7 @@ def _poly10(z, c):
     return (r0 + r1 * z4) + r2 * (z4 * z4)
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def exp_neg(y):
     """``exp(-y)`` for ``y >= 0`` (``exp(-40)`` above 40): the polynomial at ``y/64``, squared 6 times.
 
@@ -250,7 +257,7 @@ def exp_neg(y):
     return p
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def cos_poly(th):
     """``cos(th)`` (vectorisable): Cody-Waite reduction to ``[-pi, pi]`` and a polynomial in ``r^2``.
 
@@ -261,7 +268,7 @@ def cos_poly(th):
     return _poly10(r * r, _COS)
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def atan_reduce(x):
     """For ``x >= 0``: ``(num, den, base)`` with ``atan(x) = base + atan(num / den)``, ``|num/den| <= tan(pi/8)``.
 
@@ -276,20 +283,20 @@ def atan_reduce(x):
     return num, den, base
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def atan_small(b):
     """``atan(b)`` for ``|b| <= tan(pi/8)``: ``b`` times a polynomial in ``b^2``."""
     return b * _poly10(b * b, _ATAN)
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def atan_pos(x):
     """``atan(x)`` for ``x >= 0`` (vectorisable; absolute error below 1e-14)."""
     num, den, base = atan_reduce(x)
     return base + atan_small(num / den)
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def polach(w, inv_vv, mu, Q, c_eps, A):
     """Adhesion coefficient ``psi`` and ``d(psi Q)/dw`` [N s/m] at slip velocity ``w``.
 
@@ -333,7 +340,7 @@ def polach(w, inv_vv, mu, Q, c_eps, A):
     return psi, dF
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def atan_reduce_ratio(y, x):
     """:func:`atan_reduce` of ``y / x`` (``y >= 0``, ``x > 0``) without dividing: ``atan(y/x) = base + atan(num/den)``."""
     hi = y > _TAN_3PI_8 * x
@@ -361,14 +368,14 @@ def mu_profile(x, Pk, SEGk, FOUk):
     return min(max(mu, MU_FLOOR), hi)
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def cleaned_mu(mu_min, mu_max, E, E_min, inv_dE):
     """Energetic cleaning law, seed 004 eq. 5 (model.md §7); ``inv_dE = 1 / (E_lim - E_min)``."""
     z = min(max((E - E_min) * inv_dE, 0.0), 1.0)
     return mu_min + (mu_max - mu_min) * z
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def clamp_force(N_prev, p, A_k, F_f, n_apply, n_release, hysteresis):
     """Clamping force [N] after pressure ``p`` [Pa] (model.md §5, seed 002 eqs. 5-6).
 
@@ -382,7 +389,7 @@ def clamp_force(N_prev, p, A_k, F_f, n_apply, n_release, hysteresis):
     return n_hyst if hysteresis > 0.0 else n_app
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def pad_mu(bn, mu0, mu1, mu2, mu3, heat, floor):
     """Pad friction at clamping force ``bn`` grid steps (pad_friction, seed 003 fig. 13, seed 004 §3.2).
 
@@ -397,7 +404,7 @@ def pad_mu(bn, mu0, mu1, mu2, mu3, heat, floor):
     return (lo + (hi - lo) * tb) * max(floor, 1.0 - heat)
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def valve_state(level, phase):
     """Valve state (1 F, 0 H, -1 V) of ``level``'s pattern at slot ``phase`` (model.md §4).
 
@@ -407,14 +414,14 @@ def valve_state(level, phase):
     return sgn if (phase == 0.0 or abs(level) == 3.0) else 0.0
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def pattern_len(level):
     """Slots in ``level``'s pattern: 1 for P3, H, U3; 2 for P2, U2; 3 for P1, U1."""
     a = abs(level)
     return 3.0 if a == 1.0 else (2.0 if a == 2.0 else 1.0)
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def orifice_psi(r, b, inv_1mb):
     """ISO 6358 flow function of a pressure ratio ``r = P_down / P_up``: 1 when choked (``r <= b``).
 
@@ -424,7 +431,7 @@ def orifice_psi(r, b, inv_1mb):
     return 1.0 if r <= b else math.sqrt(max(0.0, 1.0 - z * z))
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def axle_loads(m_c, m_b, m_w, h_gc, h_gb, h_b, h_t, i_dist, p_dist, vdot, T_wa, T_wp, T_t):
     """Vertical wheel-rail loads [N] of axles 1-4 by seed 004 eq. 1 (quasi-static load transfer).
 
@@ -443,7 +450,7 @@ def axle_loads(m_c, m_b, m_w, h_gc, h_gb, h_b, h_t, i_dist, p_dist, vdot, T_wa, 
             0.5 * (m_b * g + N_p) - mp + m_w * g, 0.5 * (m_b * g + N_p) + mp + m_w * g)
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def _mix64(z):
     """splitmix64 finaliser (a counter-based generator: results do not depend on thread or batch)."""
     z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
@@ -451,7 +458,7 @@ def _mix64(z):
     return z ^ (z >> np.uint64(31))
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def gauss_pair(seed, axle, pair):
     """Two independent standard normal numbers determined by ``(seed, axle, pair)`` (Box-Muller, both outputs)."""
     z = _mix64(np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(axle) * np.uint64(0xD1B54A32D192ED03)
@@ -471,7 +478,7 @@ def gauss(seed, axle, index):
     return c if index % 2 == 0 else s
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def _reset_vehicle(k, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, OV, OA):
     """Put vehicle ``k`` at brake onset (see :func:`reset_vehicles`)."""
     nax = AX.shape[1]
@@ -567,7 +574,7 @@ _F_TO_OA = ((F_SL, OA_SLIDE), (F_PSI, OA_PSI), (F_MU, OA_MU), (F_AIR, OA_AIR), (
             (F_WDON, OA_WDON), (F_DVMAX, OA_DVMAX))
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def _load_block(k0, nb, P, AX, SV, SA, levels, W, U):
     """Copy a block's state into the scratch, derive the constants, apply the new levels."""
     nax = AX.shape[1]
@@ -667,7 +674,7 @@ def _load_block(k0, nb, P, AX, SV, SA, levels, W, U):
     _broadcast(nb, nax, W, U, True)
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def _broadcast(nb, nax, W, U, pad):
     """Copy each vehicle's speed, last speed change, demand, state and pad-friction column into its lanes.
 
@@ -705,7 +712,7 @@ def _broadcast(nb, nax, W, U, pad):
             W[F_ACT + e] = U[U_ACT + j]
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def _store_block(k0, nb, nax, SV, SA, OV, OA, W, U):
     """Write a block's scratch back into the state and output arrays."""
     for j in range(nb):
@@ -723,7 +730,7 @@ def _store_block(k0, nb, nax, SV, SA, OV, OA, W, U):
                 OA[f_oa, k, i] = W[f_w + e]
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def _valves(nl, nb, W, U):
     """At the start of a sensor window: each lane's valve command (model.md §4) and the watchdog.
 
@@ -757,7 +764,7 @@ def _valves(nl, nb, W, U):
         W[F_TNOF + e] = 0.0 if state > 0.0 else W[F_TNOF + e] + (1.0 if act else 0.0)
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def _advance_slots(nl, nvs, W):
     """At the end of a sensor window: the patterns advance one slot every T_v."""
     for e in range(nl):
@@ -769,7 +776,7 @@ def _advance_slots(nl, nvs, W):
         W[F_PHASE + e] = ph if wrap else W[F_PHASE + e]
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def _axles(nl, dt, W):
     """One physics step of every lane: cylinder, clamp, adhesion, wheel, energies, cleaning.
 
@@ -844,7 +851,7 @@ def _axles(nl, dt, W):
         W[F_MU + e] = mu
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def _lag(nl, dt, W):
     """Effect ``pneumatic_lag``: the valve's dead time and the orifice flow, into ``F_PCH``.
 
@@ -880,7 +887,7 @@ def _lag(nl, dt, W):
         W[F_PCH + e] = fill if filling else (vent if st < 0.0 else p)
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def _edges(nl, dt, t0, W):
     """Effect ``sensor``: tooth edges passed in this step, with their times inside the window.
 
@@ -903,7 +910,7 @@ def _edges(nl, dt, t0, W):
         W[F_PHI + e] = phi - n * pitch if sn else phi0
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def _vehicles(nb, nax, dt, W, U, coupled, lag, load):
     """One physics step of every vehicle (model.md §8): translation, resistance, gradient, demand.
 
@@ -980,7 +987,7 @@ def _vehicles(nb, nax, dt, W, U, coupled, lag, load):
             W[F_Q + 3 * nb + j] = max(q4, q_min) if on else W[F_Q + 3 * nb + j]
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def _enter_cells(k0, nb, nax, dt, P, SEG, FOU, RE, RT, RC, RM, W, U):
     """Axles that entered a new rail cell: profile and the other axles' deposits (model.md §7).
 
@@ -1025,7 +1032,7 @@ def _enter_cells(k0, nb, nax, dt, P, SEG, FOU, RE, RT, RC, RM, W, U):
         _next_entry(j, nb, nax, W, U)
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def _next_entry(j, nb, nax, W, U):
     """``U_XNX``: a vehicle position below which no axle of vehicle ``j`` has reached its next cell.
 
@@ -1038,7 +1045,7 @@ def _next_entry(j, nb, nax, W, U):
     U[U_XNX + j] = xn - 1e-6
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def _fill_cells(k0, nb, nax, ahead, P, SEG, FOU, RE, RT, RC, RM, W, U):
     """The rail cells any axle can reach in the next ``ahead - 1`` steps get their ``mu_min``.
 
@@ -1076,7 +1083,7 @@ def _fill_cells(k0, nb, nax, ahead, P, SEG, FOU, RE, RT, RC, RM, W, U):
         U[U_FILL + j] = max(U[U_FILL + j], top)
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def _sample_sensors(k0, nb, nax, ns, dt, TR, trace, W, U, Z, w):
     """At the end of a sensor window: each axle's speed sample (model.md §10).
 
@@ -1128,7 +1135,7 @@ def _sample_sensors(k0, nb, nax, ns, dt, TR, trace, W, U, Z, w):
                 U[U_NTR + j] = n + 1
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def _sensor_noise(nb, nax, ns, nw, sensor, W, U):
     """The speed-sensor noise of each lane's ``nw`` samples in this cycle (effect ``sensor``): ``Z[w * LS + e]``.
 
@@ -1153,7 +1160,7 @@ def _sensor_noise(nb, nax, ns, nw, sensor, W, U):
     return Z
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def _check_end(k0, nb, dt, SV, U):
     """Vehicles whose run ended in this step: stop below 0.5 km/h, or the drag time is over."""
     for j in range(nb):
@@ -1168,7 +1175,7 @@ def _check_end(k0, nb, dt, SV, U):
             SV[k, SV_XSTOP] = U[U_X + j]
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def _cycle_block(b, bs, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace):
     """One ECU cycle of the vehicles ``b * bs ..`` (one block)."""
     N, nax = AX.shape[0], AX.shape[1]
@@ -1229,7 +1236,7 @@ def _cycle_block(b, bs, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA,
         SV[k, SV_VREF] = min(max(vmax, vref - P[k, P_ADEC] * T_c), vref + P[k, P_AACC] * T_c)
 
 
-@njit(inline="always", **_JIT)
+@njit(forceinline=True, **_JIT)
 def _first_bad_level(levels):
     """Flat index of the first level outside -3..3, or -1."""
     flat = levels.ravel()
@@ -1265,9 +1272,23 @@ def step_cycle_serial(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, T
     if bad >= 0:
         return bad
     N = AX.shape[0]
-    if N == 1:  # the single env: blocks of one, so that LLVM drops the per-vehicle loops
-        _cycle_block(0, 1, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace)
-        return -1
     for b in range((N + BLOCK - 1) // BLOCK):
         _cycle_block(b, BLOCK, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace)
+    return -1
+
+
+@njit(**_JIT)
+def step_cycle_one(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace):
+    """:func:`step_cycle` of a batch of one vehicle (the single env), as a block of one.
+
+    LLVM then drops the per-vehicle loops of length one (30 % of the single
+    env's kernel time).  A stepper of its own rather than a branch of
+    :func:`step_cycle_serial`, so that a single env compiles one copy of the
+    cycle and a vector env another, each on first use.  Its results are those
+    of the other steppers (every operation is element-wise).
+    """
+    bad = _first_bad_level(levels)
+    if bad >= 0:
+        return bad
+    _cycle_block(0, 1, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace)
     return -1

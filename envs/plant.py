@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import kernel
+from . import compile_notice, kernel
 from .layout import (
     AX_RT,
     NOA,
@@ -70,6 +70,25 @@ from .rail import Contamination, condition
 SERIAL_MAX = 64  # batches up to this size step in the calling thread
 
 
+def steppers(n: int):
+    """The kernel's ``(step, reset)`` functions for a batch of ``n`` vehicles.
+
+    One vehicle: the block-of-one stepper; up to :data:`SERIAL_MAX`: the
+    calling thread (waking threads costs more than they save); more: blocks in
+    parallel threads.  Each stepper compiles on first use (envs.compile_notice).
+    """
+    if n == 1:
+        return kernel.step_cycle_one, kernel.reset_vehicles_serial
+    if n <= SERIAL_MAX:
+        return kernel.step_cycle_serial, kernel.reset_vehicles_serial
+    return kernel.step_cycle, kernel.reset_vehicles
+
+
+def _batch(n: int) -> str:
+    return "one vehicle" if n == 1 else (f"batches of 2-{SERIAL_MAX}" if n <= SERIAL_MAX else
+                                         f"batches above {SERIAL_MAX} (threaded)")
+
+
 @dataclass(frozen=True)
 class RunSpec:
     """One braking run: what a test (or a recorded run's sidecar) fixes."""
@@ -89,7 +108,7 @@ class RunSpec:
 class Plant:
     """N vehicles with their own parameters, stepped together one ECU cycle at a time."""
 
-    def __init__(self, P, AX, SEG, FOU, configs, runs, trace: bool = False):
+    def __init__(self, P, AX, SEG, FOU, configs, runs, trace: bool = False, prepare: bool = True):
         self.P, self.AX, self.SEG, self.FOU = P, AX, SEG, FOU
         self.configs, self.runs = list(configs), list(runs)
         N, nax = AX.shape[0], AX.shape[1]
@@ -111,14 +130,24 @@ class Plant:
         self.T_s = ns * self.dt
         self.TR = np.zeros((N, nc // ns if trace else 1, TR_FIXED + 2 * nax))
         self._levels = np.zeros((N, nax), dtype=np.int64)
-        # Small batches stay in the calling thread: waking threads costs more than they save.
-        self._step = kernel.step_cycle if N > SERIAL_MAX else kernel.step_cycle_serial
-        self._reset = kernel.reset_vehicles if N > SERIAL_MAX else kernel.reset_vehicles_serial
+        self._step, self._reset = steppers(N)
+        if prepare:  # compile (or load) the steppers now, announced, rather than silently at the first step
+            compile_notice.prepare(self.kernel_calls(), what=f"the plant kernel for {_batch(N)}")
+
+    def kernel_calls(self) -> list:
+        """``(dispatcher, example arguments)`` of the kernel calls :meth:`step` and :meth:`reset` make."""
+        return [(self._step, (self.P, self.AX, self.SEG, self.FOU, self.SV, self.SA, self.RE, self.RT, self.RC,
+                              self.RM, self._levels, self.OV, self.OA, self.TR, self.trace)),
+                (self._reset, (self.P, self.AX, self.SEG, self.FOU, self.SV, self.SA, self.RE, self.RT, self.RC,
+                               self.RM, np.ones(self.n, dtype=np.bool_), self.OV, self.OA))]
 
     @classmethod
     def build(cls, runs: Sequence[RunSpec], configs: Sequence[ModelConfig] | ModelConfig | None = None,
-              trace: bool = False) -> "Plant":
-        """A plant for ``runs[k]`` with ``configs[k]`` (one config may serve all)."""
+              trace: bool = False, prepare: bool = True) -> "Plant":
+        """A plant for ``runs[k]`` with ``configs[k]`` (one config may serve all).
+
+        ``prepare``: compile its kernel steppers now (:mod:`envs.compile_notice`).
+        """
         if configs is None:
             configs = ModelConfig()
         if isinstance(configs, ModelConfig):
@@ -134,7 +163,7 @@ class Plant:
             if r.kind not in ("stop", "drag"):
                 raise ValueError(f"run kind {r.kind!r}: expected 'stop' or 'drag'")
         P, AX, SEG, FOU = (np.ascontiguousarray(np.stack(a)) for a in zip(*rows))
-        return cls(P, AX, SEG, FOU, configs, runs, trace=trace)
+        return cls(P, AX, SEG, FOU, configs, runs, trace=trace, prepare=prepare)
 
     def load_row(self, k: int, run: RunSpec, config: ModelConfig) -> None:
         """Put ``run`` with ``config`` into row ``k`` (it starts at the row's next reset).

@@ -262,13 +262,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         run = RunSpec(v0_kmh=a.v0, mode=a.mode, gradient_permille=a.gradient, condition=a.condition,
                       kind="drag" if a.drag else "stop", drag_s=a.drag or 20.0)
         ctrl = _controller_by_name(a.controller)
-        Plant.build([run], cfg)  # validates before any work
+        Plant.build([run], cfg, prepare=False)  # validates before any work (and compiles nothing)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     trace = a.record is not None  # a recorded run is written at the sensor rate (a replay validates on it)
-    tr, ref = simulate([run, run], [cfg, cfg], controller=None, trace=trace) if ctrl is None else (
-        simulate(run, cfg, controller=ctrl, trace=trace)[0], simulate(run, cfg)[0])
+    if ctrl is None:  # no WSP: the run is its own air reference (one vehicle, the single env's stepper)
+        tr = ref = simulate(run, cfg, trace=trace)[0]
+    else:
+        tr, ref = simulate(run, cfg, controller=ctrl, trace=trace)[0], simulate(run, cfg)[0]
     name = "none" if ctrl is None else ctrl.name
     out = {"preset": a.preset, "v0_kmh": a.v0, "mode": a.mode, "condition": a.condition,
            "gradient_permille": a.gradient, "controller": name, "effects": sorted(cfg.effects),

@@ -35,26 +35,12 @@ from gymnasium import spaces
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
-from numba import njit
 
-from .batch import EpisodeBatch
+from .batch import EpisodeBatch, to_levels2d
 from .coach_env import check_options, dtype_fault
 
 #: The keys ``CoachVectorEnv.reset(options=...)`` understands.
 RESET_OPTIONS = ("reset_mask", "runs")
-
-
-@njit(cache=True)
-def _to_levels2d(actions, out):
-    """Write ``actions - 3`` into ``out``; return the flat index of the first value outside 0..6, or -1."""
-    n, m = actions.shape
-    for k in range(n):
-        for i in range(m):
-            a = actions[k, i]
-            if a < 0 or a > 6:
-                return k * m + i
-            out[k, i] = a - 3
-    return -1
 
 
 def _mode(mode) -> AutoresetMode:
@@ -154,7 +140,7 @@ class CoachVectorEnv(VectorEnv):
             raise ValueError(f"actions have shape {a.shape}, expected {(self.num_envs, self.n_axles)}")
         if a.dtype.kind not in "iu":
             raise ValueError(dtype_fault(a, "actions"))
-        bad = _to_levels2d(a, self.core.levels)
+        bad = to_levels2d(a, self.core.levels)
         if bad >= 0:
             k, i = divmod(bad, self.n_axles)
             raise ValueError(f"actions[{k}, {i}] = {a[k, i]} is outside 0..6 (index k + 3 of level k in -3..3)")

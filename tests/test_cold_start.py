@@ -1,0 +1,117 @@
+"""Cold start: a compile is announced on stderr before it starts, once; a second process reuses the cache.
+
+The end-to-end test runs fresh interpreters on an empty ``NUMBA_CACHE_DIR``
+(so it pays one compile of the single env's kernel); the others check the
+two parts of :mod:`envs.compile_notice` on small functions of their own.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+from numba import njit
+
+from envs import compile_notice
+
+ROOT = Path(__file__).resolve().parents[1]
+NOTICE = "numba is compiling"
+
+# One episode prefix of the single env, digested: what a user's first script does.
+SCRIPT = r"""
+import hashlib, sys
+import numpy as np
+import gymnasium as gym
+import envs
+env = gym.make("wsp/Coach-v0", conditions="low")
+print("made", file=sys.stderr, flush=True)
+obs, info = env.reset(seed=5)
+h = hashlib.sha256(obs.tobytes())
+rng = np.random.default_rng(0)
+for _ in range(40):
+    obs, r, term, trunc, info = env.step(rng.integers(2, 7, size=4))
+    h.update(obs.tobytes()); h.update(np.float64(r).tobytes()); h.update(info["pressure"].tobytes())
+print(h.hexdigest())
+"""
+
+
+def _run(args, cache: Path, **env):
+    e = {**os.environ, "NUMBA_CACHE_DIR": str(cache), **env}
+    e.pop("WSP_COMPILE_NOTICE", None)
+    return subprocess.run([sys.executable, *args], cwd=ROOT, env=e, capture_output=True, text=True, timeout=1200)
+
+
+def test_fresh_interpreter_announces_the_compile_then_a_second_one_reuses_the_cache(tmp_path):
+    cache = tmp_path / "numba"
+    first = _run(["-c", SCRIPT], cache)
+    assert first.returncode == 0, first.stderr
+    lines = first.stderr.splitlines()
+    notes = [i for i, s in enumerate(lines) if NOTICE in s]
+    assert len(notes) == 1, first.stderr  # one line, not one per function
+    note = lines[notes[0]]
+    assert "step_cycle_one" in note and "once" in note and " s " in note, note
+    assert notes[0] < lines.index("made"), first.stderr  # announced and done inside gym.make, before any step
+    assert any(cache.rglob("*.nbi")), "nothing was cached"
+
+    second = _run(["-c", SCRIPT], cache)
+    assert second.returncode == 0, second.stderr
+    assert NOTICE not in second.stderr, second.stderr
+    assert second.stdout == first.stdout  # same numbers from the cached code
+
+    # another entry point with the same kernel variant finds it too
+    sim = _run(["-m", "envs.simulate", "--v0", "80", "--condition", "low", "--json"], cache)
+    assert sim.returncode == 0, sim.stderr
+    assert NOTICE not in sim.stderr, sim.stderr
+
+
+def test_prepare_announces_only_what_is_not_compiled_and_once(capsys):
+    @njit  # no cache: cold in every process
+    def twice(x):
+        return 2.0 * x
+
+    names = compile_notice.prepare([(twice, (1.0,))], what="a test function")
+    err = capsys.readouterr().err
+    assert names and names[0].endswith("twice"), names
+    assert err.count(NOTICE) == 1 and "a test function (twice)" in err, err
+    assert twice.signatures, "prepare did not compile"
+    assert compile_notice.prepare([(twice, (3.0,))]) == []  # same types: nothing to do, nothing said
+    assert capsys.readouterr().err == ""
+    compile_notice.prepare([(twice, (np.arange(3.0),))])  # new argument types compile again, announced
+    assert capsys.readouterr().err.count(NOTICE) == 1
+
+
+def test_cache_check_tells_a_cached_kernel_from_a_missing_one(tmp_path):
+    from envs import kernel
+    from envs.plant import Plant, RunSpec
+
+    plant = Plant.build([RunSpec(v0_kmh=50, condition="dry")])  # compiles or loads step_cycle_one
+    (disp, args), _ = plant.kernel_calls()
+    sig = tuple(disp.typeof_pyval(a) for a in args)
+    assert disp is kernel.step_cycle_one and compile_notice.is_cached(disp, sig) is True
+    other = tuple(disp.typeof_pyval(a) for a in (*args[:-1], 1.5))  # a signature never compiled
+    assert compile_notice.is_cached(disp, other) is False
+
+
+def test_listener_announces_an_unprepared_compile_of_the_projects_code(capsys, monkeypatch):
+    def thrice(x):
+        return 3.0 * x
+
+    thrice.__module__ = "envs._test_only"  # as if it were one of the package's functions
+    f = njit(thrice)
+    f(1.0)
+    err = capsys.readouterr().err
+    assert err.count(NOTICE) == 1 and "thrice" in err, err
+
+    monkeypatch.setenv("WSP_COMPILE_NOTICE", "0")
+    f(np.arange(2.0))  # compiles, silently when asked
+    assert capsys.readouterr().err == ""
+
+    def own(x):  # a user's function outside the package: not ours to announce
+        return x + 1.0
+
+    monkeypatch.delenv("WSP_COMPILE_NOTICE")
+    njit(own)(1.0)
+    assert capsys.readouterr().err == ""
