@@ -108,6 +108,12 @@ class EcuObserver:
         return self._builder.observe(obs)
 
 
+def actor_logits(policy, x):
+    """Per-axle logits ``(n, n_axles, 7)`` of an SB3 MultiDiscrete policy at normalised observations ``x``."""
+    lat = policy.mlp_extractor.forward_actor(policy.extract_features(x, policy.pi_features_extractor))
+    return policy.action_net(lat).reshape(len(x), -1, 7)
+
+
 class Student:
     """The student's deterministic levels from raw observations (normalise, argmax per axle)."""
 
@@ -125,8 +131,7 @@ class Student:
 
         with torch.no_grad():
             x = torch.as_tensor(self.normalise(o))
-            lat = self.policy.mlp_extractor.forward_actor(self.policy.extract_features(x, self.policy.pi_features_extractor))
-            return self.policy.action_net(lat).reshape(len(o), -1, 7)
+            return actor_logits(self.policy, x)
 
     def levels(self, o: np.ndarray) -> np.ndarray:
         """Levels ``(n, n_axles)`` in -3..3."""
@@ -187,8 +192,7 @@ def fit(policy, student: Student, obs: np.ndarray, levels: np.ndarray, epochs: i
         total = 0.0
         for i in range(0, n, batch_size):
             idx = perm[i:i + batch_size]
-            lat = policy.mlp_extractor.forward_actor(policy.extract_features(x_all[idx], policy.pi_features_extractor))
-            logits = policy.action_net(lat).reshape(len(idx), -1, 7)
+            logits = actor_logits(policy, x_all[idx])
             loss = torch.nn.functional.cross_entropy(logits.reshape(-1, 7), y_all[idx].reshape(-1))
             optimizer.zero_grad()
             loss.backward()

@@ -223,8 +223,11 @@ def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None
           seed: int = 0, out: str | Path = "runs", hyperparams: str | Path | None = None, verbose: int = 0,
           argv: Sequence[str] | None = None, torch_threads: int = 1, eval_every: int | None = None,
           checkpoint_every: int | None = None, progress: bool = False, init: str | Path | None = None,
-          critic_warmup: int = 0, resume: str | Path | None = None) -> Path:
+          critic_warmup: int = 0, resume: str | Path | None = None, final_check: bool = True) -> Path:
     """Train and write the run folder; return its path (see the module docstring).
+
+    ``final_check=False`` skips the closing low-adhesion check (for tests that
+    only need a model; the command line always runs it).
 
     ``resume``: an interrupted run folder; training goes on from its newest
     checkpoint with its own configuration up to its total of env-steps.
@@ -298,14 +301,15 @@ def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None
     if algo == "ppo":
         FreezeActor.set(model, False)
     save_policy(run_dir, model, venv)
-    final = evaluator.evaluate()  # the final policy through the same check; it may become the best
+    final = evaluator.evaluate() if final_check else None  # the final policy through the check; it may become the best
     prev = yaml.safe_load((run_dir / "train.yaml").read_text()) if (run_dir / "train.yaml").is_file() else {}
     wall_total = float(prev.get("wall_s", 0.0)) + wall if resume is not None else wall
     (run_dir / "train.yaml").write_text(yaml.safe_dump({
         "wall_s": round(wall_total, 2), "timesteps": int(model.num_timesteps),
         "fps": round((model.num_timesteps - done) / max(wall, 1e-9), 1), "resumed_at": done if resume else None,
         "final_check": final, "best_figure": evaluator.best}, sort_keys=False))
-    _report_check(final)
+    if final is not None:
+        _report_check(final)
     venv.close()
     return run_dir
 
@@ -341,7 +345,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="start from the policy of this run or policy folder (e.g. a distilled one)")
     ap.add_argument("--critic-warmup", type=int, default=0,
                     help="PPO: env-steps with the actor frozen at the start (after --init-from)")
-    ap.add_argument("--resume", default=None, metavar="RUN", help="continue an interrupted run from its last checkpoint")
+    ap.add_argument("--resume", default=None, metavar="RUN",
+                    help="continue an interrupted run from its last checkpoint")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("-v", "--verbose", type=int, default=0)
     a = ap.parse_args(argv)

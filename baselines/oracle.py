@@ -57,7 +57,7 @@ _GOLD = 0.5 * (math.sqrt(5.0) - 1.0)
 
 @njit(cache=True)
 def polach_psi(w, v, mu, Q, c_eps, v_eps, A):
-    """Adhesion coefficient ``psi`` of model.md §6 (Polach 2005, the HIL-bench 2020 paper, eq. 8) at slip velocity ``w`` [m/s].
+    """Adhesion coefficient ``psi`` of model.md §6 (Polach 2005; HIL-bench 2020, eq. 8) at slip velocity ``w`` [m/s].
 
     The same law as the plant's :func:`envs.kernel.polach` (written here
     again so that the oracle does not depend on the kernel's call signature;

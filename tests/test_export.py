@@ -71,9 +71,9 @@ def exported(tmp_path_factory):
     for algo, hp in HP.items():
         d = tmp_path_factory.mktemp(f"export_{algo}")
         (d / "hp.yaml").write_text(yaml.safe_dump({"default": {algo: hp}}))
-        # no evaluations or checkpoints during these few steps (train.py still runs its final check once)
+        # no evaluations or checkpoints during these few steps (and no final check)
         run = train("wsp/Coach-v0", algo, seed=3, out=d / "runs", hyperparams=d / "hp.yaml", eval_every=10**9,
-                    checkpoint_every=10**9)
+                    checkpoint_every=10**9, final_check=False)
         src = load_source(run)
         c_dir = d / "c"
         _, c_file = write_c(src, c_dir)

@@ -53,7 +53,7 @@ def runs(tmp_path_factory):
         algo = key.split("_")[0]
         (d / "hp.yaml").write_text(yaml.safe_dump({"default": {algo: hp}}))
         out[key] = train("wsp/Coach-v0", algo, seed=1, out=d / "runs", hyperparams=d / "hp.yaml", eval_every=10**9,
-                         checkpoint_every=10**9)  # no evaluations during these few steps (only train.py's final one)
+                         checkpoint_every=10**9, final_check=False)  # no evaluations during these few steps
     return out
 
 

@@ -97,7 +97,7 @@ def test_init_from_starts_from_the_source_policy_and_the_warmup_keeps_the_actor(
     """--init-from copies the policy; --critic-warmup over the whole run leaves the actor as it came."""
     tmp, run = ppo_run
     run2 = train("wsp/Coach-v0", "ppo", timesteps=1024, seed=4, out=tmp / "runs2", hyperparams=_tiny_hp(tmp),
-                 eval_every=10 ** 9, checkpoint_every=10 ** 9, init=run, critic_warmup=10 ** 9)
+                 eval_every=10 ** 9, checkpoint_every=10 ** 9, init=run, critic_warmup=10 ** 9, final_check=False)
     a, b = _actor(run / "model.zip"), _actor(run2 / "model.zip")
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert json.loads((run2 / "vecnormalize.json").read_text())["mean"] != []
@@ -123,6 +123,6 @@ def test_sac_run_warns_when_it_ends_before_learning_starts(tmp_path, capsys):
     assert "will not update its policy" in err and (run / "model.zip").is_file()
     run = train("wsp/Coach-v0", "sac", timesteps=400, seed=1, out=tmp_path / "runs_b",
                 hyperparams=_tiny_hp(tmp_path, sac_learning_starts=100), eval_every=10 ** 9,
-                checkpoint_every=10 ** 9)
+                checkpoint_every=10 ** 9, final_check=False)
     assert "will not update" not in capsys.readouterr().err
     assert json.loads((run / "env.json").read_text())["continuous"] is True
