@@ -96,7 +96,8 @@ def test_unusable_policies_exit_2(tmp_path, capsys):
     broken.write_text("def (:\n")
     zipf = tmp_path / "model.zip"
     zipf.write_bytes(b"PK\x05\x06" + b"\x00" * 18)
-    for p, msg in ((bad_py, "subclass named 'Policy'"), (broken, "SyntaxError"), (tmp_path, "no such file"),
+    # a folder is a run folder: it holds model.zip, but not the env.json beside it
+    for p, msg in ((bad_py, "subclass named 'Policy'"), (broken, "SyntaxError"), (tmp_path, "env.json"),
                    (zipf, "load_policy"), (tmp_path / "x.txt", "no such file")):
         assert main(["--policy", str(p), "--out", str(tmp_path / "out"), "--quiet"]) == 2
         assert msg in capsys.readouterr().err
