@@ -8,9 +8,9 @@ timed in the same interpreter (so that a busy machine reads as a ratio):
 1. the single env: ``import envs`` to the end of the first
    ``gym.make("wsp/Coach-v0")`` ``env.step()`` (target 15 s on this 2-core
    machine), then the same in a second interpreter (the cache reused);
-2. every kernel stepper and reset, one after the other in one interpreter
-   (the first pays for the helpers they share), with numba's own split of
-   each compile (LLVM against numba's front end);
+2. the kernel's two compiled steppers and its reset, one after the other in
+   one interpreter (the first pays for the helpers they share), with the
+   LLVM part of each compile, then the env's own functions;
 3. with ``--evaluate``: the README's main command (``python evaluate.py``)
    from an empty cache and again from the filled one; the difference is its
    compile share (target 30 s).
@@ -80,7 +80,7 @@ ref = reference_compile_s()
 from envs import kernel
 from envs.plant import Plant, RunSpec
 out = {"ref_s": ref, "load0": os.getloadavg()[0], "stages": []}
-for name, n in (("step_cycle_one", 1), ("step_cycle_serial", 8), ("step_cycle", 65)):
+for n in (1, 8):  # the block-of-one stepper, then the blocks stepper (serial and threaded batches alike)
     plant = Plant.build([RunSpec(v0_kmh=120, condition="low")] * n, prepare=False)
     for disp, args in plant.kernel_calls():
         t0 = time.perf_counter(); c0 = time.process_time()
@@ -88,6 +88,11 @@ for name, n in (("step_cycle_one", 1), ("step_cycle_serial", 8), ("step_cycle", 
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         llvm = sum(c.metadata.get("timers", {}).get("llvm_lock", 0.0) for c in disp.overloads.values())
         out["stages"].append({"name": disp.py_func.__name__, "wall_s": wall, "cpu_s": cpu, "llvm_s": llvm})
+from envs.batch import EpisodeBatch
+t0 = time.perf_counter(); c0 = time.process_time()
+EpisodeBatch(1)  # prepares the env's own functions (the kernel's are loaded by now)
+out["stages"].append({"name": "env functions", "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,
+                      "llvm_s": float("nan")})
 out["load1"] = os.getloadavg()[0]
 print(json.dumps(out))
 '''

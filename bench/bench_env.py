@@ -1,15 +1,21 @@
-"""Benchmark the env layers: single-env step against CartPole, the native vector env, SB3 PPO fps.
+"""Benchmark the env layers: single-env step against its kernel, the native vector env, SB3 PPO's env share.
 
-``python bench/bench_env.py`` prints, in one run (about a minute on 2 cores):
+``python bench/bench_env.py`` prints, in one run (a few minutes on 2 cores):
 
 1. ``gym.make("wsp/Coach-v0")`` step time against ``gym.make("CartPole-v1")``
    (both with their registered wrappers, random actions drawn beforehand,
-   resets included), with the bare kernel step of one vehicle and the bare
+   resets included), the unwrapped env's step (also with
+   ``privileged_info=False``) and the bare kernel step of one vehicle: the
+   env's own overhead over the kernel step (target <= 3 us), and the bare
    physics of ``bench/bare_physics.py`` for one vehicle for reference;
 2. the native vector env (observations and rewards) at ``N = 4096`` in
-   env-steps/s, next to the bare kernel and the bare physics at the same ``N``;
-3. SB3 PPO fps through the adapter at 8 and 64 envs next to PPO on
-   CartPole-v1 in a DummyVecEnv of 8 envs.
+   env-steps/s as a share of the bare kernel's rate at the same ``N``
+   (target >= 95 %), next to the bare physics;
+3. SB3 PPO with its default hyperparameters (``PPO("MlpPolicy", env)``: one
+   env, 2048 steps per update, 10 epochs of minibatches of 64) on
+   ``wsp/Coach-v0`` next to the same PPO on a constant-time stand-in env with
+   the same spaces and episode length: the env's share of PPO's wall time
+   (target <= 20 %).
 
 ``--quick`` shortens every measurement (for a smoke test); ``--skip-ppo``
 leaves part 3 out.  Timings are the best of a few repetitions.
@@ -61,12 +67,24 @@ def single_env(n_steps: int, reps: int) -> dict:
                     env.reset()
 
         out[name] = _best(run, reps) / n_steps * 1e6
+    for name, kw in (("unwrapped", {}), ("unwrapped, privileged_info=False", {"privileged_info": False})):
+        env = gym.make("wsp/Coach-v0", **kw).unwrapped
+        acts = list(np.random.default_rng(0).integers(3, 7, size=(256, 4)))
+        env.reset(seed=0)
+
+        def run(env=env, acts=acts):
+            for i in range(n_steps):
+                _, _, term, _, _ = env.step(acts[i & 255])
+                if term:
+                    env.reset()
+
+        out[name] = _best(run, reps) / n_steps * 1e6
     env = gym.make("wsp/Coach-v0").unwrapped
     env.reset(seed=0)
     c, p = env.core, env.core.plant
     step = c.kernel_step
 
-    def bare():
+    def bare():  # a cycle's cost does not depend on the levels: the env's last ones are kept
         for _ in range(n_steps):
             if p.SV[0, SV_DONE] > 0:
                 env.reset()
@@ -104,30 +122,60 @@ def vector_env(n: int, n_steps: int, reps: int) -> dict:
             "bare physics": bare_physics.rate(n, n_steps)}
 
 
-def ppo_fps(timesteps: int) -> dict:
-    """SB3 PPO frames per second (collection and training) through the adapter and on CartPole."""
+def _stand_in(episode: int = 300):
+    import gymnasium as gym
+
+    import envs  # noqa: F401
+
+    coach = gym.make("wsp/Coach-v0")
+    obs_space, act_space = coach.observation_space, coach.action_space
+
+    class StandInEnv(gym.Env):
+        """Returns the same observation every step; ends an episode every ``episode`` steps."""
+
+        observation_space, action_space = obs_space, act_space
+
+        def __init__(self):
+            self._obs = np.zeros(obs_space.shape, dtype=np.float32)
+            self._n = 0
+
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=seed)
+            self._n = 0
+            return self._obs.copy(), {}
+
+        def step(self, action):
+            self._n += 1
+            return self._obs.copy(), -0.001, self._n >= episode, False, {}
+
+    return StandInEnv()
+
+
+def ppo_share(timesteps: int) -> dict:
+    """SB3 PPO (default hyperparameters) frames per second on the coach env and on the constant-time stand-in."""
     import gymnasium as gym
     import torch
     from stable_baselines3 import PPO
-    from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
-    from envs.sb3_vec import Sb3VecEnv
+    import envs  # noqa: F401
 
     torch.set_num_threads(1)  # small MLPs; on 2 busy cores more threads are several times slower
+
+    def fps(env):
+        model = PPO("MlpPolicy", env, device="cpu", seed=0, verbose=0)
+        n = model.n_steps  # 2048: one update
+        model.learn(n)  # warm-up: compilation, torch init
+        best = 0.0
+        for _ in range(max(1, timesteps // n)):
+            t = time.perf_counter()
+            model.learn(n, reset_num_timesteps=True)
+            best = max(best, n / (time.perf_counter() - t))
+        return best
+
     out = {}
-
-    def fps(venv, n_envs):
-        n_steps = max(16, timesteps // n_envs)
-        model = PPO("MlpPolicy", venv, n_steps=n_steps, batch_size=min(256, n_steps * n_envs), n_epochs=4,
-                    device="cpu", seed=0, verbose=0)
-        model.learn(n_steps * n_envs)  # warm-up: compilation, torch init
-        t = time.perf_counter()
-        model.learn(n_steps * n_envs, reset_num_timesteps=True)
-        return n_steps * n_envs / (time.perf_counter() - t)
-
-    for n in (8, 64):
-        out[f"wsp/Coach-v0 adapter, {n} envs"] = fps(VecMonitor(Sb3VecEnv(num_envs=n)), n)
-    out["CartPole-v1 DummyVecEnv, 8 envs"] = fps(DummyVecEnv([lambda: gym.make("CartPole-v1")] * 8), 8)
+    for _ in range(2):  # alternately, so that both see the same machine
+        out["coach"] = max(out.get("coach", 0.0), fps(gym.make("wsp/Coach-v0")))
+        out["stand-in"] = max(out.get("stand-in", 0.0), fps(_stand_in()))
     return out
 
 
@@ -144,17 +192,24 @@ def main(argv=None) -> int:
     steps, reps = (200, 2) if a.quick else (3000, 5)
     s = single_env(steps, reps)
     coach, cart = s["wsp/Coach-v0"], s["CartPole-v1"]
-    print(f"single env step: wsp/Coach-v0 {coach:.1f} us, CartPole-v1 {cart:.1f} us, ratio {coach / cart:.1f}x "
-          f"(target <= 1.5x); bare kernel, 1 vehicle: {s['kernel (1 vehicle)']:.1f} us; "
+    print(f"single env step: wsp/Coach-v0 {coach:.1f} us, CartPole-v1 {cart:.1f} us, ratio {coach / cart:.1f}x; "
+          f"bare kernel, 1 vehicle: {s['kernel (1 vehicle)']:.1f} us; "
           f"bare physics, 1 vehicle: {s['bare physics (1 vehicle)']:.1f} us")
+    k1 = s["kernel (1 vehicle)"]
+    print(f"single env's own overhead over the kernel step: unwrapped {s['unwrapped'] - k1:.1f} us "
+          f"(target <= 3 us; step {s['unwrapped']:.1f} us), with privileged_info=False "
+          f"{s['unwrapped, privileged_info=False'] - k1:.1f} us; Gymnasium's wrappers add {coach - s['unwrapped']:.1f} us")
     n = 64 if a.quick else a.n
     v = vector_env(n, 3 if a.quick else 15, reps)
     print(f"native vector env, N = {n}: {v['vector env'] / 1e6:.3f} M env-steps/s with observations and rewards "
-          f"(target >= 0.8 M/s); bare kernel {v['bare kernel'] / 1e6:.3f} M/s; "
-          f"bare physics {v['bare physics'] / 1e6:.3f} M/s")
+          f"= {v['vector env'] / v['bare kernel']:.0%} of the bare kernel's {v['bare kernel'] / 1e6:.3f} M/s "
+          f"(target >= 95 %); bare physics {v['bare physics'] / 1e6:.3f} M/s")
     if not a.skip_ppo:
-        for k, val in ppo_fps(512 if a.quick else 8192).items():
-            print(f"SB3 PPO fps, {k}: {val:.0f}")
+        f = ppo_share(2048 if a.quick else 3 * 2048)
+        share = 1.0 - f["coach"] / f["stand-in"]
+        print(f"SB3 PPO, default hyperparameters, one env: wsp/Coach-v0 {f['coach']:.0f} fps, constant-time stand-in "
+              f"with the same spaces {f['stand-in']:.0f} fps: the env's share of PPO's wall time {share:.0%} "
+              f"(target <= 20 %)")
     return 0
 
 

@@ -1,4 +1,4 @@
-"""Kernel throughput: env-steps per second at N = 1, 64, 4096, against CartPole in the same run.
+"""Kernel throughput: env-steps per second at N = 1, 64, 4096, against the bare physics in the same run.
 
 One env-step = one 100 ms ECU cycle of one vehicle (100 physics steps of 1 ms),
 base model with ``adhesion_recovery`` on, coach on ``low`` with smooth noise,
@@ -7,7 +7,10 @@ run in the same process, so that the figures can be read as ratios on a
 noisy machine: gymnasium's ``CartPole-v1`` ``step()`` time, and the bare
 physics of ``bench/bare_physics.py`` (cylinder, clamp, Polach, wheel and
 translation in the kernel's layout, nothing else: what the machine can do at
-all) at the same N, timed alternately with the kernel.
+all) at the same N, timed alternately with the kernel.  The targets are
+ratios against that reference: the base model within 2x the bare physics'
+time at N = 64 on one thread, and every effect on at >= 70 % of the base
+model's rate.
 
     python bench/bench_kernel.py [--cycles 40] [--sizes 1,64,4096]
 """
@@ -18,11 +21,12 @@ import argparse
 import time
 
 import gymnasium as gym
+import numba
 import numpy as np
 
 from envs.effects import EFFECTS
 from envs.params import ModelConfig
-from envs.plant import Plant, RunSpec
+from envs.plant import SERIAL_MAX, Plant, RunSpec
 from envs.rail import condition
 
 import bare_physics  # noqa: E402  (bench/ is the script's directory)
@@ -75,12 +79,15 @@ def main() -> None:
             r, ref = max(r, kernel_rate(N, a.cycles)), max(ref, bare_physics.rate(N, a.cycles))
         print(f"kernel N={N:5d}: {r / 1e6:7.3f} M env-steps/s  ({1e6 / r:8.3f} us per env-step, "
               f"{r * cp / 1e6:6.1f}x CartPole steps/s); bare physics {ref / 1e6:.3f} M/s, kernel = {r / ref:.0%} of it")
-    N = max(int(s) for s in a.sizes.split(","))
-    base = full = 0.0
-    for _ in range(2):  # alternately, as above
-        base, full = max(base, kernel_rate(N, a.cycles)), max(full, kernel_rate(N, a.cycles, EFFECTS))
-    print(f"all effects of model.md §9 on, N={N}: {full / 1e6:.3f} M env-steps/s = {full / base:.0%} of the base "
-          f"model's {base / 1e6:.3f} M/s (target >= 70 %)")
+        if N == 64:
+            print(f"  N = 64, one thread: the base model takes {ref / r:.2f}x the bare physics' time (target <= 2x)")
+    for N in sorted({64, max(int(s) for s in a.sizes.split(","))}):
+        base = full = 0.0
+        for _ in range(2):  # alternately, as above
+            base, full = max(base, kernel_rate(N, a.cycles)), max(full, kernel_rate(N, a.cycles, EFFECTS))
+        threads = "one thread" if N <= SERIAL_MAX else f"{numba.get_num_threads()} threads"
+        print(f"all effects of model.md §9 on, N={N} ({threads}): {full / 1e6:.3f} M env-steps/s = {full / base:.0%} of "
+              f"the base model's {base / 1e6:.3f} M/s (target >= 70 %)")
 
 
 if __name__ == "__main__":

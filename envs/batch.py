@@ -5,7 +5,7 @@ everything an env adds to it: the per-row run conditions, the observation
 buffer (:mod:`envs.observation`), the reward parts (:mod:`envs.reward`) and
 the per-row normalisations.  Resetting rows redraws their runs with their own
 generators and rewrites their parameter rows in place; a step is one kernel
-call for all rows plus one numba call each for the reward and the
+call for all rows plus one numba call for the reward and the
 observation, so the single env (``n = 1``) and the vector env compute the
 same numbers the same way and a step allocates nothing but what it returns.
 
@@ -50,6 +50,18 @@ from .plant import Plant, RunSpec
 from .reward import PARTS, RewardConfig, air_ref, compute_reward, distance_ref
 
 OBS_MODES = ("ecu", "privileged")
+
+
+@njit(cache=True)
+def finish_step(P, SV, SA, OA, OV, prev, rows, fill, dref, aref, w, lim, T_c, parts, reward, history, privileged,
+                v_scale, p_scale, obs):
+    """:func:`envs.reward.compute_reward` and then :func:`envs.observation.write_obs`, in one call.
+
+    One call instead of two saves a numba dispatch (about 0.6 us, a tenth of
+    a single env's step); the numbers are those of the two functions.
+    """
+    compute_reward(SV, SA, OA, OV, prev, rows, dref, aref, w, lim, T_c, parts, reward)
+    write_obs(P, SV, SA, OA, rows, fill, history, privileged, v_scale, p_scale, obs)
 
 
 @njit(cache=True)
@@ -133,6 +145,7 @@ class EpisodeBatch:
         self.levels = np.full((self.n, self.n_axles), 3, dtype=np.int64)
         self._all = np.ones(self.n, dtype=np.bool_)
         self._none = np.zeros(self.n, dtype=np.bool_)
+        self._views: dict[int, tuple] = {}  # row -> views for info_row
         self.prepare()
 
     def prepare(self) -> None:
@@ -141,8 +154,9 @@ class EpisodeBatch:
         calls = p.kernel_calls() + [
             (write_obs, (p.P, p.SV, p.SA, p.OA, self._all, self._all, self.history, self.privileged, self.v_scale,
                          self.p_scale, self.obs)),
-            (compute_reward, (p.SV, p.SA, p.OA, p.OV, self.prev, self._all, self.dref, self.aref, self.w, self.lim,
-                              self.T_c, self.parts, self.reward))]
+            (finish_step, (p.P, p.SV, p.SA, p.OA, p.OV, self.prev, self._all, self._none, self.dref, self.aref,
+                           self.w, self.lim, self.T_c, self.parts, self.reward, self.history, self.privileged,
+                           self.v_scale, self.p_scale, self.obs))]
         if self.n == 1:
             calls.append((to_levels, (self.levels[0], self.levels[0])))
         else:
@@ -188,10 +202,9 @@ class EpisodeBatch:
         if bad >= 0:  # nothing was stepped
             k, i = divmod(int(bad), self.n_axles)
             raise ValueError(f"levels[{k}, {i}] = {int(self.levels[k, i])}: levels must lie in -3..3")
-        compute_reward(p.SV, p.SA, p.OA, p.OV, self.prev, self._all, self.dref, self.aref, self.w, self.lim,
-                       self.T_c, self.parts, self.reward)
-        write_obs(p.P, p.SV, p.SA, p.OA, self._all, self._none, self.history, self.privileged, self.v_scale,
-                  self.p_scale, self.obs)
+        finish_step(p.P, p.SV, p.SA, p.OA, p.OV, self.prev, self._all, self._none, self.dref, self.aref, self.w,
+                    self.lim, self.T_c, self.parts, self.reward, self.history, self.privileged, self.v_scale,
+                    self.p_scale, self.obs)
 
     @property
     def done(self) -> np.ndarray:
@@ -203,21 +216,48 @@ class EpisodeBatch:
         self.plant.SV[mask, SV_DONE] = 1.0
 
     # --- info -------------------------------------------------------------------------
-    def info_row(self, k: int) -> dict:
-        """Return the privileged values and reward parts of row ``k`` as a single env's ``info``."""
-        p = self.plant
+    def info_row(self, k: int, privileged: bool = True) -> dict:
+        """Return the privileged values and reward parts of row ``k`` as a single env's ``info``.
+
+        Fresh arrays and floats (nothing in it aliases the plant), built from
+        views of the row made once (the plant's arrays are never reallocated)
+        with as few numpy calls as the values allow (docs/env.md,
+        "Performance").  ``privileged=False`` leaves out the true values
+        (``v`` ... ``wheel_speed``) and keeps ``t``, ``watchdog`` and ``rewards``.
+        """
+        views = self._views.get(k)
+        if views is None:
+            views = self._views[k] = self._row_views(k)
+        sv, oa, pr, om, rt, parts = views
+        s = sv.tolist()
+        q = parts.tolist()
+        rewards = dict(zip(PARTS, q))
+        t = s[SV_STEP] * self.plant.dt
+        if not privileged:
+            return {"t": t, "watchdog": oa[OA_WDON].astype(np.bool_), "rewards": rewards}
+        a = oa.copy()  # slide, psi, mu and the watchdog in one copy; the info holds rows of it
         return {
-            "v": float(p.SV[k, SV_V]),
-            "x": float(p.SV[k, SV_X]),
-            "t": float(p.SV[k, SV_STEP] * p.dt),
-            "slide": p.OA[OA_SLIDE, k].copy(),
-            "psi": p.OA[OA_PSI, k].copy(),
-            "mu": p.OA[OA_MU, k].copy(),
-            "pressure": p.SA[SA_P, k].copy(),
-            "wheel_speed": p.SA[SA_OM, k] * p.AX[k, :, AX_RT],
-            "watchdog": p.OA[OA_WDON, k] > 0,
-            "rewards": dict(zip(PARTS, self.parts[k].tolist())),
+            "v": s[SV_V],
+            "x": s[SV_X],
+            "t": t,
+            "slide": a[OA_SLIDE],
+            "psi": a[OA_PSI],
+            "mu": a[OA_MU],
+            "pressure": pr.copy(),
+            "wheel_speed": om * rt,
+            "watchdog": a[OA_WDON].astype(np.bool_),  # the kernel's flag is 0.0 or 1.0: the same as > 0, faster
+            "rewards": rewards,
         }
+
+    def _row_views(self, k: int) -> tuple:
+        p = self.plant
+        return (p.SV[k], p.OA[:, k], p.SA[SA_P, k], p.SA[SA_OM, k], p.AX[k, :, AX_RT], self.parts[k])
+
+    def __getstate__(self):
+        """Pickle without the row views (pickle would copy them); they are made again on use."""
+        state = self.__dict__.copy()
+        state["_views"] = {}
+        return state
 
     def info_batch(self) -> dict:
         """Return the same values for all rows, batched as a Gymnasium vector env's ``info`` (with ``_key`` masks)."""

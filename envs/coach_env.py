@@ -110,8 +110,8 @@ class CoachEnv(gym.Env):
     | time since brake onset | s | / 100 |
 
     Privileged mode appends the true vehicle speed, true slides, ``psi``,
-    ``mu`` and cylinder pressures.  ``info`` always carries the privileged
-    values: ``v`` [m/s], ``x`` [m], ``t`` [s], ``slide``, ``psi``, ``mu``,
+    ``mu`` and cylinder pressures.  ``info`` carries the privileged values
+    (unless ``privileged_info=False``): ``v`` [m/s], ``x`` [m], ``t`` [s], ``slide``, ``psi``, ``mu``,
     ``pressure`` [Pa], ``wheel_speed`` [m/s], ``watchdog`` and ``rewards``.
 
     ## Rewards
@@ -145,7 +145,7 @@ class CoachEnv(gym.Env):
     ## Arguments
 
     ``gymnasium.make("wsp/Coach-v0", preset="coach", conditions=None,
-    obs_mode="ecu", history=1, reward=None, effects=None, render_mode=None)``
+    obs_mode="ecu", history=1, reward=None, effects=None, render_mode=None, privileged_info=True)``
 
     - ``preset``: vehicle preset (``"coach"``, ``"emu_trailer"``).
     - ``conditions``: ``None``/``"random"``, a condition name, a ``RunSpec``,
@@ -158,6 +158,8 @@ class CoachEnv(gym.Env):
       ``"pad_friction"`` is the nominal model plus it, ``"-lever_hysteresis"`` the nominal
       model without it, ``"none,pad_friction"`` exactly it (default: the conditions' own set).
     - ``render_mode``: ``None`` or ``"rgb_array"`` (speeds, pressures, levels so far).
+    - ``privileged_info``: ``False`` leaves the true values out of ``info`` (it keeps ``t``,
+      ``watchdog`` and ``rewards``): a cheaper step for training that does not read them.
 
     ## Version History
 
@@ -182,10 +184,11 @@ class CoachEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, preset: str = "coach", conditions=None, obs_mode: str = "ecu", history: int = 1,
-                 reward=None, effects=None, render_mode: str | None = None):
+                 reward=None, effects=None, render_mode: str | None = None, privileged_info: bool = True):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode={render_mode!r}: expected None or one of {self.metadata['render_modes']}")
         self.render_mode = render_mode
+        self.privileged_info = bool(privileged_info)
         self.core = EpisodeBatch(1, preset=preset, conditions=conditions, obs_mode=obs_mode, history=history,
                                  reward=reward, effects=effects)
         self.n_axles = self.core.n_axles
@@ -200,6 +203,7 @@ class CoachEnv(gym.Env):
     def __setstate__(self, state):
         """Restore a pickled env and re-link the views into its core's arrays (pickle copies views)."""
         self.__dict__.update(state)
+        self.__dict__.setdefault("privileged_info", True)  # pickled before the option existed
         self._levels = self.core.levels[0]
         self._sv = self.core.plant.SV
 
@@ -235,7 +239,7 @@ class CoachEnv(gym.Env):
         if self.render_mode is not None:
             self._history = []
             self._record()
-        return self.core.obs[0].copy(), self.core.info_row(0)
+        return self.core.obs[0].copy(), self.core.info_row(0, self.privileged_info)
 
     def step(self, action):
         """Advance one ECU cycle with one level index (0..6) per axle."""
@@ -250,7 +254,7 @@ class CoachEnv(gym.Env):
         if self._history is not None:
             self._record()
         return (core.obs[0].copy(), float(core.reward[0]), bool(self._sv[0, SV_DONE] > 0.0), False,
-                core.info_row(0))
+                core.info_row(0, self.privileged_info))
 
     # --- rendering ----------------------------------------------------------------------
     def _record(self) -> None:

@@ -36,14 +36,16 @@ from numba.core import event
 #: shared, so the first stepper of a process pays most of the time and a second one little.
 ESTIMATE_S = {
     "envs.kernel.step_cycle_one": 12.0,
-    "envs.kernel.step_cycle_serial": 12.0,
-    "envs.kernel.step_cycle": 16.0,
-    "envs.kernel.reset_vehicles_serial": 1.0,
-    "envs.kernel.reset_vehicles": 2.0,
+    "envs.kernel.step_blocks": 12.0,
+    "envs.kernel.reset_vehicles": 1.0,
+    "envs.batch.finish_step": 2.0,
     "envs.observation.write_obs": 1.0,
-    "envs.reward.compute_reward": 1.0,
+    "envs.batch.to_levels": 0.5,
+    "envs.batch.to_levels2d": 0.5,
+    "baselines.oracle._peak_slide": 3.0,
 }
 FIRST_HELPERS_S = 8.0  # [s] of a first stepper's estimate that a second stepper in the same process saves
+STEPPERS = ("step_cycle_one", "step_blocks")  # the two compiled copies of the cycle
 OWN_PACKAGES = ("envs", "baselines", "agents", "diagnosis")  # whose compiles the listener announces
 
 _lock = threading.Lock()
@@ -97,7 +99,7 @@ def _estimate(names: Iterable[str]) -> float:
     first = _state["steppers"] == 0
     for n in names:
         s = ESTIMATE_S.get(n, 2.0)
-        if ".step_cycle" in n:
+        if n.endswith(STEPPERS):
             if not first:
                 s = max(s - FIRST_HELPERS_S, 2.0)
             first = False
@@ -149,12 +151,35 @@ def prepare(items: Iterable[tuple[object, Sequence]], what: str | None = None) -
         for disp, sig, key in todo:
             disp.compile(sig)  # loads the cache entry where there is one
             _state["prepared"].add(key)
-            if ".step_cycle" in _name(disp):
+            if _name(disp).endswith(STEPPERS):
                 _state["steppers"] += 1
     finally:
         with _lock:
             _state["quiet"] -= 1
     return names
+
+
+def prepare_suite() -> list[str]:
+    """Prepare what every suite campaign runs, in one line: the batch stepper, the reset and the oracle's search.
+
+    The runner always simulates the oracle (the reference of the adhesion
+    utilisation, suite.md §3), so ``evaluate.py`` calls this before its
+    progress bar starts.  Returns the names compiled now.
+    """
+    import numpy as np
+
+    from .plant import Plant, RunSpec
+
+    plant = Plant.build([RunSpec()] * 2, prepare=False)  # any batch of more than one runs the blocks stepper
+    calls = plant.kernel_calls()
+    try:
+        from baselines import oracle
+
+        a = np.ones((2, plant.n_axles))
+        calls.append((oracle._peak_slide, (a, a, a, a, 1.0, 1.0, 1.0, 30)))
+    except (ImportError, AttributeError):  # the oracle changed: the listener still announces its compile
+        pass
+    return prepare(calls, what="the plant kernel and the oracle for the suite")
 
 
 class _Listener(event.Listener):

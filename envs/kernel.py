@@ -47,9 +47,9 @@ Numba compiles each helper once and LLVM inlines its IR into the callers,
 so the vectorised loops are the same; numba's own inlining instead re-ran its
 front end on a helper at every call site and re-scanned the growing caller
 after each one, which cost 60 % of a 5-minute compile for two copies of the
-cycle.  Each stepper (:func:`step_cycle_one`, :func:`step_cycle_serial`,
-:func:`step_cycle`) holds one copy of the cycle and compiles on first use,
-so an entry point compiles only the steppers its batch sizes need.
+cycle.  There are two compiled copies of the cycle, each compiled on first
+use: :func:`step_cycle_one` (a block of one) and :func:`step_blocks` (blocks
+of :data:`BLOCK`), which both the serial and the threaded stepper run.
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 from .layout import (
     AX_D,
@@ -515,21 +515,15 @@ def _reset_vehicle(k, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, OV, OA):
         RM[k, j] = 0.0
 
 
-@njit(parallel=True, **_JIT)
+@njit(**_JIT)
 def reset_vehicles(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, mask, OV, OA):
     """Put every vehicle ``k`` with ``mask[k]`` at brake onset (t = 0, v = v0, all samples v0).
 
     Its per-cycle outputs are cleared, and the friction it sees is that of the
-    rail under each axle (the rail is not yet cleaned at onset).
+    rail under each axle (the rail is not yet cleaned at onset).  In the
+    calling thread for every batch size: a reset costs about a microsecond per
+    vehicle, less than waking threads for any batch the suite or an env resets.
     """
-    for k in prange(AX.shape[0]):
-        if mask[k]:
-            _reset_vehicle(k, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, OV, OA)
-
-
-@njit(**_JIT)
-def reset_vehicles_serial(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, mask, OV, OA):
-    """:func:`reset_vehicles` in the calling thread: for small batches (no thread wake-up cost)."""
     for k in range(AX.shape[0]):
         if mask[k]:
             _reset_vehicle(k, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, OV, OA)
@@ -1246,35 +1240,67 @@ def _first_bad_level(levels):
     return -1
 
 
-@njit(parallel=True, **_JIT)
-def step_cycle(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace):
-    """Advance every vehicle by one ECU cycle with per-axle ``levels`` in -3..3.
+@njit(nogil=True, **_JIT)
+def step_blocks(b0, b1, stride, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace):
+    """Advance the vehicles of blocks ``b0, b0 + stride, ... < b1`` (of :data:`BLOCK` each) by one ECU cycle.
 
-    Vehicles already done are left as they are (increments zero).  ``TR``
-    gets one row per sensor sample when ``trace`` is true (``OV[:, OV_NTR]``
-    rows).  All vehicles share ``dt``, ``T_s``, ``T_v`` and ``T_c``.  Blocks
-    of vehicles run in parallel threads.  Returns -1, or, without stepping
-    anything, the flat index of the first level outside -3..3.
+    Per-axle ``levels`` in -3..3.  Vehicles already done are left as they
+    are (increments zero).  ``TR`` gets one row per sensor sample when
+    ``trace`` is true (``OV[:, OV_NTR]`` rows).  All vehicles share ``dt``,
+    ``T_s``, ``T_v`` and ``T_c``.  Returns -1, or, without stepping anything,
+    the flat index of the first level outside -3..3.  Releases the GIL, so
+    that :func:`step_cycle` can run disjoint block sets in threads: one
+    compiled copy of the cycle serves the serial and the threaded stepper.
     """
     bad = _first_bad_level(levels)
     if bad >= 0:
         return bad
-    N = AX.shape[0]
-    for b in prange((N + BLOCK - 1) // BLOCK):
+    for b in range(b0, b1, stride):
         _cycle_block(b, BLOCK, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace)
     return -1
 
 
-@njit(**_JIT)
+def n_blocks(n: int) -> int:
+    """Blocks of :data:`BLOCK` vehicles in a batch of ``n``."""
+    return (n + BLOCK - 1) // BLOCK
+
+
 def step_cycle_serial(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace):
-    """:func:`step_cycle` in the calling thread: for small batches (no thread wake-up cost)."""
-    bad = _first_bad_level(levels)
-    if bad >= 0:
-        return bad
-    N = AX.shape[0]
-    for b in range((N + BLOCK - 1) // BLOCK):
-        _cycle_block(b, BLOCK, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace)
-    return -1
+    """Advance every vehicle by one ECU cycle in the calling thread (:func:`step_blocks` over all blocks)."""
+    return step_blocks(0, n_blocks(AX.shape[0]), 1, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR,
+                       trace)
+
+
+_pool: list = []  # the worker threads of step_cycle, made on first use
+
+
+def step_cycle(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace):
+    """:func:`step_cycle_serial` with the blocks spread over ``numba.get_num_threads()`` threads.
+
+    Thread ``t`` steps blocks ``t, t + threads, ...``: the suite orders its
+    rows by the expected length of their runs, so each thread gets short and
+    long ones alike.  The blocks are independent (every operation is
+    element-wise), so the results are those of the serial stepper.  Threads of
+    a pool rather than numba's ``parallel=True``: the threaded stepper then
+    needs no compile of its own (a parfor copy of the cycle cost 40 % of the
+    first stepper's compile on top).
+    """
+    import numba
+
+    nb = n_blocks(AX.shape[0])
+    nt = min(numba.get_num_threads(), nb)
+    args = (P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace)
+    if nt <= 1:
+        return step_blocks(0, nb, 1, *args)
+    if not _pool or _pool[0]._max_workers < nt - 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _pool[:] = [ThreadPoolExecutor(max_workers=nt - 1, thread_name_prefix="wsp-kernel")]
+    futures = [_pool[0].submit(step_blocks, t, nb, nt, *args) for t in range(1, nt)]
+    bad = step_blocks(0, nb, nt, *args)
+    for f in futures:  # every part checks the levels before it steps: all agree on ``bad``
+        f.result()
+    return bad
 
 
 @njit(**_JIT)
@@ -1282,10 +1308,9 @@ def step_cycle_one(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, 
     """:func:`step_cycle` of a batch of one vehicle (the single env), as a block of one.
 
     LLVM then drops the per-vehicle loops of length one (30 % of the single
-    env's kernel time).  A stepper of its own rather than a branch of
-    :func:`step_cycle_serial`, so that a single env compiles one copy of the
-    cycle and a vector env another, each on first use.  Its results are those
-    of the other steppers (every operation is element-wise).
+    env's kernel time).  A stepper of its own, so that a single env compiles
+    one copy of the cycle and a batch another, each on first use.  Its results
+    are those of the other steppers (every operation is element-wise).
     """
     bad = _first_bad_level(levels)
     if bad >= 0:

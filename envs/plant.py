@@ -74,19 +74,14 @@ def steppers(n: int):
     """The kernel's ``(step, reset)`` functions for a batch of ``n`` vehicles.
 
     One vehicle: the block-of-one stepper; up to :data:`SERIAL_MAX`: the
-    calling thread (waking threads costs more than they save); more: blocks in
-    parallel threads.  Each stepper compiles on first use (envs.compile_notice).
+    calling thread (waking threads costs more than they save); more: the
+    blocks spread over threads.  The last two run the same compiled code.
     """
     if n == 1:
-        return kernel.step_cycle_one, kernel.reset_vehicles_serial
+        return kernel.step_cycle_one, kernel.reset_vehicles
     if n <= SERIAL_MAX:
-        return kernel.step_cycle_serial, kernel.reset_vehicles_serial
+        return kernel.step_cycle_serial, kernel.reset_vehicles
     return kernel.step_cycle, kernel.reset_vehicles
-
-
-def _batch(n: int) -> str:
-    return "one vehicle" if n == 1 else (f"batches of 2-{SERIAL_MAX}" if n <= SERIAL_MAX else
-                                         f"batches above {SERIAL_MAX} (threaded)")
 
 
 @dataclass(frozen=True)
@@ -132,12 +127,15 @@ class Plant:
         self._levels = np.zeros((N, nax), dtype=np.int64)
         self._step, self._reset = steppers(N)
         if prepare:  # compile (or load) the steppers now, announced, rather than silently at the first step
-            compile_notice.prepare(self.kernel_calls(), what=f"the plant kernel for {_batch(N)}")
+            compile_notice.prepare(self.kernel_calls(), what="the plant kernel for " + (
+                "one vehicle" if N == 1 else "a batch"))
 
     def kernel_calls(self) -> list:
-        """``(dispatcher, example arguments)`` of the kernel calls :meth:`step` and :meth:`reset` make."""
-        return [(self._step, (self.P, self.AX, self.SEG, self.FOU, self.SV, self.SA, self.RE, self.RT, self.RC,
-                              self.RM, self._levels, self.OV, self.OA, self.TR, self.trace)),
+        """``(dispatcher, example arguments)`` of the compiled kernel calls :meth:`step` and :meth:`reset` make."""
+        one = self._step is kernel.step_cycle_one
+        step, blocks = (kernel.step_cycle_one, ()) if one else (kernel.step_blocks, (0, 1, 1))
+        return [(step, (*blocks, self.P, self.AX, self.SEG, self.FOU, self.SV, self.SA, self.RE, self.RT, self.RC,
+                        self.RM, self._levels, self.OV, self.OA, self.TR, self.trace)),
                 (self._reset, (self.P, self.AX, self.SEG, self.FOU, self.SV, self.SA, self.RE, self.RT, self.RC,
                                self.RM, np.ones(self.n, dtype=np.bool_), self.OV, self.OA))]
 

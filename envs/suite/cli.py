@@ -153,11 +153,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     import numba
 
+    from .. import compile_notice
     from .figures import write_figures
     from .report import build_results, write_report, write_results
     from .runner import run_campaign
 
     numba.set_num_threads(prep["threads"])
+    compile_notice.prepare_suite()  # a cold cache compiles here, announced, before the progress bar
     t0 = time.perf_counter()
     camp = run_campaign(prep["suite"], prep["controllers"], tests=prep["tests"], reps=a.reps, seed=a.seed,
                         effects=prep["effects"], progress=not a.quiet, keep_reps=() if a.no_figures else (0,))
