@@ -83,6 +83,8 @@ out = {"ref_s": ref, "load0": os.getloadavg()[0], "stages": []}
 for n in (1, 8):  # the block-of-one stepper, then the blocks stepper (serial and threaded batches alike)
     plant = Plant.build([RunSpec(v0_kmh=120, condition="low")] * n, prepare=False)
     for disp, args in plant.kernel_calls():
+        if disp.overloads:  # the reset, compiled with the first stepper
+            continue
         t0 = time.perf_counter(); c0 = time.process_time()
         disp.compile(tuple(disp.typeof_pyval(a) for a in args))
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0

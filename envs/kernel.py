@@ -665,7 +665,7 @@ def _load_block(k0, nb, P, AX, SV, SA, levels, W, U):
         for i in range(1, nax):
             lo, hi = min(lo, W[F_CELL + i * nb + j]), max(hi, W[F_CELL + i * nb + j])
         U[U_FILL + j] = lo if U[U_STEP + j] == 0.0 else hi
-    _broadcast(nb, nax, W, U, True)
+    _broadcast(nb, nax, W, U, nb > 0)  # pad: always (a bool, not the literal True: one compiled _broadcast)
 
 
 @njit(forceinline=True, **_JIT)
@@ -1179,8 +1179,11 @@ def _cycle_block(b, bs, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA,
     k0 = b * bs
     nb = min(bs, N - k0)
     nl = nax * nb
-    lag = sensor = pad = coupled = load = running = False
-    for k in range(k0, k0 + nb):  # effects whose loops only run where a vehicle has them
+    # Effects whose loops only run where a vehicle has them.  The flags start from vehicle k0's values, typed
+    # bool: from the literal False numba would also compile each pass that takes one for that literal.
+    lag, sensor, pad = P[k0, FX_LAG] > 0.0, P[k0, FX_SENSOR] > 0.0, P[k0, FX_PAD] > 0.0
+    coupled, load, running = P[k0, FX_COUPLING] > 0.0, P[k0, FX_LOAD] > 0.0, SV[k0, SV_DONE] == 0.0
+    for k in range(k0 + 1, k0 + nb):
         lag = lag or P[k, FX_LAG] > 0.0
         sensor = sensor or P[k, FX_SENSOR] > 0.0
         pad = pad or P[k, FX_PAD] > 0.0
