@@ -212,6 +212,9 @@ NO_CELL = -1.0e18  # ring-buffer id of a slot that holds no cell yet
 
 # Only FMA contraction as fast-math: with it the vector body and the scalar remainder agree bit for bit.
 _JIT = dict(cache=True, error_model="numpy", fastmath={"contract"})
+# The kernel's internal passes: inlined by LLVM into the steppers, never called from Python, so numba need not
+# build the wrappers that would let Python (or C) call them (their code is compile time and nothing else).
+_PASS = dict(_JIT, forceinline=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 
 # Polynomials of degree 10 for exp(-z) on [0, 40/64], atan(sqrt(t))/sqrt(t) on [0, tan(pi/8)^2] and
 # cos(sqrt(t)) on [0, pi^2]: Chebyshev least-squares fits on 4000 Chebyshev nodes against mpmath
@@ -234,7 +237,7 @@ _TAN_PI_8 = math.tan(math.pi / 8.0)
 _TAN_3PI_8 = math.tan(3.0 * math.pi / 8.0)
 
 
-@njit(forceinline=True, **_JIT)
+@njit(**_PASS)
 def _poly10(z, c):
     """``sum(c[n] z^n, n = 0..10)`` by Estrin's scheme."""
     z2 = z * z
@@ -450,7 +453,7 @@ def axle_loads(m_c, m_b, m_w, h_gc, h_gb, h_b, h_t, i_dist, p_dist, vdot, T_wa, 
             0.5 * (m_b * g + N_p) - mp + m_w * g, 0.5 * (m_b * g + N_p) + mp + m_w * g)
 
 
-@njit(forceinline=True, **_JIT)
+@njit(**_PASS)
 def _mix64(z):
     """splitmix64 finaliser (a counter-based generator: results do not depend on thread or batch)."""
     z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
@@ -478,7 +481,7 @@ def gauss(seed, axle, index):
     return c if index % 2 == 0 else s
 
 
-@njit(forceinline=True, **_JIT)
+@njit(**_PASS)
 def _reset_vehicle(k, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, OV, OA):
     """Put vehicle ``k`` at brake onset (see :func:`reset_vehicles`)."""
     nax = AX.shape[1]
@@ -568,7 +571,7 @@ _F_TO_OA = ((F_SL, OA_SLIDE), (F_PSI, OA_PSI), (F_MU, OA_MU), (F_AIR, OA_AIR), (
             (F_WDON, OA_WDON), (F_DVMAX, OA_DVMAX))
 
 
-@njit(forceinline=True, **_JIT)
+@njit(**_PASS)
 def _load_block(k0, nb, P, AX, SV, SA, levels, W, U):
     """Copy a block's state into the scratch, derive the constants, apply the new levels."""
     nax = AX.shape[1]
@@ -668,7 +671,7 @@ def _load_block(k0, nb, P, AX, SV, SA, levels, W, U):
     _broadcast(nb, nax, W, U, nb > 0)  # pad: always (a bool, not the literal True: one compiled _broadcast)
 
 
-@njit(forceinline=True, **_JIT)
+@njit(**_PASS)
 def _broadcast(nb, nax, W, U, pad):
     """Copy each vehicle's speed, last speed change, demand, state and pad-friction column into its lanes.
 
@@ -706,7 +709,7 @@ def _broadcast(nb, nax, W, U, pad):
             W[F_ACT + e] = U[U_ACT + j]
 
 
-@njit(forceinline=True, **_JIT)
+@njit(**_PASS)
 def _store_block(k0, nb, nax, SV, SA, OV, OA, W, U):
     """Write a block's scratch back into the state and output arrays."""
     for j in range(nb):
@@ -724,7 +727,7 @@ def _store_block(k0, nb, nax, SV, SA, OV, OA, W, U):
                 OA[f_oa, k, i] = W[f_w + e]
 
 
-@njit(forceinline=True, **_JIT)
+@njit(**_PASS)
 def _valves(nl, nb, W, U):
     """At the start of a sensor window: each lane's valve command (model.md §4) and the watchdog.
 
@@ -758,7 +761,7 @@ def _valves(nl, nb, W, U):
         W[F_TNOF + e] = 0.0 if state > 0.0 else W[F_TNOF + e] + (1.0 if act else 0.0)
 
 
-@njit(forceinline=True, **_JIT)
+@njit(**_PASS)
 def _advance_slots(nl, nvs, W):
     """At the end of a sensor window: the patterns advance one slot every T_v."""
     for e in range(nl):
@@ -770,7 +773,7 @@ def _advance_slots(nl, nvs, W):
         W[F_PHASE + e] = ph if wrap else W[F_PHASE + e]
 
 
-@njit(forceinline=True, **_JIT)
+@njit(**_PASS)
 def _axles(nl, dt, W):
     """One physics step of every lane: cylinder, clamp, adhesion, wheel, energies, cleaning.
 
@@ -845,7 +848,7 @@ def _axles(nl, dt, W):
         W[F_MU + e] = mu
 
 
-@njit(forceinline=True, **_JIT)
+@njit(**_PASS)
 def _lag(nl, dt, W):
     """Effect ``pneumatic_lag``: the valve's dead time and the orifice flow, into ``F_PCH``.
 
@@ -881,7 +884,7 @@ def _lag(nl, dt, W):
         W[F_PCH + e] = fill if filling else (vent if st < 0.0 else p)
 
 
-@njit(forceinline=True, **_JIT)
+@njit(**_PASS)
 def _edges(nl, dt, t0, W):
     """Effect ``sensor``: tooth edges passed in this step, with their times inside the window.
 
@@ -904,7 +907,7 @@ def _edges(nl, dt, t0, W):
         W[F_PHI + e] = phi - n * pitch if sn else phi0
 
 
-@njit(forceinline=True, **_JIT)
+@njit(**_PASS)
 def _vehicles(nb, nax, dt, W, U, coupled, lag, load):
     """One physics step of every vehicle (model.md §8): translation, resistance, gradient, demand.
 
@@ -981,7 +984,7 @@ def _vehicles(nb, nax, dt, W, U, coupled, lag, load):
             W[F_Q + 3 * nb + j] = max(q4, q_min) if on else W[F_Q + 3 * nb + j]
 
 
-@njit(forceinline=True, **_JIT)
+@njit(**_PASS)
 def _enter_cells(k0, nb, nax, dt, P, SEG, FOU, RE, RT, RC, RM, W, U):
     """Axles that entered a new rail cell: profile and the other axles' deposits (model.md §7).
 
@@ -1026,7 +1029,7 @@ def _enter_cells(k0, nb, nax, dt, P, SEG, FOU, RE, RT, RC, RM, W, U):
         _next_entry(j, nb, nax, W, U)
 
 
-@njit(forceinline=True, **_JIT)
+@njit(**_PASS)
 def _next_entry(j, nb, nax, W, U):
     """``U_XNX``: a vehicle position below which no axle of vehicle ``j`` has reached its next cell.
 
@@ -1039,7 +1042,7 @@ def _next_entry(j, nb, nax, W, U):
     U[U_XNX + j] = xn - 1e-6
 
 
-@njit(forceinline=True, **_JIT)
+@njit(**_PASS)
 def _fill_cells(k0, nb, nax, ahead, P, SEG, FOU, RE, RT, RC, RM, W, U):
     """The rail cells any axle can reach in the next ``ahead - 1`` steps get their ``mu_min``.
 
@@ -1077,7 +1080,7 @@ def _fill_cells(k0, nb, nax, ahead, P, SEG, FOU, RE, RT, RC, RM, W, U):
         U[U_FILL + j] = max(U[U_FILL + j], top)
 
 
-@njit(forceinline=True, **_JIT)
+@njit(**_PASS)
 def _sample_sensors(k0, nb, nax, ns, dt, TR, trace, W, U, Z, w):
     """At the end of a sensor window: each axle's speed sample (model.md §10).
 
@@ -1129,7 +1132,7 @@ def _sample_sensors(k0, nb, nax, ns, dt, TR, trace, W, U, Z, w):
                 U[U_NTR + j] = n + 1
 
 
-@njit(forceinline=True, **_JIT)
+@njit(**_PASS)
 def _sensor_noise(nb, nax, ns, nw, sensor, W, U):
     """The speed-sensor noise of each lane's ``nw`` samples in this cycle (effect ``sensor``): ``Z[w * LS + e]``.
 
@@ -1154,7 +1157,7 @@ def _sensor_noise(nb, nax, ns, nw, sensor, W, U):
     return Z
 
 
-@njit(forceinline=True, **_JIT)
+@njit(**_PASS)
 def _check_end(k0, nb, dt, SV, U):
     """Vehicles whose run ended in this step: stop below 0.5 km/h, or the drag time is over."""
     for j in range(nb):
@@ -1169,7 +1172,7 @@ def _check_end(k0, nb, dt, SV, U):
             SV[k, SV_XSTOP] = U[U_X + j]
 
 
-@njit(forceinline=True, **_JIT)
+@njit(**_PASS)
 def _cycle_block(b, bs, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace):
     """One ECU cycle of the vehicles ``b * bs ..`` (one block)."""
     N, nax = AX.shape[0], AX.shape[1]
@@ -1233,7 +1236,7 @@ def _cycle_block(b, bs, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA,
         SV[k, SV_VREF] = min(max(vmax, vref - P[k, P_ADEC] * T_c), vref + P[k, P_AACC] * T_c)
 
 
-@njit(forceinline=True, **_JIT)
+@njit(**_PASS)
 def _first_bad_level(levels):
     """Flat index of the first level outside -3..3, or -1."""
     flat = levels.ravel()
