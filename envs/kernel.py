@@ -55,6 +55,7 @@ of :data:`BLOCK`), which both the serial and the threaded stepper run.
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 from numba import njit
@@ -1277,7 +1278,7 @@ def step_cycle_serial(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, T
                        trace)
 
 
-_pool: list = []  # the worker threads of step_cycle, made on first use
+_pool: list = []  # [executor, pid]: the worker threads of step_cycle, made on first use (and after a fork)
 
 
 def step_cycle(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace):
@@ -1298,10 +1299,11 @@ def step_cycle(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trac
     args = (P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace)
     if nt <= 1:
         return step_blocks(0, nb, 1, *args)
-    if not _pool or _pool[0]._max_workers < nt - 1:
+    pid = os.getpid()
+    if not _pool or _pool[1] != pid or _pool[0]._max_workers < nt - 1:  # a forked child has none of its threads
         from concurrent.futures import ThreadPoolExecutor
 
-        _pool[:] = [ThreadPoolExecutor(max_workers=nt - 1, thread_name_prefix="wsp-kernel")]
+        _pool[:] = [ThreadPoolExecutor(max_workers=nt - 1, thread_name_prefix="wsp-kernel"), pid]
     futures = [_pool[0].submit(step_blocks, t, nb, nt, *args) for t in range(1, nt)]
     bad = step_blocks(0, nb, nt, *args)
     for f in futures:  # every part checks the levels before it steps: all agree on ``bad``
