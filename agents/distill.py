@@ -59,6 +59,7 @@ class DistillConfig:
     rounds: int = 4  # DAgger rounds after the behaviour-cloning round 0
     runs_per_round: int = 192  # randomised runs braked per round
     hard_share: float = 0.25  # share of each round's runs drawn from the very-low-adhesion ranges
+    dry_share: float = 0.0  # share of each round's runs drawn from plain dry rails (baselines.tune.DRY_RANGES)
     beta0: float = 0.5  # share of teacher-driven vehicles in round k: beta0 ** k (round 0: all)
     epochs: int = 12  # passes over all pairs after each round
     batch_size: int = 4096  # pairs per gradient step
@@ -72,18 +73,22 @@ class DistillConfig:
         return 1.0 if k == 0 else float(self.beta0 ** k)
 
 
-def training_runs(seed: int, n: int, hard_share: float = 0.25, preset: str = "coach"):
-    """``n`` runs and configs: the env's own randomisation plus a share of very low adhesion at speed.
+def training_runs(seed: int, n: int, hard_share: float = 0.25, preset: str = "coach", dry_share: float = 0.0):
+    """``n`` runs and configs: the env's own randomisation plus shares of very low adhesion and of dry rail.
 
     The very-low runs come from :data:`baselines.tune.HARD_RANGES` (the
-    EN5-like stops, rare in the env's draw); both parts draw from
+    EN5-like stops, rare in the env's draw), the dry ones from
+    :data:`baselines.tune.DRY_RANGES` (plain dry rails up to 176 km/h, on
+    gradients: where a WSP must stay silent); every part draws from
     generators of ``seed`` alone.
     """
-    from baselines.tune import HARD_RANGES
+    from baselines.tune import DRY_RANGES, HARD_RANGES
     from envs.conditions import draw_runs
 
     n_hard = int(round(hard_share * n))
-    pairs = draw_runs(seed, n - n_hard, preset) + draw_runs(seed + 500_000, n_hard, preset, HARD_RANGES)
+    n_dry = int(round(dry_share * n))
+    pairs = (draw_runs(seed, n - n_hard - n_dry, preset) + draw_runs(seed + 500_000, n_hard, preset, HARD_RANGES)
+             + draw_runs(seed + 700_000, n_dry, preset, DRY_RANGES))
     return [r for r, _ in pairs], [c for _, c in pairs]
 
 
@@ -208,8 +213,13 @@ def agreement(student: Student, obs: np.ndarray, levels: np.ndarray) -> float:
 
 
 def distill(cfg: DistillConfig = DistillConfig(), seed: int = 1, out: str | Path = "runs", teacher: str = "oracle",
-            argv: Sequence[str] | None = None, log=print) -> Path:
-    """Run the recipe of the module docstring; write and return the run folder."""
+            argv: Sequence[str] | None = None, log=print, init: str | Path | None = None) -> Path:
+    """Run the recipe of the module docstring; write and return the run folder.
+
+    ``init``: a distilled run to go on from: its student (weights and frozen
+    normalisation) and its teacher's recorded constants; the rounds are then
+    all DAgger rounds (numbered on from 1), on new runs.
+    """
     import torch
     from stable_baselines3 import PPO
 
@@ -226,16 +236,18 @@ def distill(cfg: DistillConfig = DistillConfig(), seed: int = 1, out: str | Path
     model = PPO("MlpPolicy", venv, seed=seed, device="cpu", policy_kwargs={"net_arch": list(cfg.net_arch)})
     policy = model.policy
     teach = make(teacher)
+    student, first = None, 0
+    if init is not None:
+        teach, student, first = _go_on_from(Path(init), teacher, policy, venv)
     n_axles = venv.action_space.shape[0]
     observer = EcuObserver(n_axles, cfg.history)
     opt = torch.optim.Adam(policy.parameters(), lr=cfg.learning_rate)
-    h_runs, h_cfgs = training_runs(seed * 1000 + 999, cfg.holdout_runs, cfg.hard_share)
+    h_runs, h_cfgs = training_runs(seed * 1000 + 999, cfg.holdout_runs, cfg.hard_share, dry_share=cfg.dry_share)
     h_obs, h_lv, _ = collect(h_runs, h_cfgs, teach, observer)
     X, Y, rounds = [], [], []
-    student = None
     t0 = time.time()
-    for k in range(cfg.rounds + 1):
-        runs, cfgs = training_runs(seed * 1000 + k, cfg.runs_per_round, cfg.hard_share)
+    for k in range(first, first + cfg.rounds + (1 if init is None else 0)):
+        runs, cfgs = training_runs(seed * 1000 + k, cfg.runs_per_round, cfg.hard_share, dry_share=cfg.dry_share)
         x, y, st = collect(runs, cfgs, teach, observer, student, cfg.beta(k), rng)
         X.append(x)
         Y.append(y)
@@ -253,7 +265,8 @@ def distill(cfg: DistillConfig = DistillConfig(), seed: int = 1, out: str | Path
     venv.obs_rms.count = float(len(X[0]))
     hp = {"policy": "MlpPolicy", "n_envs": 8, "normalize": True, "env_kwargs": env_kwargs,
           "policy_kwargs": {"net_arch": list(cfg.net_arch)}}
-    args = {"recipe": "distill", "teacher": teacher, "seed": seed, "out": str(out), **asdict(cfg)}
+    args = {"recipe": "distill", "teacher": teacher, "seed": seed, "out": str(out),
+            "init": None if init is None else str(init), **asdict(cfg)}
     run_dir = start_run(out, ENV_ID, "ppo", seed, hp, venv, args, argv, tag="distill")
     save_policy(run_dir, model, venv)
     import yaml
@@ -267,6 +280,30 @@ def distill(cfg: DistillConfig = DistillConfig(), seed: int = 1, out: str | Path
     return run_dir
 
 
+def _go_on_from(run: Path, teacher: str, policy, venv):
+    """The teacher (with the constants ``run`` recorded), the student of ``run`` in ``policy``, the next round."""
+    import yaml
+
+    from baselines.registry import PARAMS, make
+
+    from .policy import VECNORM_JSON, read_vecnormalize_json
+    from .train import _policy_weights
+
+    try:
+        rec = yaml.safe_load((run / "distill.yaml").read_text())
+    except (OSError, yaml.YAMLError) as e:
+        raise ValueError(f"{run}: not a distilled run folder ({type(e).__name__}: {e})") from None
+    if rec.get("teacher") != teacher:
+        raise ValueError(f"{run / 'distill.yaml'}: teacher {rec.get('teacher')!r}, not {teacher!r}")
+    teach = make(teacher)
+    if rec.get("teacher_params") and teacher in PARAMS:
+        teach = type(teach)(PARAMS[teacher](**rec["teacher_params"]))
+    policy.load_state_dict(_policy_weights(run / "model.zip")["policy"])
+    stats = read_vecnormalize_json(run / VECNORM_JSON, venv.observation_space.shape)
+    student = Student(policy, stats.mean.copy(), stats.var.copy())
+    return teach, student, int(rec["rounds"][-1]["round"]) + 1
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line (see the module docstring)."""
     d = DistillConfig()
@@ -277,11 +314,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--epochs", type=int, default=d.epochs)
     ap.add_argument("--history", type=int, default=d.history)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--dry-share", type=float, default=d.dry_share, help="share of plain dry runs per round")
+    ap.add_argument("--learning-rate", type=float, default=d.learning_rate)
+    ap.add_argument("--init-from", default=None, metavar="RUN", help="go on from a distilled run (DAgger rounds)")
     ap.add_argument("--out", default="runs")
     a = ap.parse_args(argv)
-    cfg = DistillConfig(rounds=a.rounds, runs_per_round=a.runs_per_round, epochs=a.epochs, history=a.history)
+    cfg = DistillConfig(rounds=a.rounds, runs_per_round=a.runs_per_round, epochs=a.epochs, history=a.history,
+                        dry_share=a.dry_share, learning_rate=a.learning_rate)
     cmd = [sys.argv[0], *(argv if argv is not None else sys.argv[1:])]
-    print(distill(cfg, a.seed, a.out, a.teacher, argv=cmd))
+    print(distill(cfg, a.seed, a.out, a.teacher, argv=cmd, init=a.init_from))
     return 0
 
 

@@ -38,7 +38,8 @@ def test_registry_names_and_factories():
         load_params(name)
     data = load_tuned()
     if data:  # tuned.json records the set, the score and every controller's constants
-        assert data["tuning_set"]["source"] == "envs.conditions.draw_runs"
+        assert data["tuning_set"]["source"].startswith("baselines.tune.tuning_set")
+        assert data["tuning_set"]["n_hard"] > 0 and data["tuning_set"]["n_dry"] > 0
         assert set(data["controllers"]) == set(PARAMS)
         for name, entry in data["controllers"].items():
             assert entry["tuning_score"]["score"] <= entry["initial_score"]["score"]
