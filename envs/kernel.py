@@ -1320,6 +1320,8 @@ def step_cycle_one(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, 
     one copy of the cycle and a batch another, each on first use.  Its results
     are those of the other steppers (every operation is element-wise).
     """
+    if AX.shape[0] != 1:  # so that LLVM knows N = 1 below (without it the single env's step was 7-15 % slower)
+        raise ValueError("step_cycle_one steps a batch of one vehicle")
     bad = _first_bad_level(levels)
     if bad >= 0:
         return bad
