@@ -68,3 +68,10 @@ def test_dagger_rounds_mix_teacher_and_student_drivers(data):
     _, _, st = collect(runs, cfgs, SlideRule(), observer, student, beta=0.5, rng=np.random.default_rng(2))
     assert st["student_agreement"] is not None and 0.0 <= st["student_agreement"] <= 1.0
     assert DistillConfig(beta0=0.5).beta(2) == 0.25
+
+
+def test_going_on_from_a_folder_that_is_not_a_distilled_run_is_refused(tmp_path):
+    """--init-from of a folder without distill.yaml names the folder."""
+    from agents.distill import _go_on_from
+    with pytest.raises(ValueError, match="not a distilled run folder"):
+        _go_on_from(tmp_path, "oracle", None, None)
