@@ -31,20 +31,20 @@ from collections.abc import Iterable, Sequence
 
 from numba.core import event
 
-#: [s] compile time of each dispatcher (its helpers included) on this project's 2-core machine with both cores
-#: idle, from an empty cache (``python bench/bench_compile.py``, docs/model.md "Compile time"); the helpers are
-#: shared, so the first stepper of a process pays most of the time and a second one little.
+#: [s] compile time of each dispatcher (its helpers included) on this project's 2-core machine with the other jobs
+#: done, from an empty cache (``python bench/bench_compile.py``, 2026-12-18; docs/model.md "Compile time"); the
+#: helpers are shared, so the first stepper of a process pays most of the time and a second one little.
 ESTIMATE_S = {
-    "envs.kernel.step_cycle_one": 12.0,
-    "envs.kernel.step_blocks": 12.0,
+    "envs.kernel.step_cycle_one": 15.0,
+    "envs.kernel.step_blocks": 15.0,
     "envs.kernel.reset_vehicles": 1.0,
-    "envs.batch.finish_step": 2.0,
+    "envs.batch.finish_step": 1.5,
     "envs.observation.write_obs": 1.0,
     "envs.batch.to_levels": 0.5,
     "envs.batch.to_levels2d": 0.5,
-    "baselines.oracle._peak_slide": 3.0,
+    "baselines.oracle._peak_slide": 2.5,
 }
-FIRST_HELPERS_S = 8.0  # [s] of a first stepper's estimate that a second stepper in the same process saves
+FIRST_HELPERS_S = 11.0  # [s] of a first stepper's estimate that a second stepper in the same process saves
 STEPPERS = ("step_cycle_one", "step_blocks")  # the two compiled copies of the cycle
 OWN_PACKAGES = ("envs", "baselines", "agents", "diagnosis")  # whose compiles the listener announces
 
@@ -110,7 +110,7 @@ def _estimate(names: Iterable[str]) -> float:
 def _say(what: str, seconds: float) -> None:
     where = os.environ.get("NUMBA_CACHE_DIR") or "__pycache__"
     line = (f"wsp-gym: numba is compiling {what}: once, then cached in {where} for later runs; about "
-            f"{seconds:.0f} s on 2 idle cores{_load()}")
+            f"{seconds:.0f} s on a quiet 2-core machine{_load()}")
     _write(line)
 
 
