@@ -503,6 +503,20 @@ def load_policy(path: str | Path, torch_threads: int | None = 1, trust_pickle: b
     return SB3Policy(model, rec, vecnorm, name=p.stem, v_scale=core.v_scale)
 
 
+def load_controller(path: str | Path, torch_threads: int | None = 1, trust_pickle: bool = False):
+    """What ``evaluate.py --policy`` runs: :func:`load_policy`, inside its activation gate where the folder has one.
+
+    A policy folder with ``gate.json`` (:mod:`agents.gated`) is the network
+    inside the WSP activation logic; the exports (:mod:`agents.export`) hold
+    the network only.
+    """
+    from .gated import GatedPolicy, load_gate
+
+    pol = load_policy(path, torch_threads, trust_pickle)
+    gate = load_gate(model_path(path).parent)
+    return pol if gate is None else GatedPolicy(pol, gate, name=pol.name)
+
+
 def _load_normalizer(folder: Path, rec_path: Path, shape: tuple, trust_pickle: bool) -> ObsNormalizer:
     """The observation statistics of a run folder: ``vecnormalize.json``, else (trusted) ``vecnormalize.pkl``."""
     from .safe_zip import NeedsPickle
@@ -556,5 +570,5 @@ def git_commit(root: str | Path | None = None) -> str:
 
 
 __all__ = ["ENV_FILE", "EnvObsController", "MODEL_FILE", "ObsNormalizer", "SB3Policy", "VECNORM_FILE",
-           "VECNORM_JSON", "env_record", "git_commit", "load_policy", "model_path", "read_env_record",
-           "read_vecnormalize_json", "vecnormalize_record", "write_vecnormalize_json"]
+           "VECNORM_JSON", "env_record", "git_commit", "load_controller", "load_policy", "model_path",
+           "read_env_record", "read_vecnormalize_json", "vecnormalize_record", "write_vecnormalize_json"]

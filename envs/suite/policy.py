@@ -100,7 +100,7 @@ def load_policy(arg: str | Path, trust_pickle: bool = False):
             raise ValueError(f"{where}: Policy() failed: {type(e).__name__}: {e}") from None
         return name, _check(ctrl, where)
     if p.suffix == ".zip":
-        fn = _agents_fn("agents.policy", "load_policy", where, "an SB3 .zip")
+        fn = _agents_fn("agents.policy", "load_controller", where, "an SB3 .zip")
         try:
             ctrl = fn(str(p), trust_pickle=trust_pickle)
         except Exception as e:
