@@ -10,11 +10,11 @@ stable figure, and the reference tells what the machine can do at all.
 
 Per physics step ``dt`` it does the least a plant of model.md must do:
 
-- brake demand ``p_in`` by its exact recursion (seed 002 eq. 1), the
+- brake demand ``p_in`` by its exact recursion (Barna, eq. 1), the
   cylinder filling towards the mid-step ``p_in`` by the exact exponential
   (model.md §3; valve always in F, i.e. no WSP);
 - clamping force on the apply ray (model.md §5, no hysteresis) and the
-  brake torque with the nominal pad friction (seed 002 eq. 7);
+  brake torque with the nominal pad friction (Barna, eq. 7);
 - the kernel's own :func:`envs.kernel.polach` (polynomial ``exp`` and
   ``atan``, its slope for the linearisation) at a constant ``mu``;
 - the semi-implicit wheel (model.md §6) and the vehicle's explicit step with

@@ -304,7 +304,7 @@ def atan_pos(x):
 def polach(w, inv_vv, mu, Q, c_eps, A):
     """Adhesion coefficient ``psi`` and ``d(psi Q)/dw`` [N s/m] at slip velocity ``w``.
 
-    Polach (2005), seed 000 eq. 8, with the shape parameters of model.md §6
+    Polach (2005), HIL-bench 2020, eq. 8, with the shape parameters of model.md §6
     linear in ``mu`` between the wet and dry sets.  ``inv_vv = 1 / max(v, v_eps)``.
 
     Written over the common denominators so that one division serves all:
@@ -374,14 +374,14 @@ def mu_profile(x, Pk, SEGk, FOUk):
 
 @njit(forceinline=True, **_JIT)
 def cleaned_mu(mu_min, mu_max, E, E_min, inv_dE):
-    """Energetic cleaning law, seed 004 eq. 5 (model.md §7); ``inv_dE = 1 / (E_lim - E_min)``."""
+    """Energetic cleaning law, HIL-WSP rig, eq. 5 (model.md §7); ``inv_dE = 1 / (E_lim - E_min)``."""
     z = min(max((E - E_min) * inv_dE, 0.0), 1.0)
     return mu_min + (mu_max - mu_min) * z
 
 
 @njit(forceinline=True, **_JIT)
 def clamp_force(N_prev, p, A_k, F_f, n_apply, n_release, hysteresis):
-    """Clamping force [N] after pressure ``p`` [Pa] (model.md §5, seed 002 eqs. 5-6).
+    """Clamping force [N] after pressure ``p`` [Pa] (model.md §5, Barna, eqs. 5-6).
 
     Piston force ``F_c = max(0, p A_k - F_f)``; with ``hysteresis`` the force
     moves only when pushed by the apply ray ``F_c * n_apply`` or the release
@@ -395,7 +395,7 @@ def clamp_force(N_prev, p, A_k, F_f, n_apply, n_release, hysteresis):
 
 @njit(forceinline=True, **_JIT)
 def pad_mu(bn, mu0, mu1, mu2, mu3, heat, floor):
-    """Pad friction at clamping force ``bn`` grid steps (pad_friction, seed 003 fig. 13, seed 004 §3.2).
+    """Pad friction at clamping force ``bn`` grid steps (pad_friction, Pugi 2013, fig. 13, HIL-WSP rig, §3.2).
 
     Linear between the four force points of the table column ``mu0..mu3``
     (already interpolated in speed), held beyond the last, times the hot-pad
@@ -437,7 +437,7 @@ def orifice_psi(r, b, inv_1mb):
 
 @njit(forceinline=True, **_JIT)
 def axle_loads(m_c, m_b, m_w, h_gc, h_gb, h_b, h_t, i_dist, p_dist, vdot, T_wa, T_wp, T_t):
-    """Vertical wheel-rail loads [N] of axles 1-4 by seed 004 eq. 1 (quasi-static load transfer).
+    """Vertical wheel-rail loads [N] of axles 1-4 by HIL-WSP rig, eq. 1 (quasi-static load transfer).
 
     ``vdot`` is the vehicle's acceleration [m/s^2] (negative when braking);
     ``T_wa`` and ``T_wp`` the longitudinal rail force on each wheelset of the
@@ -636,7 +636,7 @@ def _load_block(k0, nb, P, AX, SV, SA, levels, W, U):
             W[F_AK + e], W[F_FF + e] = Pk[P_AK], Pk[P_FF]
             W[F_NAPP + e] = Pk[P_ETA] * Pk[P_IP]
             W[F_NREL + e] = (2.0 - Pk[P_ETA]) * Pk[P_IP]
-            W[F_NDRB + e] = Pk[P_ND] * Pk[P_RB]  # seed 002 eq. 7 without mu_p
+            W[F_NDRB + e] = Pk[P_ND] * Pk[P_RB]  # Barna, eq. 7 without mu_p
             W[F_AIRG + e] = Pk[P_VC] / P_ATM  # [NL/Pa]
             W[F_CEPS + e], W[F_A + e] = Pk[P_CEPS], Pk[P_APOL]
             W[F_EMIN + e], W[F_IDE + e] = Pk[P_EMIN], 1.0 / (Pk[P_ELIM] - Pk[P_EMIN])
@@ -816,7 +816,7 @@ def _axles(nl, dt, W):
         psi, dF = polach(w, ivv, mu, Q, W[F_CEPS + e], W[F_A + e])
         F0 = psi * Q
         kk = max(dF, 0.0)
-        # --- wheel (seed 002 eq. 10), semi-implicit ---
+        # --- wheel (Barna, eq. 10), semi-implicit ---
         om_new = om_old + (r * (F0 + kk * dv) - Mb) / (W[F_JDT + e] + kk * W[F_R2 + e])
         om_new = max(om_new, 0.0)  # wheels never turn backwards; a lock holds statically
         om_new = om_new if act > 0.0 else om_old
@@ -830,7 +830,7 @@ def _axles(nl, dt, W):
         W[F_ESL + e] += F0 * (v_mid - r * om_mid) * dt * act
         s = w * ivv
         W[F_SL + e] = s
-        # --- own conditioning and rail deposit (seed 004 eqs. 2-4) ---
+        # --- own conditioning and rail deposit (HIL-WSP rig, eqs. 2-4) ---
         en = abs(F0 * s) * W[F_REC + e] * act  # [J/m]
         dec = W[F_DEC + e] if act > 0.0 else 1.0
         W[F_EOWN + e] = W[F_EOWN + e] * dec + en * W[F_OWNG + e]
@@ -913,11 +913,11 @@ def _vehicles(nb, nax, dt, W, U, coupled, lag, load):
     """One physics step of every vehicle (model.md §8): translation, resistance, gradient, demand.
 
     Effects: ``train_coupling`` adds the coupler force between the vehicle and
-    the rest of the train (seed 000 eq. 7: spring and damper; the rest brakes
+    the rest of the train (HIL-bench 2020, eq. 7: spring and damper; the rest brakes
     with ``rest_decel * p_in / p_max``, at most ``adhesion_use * g`` times the
     mean friction this vehicle's axles see), integrated with the vehicle's
     explicit step; ``load_transfer`` sets the next step's axle loads from this
-    step's deceleration and rail forces (seed 004 eq. 1, :func:`axle_loads`);
+    step's deceleration and rail forces (HIL-WSP rig, eq. 1, :func:`axle_loads`);
     ``pneumatic_lag`` passes ``p_in`` through the relay's first-order lag.
 
     Only blocks with a vehicle that has an effect run its loop (``coupled``,
@@ -966,7 +966,7 @@ def _vehicles(nb, nax, dt, W, U, coupled, lag, load):
         U[U_DVP + j] = v_new - v
         U[U_V + j] = v_new
         p_max = U[U_PMAX + j]
-        p_in = p_max - (p_max - U[U_PIN + j]) * U[U_AIN + j]  # seed 002 eq. 1, exact
+        p_in = p_max - (p_max - U[U_PIN + j]) * U[U_AIN + j]  # Barna, eq. 1, exact
         U[U_PIN + j] = p_in if act > 0.0 else U[U_PIN + j]
         U[U_STEP + j] += act
     if load:
@@ -1086,7 +1086,7 @@ def _sample_sensors(k0, nb, nax, ns, dt, TR, trace, W, U, Z, w):
     """At the end of a sensor window: each axle's speed sample (model.md §10).
 
     Base model: the exact mean circumferential speed over the window.  Effect
-    ``sensor`` (seed 001 §2.4.1): the tooth edges seen in the window give
+    ``sensor`` (WSP Simulink model, §2.4.1): the tooth edges seen in the window give
     ``(n - 1)`` pitches over the time between the first and last edge (or,
     without edge timing, ``n`` pitches over ``T_s``); with one edge, the time
     since the previous edge; with none, the speed can be no higher than one

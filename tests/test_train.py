@@ -126,3 +126,15 @@ def test_sac_run_warns_when_it_ends_before_learning_starts(tmp_path, capsys):
                 checkpoint_every=10 ** 9, final_check=False)
     assert "will not update" not in capsys.readouterr().err
     assert json.loads((run / "env.json").read_text())["continuous"] is True
+
+
+def test_the_closing_check_says_what_the_policy_does_and_calls_out_no_wsp(capsys):
+    """The end of a run prints the low-adhesion check; a policy that never vents is named as braking like no WSP."""
+    from agents.train import _report_check
+
+    _report_check({"ratio": 1.02, "failed_share": 0.5, "vent_slots": 0})
+    err = capsys.readouterr().err
+    assert "1.020 x MSG1's" in err and "50% of runs fail" in err and "brakes like no WSP" in err
+    _report_check({"ratio": 0.93, "failed_share": 0.0, "vent_slots": 120})
+    err = capsys.readouterr().err
+    assert "120 vent slots" in err and "no WSP" not in err
