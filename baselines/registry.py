@@ -50,18 +50,33 @@ def load_params(name: str, path: Path | str | None = None):
     return cls(**values)
 
 
-def make(name: str, path: Path | str | None = None) -> Controller:
-    """Build baseline ``name`` with its tuned constants."""
+def make(name: str, path: Path | str | None = None, params: dict | None = None) -> Controller:
+    """Build baseline ``name`` with its tuned constants, or with the constants ``params`` (a dict) where given."""
     name = canonical(name)
     if name == "none":
         return NoWsp()
-    if name == "msg1":
-        return Msg1(load_params("msg1", path))
-    if name == "fuzzy":
-        return Fuzzy(load_params("fuzzy", path))
-    if name == "oracle":
-        return Oracle(load_params("oracle", path))
-    raise ValueError(f"unknown baseline {name!r}; expected one of {sorted(CONTROLLERS)}")
+    if name not in PARAMS:
+        raise ValueError(f"unknown baseline {name!r}; expected one of {sorted(CONTROLLERS)}")
+    if params is None:
+        p = load_params(name, path)
+    else:
+        names = {f.name for f in fields(PARAMS[name])}
+        bad = sorted(set(params) - names)
+        if bad:
+            raise ValueError(f"{name}: unknown constant(s) {bad}; expected some of {sorted(names)}")
+        p = PARAMS[name](**{k: float(v) for k, v in params.items()})
+    return {"msg1": Msg1, "fuzzy": Fuzzy, "oracle": Oracle}[name](p)
+
+
+def controller_key(name: str, params: dict | None = None) -> str:
+    """A hashable name of a baseline with given constants: ``name``, or ``name`` and the constants as JSON."""
+    return name if not params else f"{name} {json.dumps(params, sort_keys=True)}"
+
+
+def make_keyed(key: str) -> Controller:
+    """The controller of a :func:`controller_key`."""
+    name, _, blob = key.partition(" ")
+    return make(name, params=json.loads(blob) if blob else None)
 
 
 CONTROLLERS: dict[str, Callable[[], Controller]] = {

@@ -99,10 +99,14 @@ def _log(opt: Options, msg: str) -> None:
 
 
 def _controller(d: RunData) -> str | None:
-    from baselines.registry import CONTROLLERS, canonical
+    """The recorded controller as a registry key: its name, with its constants where the sidecar gives them."""
+    from baselines.registry import CONTROLLERS, canonical, controller_key
 
     name = d.run.meta.extra.get("controller")
-    return canonical(name) if isinstance(name, str) and canonical(name) in CONTROLLERS else None
+    if not (isinstance(name, str) and canonical(name) in CONTROLLERS):
+        return None
+    params = d.run.meta.extra.get("controller_params")
+    return controller_key(canonical(name), params if isinstance(params, dict) else None)
 
 
 def _scaled(cont, f: float):

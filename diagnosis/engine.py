@@ -226,18 +226,19 @@ def replay_open(jobs: Sequence[Job], trace: bool = False) -> list[RecordedRun]:
 
 
 def replay_closed(jobs: Sequence[Job], controller: str, trace: bool = False) -> list[RecordedRun]:
-    """Whole-run closed-loop runs with the controller model ``controller`` (a registry name).
+    """Whole-run closed-loop runs with the controller model ``controller`` (a registry name or
+    :func:`baselines.registry.controller_key`: a name with the recorded constants).
 
     Rows as :func:`replay_open`.
     """
-    from baselines.registry import CONTROLLERS
+    from baselines.registry import make_keyed
 
     out: list[RecordedRun | None] = [None] * len(jobs)
     for bidx in _batches(jobs):
         bj = [jobs[i] for i in bidx]
         plant = Plant.build([j.data.spec(j.cont) for j in bj], [j.cfg for j in bj], trace=trace)
         T_max = max(_max_time(j.data) for j in bj)
-        ctrl = CONTROLLERS[controller]()
+        ctrl = make_keyed(controller)
         for k, tr in enumerate(run_plant(plant, controller_levels(ctrl), max_time_s=T_max)):
             out[bidx[k]] = from_trace(tr, bj[k].data.run.meta)
     return out

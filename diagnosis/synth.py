@@ -147,12 +147,15 @@ def _measure(rec: RecordedRun, rng: np.random.Generator) -> RecordedRun:
 
 
 def generate(folder: str | Path, truth: Truth | str, n_runs: int = 12, seed: int = 0, base_effects=(),
-             controller: str = "msg1", pressures: bool = True, prefix: str = "run", **spec_kw) -> list[Path]:
+             controller: str = "msg1", pressures: bool = True, prefix: str = "run",
+             controller_params: dict | None = None, **spec_kw) -> list[Path]:
     """Simulate a campaign with ``truth`` and write it to ``folder`` (CSV + sidecars); the file paths.
 
+    ``controller_params``: the controller's constants (default: the tuned ones), written to the
+    sidecars as ``controller_params`` so that the diagnosis replays the same WSP.
     ``spec_kw`` go to :func:`campaign_specs` (``wet_share``, ``wet_v0``, ``dry_v0``).
     """
-    from baselines.registry import CONTROLLERS
+    from baselines.registry import make
 
     truth = SCENARIOS[truth] if isinstance(truth, str) else truth
     folder = Path(folder)
@@ -160,12 +163,14 @@ def generate(folder: str | Path, truth: Truth | str, n_runs: int = 12, seed: int
     specs = campaign_specs(n_runs, seed, **spec_kw)
     cfg = truth_config(truth, base_effects)
     plant = Plant.build([s for s, _ in specs], cfg, trace=True)
-    traces = run_plant(plant, controller_levels(CONTROLLERS[controller]()))
+    traces = run_plant(plant, controller_levels(make(controller, params=controller_params)))
     rng = np.random.default_rng(np.random.SeedSequence([0x5E45, seed]))
     paths = []
     for k, ((spec, cond), tr) in enumerate(zip(specs, traces)):
         side = replace(spec, condition=cond or "low")
-        meta = meta_for(side, vehicle="coach", test=f"{prefix}{k:02d}", notes="synthetic", controller=controller)
+        extra = {"controller_params": dict(controller_params)} if controller_params else {}
+        meta = meta_for(side, vehicle="coach", test=f"{prefix}{k:02d}", notes="synthetic", controller=controller,
+                        **extra)
         meta = replace(meta, condition=cond)
         rec = _measure(from_trace(tr, meta), rng)
         if not pressures:

@@ -31,12 +31,18 @@ def opts(**kw) -> Options:
     return Options(folds=4, n_boot=400, replicates=1, design_n=(1, 4, 6, 6), **kw)
 
 
+# The WSP these campaigns are recorded with: MSG1 with fixed constants (those tuned at commit 43ff5b9),
+# written to the sidecars, so that retuning the baselines does not change what this test sees.
+RECORDED_MSG1 = {"c1": 5.07707, "q1": 0.0090091, "c2": 10.0297, "q2": 0.025812, "c3": 17.2304, "q3": 0.0334178,
+                 "a1": -3.54167, "a2": 0.993529, "a3": 1.27712, "a4": 2.77609, "t_quiet": 3.94079, "a_dec": 2.71387}
+
+
 @pytest.fixture(scope="module")
 def camps(tmp_path_factory):
     root = tmp_path_factory.mktemp("camps")
     out = {}
     for name in ("null", "pad_friction", "load_transfer", "outside"):
-        generate(root / name, name, seed=3, **SMALL)
+        generate(root / name, name, seed=3, controller_params=RECORDED_MSG1, **SMALL)
         out[name] = root / name
     return out
 
