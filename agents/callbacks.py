@@ -11,6 +11,7 @@
   criterion.  The best policy so far is written to ``<run>/best/`` (a
   policy folder ``evaluate.py --policy`` takes), every evaluation to
   ``<run>/eval.jsonl`` and to TensorBoard;
+- :class:`FreezeActor` keeps the actor fixed during a critic warm-up;
 - :class:`Progress` is a tqdm bar with the env-steps per second and the
   latest evaluation.
 """
@@ -110,9 +111,13 @@ class SuiteEval(BaseCallback):
         self._record = None
 
     def _on_training_start(self) -> None:
+        from envs.batch import EpisodeBatch
+
         from .policy import read_env_record
 
         self._record, _ = read_env_record(self.run_dir / "model.zip")
+        rec = self._record
+        self._v_scale = EpisodeBatch(1, preset=rec["preset"], obs_mode="ecu", history=rec["history"]).v_scale
         self._next = (self.num_timesteps // self.every + 1) * self.every if self.every > 0 else None
         best = self.run_dir / "best" / "eval.json"
         if best.is_file():  # a resumed run keeps its best
@@ -126,15 +131,10 @@ class SuiteEval(BaseCallback):
 
     def controller(self):
         """The current policy as a suite controller (frozen copy of the normalisation)."""
-        from envs.batch import EpisodeBatch
-
         from .policy import ObsNormalizer, SB3Policy
 
-        rec = self._record
-        core = EpisodeBatch(1, preset=rec["preset"], obs_mode="ecu", history=rec["history"])
-        vn = getattr(self.training_env, "obs_rms", None)
-        norm = ObsNormalizer.of(self.training_env) if vn is not None else None
-        return SB3Policy(self.model, rec, norm, name="policy", v_scale=core.v_scale)
+        norm = ObsNormalizer.of(self.training_env) if hasattr(self.training_env, "obs_rms") else None
+        return SB3Policy(self.model, self._record, norm, name="policy", v_scale=self._v_scale)
 
     def evaluate(self) -> dict:
         """Run the evaluation now; write its line, the TensorBoard scalars and the best policy."""
@@ -156,6 +156,28 @@ class SuiteEval(BaseCallback):
             (folder / "eval.json").write_text(json.dumps(fig, indent=1) + "\n")
         self.last = fig
         return fig
+
+
+class FreezeActor(BaseCallback):
+    """Keep a PPO actor's weights fixed for the first ``steps`` env-steps (a critic warm-up after ``--init-from``)."""
+
+    def __init__(self, steps: int):
+        super().__init__()
+        self.steps = int(steps)
+
+    def _on_rollout_start(self) -> None:
+        self.set(self.model, self.num_timesteps < self.steps)
+
+    def _on_step(self) -> bool:
+        return True
+
+    @staticmethod
+    def set(model, frozen: bool) -> None:
+        """Freeze (or free) the actor's own layers of a PPO policy."""
+        pol = model.policy
+        for mod in (pol.action_net, pol.mlp_extractor.policy_net):
+            for prm in mod.parameters():
+                prm.requires_grad_(not frozen)
 
 
 class Progress(BaseCallback):

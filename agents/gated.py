@@ -65,22 +65,16 @@ class GatedPolicy(Controller):
         p = self.params
         self.gate = SlideActivation(p.c_on, p.q_on, p.a_on, p.t_release)
         self.gate.reset(n, n_axles)
-        self._t = np.zeros(n)
-        self._fresh = np.ones(n, dtype=bool)
 
     def reset_some(self, mask: np.ndarray) -> None:
         """Restart the runs in ``mask``."""
         self.inner.reset_some(mask)
         self.gate.reset_some(mask)
-        self._fresh |= np.asarray(mask, dtype=bool)
 
     def act(self, obs: EcuObs) -> np.ndarray:
         """The inner levels where the gate is open."""
         lv = np.asarray(self.inner.act(obs), dtype=np.int64)
-        dt = np.where(self._fresh, 0.0, np.maximum(obs.t - self._t, 0.0))
-        self._t = obs.t.copy()
-        self._fresh[:] = False
-        on, _ = self.gate.update(obs.sigma_kmh, obs.acc, obs.v_ref / KMH, dt)
+        on, _ = self.gate.update(obs.sigma_kmh, obs.acc, obs.v_ref / KMH, obs.t)
         return np.where(on, lv, 3).astype(np.int64)
 
 
@@ -115,13 +109,14 @@ def tune_gate(policy_path: str | Path, generations: int = 6, seed: int = 1, log=
     runs, cfgs = tuning_set(TUNE_SEED)
     h_runs, h_cfgs = tuning_set(HOLDOUT_SEED)
     ref = sc.rollout(Plant.build(runs, cfgs), NoWsp())
+    inner = load_policy(policy_path)  # loaded once: every rollout resets it
     pop = 8
     plant = Plant.build(runs * pop, cfgs * pop)
 
     def scores(vals: dict) -> list[dict]:
         m = len(vals["c_on"])
         full = {k: np.repeat(np.concatenate([v, np.repeat(v[-1:], pop - m)]), len(runs)) for k, v in vals.items()}
-        ctrl = GatedPolicy(load_policy(policy_path), GateParams(**full))
+        ctrl = GatedPolicy(inner, GateParams(**full))
         return sc.block_scores(sc.rollout(plant, ctrl), ref, pop)[:m]
 
     x0 = _encode(GateParams())
@@ -140,7 +135,7 @@ def tune_gate(policy_path: str | Path, generations: int = 6, seed: int = 1, log=
         log(f"[gate] gen {g + 1}/{generations}: best {best[0]:.4f} ({time.time() - t0:.0f} s)")
     params = GateParams(**{k: float(f"{float(v[0]):.6g}") for k, v in _decode(best[1]).items()})
     h_ref = sc.rollout(Plant.build(h_runs, h_cfgs), NoWsp())
-    hold = sc.score(sc.rollout(Plant.build(h_runs, h_cfgs), GatedPolicy(load_policy(policy_path), params)), h_ref)
+    hold = sc.score(sc.rollout(Plant.build(h_runs, h_cfgs), GatedPolicy(inner, params)), h_ref)
     return {"params": params.to_dict(), "tuning_score": best[2], "initial_score": init, "holdout_score": hold,
             "generations": generations, "popsize": pop, "cma_seed": seed, "wall_s": round(time.time() - t0, 1)}
 

@@ -85,17 +85,23 @@ def env_record(env_id: str, algo: str, env_kwargs: dict | None, normalize: bool)
     return rec
 
 
+def _json_object(path: Path, fields: str) -> dict:
+    """The JSON object in ``path``; ``ValueError`` naming the file when it is unreadable or holds no object."""
+    try:
+        rec = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: cannot be read as JSON ({e})") from None
+    if not isinstance(rec, dict):
+        raise ValueError(f"{path}: expected a JSON object with {fields}")
+    return rec
+
+
 def read_env_record(model_path: str | Path) -> tuple[dict, Path]:
     """The checked env record of the model at ``model_path`` and the file it came from (see the module docstring)."""
     folder = Path(model_path).parent
     path = folder / ENV_FILE
     if path.is_file():
-        try:
-            rec = json.loads(path.read_text())
-        except (OSError, ValueError) as e:
-            raise ValueError(f"{path}: cannot be read as JSON ({e})") from None
-        if not isinstance(rec, dict):
-            raise ValueError(f"{path}: expected a JSON object with the fields {sorted(_FIELDS)}")
+        rec = _json_object(path, f"the fields {sorted(_FIELDS)}")
     elif (folder / LEGACY_FILE).is_file():
         path = folder / LEGACY_FILE
         rec = _from_legacy(path)
@@ -297,12 +303,7 @@ def write_vecnormalize_json(vecnormalize, path: str | Path) -> Path:
 def read_vecnormalize_json(path: str | Path, shape: tuple) -> ObsNormalizer:
     """The checked statistics of ``vecnormalize.json`` at ``path`` for observations of ``shape``."""
     path = Path(path)
-    try:
-        rec = json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise ValueError(f"{path}: cannot be read as JSON ({e})") from None
-    if not isinstance(rec, dict):
-        raise ValueError(f"{path}: expected a JSON object with mean, var, count, clip_obs, epsilon")
+    rec = _json_object(path, "mean, var, count, clip_obs, epsilon")
     if rec.get("norm_obs", True) is not True:
         raise ValueError(f"{path}: field 'norm_obs' = {rec.get('norm_obs')!r}: expected true")
     for key in ("mean", "var"):

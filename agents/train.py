@@ -192,33 +192,6 @@ def init_from(model, venv, source: str | Path, env_id: str, algo: str) -> Path:
     return zp
 
 
-class FreezeActor:
-    """Keep the actor's weights fixed for the first ``steps`` env-steps (a critic warm-up after ``--init-from``)."""
-
-    def __init__(self, steps: int):
-        from stable_baselines3.common.callbacks import BaseCallback
-
-        outer = self
-
-        class _Cb(BaseCallback):
-            def _on_rollout_start(self) -> None:
-                outer.set(self.model, self.num_timesteps < outer.steps)
-
-            def _on_step(self) -> bool:
-                return True
-
-        self.steps = int(steps)
-        self.callback = _Cb()
-
-    @staticmethod
-    def set(model, frozen: bool) -> None:
-        """Freeze (or free) the actor's own layers of a PPO policy."""
-        pol = model.policy
-        for mod in (pol.action_net, pol.mlp_extractor.policy_net):
-            for prm in mod.parameters():
-                prm.requires_grad_(not frozen)
-
-
 def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None = None, n_envs: int | None = None,
           seed: int = 0, out: str | Path = "runs", hyperparams: str | Path | None = None, verbose: int = 0,
           argv: Sequence[str] | None = None, torch_threads: int = 1, eval_every: int | None = None,
@@ -236,7 +209,7 @@ def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None
     from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.callbacks import CallbackList
 
-    from .callbacks import Checkpoints, Progress, SuiteEval, save_policy
+    from .callbacks import Checkpoints, FreezeActor, Progress, SuiteEval, save_policy
 
     done = 0
     if resume is not None:
@@ -291,7 +264,7 @@ def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None
     cbs = [Checkpoints(run_dir, checkpoint_every), evaluator]
     warm = int(args.get("critic_warmup") or 0)
     if algo == "ppo" and warm > done:
-        cbs.append(FreezeActor(warm).callback)
+        cbs.append(FreezeActor(warm))
     if progress:
         cbs.append(Progress(total, evaluator))
     t0 = time.perf_counter()

@@ -103,7 +103,7 @@ class SlideActivation:
     >>> import numpy as np
     >>> act = SlideActivation(c_on=2.0, q_on=0.03, a_on=-3.0, t_release=1.0)
     >>> act.reset(1, 2)
-    >>> on, new = act.update(np.array([[0.1, 4.0]]), np.array([[-0.2, -1.0]]), np.array([100.0]), np.array([0.1]))
+    >>> on, new = act.update(np.array([[0.1, 4.0]]), np.array([[-0.2, -1.0]]), np.array([100.0]), np.array([0.0]))
     >>> on.tolist(), new.tolist()
     ([[False, True]], [[False, True]])
     """
@@ -118,25 +118,36 @@ class SlideActivation:
                                                                           self.t_release))
         self.active = np.zeros((n, n_axles), dtype=bool)
         self.quiet = np.zeros((n, n_axles))
+        self._t = np.zeros(n)
+        self._fresh = np.ones(n, dtype=bool)
 
     def reset_some(self, mask: np.ndarray) -> None:
         """Restart the rows in ``mask`` (passive again)."""
         m = np.asarray(mask, dtype=bool)
         self.active[m] = False
         self.quiet[m] = 0.0
+        self._fresh |= m
 
     def threshold(self, v_ref_kmh: np.ndarray) -> np.ndarray:
         """[km/h] the activating slide at reference speed ``v_ref_kmh`` ``(n,)``, shape ``(n, 1)``."""
         return np.maximum(self._c, self._q * np.asarray(v_ref_kmh, dtype=float).reshape(self.n, 1))
 
     def update(self, sigma_kmh: np.ndarray, acc: np.ndarray, v_ref_kmh: np.ndarray,
-               dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Advance by one cycle of ``dt`` [s] ``(n,)``; return ``(active, newly_active)``, each ``(n, n_axles)``."""
+               t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Advance to time ``t`` [s] ``(n,)``; return ``(active, newly_active)``, each ``(n, n_axles)``.
+
+        The quiet time grows by the time since the previous call (none at a
+        run's first cycle, nor for a finished run whose time stands still).
+        """
+        t = np.asarray(t, dtype=float)
+        dt = np.where(self._fresh, 0.0, np.maximum(t - self._t, 0.0))
+        self._t = t.copy()
+        self._fresh[:] = False
         slide = (sigma_kmh >= self.threshold(v_ref_kmh)) | (acc < self._a)
         new = ~self.active & slide
         self.active |= new
         quiet = self.active & ~slide
-        self.quiet = np.where(quiet, self.quiet + np.asarray(dt, dtype=float).reshape(self.n, 1), 0.0)
+        self.quiet = np.where(quiet, self.quiet + dt.reshape(self.n, 1), 0.0)
         self.active &= self.quiet < self._t_rel - 1e-9  # summed cycles land a rounding below t_release
         self.quiet = np.where(self.active, self.quiet, 0.0)
         return self.active.copy(), new

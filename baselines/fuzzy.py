@@ -163,7 +163,6 @@ class Fuzzy(Controller):
         self.e = np.zeros((n, n_axles))
         self.de = np.zeros((n, n_axles))
         self.active = np.zeros((n, n_axles), dtype=bool)
-        self._t = np.zeros(n)
         self.fresh = np.ones(n, dtype=bool)
 
     def reset_some(self, mask: np.ndarray) -> None:
@@ -177,10 +176,8 @@ class Fuzzy(Controller):
         """Levels from the control surface at the scaled slide error and its difference; +3 where passive."""
         e_scale, de_scale, c_t, q_t = self._k
         v_ref = self.ref.update(obs)
-        dt = np.where(self.fresh, 0.0, np.maximum(obs.t - self._t, 0.0))
-        self._t = obs.t.copy()
         sigma = (v_ref[:, None] - obs.v_meas) / KMH
-        active, new = self.activation.update(sigma, obs.acc, v_ref / KMH, dt)
+        active, new = self.activation.update(sigma, obs.acc, v_ref / KMH, obs.t)
         target = np.maximum(c_t, q_t * (v_ref[:, None] / KMH))
         e = target - sigma
         de = np.where(self.fresh[:, None] | new, 0.0, e - self.e)

@@ -13,7 +13,6 @@ holds numbers.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
@@ -193,19 +192,9 @@ def effect_params(name: str, overrides: dict | None = None, where: str = "effect
 def load_effect_params(path: str | Path) -> dict:
     """Read ``{effect: {field: value}}`` from a YAML or JSON file; bad content raises ``ValueError`` naming it."""
     p = Path(path)
-    from .textfile import read_text
+    from .textfile import read_json_or_yaml
 
-    text = read_text(p)  # a ValueError naming the file when it is unreadable or not UTF-8
-    try:
-        if p.suffix.lower() == ".json":
-            data = json.loads(text)
-        else:
-            import yaml
-
-            data = yaml.safe_load(text)
-    except Exception as e:  # noqa: BLE001 - any parse error is the file's fault
-        raise ValueError(f"{p}: not valid {'JSON' if p.suffix.lower() == '.json' else 'YAML'}: {e}") from None
-    data = data or {}
+    data = read_json_or_yaml(p) or {}  # a ValueError naming the file when it is unreadable, not UTF-8 or not parsed
     if not isinstance(data, dict) or not all(isinstance(v, dict) for v in data.values()):
         raise ValueError(f"{p}: expected a mapping {{effect: {{parameter: value}}}}")
     return {name: effect_params(name, vals, where=str(p)) for name, vals in data.items()}

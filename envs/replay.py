@@ -93,19 +93,10 @@ def load_adhesion(path: str | Path) -> Contamination:
     writes one per run of unknown adhesion (``OUT/replay/NAME.adhesion.json``).
     """
     from .rail import contamination_from_dict
-    from .textfile import read_text
+    from .textfile import read_json_or_yaml
 
     p = Path(path)
-    text = read_text(p)
-    try:
-        if p.suffix.lower() == ".json":
-            data = json.loads(text)
-        else:
-            import yaml
-
-            data = yaml.safe_load(text)
-    except Exception as e:  # noqa: BLE001 - any parse error is the file's fault
-        raise ValueError(f"{p}: not valid {'JSON' if p.suffix.lower() == '.json' else 'YAML'}: {e}") from None
+    data = read_json_or_yaml(p)
     if not isinstance(data, dict):
         raise ValueError(f"{p}: expected a mapping of contamination fields {{mu_min, mu_max, segments, ...}}")
     try:

@@ -44,3 +44,20 @@ def read_text(path: str | Path) -> str:
     except UnicodeDecodeError as e:
         raise TextFileError(p, f"not UTF-8 text (byte 0x{raw[e.start]:02x} at byte {e.start}): save it as UTF-8 "
                                "(a binary file or Latin-1 text is refused)") from None
+
+
+def read_json_or_yaml(path: str | Path):
+    """The parsed contents of a ``.json`` file (JSON) or any other (YAML, ``safe_load``); ``ValueError`` naming it."""
+    import json
+
+    p = Path(path)
+    text = read_text(p)
+    is_json = p.suffix.lower() == ".json"
+    try:
+        if is_json:
+            return json.loads(text)
+        import yaml
+
+        return yaml.safe_load(text)
+    except Exception as e:  # noqa: BLE001 - any parse error is the file's fault
+        raise ValueError(f"{p}: not valid {'JSON' if is_json else 'YAML'}: {e}") from None

@@ -128,7 +128,7 @@ def _drive(act, sigma, acc, v_kmh=100.0):
     act.reset(1, sigma.shape[1])
     on = []
     for k in range(sigma.shape[0]):
-        a, _ = act.update(sigma[k][None, :], acc[k][None, :], np.array([v_kmh]), np.array([T_C]))
+        a, _ = act.update(sigma[k][None, :], acc[k][None, :], np.array([v_kmh]), np.array([(k + 1) * T_C]))
         on.append(a[0].copy())
     return np.array(on)
 
