@@ -62,6 +62,7 @@ from .evidence import (
     en_summary,
     en_terms,
     noise_levels,
+    predictability,
     shoot_parts,
 )
 from .nuisance import contamination, known
@@ -79,11 +80,14 @@ class Options:
     design_n: tuple = (1, 5, 8, 10)  # design points by number of fitted parameters (0, 1, 2, 3)
     identify_min: float = 0.5  # an effect "closes most of the gap"
     gap_rel_min: float = 0.15  # the base gap is within the noise when its interval reaches below this
+    unexplained_min: float = 1.0  # a gap no candidate explains is `unexplained` only when its interval is above this
     pairs: bool = True
     stratify: bool = True  # bootstrap within the kinds of run (stated condition or unknown)
     refine_rounds: int = 2  # surrogate rounds of the fit after the design (docs/diagnosis.md)
     group_share: float = 0.2  # an evidence group holding this share of the gap ...
     group_closed_min: float = 0.25  # ... must be closed at least this far by an identified effect
+    predictability: bool = False  # residual tolerances widened where the model cannot predict (docs/diagnosis.md)
+    perturb_replicates: bool = False  # the floor's replicates: another step, t_rest +-20 %, the nuisance re-fitted
     log: object = None  # callable(str) for progress
 
 
@@ -135,7 +139,7 @@ class Evaluation:
 
 def _whole(datas, models, phis, mumax, ctrls, keep=False):
     """EN summaries of whole-run open-loop and closed-loop runs of each (run, model)."""
-    jobs = [Job(d, m.config(d.run), contamination(d, p, mm)) for d, m, p, mm in zip(datas, models, phis, mumax)]
+    jobs = [nuisance.job(d, m, p, mm) for d, m, p, mm in zip(datas, models, phis, mumax)]
     so = replay_open(jobs)
     en_o = [en_summary(d.run, s) for d, s in zip(datas, so)]
     en_c, sc = [None] * len(jobs), [None] * len(jobs)
@@ -242,6 +246,11 @@ class Diagnosis:
         t0 = time.perf_counter()
         self.phi_base, self.S_base = nuisance.fit(D, base, horizon=opt.horizon)
         _log(opt, f"nuisance of the base model: {time.perf_counter() - t0:.1f} s")
+        if opt.predictability:
+            self._predictability(base)
+            # the nuisance again on the weighted evidence (warm start, small steps)
+            self.phi_base, self.S_base = nuisance.fit(D, base, init=self.phi_base, iters=2, step0=0.06,
+                                                      horizon=opt.horizon)
         mm = [None] * self.n
         en_o, en_c, so, sc = _whole(D, [base] * self.n, self.phi_base, mm, self.ctrls, keep=True)
         self.base_eval = Evaluation(self.S_base, self.phi_base, en_o, en_c, so, sc)
@@ -250,8 +259,9 @@ class Diagnosis:
         jobs, owner = [], []
         for i, d in enumerate(D):
             cont = contamination(d, self.phi_base[i])
-            for cfg, c in ((base.config(d.run, dt=5e-4), cont), (base.config(d.run), _scaled(cont, 1.01)),
-                           (base.config(d.run), _scaled(cont, 0.99))):
+            cfg0 = nuisance.config(d, base, self.phi_base[i])
+            for cfg, c in ((nuisance.config(d, base, self.phi_base[i], dt=5e-4), cont), (cfg0, _scaled(cont, 1.01)),
+                           (cfg0, _scaled(cont, 0.99))):
                 jobs.append(Job(d, cfg, c))
                 owner.append(i)
         self._replicate_sims()
@@ -274,8 +284,7 @@ class Diagnosis:
         self.w_closed = np.array([conditioning_weight(c) if k else 0.0 for c, k in zip(self.cond_closed, self.ctrls)])
         self.G_base = self.base_eval.G(self.w_open, self.w_closed)
         # where: cells of the base model's shooting residuals
-        preds = shoot([Job(d, base.config(d.run), contamination(d, self.phi_base[i])) for i, d in enumerate(D)],
-                      horizon=opt.horizon)
+        preds = shoot([nuisance.job(d, base, self.phi_base[i]) for i, d in enumerate(D)], horizon=opt.horizon)
         self.cells = {}
         self.base_preds = preds
         self.parts_base = self._parts(preds, self.G_base - self.S_base)
@@ -284,6 +293,37 @@ class Diagnosis:
                 self.cells[k] = self.cells.get(k, 0.0) + v
         self.timing["base_s"] = time.perf_counter() - t0
 
+    def _predictability(self, base: Model) -> None:
+        """Each run's predictability (:func:`diagnosis.evidence.predictability`): the base model's own
+        shooting predictions with what is not known perturbed -- the integration step halved, the
+        rail's own noise (the suite's 5 %, 10 m; two draws), the adhesion level +-3 % and, where the
+        nuisance has it, the restoration time x0.8 and x1.25 -- against the fitted model's; stored as
+        ``RunData.pred_sd``, it widens the residuals' tolerances where the model cannot predict."""
+        opt, D = self.opt, self.datas
+        t0 = time.perf_counter()
+        jobs, owner = [], []
+        for i, d in enumerate(D):
+            phi = nuisance.as_phi(self.phi_base[i])
+            cont, cfg = contamination(d, phi), nuisance.config(d, base, phi)
+            todo = [Job(d, cfg, cont), nuisance.job(d, base, phi, dt=5e-4)]
+            todo += [Job(d, cfg, cont.with_noise(0.05, 10.0, 7919 * (opt.seed + 1) + 31 * r + i)) for r in range(2)]
+            if not known(d):
+                todo += [nuisance.job(d, base, nuisance.scaled(phi, s)) for s in (0.97, 1.03)]
+                if np.isfinite(phi[2]) and "adhesion_recovery" in base.effects:
+                    for f in (0.8, 1.25):
+                        p2 = phi.copy()
+                        p2[3] *= f
+                        todo.append(nuisance.job(d, base, p2))
+            jobs += todo
+            owner += [i] * len(todo)
+        preds = shoot(jobs, horizon=opt.horizon)
+        owner = np.array(owner)
+        for i, d in enumerate(D):
+            k = np.flatnonzero(owner == i)
+            d.pred_sd = predictability(d, preds[k[0]], [preds[j] for j in k[1:]])
+        self.timing["predictability_s"] = time.perf_counter() - t0
+        _log(opt, f"predictability: {self.timing['predictability_s']:.1f} s")
+
     def _replicate_sims(self):
         """The floor's synthetic replicates of each run: the fitted base model on the fitted adhesion with
         the suite's noise (5 %, 10 m), closed loop with the recorded controller (open loop on the
@@ -291,11 +331,15 @@ class Diagnosis:
         opt, D = self.opt, self.datas
         base = Model(self.base, {})
         owner, jobs, jobs_o, jobs_c = [], [], [], {}
+        rng = np.random.default_rng(np.random.SeedSequence([0xF100, opt.seed]))
         for r in range(opt.replicates):
             for i, d in enumerate(D):
                 seed = 1000 * (opt.seed + 1) + 37 * r + i
-                cont = contamination(d, self.phi_base[i]).with_noise(0.05, 10.0, seed)
-                job = Job(d, base.config(d.run), cont)
+                phi = nuisance.as_phi(self.phi_base[i])
+                if opt.perturb_replicates and np.isfinite(phi[2]):
+                    phi[3] *= rng.uniform(0.8, 1.2)  # the suite's repetitions: t_rest +-20 %
+                cont = contamination(d, phi).with_noise(0.05, 10.0, seed)
+                job = Job(d, nuisance.config(d, base, phi, dt=5e-4 if opt.perturb_replicates else None), cont)
                 if self.ctrls[i]:
                     jobs_c.setdefault(self.ctrls[i], []).append((len(owner), job))
                 else:
@@ -324,16 +368,22 @@ class Diagnosis:
             d = D[owner[k]]
             reps.append(_measure_sigma(s, noise_levels(d), rng, keep_pressure=d.run.p_pa is not None))
         RD = [RunData(r) for r in reps]
+        for rd, i in zip(RD, owner):  # a replicate is read with its run's predictability
+            if getattr(D[i], "pred_sd", None) is not None:
+                rd.pred_sd = D[i].pred_sd
         phis = np.array([self.phi_base[i] for i in owner])
-        preds = shoot([Job(rd, base.config(rd.run), contamination(D[i], phis[k])) for k, (rd, i) in
-                       enumerate(zip(RD, owner))], horizon=opt.horizon)
+        if opt.perturb_replicates:  # scored as the recording is: its nuisance estimated (warm start)
+            phis, _ = nuisance.fit(RD, base, init=phis, iters=3, step0=0.08, horizon=opt.horizon)
+        # the adhesion profile laid over the original run's distance, or the replicate's own where its
+        # nuisance was estimated on it
+        geo = RD if opt.perturb_replicates else [D[i] for i in owner]
+        jobs = [Job(rd, nuisance.config(g, base, phis[k]), contamination(g, phis[k]))
+                for k, (rd, g) in enumerate(zip(RD, geo))]
+        preds = shoot(jobs, horizon=opt.horizon)
         from .evidence import shoot_loss
 
         S = np.array([shoot_loss(rd, p) for rd, p in zip(RD, preds)])
         rep_parts = [shoot_parts(rd, p) for rd, p in zip(RD, preds)]
-        # contamination of the original run (same distance profile) for the whole-run terms
-        jobs = [Job(rd, base.config(rd.run), contamination(D[i], phis[k]))
-                for k, (rd, i) in enumerate(zip(RD, owner))]
         so = replay_open(jobs)
         Ow = np.array([en_terms(en_summary(rd.run, s)) for rd, s in zip(RD, so)])
         Cw = np.zeros(len(RD))
@@ -414,7 +464,7 @@ class Diagnosis:
             en_o, en_c, _, _ = _whole(dd, models, newphi, mm, [self.ctrls[i] for _, i in own])
         S = np.zeros((len(thetas), self.n))
         G = np.zeros((len(thetas), self.n))
-        nphi = np.zeros((len(thetas), self.n, 2))
+        nphi = np.zeros((len(thetas), self.n, nuisance.NPHI))
         for k, ((j, i), v, p) in enumerate(zip(own, L, newphi)):
             S[j, i] = v
             nphi[j, i] = p
@@ -518,8 +568,7 @@ class Diagnosis:
         mm = [_mumax(cands, split(held_theta[i]), 1)[0] for i in range(self.n)]
         en_o, en_c, so, sc = _whole(D, models, phi_held, mm, self.ctrls, keep=True)
         ev = Evaluation(S_held, phi_held, en_o, en_c, so, sc)
-        preds = shoot([Job(d, models[i].config(d.run), contamination(d, phi_held[i], mm[i])) for i, d in enumerate(D)],
-                      horizon=opt.horizon)
+        preds = shoot([nuisance.job(d, models[i], phi_held[i], mm[i]) for i, d in enumerate(D)], horizon=opt.horizon)
         G_held = ev.G(self.w_open, self.w_closed)
         parts = self._parts(preds, G_held - S_held)
         j_all = int(np.argmin(L.sum(axis=1)))
@@ -637,6 +686,37 @@ class Diagnosis:
             return self.pair
         return self.fits[self.ranked[0]] if self.ranked else None
 
+    def base_significant(self) -> bool:
+        """True when the base model's own gap is beyond its noise floor: the 90 % interval of
+        ``sum(G_base - floor) / sum(floor)`` lies above ``Options.unexplained_min``.
+
+        A gap that no candidate explains is called ``unexplained`` only then.  Below it the gap above
+        the floor is no larger than the floor itself, which is what a correct model of another but
+        equivalent implementation can show (the floor's replicates cannot contain every difference
+        of the truth's numerics): such a campaign reads ``no_significant_gap`` unless a candidate
+        identifies something (its held-out gain significant, module doc).
+        """
+        lo = self.excess_ci[0]
+        return bool(np.isfinite(lo) and lo > self.opt.unexplained_min)
+
+    def nuisance_of(self, i: int) -> dict:
+        """Run ``i``'s fitted nuisance under the base model (``mu_max`` and the restoration factor only
+        where they were estimated)."""
+        p = nuisance.as_phi(self.phi_base[i])
+        out = {"mu_a": round(float(p[0]), 4), "mu_b": round(float(p[1]), 4)}
+        if np.isfinite(p[2]):
+            out.update(mu_max=round(float(p[2]), 4), t_rest_factor=round(float(p[3]), 4))
+        return out
+
+    def _within_floor(self) -> dict:
+        """The verdict of a gap at its floor that no candidate identifies (:meth:`base_significant`)."""
+        e0 = self.ranked[0] if self.ranked else None
+        best = f"; best {e0} closes {self.closure[e0][0]:.2f} of it" if e0 else ""
+        return {"status": "no_significant_gap", "effect": None,
+                "reason": f"base-model gap {self.excess:.3f} of the noise floor (90 % CI "
+                          f"{self.excess_ci[0]:.3f}..{self.excess_ci[1]:.3f}) reaches the floor itself "
+                          f"({self.opt.unexplained_min}) and no candidate identifies it{best}"}
+
     def verdict(self) -> dict:
         """``{"status", "effect", ...}`` (module doc)."""
         opt = self.opt
@@ -657,6 +737,8 @@ class Diagnosis:
                 if len(names) > 1:
                     out["effects"] = names
                 return out
+            if not self.base_significant():  # a partial explanation of a gap at its floor
+                return self._within_floor()
             if clo >= opt.identify_min and ci[0] > 0:
                 w = self.where(3)
                 return {"status": "unexplained", "effect": None, "partial": names,
@@ -664,6 +746,8 @@ class Diagnosis:
                                   f"{', '.join(GROUP_NAMES[g] for g in left)} gap open", "by_evidence": groups,
                         "where": ", ".join(f"{c['signal']} {c['phase']} {c['speed_band']} km/h ({c['share']:.0%})"
                                            for c in w)}
+        if not self.base_significant():
+            return self._within_floor()
         w = self.where(3)
         desc = ", ".join(f"{c['signal']} {c['phase']} {c['speed_band']} km/h ({c['share']:.0%})" for c in w)
         e0 = self.ranked[0] if self.ranked else None
@@ -701,8 +785,7 @@ class Diagnosis:
             runs.append({"file": str(d.run.path) if d.run.path else d.run.name, "test": d.run.meta.test,
                          "v0_kmh": d.run.meta.v0_kmh, "condition": d.run.meta.condition,
                          "controller": self.ctrls[i],
-                         "nuisance": None if known(d) else {"mu_a": round(float(self.phi_base[i][0]), 4),
-                                                             "mu_b": round(float(self.phi_base[i][1]), 4)},
+                         "nuisance": None if known(d) else self.nuisance_of(i),
                          "conditioning": {"open_loop_spread_pct": round(float(self.spread_open[i]), 4),
                                           "closed_loop_spread_pct": round(float(self.spread_closed[i]), 4)
                                           if self.ctrls[i] else None,
@@ -752,6 +835,23 @@ class Diagnosis:
         else:
             phis, mm = self.phi_base, None
         return [None if known(d) else contamination(d, phis[i], mm) for i, d in enumerate(self.datas)]
+
+    def fitted_run_params(self) -> list:
+        """Per run, the effect parameters its replay needs beyond :meth:`fitted_params`: the recovery
+        with the run's own restoration time where its nuisance scales it (else ``None``)."""
+        best = self.chosen()
+        identified = best is not None and self.verdict()["status"] == "identified"
+        phis = best["phi_all"] if identified else self.phi_base
+        model = self.fitted_model()
+        out = []
+        for i, d in enumerate(self.datas):
+            f = float(nuisance.as_phi(phis[i])[3])
+            if known(d) or "adhesion_recovery" not in model.effects or f == 1.0:
+                out.append(None)
+                continue
+            cfg = nuisance.config(d, model, phis[i])
+            out.append({**model.params, "adhesion_recovery": cfg.recovery})
+        return out
 
     def fitted_params(self) -> dict:
         """``{effect: parameter object}`` of the verdict's model fitted on all runs (empty if none)."""

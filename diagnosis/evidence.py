@@ -58,14 +58,67 @@ def rho(e: np.ndarray) -> np.ndarray:
     return np.log1p(e * e)
 
 
-def residuals(d: RunData, pred: dict) -> dict:
-    """Normalised residuals ``(model - recorded) / tol`` of one shooting prediction, per signal."""
+def residuals(d: RunData, pred: dict, weighted: bool = True) -> dict:
+    """Normalised residuals ``(model - recorded) / tol`` of one shooting prediction, per signal.
+
+    With ``weighted`` and a run whose predictability is measured (``d.pred_sd``, :func:`predictability`),
+    each sample's tolerance is ``sqrt(tol^2 + sd^2)``: evidence the model itself cannot predict
+    (deep in a slide) counts by how predictable it is.
+    """
     i = pred["idx"]
-    out = {"v": (pred["v"] - d.v[i]) / KMH / TOL_V_KMH,
-           "w": (pred["w"] - d.w[i]) / KMH / TOL_W_KMH}
+    sd = getattr(d, "pred_sd", None) if weighted else None
+
+    def tol(key, t0):
+        if sd is None or key not in sd:
+            return t0
+        s = sd[key][np.minimum(i, len(sd[key]) - 1)]
+        return np.sqrt(t0 * t0 + s * s)
+
+    out = {"v": (pred["v"] - d.v[i]) / KMH / tol("v", TOL_V_KMH),
+           "w": (pred["w"] - d.w[i]) / KMH / tol("w", TOL_W_KMH)}
     if d.p is not None:
-        out["p"] = (pred["p"] - d.p[i]) / 1e3 / TOL_P_KPA
+        out["p"] = (pred["p"] - d.p[i]) / 1e3 / tol("p", TOL_P_KPA)
     return out
+
+
+PRED_SMOOTH_S = 0.5  # [s] window of the running mean of a run's predictability variance
+
+
+def predictability(d: RunData, ref: dict, probes: list) -> dict:
+    """How far the model's own shooting predictions of run ``d`` move when nothing known changes.
+
+    ``ref``: the prediction of the fitted model; ``probes``: predictions of the same model with what
+    is not known perturbed (another integration step, the rail's own noise, the restoration time, the
+    adhesion level).  Per signal the root of the mean squared difference over the probes, smoothed by
+    a running mean of the variance over :data:`PRED_SMOOTH_S`, on the run's whole grid (held beyond
+    the last sample) [km/h, kPa]: the ``sd`` of :func:`residuals`.
+    """
+    i = ref["idx"]
+    n = len(d.t)
+    out = {}
+    if len(i) == 0 or not probes:
+        return out
+    step = max(1, int(i[1] - i[0])) if len(i) > 1 else 1
+    win = max(1, int(round(PRED_SMOOTH_S / (d.T_s * step))))
+    for key, unit in (("v", KMH), ("w", KMH), ("p", 1e3)):
+        if key == "p" and d.p is None:
+            continue
+        var = np.mean([((pr[key] - ref[key]) / unit) ** 2 for pr in probes], axis=0)
+        var = np.stack([_running_mean(c, win) for c in np.atleast_2d(var.T)], axis=-1) if var.ndim > 1 \
+            else _running_mean(var, win)
+        grid = np.arange(n)
+        if var.ndim == 1:
+            out[key] = np.sqrt(np.interp(grid, i, var))
+        else:
+            out[key] = np.sqrt(np.stack([np.interp(grid, i, var[:, a]) for a in range(var.shape[1])], axis=1))
+    return out
+
+
+def _running_mean(x: np.ndarray, w: int) -> np.ndarray:
+    if w <= 1 or len(x) < 2:
+        return x
+    k = np.ones(w) / w
+    return np.convolve(x, k, mode="same") / np.convolve(np.ones_like(x), k, mode="same")
 
 
 def shoot_loss(d: RunData, pred: dict) -> float:
@@ -83,7 +136,9 @@ def shoot_parts(d: RunData, pred: dict) -> dict:
     """
     r = residuals(d, pred)
     out = {k: float(rho(e).mean()) if e.size else 0.0 for k, e in r.items()}
-    out["a"] = axle_bias_loss(axle_bias(d, pred, r["w"]))
+    # the per-axle pattern has its own scale (its block standard error): unweighted residuals
+    ew = residuals(d, pred, weighted=False)["w"] if getattr(d, "pred_sd", None) else r["w"]
+    out["a"] = axle_bias_loss(axle_bias(d, pred, ew))
     return out
 
 
@@ -104,7 +159,7 @@ def axle_bias(d: RunData, pred: dict, ew: np.ndarray | None = None) -> dict:
     mistiming averages out.
     """
     if ew is None:
-        ew = residuals(d, pred)["w"]
+        ew = residuals(d, pred, weighted=False)["w"]
     i = pred["idx"]
     if ew.ndim != 2 or ew.shape[1] < 2 or len(i) == 0:
         return {}

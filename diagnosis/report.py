@@ -200,13 +200,15 @@ def write_report(diag, res: dict, out: Path, refused: list, command: str = "") -
     if figs.get("profiles"):
         L += ["", "## Speed profiles before and after", "", f"![speed profiles]({figs['profiles']})"]
     L += ["", "## Runs: nuisance and conditioning", "",
-          "| run | v0 | condition | mu_a | mu_b | open-loop spread % / loss | closed-loop spread % / loss | w_open "
-          "| w_closed | gap | floor | axle pattern (modulation) [km/h] |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+          "| run | v0 | condition | mu_a | mu_b | mu_max | t_rest factor | open-loop spread % / loss "
+          "| closed-loop spread % / loss | w_open | w_closed | gap | floor | axle pattern (modulation) [km/h] |",
+          "|---" * 14 + "|"]
     for r in res["per_run"]:
         nu = r["nuisance"] or {}
         c = r["conditioning"]
         L.append(f"| {Path(r['file']).name} | {r['v0_kmh']:g} | {r['condition'] or 'unknown'} | {_fmt(nu.get('mu_a'))} "
-                 f"| {_fmt(nu.get('mu_b'))} | {_fmt(c['open_loop_spread_pct'])} / {_fmt(c.get('open_loop_spread_loss'))} "
+                 f"| {_fmt(nu.get('mu_b'))} | {_fmt(nu.get('mu_max'))} | {_fmt(nu.get('t_rest_factor'))} "
+                 f"| {_fmt(c['open_loop_spread_pct'])} / {_fmt(c.get('open_loop_spread_loss'))} "
                  f"| {_fmt(c['closed_loop_spread_pct'])} / {_fmt(c.get('closed_loop_spread_loss'))} "
                  f"| {_fmt(c['w_open'])} | {_fmt(c['w_closed'])} | {_fmt(r['gap'])} | {_fmt(r['floor'])} "
                  f"| {_fmt(r.get('axle_bias', {}).get('modulation'))} |")
@@ -242,16 +244,21 @@ def _replay_runs(diag, out: Path, effects) -> dict:
     from dataclasses import asdict
 
     rows = {}
-    for d, cont in zip(diag.datas, diag.fitted_contaminations()):
+    for d, cont, own in zip(diag.datas, diag.fitted_contaminations(), diag.fitted_run_params()):
         path = d.run.path if d.run.path else Path(f"{d.run.name}.csv")
         adh = None
         if cont is not None:
             adh = out / "replay" / f"{path.stem}.adhesion.json"
             adh.parent.mkdir(parents=True, exist_ok=True)
             write_json(adh, asdict(cont))
+        params_file = out / "fitted_effect_params.json"
+        if own is not None:  # the run's own restoration time (its nuisance)
+            params_file = out / "replay" / f"{path.stem}.effect_params.json"
+            params_file.parent.mkdir(parents=True, exist_ok=True)
+            write_json(params_file, to_dict(own))
         rows[path.name] = {"adhesion_file": None if adh is None else str(adh),
                            "condition": d.run.meta.condition,
-                           "replay": replay_command(path, effects, out / "fitted_effect_params.json", adh)}
+                           "replay": replay_command(path, effects, params_file, adh)}
     return rows
 
 

@@ -129,6 +129,38 @@ def campaign_specs(n_runs: int, seed: int, wet_share: float = 0.67, wet_v0=WET_V
     return out
 
 
+#: The suite's coach tests of the independent campaigns (docs/suite.md §2): id -> (v0 [km/h], mode,
+#: gradient [per mille], condition).  Dry runs state their condition; the others are recorded unknown.
+SUITE_TESTS = {"T01": (120.0, "R", 0.0, "dry"), "T06": (120.0, "R", 0.0, "low"), "T07": (160.0, "R", 0.0, "low"),
+               "P06": (120.0, "P", 0.0, "low"), "EN5": (120.0, "R", 0.0, "very_low"),
+               "EN13": (120.0, "R", 20.0, "low")}
+
+
+def suite_specs(seed: int, reps: int = 2, tests=tuple(SUITE_TESTS), vary: bool = True):
+    """Runs of a campaign on the suite's tests, ``reps`` of each: ``(specs, tests, t_rest_factors)``.
+
+    Each run has the suite's repetition noise (smooth ``mu_min`` noise 5 % / 10 m, ``t_rest``
+    within +-20 %); with ``vary`` the rail of a wet run is the test's condition with its
+    contaminated level scaled by 0.8-1.25 and its clean rail by 0.85-1.2 (neither is stated: the
+    sidecar of a wet run has ``condition: null``, a dry one ``dry``).
+    """
+    rng = np.random.default_rng(np.random.SeedSequence([0x5017E, seed]))
+    specs, names, trf = [], [], []
+    for _ in range(reps):
+        for t in tests:
+            v0, mode, grad, cond = SUITE_TESTS[t]
+            c = condition(cond)
+            if vary and cond != "dry":
+                c = replace(c, mu_min=c.mu_min * float(rng.uniform(0.8, 1.25)),
+                            mu_max=c.mu_max * float(rng.uniform(0.85, 1.2)))
+            c = c.with_noise(0.05, 10.0, int(rng.integers(1 << 30)))
+            specs.append((RunSpec(v0_kmh=v0, mode=mode, gradient_permille=grad, condition=c),
+                          "dry" if cond == "dry" else None))
+            names.append(t)
+            trf.append(float(rng.uniform(0.8, 1.2)))
+    return specs, names, trf
+
+
 def truth_config(truth: Truth, base_effects, vehicle: str = "coach") -> ModelConfig:
     """The truth's model configuration: base effects + the withheld ones, hidden vehicle changes."""
     veh = preset(vehicle)
@@ -148,29 +180,44 @@ def _measure(rec: RecordedRun, rng: np.random.Generator) -> RecordedRun:
 
 def generate(folder: str | Path, truth: Truth | str, n_runs: int = 12, seed: int = 0, base_effects=(),
              controller: str = "msg1", pressures: bool = True, prefix: str = "run",
-             controller_params: dict | None = None, **spec_kw) -> list[Path]:
+             controller_params: dict | None = None, specs=None, name_controller: bool = True,
+             dt: float | None = None, t_rest_factors=None, tests=None, **spec_kw) -> list[Path]:
     """Simulate a campaign with ``truth`` and write it to ``folder`` (CSV + sidecars); the file paths.
 
     ``controller_params``: the controller's constants (default: the tuned ones), written to the
     sidecars as ``controller_params`` so that the diagnosis replays the same WSP.
-    ``spec_kw`` go to :func:`campaign_specs` (``wet_share``, ``wet_v0``, ``dry_v0``).
+    ``spec_kw`` go to :func:`campaign_specs` (``wet_share``, ``wet_v0``, ``dry_v0``); ``specs``
+    gives the runs instead (``(RunSpec, stated condition or None)`` each, :func:`suite_specs`).
+    ``name_controller=False``: the sidecars do not name the controller (nor its constants), as
+    a campaign recorded on a vehicle with a WSP of its own arrives.  ``dt``: the truth's physics
+    step (another integration step than the model's, a numerical difference of implementation);
+    ``t_rest_factors``: per run, the truth's restoration time relative to its recovery's (the
+    suite's repetitions); ``tests``: per run, the sidecar's ``test`` (default ``PREFIXkk``).
     """
     from baselines.registry import make
 
     truth = SCENARIOS[truth] if isinstance(truth, str) else truth
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    specs = campaign_specs(n_runs, seed, **spec_kw)
+    specs = campaign_specs(n_runs, seed, **spec_kw) if specs is None else list(specs)
     cfg = truth_config(truth, base_effects)
-    plant = Plant.build([s for s, _ in specs], cfg, trace=True)
+    if dt is not None:
+        cfg = replace(cfg, time=replace(cfg.time, dt=dt))
+    cfgs = [cfg] * len(specs)
+    if t_rest_factors is not None:
+        cfgs = [replace(cfg, recovery=replace(cfg.recovery, t_rest=cfg.recovery.t_rest * float(f)))
+                for f in t_rest_factors]
+    plant = Plant.build([s for s, _ in specs], cfgs, trace=True)
     traces = run_plant(plant, controller_levels(make(controller, params=controller_params)))
     rng = np.random.default_rng(np.random.SeedSequence([0x5E45, seed]))
     paths = []
     for k, ((spec, cond), tr) in enumerate(zip(specs, traces)):
         side = replace(spec, condition=cond or "low")
-        extra = {"controller_params": dict(controller_params)} if controller_params else {}
-        meta = meta_for(side, vehicle="coach", test=f"{prefix}{k:02d}", notes="synthetic", controller=controller,
-                        **extra)
+        extra = {"controller_params": dict(controller_params)} if controller_params and name_controller else {}
+        if name_controller:
+            extra["controller"] = controller
+        test = tests[k] if tests is not None else f"{prefix}{k:02d}"
+        meta = meta_for(side, vehicle="coach", test=test, notes="synthetic", **extra)
         meta = replace(meta, condition=cond)
         rec = _measure(from_trace(tr, meta), rng)
         if not pressures:

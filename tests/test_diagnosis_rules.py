@@ -1,0 +1,91 @@
+"""Rules of the diagnosis that need no kernel, or only a few short runs (docs/diagnosis.md).
+
+- the verdict: a base-model gap whose interval reaches its own floor is ``no_significant_gap``,
+  never ``unexplained``, whatever the candidates do short of identifying something.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from diagnosis.candidates import LIBRARY
+from diagnosis.core import Diagnosis, Options
+from tests.test_diagnosis import RECORDED_MSG1
+
+
+def _fake(excess_ci, closure, closure_ci, n=8, significant=True):
+    """A diagnosis whose numbers are set by hand: one candidate (pad friction) and three groups."""
+    d = Diagnosis.__new__(Diagnosis)
+    d.opt, d.strata = Options(n_boot=200), None
+    d.floor = np.full(n, 1.0)
+    d.parts_floor = {g: np.full(n, 0.1) for g in ("v", "w", "whole")}
+    d.parts_base = {"v": np.full(n, 0.3), "w": np.full(n, 1.8), "whole": np.full(n, 0.1)}
+    closed = {"v": np.full(n, 0.1), "w": np.full(n, 0.1 + 1.7 * (1 - closure)), "whole": np.full(n, 0.1)}
+    d.excess, d.excess_ci, d.significant = float(np.mean(excess_ci)), list(excess_ci), significant
+    d.ranked = ["pad_friction"]
+    d.closure = {"pad_friction": (closure, list(closure_ci))}
+    d.fits = {"pad_friction": {"cands": [LIBRARY["pad_friction"]], "parts": closed}}
+    d.pair = None
+    d.cells = {("v1", 1, "80-120", "modulation"): 2.0, ("v", None, "80-120", "modulation"): 1.0}
+    return d
+
+
+def test_a_gap_at_its_floor_is_no_significant_gap_not_unexplained():
+    """The independent null campaign told its conditions: base gap 1.03 of its floor (CI 0.55-1.55)."""
+    v = _fake((0.55, 1.55), closure=0.2, closure_ci=(-0.1, 0.4)).verdict()
+    assert v["status"] == "no_significant_gap", v
+    assert "reaches the floor" in v["reason"]
+    # a partial explanation (a group left open) of a gap at its floor is not a finding either
+    d = _fake((0.55, 1.55), closure=0.8, closure_ci=(0.5, 1.0))
+    d.parts_base["p"], d.parts_floor["p"] = np.full(8, 0.6), np.full(8, 0.1)
+    d.fits["pad_friction"]["parts"]["p"] = np.full(8, 0.6)
+    assert d.verdict()["status"] == "no_significant_gap"
+
+
+def test_a_gap_beyond_its_floor_that_nothing_closes_is_unexplained():
+    v = _fake((1.6, 3.0), closure=0.2, closure_ci=(-0.1, 0.4)).verdict()
+    assert v["status"] == "unexplained" and "v1 modulation" in v["where"], v
+
+
+def test_a_candidate_can_still_identify_a_small_gap():
+    """A held-out gain that is significant is evidence of a gap even when the base gap's interval is low."""
+    v = _fake((0.3, 1.2), closure=0.8, closure_ci=(0.5, 1.0)).verdict()
+    assert v["status"] == "identified" and v["effect"] == "pad_friction", v
+    assert _fake((0.05, 0.4), 0.1, (-0.2, 0.3), significant=False).verdict()["status"] == "no_significant_gap"
+
+
+# ------------------------------------------------------------------ nuisance
+def test_nuisance_recovers_level_shape_clean_rail_and_restoration(tmp_path):
+    """Runs of the nominal model (recovery on) at the suite's speeds, WSP unnamed: the per-run fit of
+    ``mu_min`` (level and slope), ``mu_max`` and the restoration factor finds the values simulated."""
+    from dataclasses import replace
+
+    from diagnosis import nuisance
+    from diagnosis.engine import Model, RunData
+    from diagnosis.synth import generate
+    from envs.effects import NOMINAL
+    from envs.plant import RunSpec
+    from envs.rail import Contamination
+    from envs.recorded import read_campaign
+
+    rails = [(0.07, 0.07, 0.22, 1.15, 120.0), (0.035, 0.035, 0.16, 0.85, 120.0), (0.12, 0.06, 0.20, 1.0, 160.0)]
+    specs = []
+    for a, b, mm, _f, v0 in rails:
+        cont = Contamination(mu_min=b, mu_max=mm, noise_std=0.05, noise_corr_m=10.0, seed=11)
+        if a != b:
+            L = 1400.0  # about the stop from 160 km/h on this rail
+            cont = replace(cont, segments=tuple((L * k / 8, L * (k + 1) / 8, a + (b - a) * (k + 0.5) / 8)
+                                                for k in range(8)))
+        specs.append((RunSpec(v0_kmh=v0, condition=cont), None))
+    generate(tmp_path, "null", seed=5, base_effects=NOMINAL, specs=specs, name_controller=False,
+             t_rest_factors=[r[3] for r in rails], controller_params=RECORDED_MSG1)
+    runs, _ = read_campaign(tmp_path)
+    assert all("controller" not in r.meta.extra for r in runs)
+    D = [RunData(r) for r in runs]
+    phi, loss = nuisance.fit(D, Model(frozenset(NOMINAL), {}))
+    for (a, b, mm, f, _v0), p in zip(rails, phi):
+        mean_true, mean_fit = 0.5 * (a + b), 0.5 * (p[0] + p[1])
+        assert abs(mean_fit / mean_true - 1) < 0.12, (p, (a, b))
+        assert abs(p[2] / mm - 1) < 0.12, (p, mm)
+        assert abs(p[3] / f - 1) < 0.2, (p, f)
+    assert phi[2][0] > phi[2][1]  # the falling profile is seen as falling
