@@ -6,6 +6,9 @@ fmu``); both take the raw ECU signals of each cycle from the suite's
 :class:`baselines.base.EcuObs` (:func:`agents.export.layout.raw_of`) and keep
 one state per vehicle: the C code's ``wsp_policy_state``, or one FMU instance.
 Loading either runs its native code, by intent: these are artefacts you built.
+An export of a policy with an activation gate (``gate.json``) carries the
+gate in that state: the harness is the same, and it is compared with the
+Python policy inside its gate (:func:`agents.policy.load_controller`).
 
 :func:`closed_loop` runs policies through the suite's own closed loop
 (:func:`envs.suite.runner.run_campaign`) and :func:`identical` compares their
@@ -56,6 +59,12 @@ class CPolicy(Controller):
         self.lib.wsp_policy_step_raw_r.argtypes = [ctypes.c_void_p, _F64P, _I8P]
         self.lib.wsp_policy_init.argtypes = [ctypes.c_void_p]
         self.path, self.name = p, name
+        self.gate = None  # the activation gate's constants, where the export has one
+        if hasattr(self.lib, "wsp_policy_gate_params"):
+            vals = (ctypes.c_double * 4)()
+            self.lib.wsp_policy_gate_params.restype = ctypes.c_int
+            if self.lib.wsp_policy_gate_params(vals):
+                self.gate = dict(zip(("c_on", "q_on", "a_on", "t_release"), (float(v) for v in vals)))
         self._states = None
 
     def reset(self, n: int, n_axles: int, seed: int | None = None) -> None:
@@ -197,7 +206,8 @@ def identical(camp, ref: str, other: str) -> list[str]:
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line of ``python -m agents.sil``."""
     ap = argparse.ArgumentParser(prog="python -m agents.sil", description=__doc__.split("\n\n")[0])
-    ap.add_argument("policy", help="the torch policy: a run folder, its model.zip or a folder under policies/")
+    ap.add_argument("policy", help="the torch policy: a run folder, its model.zip or a folder under policies/ "
+                                   "(inside its activation gate where the folder has gate.json)")
     ap.add_argument("--onnx", help="the ONNX export")
     ap.add_argument("--c", dest="c_lib", help="the C export's shared library (libwsp_policy.so)")
     ap.add_argument("--fmu", help="the FMU export")
@@ -207,10 +217,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--trust-pickle", action="store_true", help="let SB3 unpickle the model (runs code in it)")
     a = ap.parse_args(argv)
     from .export.onnx_policy import load_onnx_policy
-    from .policy import load_policy
+    from .policy import load_controller
 
-    try:
-        ctrls: dict = {"torch": load_policy(a.policy, trust_pickle=a.trust_pickle)}
+    try:  # the Python policy, inside its activation gate where the folder has gate.json
+        ctrls: dict = {"torch": load_controller(a.policy, trust_pickle=a.trust_pickle)}
         if a.onnx:
             ctrls["onnx"] = load_onnx_policy(a.onnx)
         if a.c_lib:

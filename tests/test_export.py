@@ -390,7 +390,10 @@ def test_the_shipped_policy_exports_and_matches(folder, tmp_path):
     from agents.export.cli import export
 
     for fmt, out in (("onnx", tmp_path / "p.onnx"), ("c", tmp_path / "c"), ("fmu", tmp_path / "p.fmu")):
-        assert export(src, fmt, out, bench=False)  # raises when a level or an output differs
+        lines = export(src, fmt, out, bench=False)  # raises when a level or an output differs
+        # a folder with gate.json exports whole: the artefact is also checked along the gate's trajectories
+        # (tests/test_export_gate.py checks the gated exports in the suite's closed loop)
+        assert any("gate vs the Python gated policy" in x for x in lines) == (folder / "gate.json").is_file()
 
 
 def test_sil_command_reports_identical_runs_and_fails_on_another_policy(exported, capsys):

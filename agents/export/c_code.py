@@ -23,8 +23,22 @@ tanh), and:
 ``int wsp_policy_forward(const float *obs_full, float *net_out, int8_t *levels)``
     stateless: the whole observation (``WSP_OBS_SIZE``, all blocks) to the
     network's outputs and levels (parity checks);
+``int wsp_policy_step_raw(const double *raw, int8_t *levels)``
+    one ECU cycle on the raw signals (the block computed by ``wsp_policy_ecu_block``);
 ``wsp_policy_state`` with ``wsp_policy_init``, ``wsp_policy_step_r`` and ``wsp_policy_step_raw_r``
-    the same with caller-owned state, one per vehicle (SIL harness, FMU).
+    the same with caller-owned state, one per vehicle (SIL harness, FMU);
+``int wsp_policy_gate_params(double *params)``
+    1 and the activation gate's four constants, or 0 for a policy without one.
+
+A policy with an activation gate (``gate.json``, :mod:`agents.export.gate`)
+has it after the network in every step: ``static void wsp_gate`` with the
+Python gate's double operations in its order, and its state (per axle
+``gate_active`` and ``gate_quiet``, the previous cycle's ``gate_t``) in
+``wsp_policy_state``, so the library's internal state holds it too and
+``wsp_policy_reset`` / ``wsp_policy_init`` clear it.  The raw steps read the
+gate's inputs (``v_meas``, ``acc``, ``v_ref``, ``t``) in double and are bit
+for bit the Python gated policy; the block steps decode them from the
+float32 block (documented in the header as rounded).
 
 Why the history is state and the block an input: an ECU keeps its own past,
 and copying float32 values is exact, so the C history is bit for bit the
@@ -56,7 +70,10 @@ from .source import Source
 CFLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-O2"]
 BASENAME = "wsp_policy"
 # the chain of calls of one wsp_policy_step (for the stack figure)
-STEP_CHAIN = ("wsp_policy_step", "wsp_policy_step_r", "wsp_policy_forward", "wsp_dense", "wsp_activate", "wsp_head")
+STEP_CHAIN = ("wsp_policy_step", "wsp_policy_step_r", "wsp_net_step", "wsp_gate", "wsp_policy_forward", "wsp_dense",
+              "wsp_activate", "wsp_head")
+STEP_CHAIN_RAW = ("wsp_policy_step_raw", "wsp_policy_step_raw_r", "wsp_policy_step_r", "wsp_net_step", "wsp_gate",
+                  "wsp_policy_forward", "wsp_dense", "wsp_activate", "wsp_head")  # step_r: ungated only
 
 
 def _f32(x: float) -> str:
@@ -87,11 +104,41 @@ def _header(src: Source) -> str:
             for k, e in enumerate(raw_entries(n))]
     out_what = "7 logits per axle" if src.head == "argmax" else "the squashed action u in [-1, 1] per axle"
     m = src.meta
+    gate_doc, gate_defs, gate_fields = "", "#define WSP_GATED 0\n", ""
+    gate_state = ", and the activation gate" if src.gated else ""
+    if src.gated:
+        from .gate import constants
+
+        c = constants(src.gate)
+        gate_doc = f"""
+ *
+ * Activation gate (gate.json of the policy folder; agents.gated.GatedPolicy, baselines.ecu.SlideActivation):
+ * the levels are the network's on active axles, +3 on passive ones; the network sees every cycle.  Per axle:
+ *   sigma = (v_ref - v_meas[i]) / (1 / 3.6) [km/h];
+ *   slide = sigma >= max(c_on, q_on v_ref / (1 / 3.6)) or acc[i] < a_on;
+ *   active |= slide; quiet = (active and not slide) ? quiet + dt : 0; active &= quiet < t_release - 1e-9;
+ * dt = max(t - t_prev, 0), 0 at a run's first cycle.  Constants: c_on = {c['c_on']!r} km/h, q_on = {c['q_on']!r},
+ * a_on = {c['a_on']!r} m/s2, t_release = {c['t_release']!r} s.  The state (active, quiet, t_prev) is part of
+ * wsp_policy_state; the reset clears it (every axle passive).
+ * The raw steps (wsp_policy_step_raw, wsp_policy_step_raw_r, the FMU) read v_meas, acc, v_ref and t in double:
+ * their levels are bit for bit the Python policy's; a non-finite raw signal gives +3 and leaves the state as it was.
+ * The block steps (wsp_policy_step, wsp_policy_step_r) decode the gate's inputs from the float32 block
+ * (sigma_kmh * 30, acc * 10, v_ref * V_s, t * 100), which rounds them: a decision can differ where a slide or
+ * deceleration lies within float32 rounding of its threshold."""
+        gate_defs = (f"#define WSP_GATED 1\n"
+                     f"#define WSP_GATE_C_ON {_f64(c['c_on'])} /* [km/h] */\n"
+                     f"#define WSP_GATE_Q_ON {_f64(c['q_on'])} /* [-] per km/h of v_ref */\n"
+                     f"#define WSP_GATE_A_ON ({_f64(c['a_on'])}) /* [m/s2] */\n"
+                     f"#define WSP_GATE_T_RELEASE {_f64(c['t_release'])} /* [s] */\n")
+        gate_fields = """    int32_t gate_active[WSP_N_AXLES]; /* gate: 1 while the axle is active */
+    double gate_quiet[WSP_N_AXLES]; /* gate: [s] quiet time of an active axle */
+    double gate_t; /* gate: [s] the input t of the previous cycle */
+"""
     return f"""/* {BASENAME}.h: a WSP policy exported by python -m agents.export (do not edit).
  *
  * Source run {m.get('source_run')} (model.zip sha256 {m.get('source_model_sha256', '')[:16]}..., commit
  * {m.get('source_commit')}); env {src.record['env_id']}, preset {src.record['preset']}, {src.record['algo']}.
- * ECU cycle {src.ecu_cycle_s:g} s: call wsp_policy_step once per cycle.
+ * ECU cycle {src.ecu_cycle_s:g} s: call wsp_policy_step (or wsp_policy_step_raw) once per cycle.
  *
  * Block of one cycle (WSP_BLOCK_SIZE float32, value = clip(quantity / scale, low, high); V_s = {src.v_scale!r} m/s):
 {chr(10).join(rows)}
@@ -100,7 +147,7 @@ def _header(src: Source) -> str:
 {chr(10).join(raws)}
  *
  * Levels: one int8_t per axle, -3..3 (U3 = vent fast ... P3 = full pressure).
- * Network output (wsp_policy_forward): {out_what}.
+ * Network output (wsp_policy_forward, the network alone): {out_what}.{gate_doc}
  */
 #ifndef WSP_POLICY_H
 #define WSP_POLICY_H
@@ -116,32 +163,36 @@ def _header(src: Source) -> str:
 #define WSP_ECU_CYCLE_S {_f64(src.ecu_cycle_s)}
 #define WSP_OK 0
 #define WSP_BAD_INPUT 1
-
-/* The policy's state for one vehicle: the history of blocks, newest first. */
+{gate_defs}
+/* The policy's state for one vehicle: the history of blocks, newest first{gate_state}. */
 typedef struct wsp_policy_state {{
     float obs[WSP_OBS_SIZE];
     int32_t started; /* 0 until the first step after a reset */
-}} wsp_policy_state;
+{gate_fields}}} wsp_policy_state;
 
 void wsp_policy_init(wsp_policy_state *state);
 int wsp_policy_step_r(wsp_policy_state *state, const float *obs, int8_t *levels);
 int wsp_policy_step_raw_r(wsp_policy_state *state, const double *raw, int8_t *levels);
 
+/* The same on the library's internal state (one vehicle); wsp_policy_reset starts a new run. */
 void wsp_policy_reset(void);
 int wsp_policy_step(const float *obs, int8_t *levels);
+int wsp_policy_step_raw(const double *raw, int8_t *levels);
 
 void wsp_policy_ecu_block(const double *raw, float *obs);
 int wsp_policy_forward(const float *obs_full, float *net_out, int8_t *levels);
 
 /* Sizes, for hosts that load the compiled library (SIL): n_axles, history, block, raw, obs, net_out, state bytes. */
 void wsp_policy_dims(int32_t *dims);
+/* The activation gate's constants c_on, q_on, a_on, t_release into params[4]; returns 1, or 0 without a gate. */
+int wsp_policy_gate_params(double *params);
 
 #endif /* WSP_POLICY_H */
 """
 
 
 def _source(src: Source) -> str:
-    n, B, H = src.n_axles, src.block_size, src.history
+    n = src.n_axles
     width = max([src.obs_size] + [layer.n_out for layer in src.layers])
     libm = any(layer.activation == "tanh" for layer in src.layers) or src.head == "squash"
     parts = [f"""/* {BASENAME}.c: the policy of {BASENAME}.h (generated; do not edit).
@@ -278,59 +329,136 @@ int wsp_policy_forward(const float *obs_full, float *net_out, int8_t *levels)
     return WSP_OK;
 }}
 
+""")
+    parts.append(_state_code(src))
+    return "".join(parts)
+
+
+def _state_code(src: Source) -> str:
+    """The stateful part of the C source: init, the steps (network, then the gate where there is one), dims."""
+    gated = src.gated
+    net_step = "wsp_net_step" if gated else "wsp_policy_step_r"
+    out = ["""
 void wsp_policy_init(wsp_policy_state *state)
-{{
+{
     int i;
-    for (i = 0; i < WSP_OBS_SIZE; ++i) {{
+    for (i = 0; i < WSP_OBS_SIZE; ++i) {
         state->obs[i] = 0.0f;
-    }}
+    }
     state->started = 0;
+""" + ("""    for (i = 0; i < WSP_N_AXLES; ++i) {
+        state->gate_active[i] = 0;
+        state->gate_quiet[i] = 0.0;
+    }
+    state->gate_t = 0.0;
+""" if gated else "") + "}\n"]
+    out.append(("\n/* the network's step: history, then the network's levels */\nstatic int " if gated else "\nint ")
+               + net_step + """(wsp_policy_state *state, const float *obs, int8_t *levels)
+{
+    int i, j;
+    for (i = 0; i < WSP_BLOCK_SIZE; ++i) {
+        if (!(obs[i] - obs[i] == 0.0f)) { /* NaN or infinite */
+            for (j = 0; j < WSP_N_AXLES; ++j) {
+                levels[j] = 3;
+            }
+            return WSP_BAD_INPUT;
+        }
+    }
+    if (state->started) { /* shift the history by one block, oldest out */
+        for (i = (WSP_HISTORY - 1) * WSP_BLOCK_SIZE - 1; i >= 0; --i) {
+            state->obs[i + WSP_BLOCK_SIZE] = state->obs[i];
+        }
+    }
+    for (i = 0; i < WSP_BLOCK_SIZE; ++i) {
+        state->obs[i] = obs[i];
+    }
+    if (!state->started) { /* a run's first cycle: every block is the onset view */
+        for (j = 1; j < WSP_HISTORY; ++j) {
+            for (i = 0; i < WSP_BLOCK_SIZE; ++i) {
+                state->obs[j * WSP_BLOCK_SIZE + i] = obs[i];
+            }
+        }
+        state->started = 1;
+    }
+    return wsp_policy_forward(state->obs, 0, levels);
+}
+""")
+    if gated:
+        from .gate import constants
+
+        out.append(f"""
+#define WSP_KMH {_f64(constants(src.gate)['kmh'])} /* [m/s per km/h]: 1 / 3.6 */
+#define WSP_GATE_T_RELEASE_EPS {_f64(constants(src.gate)['t_release_eps'])} /* [s] t_release - 1e-9, in double */
+
+/* The activation gate (baselines.ecu.SlideActivation), in the Python gate's double operations and order:
+   sigma_kmh and acc per axle, v_ref_kmh and t of this cycle; fresh: the run's first cycle (dt = 0). */
+static void wsp_gate(wsp_policy_state *state, int fresh, const double *sigma_kmh, const double *acc, double vref_kmh,
+                     double t, const int8_t *net, int8_t *levels)
+{{
+    double dt = 0.0;
+    double thr = WSP_GATE_Q_ON * vref_kmh;
+    int i;
+    if (!fresh) {{
+        dt = t - state->gate_t;
+        if (!(dt > 0.0)) {{
+            dt = 0.0;
+        }}
+    }}
+    if (WSP_GATE_C_ON >= thr) {{
+        thr = WSP_GATE_C_ON;
+    }}
+    state->gate_t = t;
+    for (i = 0; i < WSP_N_AXLES; ++i) {{
+        const int slide = sigma_kmh[i] >= thr || acc[i] < WSP_GATE_A_ON;
+        int active = state->gate_active[i] || slide;
+        double quiet = (active && !slide) ? state->gate_quiet[i] + dt : 0.0;
+        if (!(quiet < WSP_GATE_T_RELEASE_EPS)) {{
+            active = 0;
+        }}
+        state->gate_active[i] = active;
+        state->gate_quiet[i] = active ? quiet : 0.0;
+        levels[i] = active ? net[i] : (int8_t)3;
+    }}
 }}
 
+/* one cycle on one block: the network, then the gate on its inputs decoded from the block (float32-rounded) */
 int wsp_policy_step_r(wsp_policy_state *state, const float *obs, int8_t *levels)
 {{
-    int i, j;
-    for (i = 0; i < WSP_BLOCK_SIZE; ++i) {{
-        if (!(obs[i] - obs[i] == 0.0f)) {{ /* NaN or infinite */
-            for (j = 0; j < WSP_N_AXLES; ++j) {{
-                levels[j] = 3;
-            }}
-            return WSP_BAD_INPUT;
+    int8_t net[WSP_N_AXLES];
+    double sigma[WSP_N_AXLES], acc[WSP_N_AXLES];
+    const int fresh = !state->started;
+    int i, rc;
+    rc = wsp_net_step(state, obs, net);
+    if (rc != WSP_OK) {{
+        for (i = 0; i < WSP_N_AXLES; ++i) {{
+            levels[i] = 3;
         }}
+        return rc;
     }}
-    if (state->started) {{ /* shift the history by one block, oldest out */
-        for (i = (WSP_HISTORY - 1) * WSP_BLOCK_SIZE - 1; i >= 0; --i) {{
-            state->obs[i + WSP_BLOCK_SIZE] = state->obs[i];
-        }}
+    for (i = 0; i < WSP_N_AXLES; ++i) {{
+        sigma[i] = (double)obs[3 * WSP_N_AXLES + i] * 30.0;
+        acc[i] = (double)obs[WSP_N_AXLES + i] * 10.0;
     }}
-    for (i = 0; i < WSP_BLOCK_SIZE; ++i) {{
-        state->obs[i] = obs[i];
-    }}
-    if (!state->started) {{ /* a run's first cycle: every block is the onset view */
-        for (j = 1; j < WSP_HISTORY; ++j) {{
-            for (i = 0; i < WSP_BLOCK_SIZE; ++i) {{
-                state->obs[j * WSP_BLOCK_SIZE + i] = obs[i];
-            }}
-        }}
-        state->started = 1;
-    }}
-    return wsp_policy_forward(state->obs, 0, levels);
+    wsp_gate(state, fresh, sigma, acc, (double)obs[6 * WSP_N_AXLES] * WSP_V_SCALE / WSP_KMH,
+             (double)obs[6 * WSP_N_AXLES + 2] * 100.0, net, levels);
+    return WSP_OK;
 }}
-
+""")
+    out.append("""
 /* min(max(x, lo), hi) as the env's _clip */
 static double wsp_clip(double x, double lo, double hi)
-{{
+{
     double y = lo > x ? lo : x;
     return hi < y ? hi : y;
-}}
+}
 
 void wsp_policy_ecu_block(const double *raw, float *obs)
-{{
+{
     const int n = WSP_N_AXLES;
     const double vref = raw[4 * n];
     const double inv_ref = 1.0 / (0.5 > vref ? 0.5 : vref);
     int i;
-    for (i = 0; i < n; ++i) {{
+    for (i = 0; i < n; ++i) {
         const double vi = raw[i];
         const double sig = vref - vi;
         obs[i] = (float)wsp_clip(vi / WSP_V_SCALE, -0.1, 1.5);
@@ -339,20 +467,63 @@ void wsp_policy_ecu_block(const double *raw, float *obs)
         obs[3 * n + i] = (float)wsp_clip(sig * WSP_SIGMA_PER_MPS, -6.0, 6.0);
         obs[4 * n + i] = (float)(raw[2 * n + i] / 3.0);
         obs[5 * n + i] = (float)(raw[3 * n + i] / 2.0);
-    }}
+    }
     obs[6 * n] = (float)wsp_clip(vref / WSP_V_SCALE, -0.1, 1.5);
     obs[6 * n + 1] = (float)wsp_clip(raw[4 * n + 1] / 1.0, 0.0, 1.0);         /* demand / p_max, p_max = 1 */
     obs[6 * n + 2] = (float)wsp_clip(raw[4 * n + 2] * 1.0 / 100.0, 0.0, 10.0); /* cycles * dt / 100, dt = t */
-}}
-
+}
+""")
+    if not gated:
+        out.append("""
 int wsp_policy_step_raw_r(wsp_policy_state *state, const double *raw, int8_t *levels)
-{{
+{
     float block[WSP_BLOCK_SIZE];
     wsp_policy_ecu_block(raw, block);
     return wsp_policy_step_r(state, block, levels);
-}}
-
-static wsp_policy_state wsp_default_state = {{{{0.0f}}, 0}};
+}
+""")
+    else:
+        out.append("""
+/* one cycle on the raw signals: the network on their block, then the gate on v_meas, acc, v_ref and t in double
+   (a non-finite raw signal: every level +3, the state as it was) */
+int wsp_policy_step_raw_r(wsp_policy_state *state, const double *raw, int8_t *levels)
+{
+    float block[WSP_BLOCK_SIZE];
+    int8_t net[WSP_N_AXLES];
+    double sigma[WSP_N_AXLES];
+    const double vref = raw[4 * WSP_N_AXLES];
+    const int fresh = !state->started;
+    int i, rc;
+    for (i = 0; i < WSP_RAW_SIZE; ++i) {
+        if (!(raw[i] - raw[i] == 0.0)) { /* NaN or infinite */
+            int j;
+            for (j = 0; j < WSP_N_AXLES; ++j) {
+                levels[j] = 3;
+            }
+            return WSP_BAD_INPUT;
+        }
+    }
+    wsp_policy_ecu_block(raw, block);
+    rc = wsp_net_step(state, block, net);
+    if (rc != WSP_OK) {
+        for (i = 0; i < WSP_N_AXLES; ++i) {
+            levels[i] = 3;
+        }
+        return rc;
+    }
+    for (i = 0; i < WSP_N_AXLES; ++i) {
+        sigma[i] = (vref - raw[i]) / WSP_KMH; /* as the plant's sigma_kmh */
+    }
+    wsp_gate(state, fresh, sigma, raw + WSP_N_AXLES, vref / WSP_KMH, raw[4 * WSP_N_AXLES + 2], net, levels);
+    return WSP_OK;
+}
+""")
+    params = ("    params[0] = WSP_GATE_C_ON;\n    params[1] = WSP_GATE_Q_ON;\n    params[2] = WSP_GATE_A_ON;\n"
+              "    params[3] = WSP_GATE_T_RELEASE;\n    return 1;\n") if gated else "    (void)params;\n    return 0;\n"
+    init = "static wsp_policy_state wsp_default_state; /* zero: as after wsp_policy_reset */" if gated else \
+        "static wsp_policy_state wsp_default_state = {{0.0f}, 0};"
+    out.append(f"""
+{init}
 
 void wsp_policy_reset(void)
 {{
@@ -362,6 +533,11 @@ void wsp_policy_reset(void)
 int wsp_policy_step(const float *obs, int8_t *levels)
 {{
     return wsp_policy_step_r(&wsp_default_state, obs, levels);
+}}
+
+int wsp_policy_step_raw(const double *raw, int8_t *levels)
+{{
+    return wsp_policy_step_raw_r(&wsp_default_state, raw, levels);
 }}
 
 void wsp_policy_dims(int32_t *dims)
@@ -374,8 +550,12 @@ void wsp_policy_dims(int32_t *dims)
     dims[5] = WSP_NET_OUT_SIZE;
     dims[6] = (int32_t)sizeof(wsp_policy_state);
 }}
+
+int wsp_policy_gate_params(double *params)
+{{
+{params}}}
 """)
-    return "".join(parts)
+    return "".join(out)
 
 
 def c_sources(src: Source) -> tuple[str, str]:
@@ -432,10 +612,26 @@ def footprint(src: Source, c_file: Path) -> dict:
                 if m:
                     stack[m.group(1)] = int(m.group(2))
     chain = sum(stack.get(f, 0) for f in STEP_CHAIN)  # upper bound: functions inlined into others count 0
+    chain_raw = sum(stack.get(f, 0) for f in STEP_CHAIN_RAW if not (src.gated and f == "wsp_policy_step_r"))
+    n = src.n_axles
     return {"weight_bytes": int(weights), "normalisation_bytes": int(norm), "macs_per_cycle": src.macs(),
             "activations_per_cycle": sum(layer.n_out for layer in src.layers if layer.activation == "tanh")
             + (src.n_axles if src.head == "squash" else 0),
-            "stack_bytes_step": int(chain), "stack_by_function": stack, "state_bytes": src.obs_size * 4 + 4}
+            "stack_bytes_step": int(chain), "stack_bytes_step_raw": int(chain_raw), "stack_by_function": stack,
+            "state_bytes": state_bytes(src),
+            "gated": src.gated,
+            # the gate's double operations per cycle on the raw path: n + 1 divisions, n subtractions, a multiply,
+            # n additions, a subtraction; its comparisons are not counted
+            "gate_double_ops": 3 * n + 3 if src.gated else 0}
+
+
+def state_bytes(src: Source) -> int:
+    """``sizeof(wsp_policy_state)`` on a target with 4-byte float and int32 and 8-byte aligned double."""
+    base = src.obs_size * 4 + 4
+    if not src.gated:
+        return base
+    base += 4 * src.n_axles
+    return -(-base // 8) * 8 + 8 * src.n_axles + 8
 
 
 _BENCH = r"""
@@ -447,6 +643,7 @@ _BENCH = r"""
 int main(void)
 {
     float obs[WSP_BLOCK_SIZE];
+    double raw[WSP_RAW_SIZE];
     int8_t levels[WSP_N_AXLES];
     struct timespec t0, t1;
     long k, reps = %(reps)d;
@@ -455,14 +652,30 @@ int main(void)
     for (i = 0; i < WSP_BLOCK_SIZE; ++i) {
         obs[i] = 0.01f * (float)(i %% 7);
     }
+    for (i = 0; i < WSP_RAW_SIZE; ++i) {
+        raw[i] = 0.0;
+    }
+    for (i = 0; i < WSP_N_AXLES; ++i) {
+        raw[i] = 30.0 - 0.2 * (double)i; /* v_meas: a slide on the later axles */
+        raw[WSP_N_AXLES + i] = -1.0;      /* acc */
+    }
+    raw[4 * WSP_N_AXLES] = 30.0; /* v_ref */
+    raw[4 * WSP_N_AXLES + 1] = 1.0; /* demand */
     wsp_policy_reset();
     for (k = 0; k < 1000; ++k) {
-        sum += wsp_policy_step(obs, levels);
+        sum += %(raw)d ? wsp_policy_step_raw(raw, levels) : wsp_policy_step(obs, levels);
     }
+    wsp_policy_reset();
     clock_gettime(CLOCK_MONOTONIC, &t0);
     for (k = 0; k < reps; ++k) {
-        obs[0] = 0.001f * (float)(k & 255);
-        sum += wsp_policy_step(obs, levels) + levels[0];
+        if (%(raw)d) {
+            raw[0] = 30.0 - 0.01 * (double)(k & 255);
+            raw[4 * WSP_N_AXLES + 2] = 0.1 * (double)k; /* t */
+            sum += wsp_policy_step_raw(raw, levels) + levels[0];
+        } else {
+            obs[0] = 0.001f * (float)(k & 255);
+            sum += wsp_policy_step(obs, levels) + levels[0];
+        }
     }
     clock_gettime(CLOCK_MONOTONIC, &t1);
     s = (double)(t1.tv_sec - t0.tv_sec) + 1e-9 * (double)(t1.tv_nsec - t0.tv_nsec);
@@ -472,12 +685,15 @@ int main(void)
 """
 
 
-def bench_step(c_dir: Path, reps: int = 20000) -> float:
-    """[us] Mean time of one ``wsp_policy_step`` on this machine (a C program compiled with :data:`CFLAGS`)."""
+def bench_step(c_dir: Path, reps: int = 20000, raw: bool = False) -> float:
+    """[us] Mean time of one ``wsp_policy_step`` on this machine (a C program compiled with :data:`CFLAGS`).
+
+    ``raw``: of ``wsp_policy_step_raw`` instead (the block's scaling and, where there is one, the gate included).
+    """
     with tempfile.TemporaryDirectory() as tmp:
         main = Path(tmp) / "bench.c"
         exe = Path(tmp) / "bench"
-        main.write_text(_BENCH % {"reps": int(reps)})
+        main.write_text(_BENCH % {"reps": int(reps), "raw": int(bool(raw))})
         _run([compiler(), *CFLAGS, f"-I{c_dir}", str(main), str(c_dir / f"{BASENAME}.c"), "-o", str(exe), "-lm"],
              "compiling the step benchmark")
         p = subprocess.run([str(exe)], capture_output=True, text=True, timeout=300)
@@ -488,13 +704,16 @@ def bench_step(c_dir: Path, reps: int = 20000) -> float:
 
 def mcu_estimate_ms(fp: dict, mhz: float = 100.0, cycles_per_mac: float = 4.0, cycles_per_tanh: float = 200.0,
                     cycles_per_norm: float = 300.0, obs_size: int = 0) -> float:
-    """[ms] A rough step time on a small MCU: ``cycles_per_mac`` per MAC (float32 FPU, flash wait states),
-    ``cycles_per_tanh`` per ``tanhf``, ``cycles_per_norm`` per normalised input (software double); an estimate
-    for sizing, not a measurement."""
+    """[ms] A rough step time on a small MCU; an estimate for sizing, not a measurement.
+
+    ``cycles_per_mac`` per MAC (float32 FPU, flash wait states),
+    ``cycles_per_tanh`` per ``tanhf``, ``cycles_per_norm`` per normalised
+    input and per double operation of the gate (software double).
+    """
     cycles = fp["macs_per_cycle"] * cycles_per_mac + fp["activations_per_cycle"] * cycles_per_tanh
-    cycles += (obs_size if fp["normalisation_bytes"] else 0) * cycles_per_norm
+    cycles += ((obs_size if fp["normalisation_bytes"] else 0) + fp.get("gate_double_ops", 0)) * cycles_per_norm
     return cycles / (mhz * 1e3)
 
 
 __all__ = ["BASENAME", "CFLAGS", "bench_step", "build_shared", "c_sources", "compiler", "footprint",
-           "mcu_estimate_ms", "write_c"]
+           "mcu_estimate_ms", "state_bytes", "write_c"]

@@ -7,8 +7,11 @@ receives ``wsp_policy.c``, ``wsp_policy.h`` and the compiled
 ``libwsp_policy.so``, or the ``.fmu`` file.  After writing, the artefact is
 run on observations drawn within the env's bounds and compared with the torch
 policy (levels, and the network outputs to 1e-5); the C export also prints
-its footprint and the time of one step.  Bad input exits with status 2 and
-one line naming the file.
+its footprint and the time of one step.  A policy folder with ``gate.json``
+is exported inside its activation gate (:mod:`agents.export.gate`), and each
+artefact is also run, cycle by cycle with its state, along ECU trajectories
+that activate and release the gate, against the Python gated controller.
+Bad input exits with status 2 and one line naming the file.
 """
 
 from __future__ import annotations
@@ -55,23 +58,50 @@ def _report(res: dict) -> str:
             + f", outputs within {res['max_abs_out']:.2e}")
 
 
+def _gate_line(src: Source, ctrl, what: str) -> str:
+    """Run ``ctrl`` (an export as a suite controller) along the gate's check trajectories; the report line."""
+    from .gate import check_gated, gate_check_reference, run_levels
+
+    traj, ref = gate_check_reference(src)
+    res = check_gated(ref, run_levels(ctrl, traj, src.n_axles), what)
+    near = res["mismatches"]
+    return (f"gate vs the Python gated policy along {traj[0].n} x {res['cycles']} cycles of ECU signals that "
+            f"activate and release it: {res['decisions'] - near}/{res['decisions']} levels equal"
+            + (f" ({near} at the network's near-ties)" if near else "")
+            + f"; axles active {100 * res['active_share']:.0f} % of the time, the gate held "
+            f"{res['gate_overrides']} network levels at +3")
+
+
 def export(src: Source, fmt: str, out: Path, n_check: int = 4096, bench: bool = True) -> list[str]:
     """Write the ``fmt`` export of ``src`` to ``out`` and check it; return the lines to print."""
     obs = random_observations(src, n_check, seed=0)
     lines = []
+    if src.gated:
+        g = src.gate
+        lines.append(f"inside its activation gate ({src.gate_file}: c_on {g.c_on!r} km/h, q_on {g.q_on!r}, "
+                     f"a_on {g.a_on!r} m/s2, t_release {g.t_release!r} s)")
     if fmt == "onnx":
-        from .onnx_policy import export_onnx, read_onnx, session
+        from .onnx_policy import export_onnx, load_onnx_policy
 
         path = export_onnx(src, out)
-        blob, meta, _ = read_onnx(path)
-        lv, y = session(blob).run(None, {"obs": obs})
+        pol = load_onnx_policy(path)  # the reader evaluate.py uses: metadata and graph checked
+        meta = pol.meta
+        if src.gated:  # the network's levels (the gate is checked below, along trajectories)
+            _, y, lv, _ = pol.run(obs, np.zeros((len(obs), src.raw_size)))
+        else:
+            lv, y = pol.run(obs)
         res = check(src, lv, y, obs, str(path))
-        lines += [f"wrote {path} ({path.stat().st_size} bytes; input 'obs' ({src.obs_size},), outputs 'levels' and "
-                  f"'{'logits' if src.head == 'argmax' else 'action'}')",
-                  f"onnxruntime vs torch on {_report(res)}",
+        ins = (f"input 'obs' ({src.obs_size},)" if not src.gated else
+               f"inputs 'obs' ({src.obs_size},), 'raw' ({src.raw_size},) and the gate state")
+        lines += [f"wrote {path} ({path.stat().st_size} bytes; {ins}, outputs 'levels' and "
+                  f"'{'logits' if src.head == 'argmax' else 'action'}'"
+                  + (", 'net_levels' and the next gate state)" if src.gated else ")"),
+                  f"onnxruntime vs torch on {_report(res)}" + (" (the network's levels)" if src.gated else ""),
                   f"metadata: env {meta['wsp.env_id']}, cycle {meta['wsp.ecu_cycle_s']} s, "
                   f"run {meta['wsp.source_run']}, "
                   f"commit {meta['wsp.source_commit']}, project {meta['wsp.project_version']}"]
+        if src.gated:
+            lines.append(_gate_line(src, pol, str(path)))
     elif fmt == "c":
         from .c_code import BASENAME, bench_step, build_shared, footprint, mcu_estimate_ms, write_c
 
@@ -81,15 +111,22 @@ def export(src: Source, fmt: str, out: Path, n_check: int = 4096, bench: bool = 
         res = check(src, lv, y, obs, str(lib))
         fp = footprint(src, cp)
         lines += [f"wrote {hp}, {cp} and compiled {lib} (gcc -std=c99 -Wall -Wextra -Werror -O2)",
-                  f"C vs torch on {_report(res)}",
+                  f"C vs torch on {_report(res)}" + (" (wsp_policy_forward, the network)" if src.gated else ""),
                   f"footprint: weights {fp['weight_bytes']} bytes (+{fp['normalisation_bytes']} normalisation), "
-                  f"{fp['macs_per_cycle']} multiply-accumulates and {fp['activations_per_cycle']} tanhf per cycle, "
-                  f"stack {fp['stack_bytes_step']} bytes per step, state {fp['state_bytes']} bytes per vehicle"]
+                  f"{fp['macs_per_cycle']} multiply-accumulates and {fp['activations_per_cycle']} tanhf per cycle"
+                  + (f", {fp['gate_double_ops']} double operations of the gate" if src.gated else "")
+                  + f", stack {fp['stack_bytes_step']} bytes per step, state {fp['state_bytes']} bytes per vehicle"]
+        if src.gated:
+            from ..sil import CPolicy
+
+            lines.append(_gate_line(src, CPolicy(lib), str(lib)))
         if bench:
             us = bench_step(out)
             est = mcu_estimate_ms(fp, obs_size=src.obs_size)
-            lines.append(f"one step: {us:.2f} us on this machine; about {est:.2f} ms estimated on a 100 MHz MCU "
-                         f"(4 cycles per MAC, 200 per tanhf, 300 per normalised input): "
+            raw = f" ({bench_step(out, raw=True):.2f} us from the raw signals)" if src.gated else ""
+            lines.append(f"one step: {us:.2f} us on this machine{raw}; about {est:.2f} ms estimated on a 100 MHz MCU "
+                         f"(4 cycles per MAC, 200 per tanhf, 300 per normalised input"
+                         + (" or double operation of the gate" if src.gated else "") + "): "
                          f"{100 * est / (1e3 * src.ecu_cycle_s):.1f} % of the "
                          f"{src.ecu_cycle_s * 1e3:g} ms cycle")
     elif fmt == "fmu":
@@ -99,6 +136,14 @@ def export(src: Source, fmt: str, out: Path, n_check: int = 4096, bench: bool = 
         lines.append(f"wrote {path} ({path.stat().st_size} bytes): FMI 2.0 co-simulation, step "
                      f"{src.ecu_cycle_s:g} s, {src.raw_size} inputs, {src.n_axles} outputs; FMPy's validation passed")
         lines.append(_fmu_smoke(path, src))
+        if src.gated:
+            from ..sil import FmuPolicy
+
+            fmu = FmuPolicy(path)
+            try:
+                lines.append(_gate_line(src, fmu, str(path)))
+            finally:
+                fmu.close()
     else:
         raise ValueError(f"--format {fmt!r}: expected one of {list(FORMATS)}")
     return lines

@@ -11,6 +11,13 @@ ECU cycle (``DefaultExperiment stepSize``; another step size is an error).
 as the env does and keeps the history) and sets the outputs, which the
 master reads after the step and applies during cycle ``k``.  Before the first
 step the outputs are +3 (plain braking); ``fmi2Reset`` restarts the run.
+A policy with an activation gate (``gate.json``) has it inside: the C
+export's ``wsp_policy_step_raw_r`` applies it after the network, on the
+``v_meas``, ``acc``, ``v_ref`` and ``t`` inputs in double, and its state
+(per axle active and quiet time, the previous cycle's ``t``) is part of the
+instance's ``wsp_policy_state``, cleared by ``fmi2Reset`` and
+``fmi2Instantiate``; the interface is the same, and the model description
+names the gate and its constants.
 
 The wrapper is written here against the FMI 2.0 headers that FMPy ships
 (``fmpy/c-code``), compiled with the C export's flags into
@@ -411,6 +418,11 @@ def model_description(src: Source, guid: str, stop_time: float = 60.0) -> str:
     rec, m = src.record, src.meta
     desc = (f"WSP policy of run {m.get('source_run')} ({rec['algo']}, env {rec['env_id']}, preset {rec['preset']}, "
             f"history {src.history}; model sha256 {m.get('source_model_sha256')}, commit {m.get('source_commit')})")
+    if src.gated:
+        g = src.gate
+        desc += (f", inside its activation gate (gate.json sha256 {m.get('source_gate_sha256')}: c_on {g.c_on!r} km/h, "
+                 f"q_on {g.q_on!r}, a_on {g.a_on!r} m/s2, t_release {g.t_release!r} s; its state is internal, "
+                 "cleared by fmi2Reset)")
     return f"""<?xml version="1.0" encoding="UTF-8"?>
 <fmiModelDescription fmiVersion="2.0" modelName="{MODEL_ID}" guid="{guid}" description={quoteattr(desc)}
   generationTool="wsp-gym {project_version()} agents.export" variableNamingConvention="structured"

@@ -8,7 +8,11 @@ does (no unpickling unless ``trust_pickle``) and reads off:
 - the dense layers of the actor (float32 ``W`` as torch stores it, ``(out, in)``, and ``b``), each with its activation;
 - the head: ``argmax`` (PPO: 7 logits per axle, level = index - 3) or
   ``squash`` (SAC: ``u = tanh(mu)``, SB3's unscaling, then the continuous
-  wrapper's bins, level = ``rint(3 (u + 1))`` - 3).
+  wrapper's bins, level = ``rint(3 (u + 1))`` - 3);
+- the activation gate, where the folder has ``gate.json`` (:mod:`agents.gated`,
+  read by its :func:`agents.gated.load_gate`): its four constants, which every
+  export applies after the network as :class:`agents.gated.GatedPolicy` does
+  (:mod:`agents.export.gate`).
 
 Only what SB3's ``MlpPolicy`` builds is accepted (``Linear`` with ``Tanh`` or
 ``ReLU``, a flattening feature extractor); anything else raises ``ValueError``.
@@ -22,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..gated import GATE_FILE, GatedPolicy, GateParams
 from ..policy import SB3Policy, load_policy, model_path
 
 FORMAT = "wsp-policy/1"  # the metadata's format version
@@ -62,6 +67,18 @@ class Source:
     v_scale: float  # [m/s] V_s of the preset
     ecu_cycle_s: float  # [s]
     meta: dict = field(default_factory=dict)
+    gate: GateParams | None = None  # the activation gate of gate.json, or None
+    gate_file: Path | None = None
+    cache: dict = field(default_factory=dict, repr=False)  # computed once per source (the gate's check)
+
+    @property
+    def gated(self) -> bool:
+        """Whether the policy runs inside its activation gate."""
+        return self.gate is not None
+
+    def controller(self):
+        """The Python controller the exports must equal: the policy, inside its gate where it has one."""
+        return self.ctrl if self.gate is None else GatedPolicy(self.ctrl, self.gate, name=self.ctrl.name)
 
     @property
     def n_axles(self) -> int:
@@ -165,7 +182,10 @@ def load_source(policy: str | Path, trust_pickle: bool = False) -> Source:
     """The :class:`Source` of ``policy`` (a run folder, its ``model.zip``, a folder under ``policies/``)."""
     from envs.batch import EpisodeBatch
 
+    from .gate import read_gate
+
     zp = model_path(policy)
+    gate = read_gate(zp.parent)  # first: a gate.json that does not fit is refused before the model is read
     ctrl = load_policy(zp, trust_pickle=trust_pickle)
     rec = ctrl.record
     pol = ctrl.policy
@@ -203,8 +223,13 @@ def load_source(policy: str | Path, trust_pickle: bool = False) -> Source:
     run_dir = zp.parent
     meta = {"source_run": run_dir.name, "source_model": str(zp), "source_model_sha256": _sha256(zp),
             "source_commit": str(rec.get("commit", "unknown")), "export_commit": git_commit()}
+    gate_file = None
+    if gate is not None:
+        gate_file = run_dir / GATE_FILE
+        meta["source_gate_sha256"] = _sha256(gate_file)
     return Source(ctrl=ctrl, record=rec, model_file=zp, layers=layers, head=head, mean=mean, std=std,
-                  clip_obs=clip, v_scale=float(core.v_scale), ecu_cycle_s=float(core.T_c), meta=meta)
+                  clip_obs=clip, v_scale=float(core.v_scale), ecu_cycle_s=float(core.T_c), meta=meta, gate=gate,
+                  gate_file=gate_file)
 
 
 def random_observations(src: Source, n: int, seed: int = 0) -> np.ndarray:
