@@ -67,28 +67,39 @@ class DistillConfig:
     history: int = 2  # history blocks of the student's observation
     net_arch: tuple[int, ...] = (128, 128)  # hidden layers of the student (and of its PPO critic)
     holdout_runs: int = 64  # teacher runs of the held-out agreement check
+    policy: str = "mlp"  # the student's network: "mlp" (SB3's MlpPolicy) or "axle_shared" (agents.axle_shared)
+    effects: tuple[str, ...] = ()  # model effects (beyond the nominal ones) randomised in the runs (Ranges.effects)
+    p_effect: float = 0.5  # each listed effect is on in a run with this probability
 
     def beta(self, k: int) -> float:
         """Share of teacher-driven vehicles in round ``k``."""
         return 1.0 if k == 0 else float(self.beta0 ** k)
 
 
-def training_runs(seed: int, n: int, hard_share: float = 0.25, preset: str = "coach", dry_share: float = 0.0):
+def training_runs(seed: int, n: int, hard_share: float = 0.25, preset: str = "coach", dry_share: float = 0.0,
+                  effects: Sequence[str] = (), p_effect: float = 0.5):
     """``n`` runs and configs: the env's own randomisation plus shares of very low adhesion and of dry rail.
 
     The very-low runs come from :data:`baselines.tune.HARD_RANGES` (the
     EN5-like stops, rare in the env's draw), the dry ones from
     :data:`baselines.tune.DRY_RANGES` (plain dry rails up to 176 km/h, on
     gradients: where a WSP must stay silent); every part draws from
-    generators of ``seed`` alone.
+    generators of ``seed`` alone.  ``effects``: model effects each run
+    switches on with probability ``p_effect``, their parameters drawn over
+    :data:`envs.effect_params.RANGES` (domain randomisation of the model).
     """
+    from dataclasses import replace
+
     from baselines.tune import DRY_RANGES, HARD_RANGES
-    from envs.conditions import draw_runs
+    from envs.conditions import DEFAULT_RANGES, draw_runs
 
     n_hard = int(round(hard_share * n))
     n_dry = int(round(dry_share * n))
-    pairs = (draw_runs(seed, n - n_hard - n_dry, preset) + draw_runs(seed + 500_000, n_hard, preset, HARD_RANGES)
-             + draw_runs(seed + 700_000, n_dry, preset, DRY_RANGES))
+    base, hard, dry = ((replace(r, effects=tuple(effects), p_effect=p_effect) for r in (DEFAULT_RANGES, HARD_RANGES,
+                                                                                       DRY_RANGES))
+                       if effects else (DEFAULT_RANGES, HARD_RANGES, DRY_RANGES))
+    pairs = (draw_runs(seed, n - n_hard - n_dry, preset, base) + draw_runs(seed + 500_000, n_hard, preset, hard)
+             + draw_runs(seed + 700_000, n_dry, preset, dry))
     return [r for r, _ in pairs], [c for _, c in pairs]
 
 
@@ -113,16 +124,26 @@ class EcuObserver:
         return self._builder.observe(obs)
 
 
+#: the student's network: SB3 policy name and policy_kwargs from the hidden widths
+POLICIES = {"mlp": lambda h: ("MlpPolicy", {"net_arch": list(h)}),
+            "axle_shared": lambda h: ("AxleSharedPolicy", {"hidden": list(h)})}
+
+
 def actor_logits(policy, x):
     """Per-axle logits ``(n, n_axles, 7)`` of an SB3 MultiDiscrete policy at normalised observations ``x``."""
-    lat = policy.mlp_extractor.forward_actor(policy.extract_features(x, policy.pi_features_extractor))
-    return policy.action_net(lat).reshape(len(x), -1, 7)
+    from .axle_shared import logits
+
+    return logits(policy, x)
 
 
 class Student:
     """The student's deterministic levels from raw observations (normalise, argmax per axle)."""
 
     def __init__(self, policy, mean: np.ndarray, var: np.ndarray, clip: float = 10.0, eps: float = 1e-8):
+        from .axle_shared import AxleSharedPolicy, tie_statistics
+
+        if isinstance(policy, AxleSharedPolicy):  # one statistic per feature, so that it tiles to any axle count
+            mean, var = tie_statistics(mean, var, policy.n_axles, policy.history)
         self.policy, self.mean, self.var, self.clip = policy, mean, var, clip
         self.std = np.sqrt(var + eps)
 
@@ -226,14 +247,17 @@ def distill(cfg: DistillConfig = DistillConfig(), seed: int = 1, out: str | Path
     from baselines.registry import make
 
     from .callbacks import save_policy
-    from .train import make_vec_env, start_run
+    from .train import make_vec_env, policy_class, start_run
 
     torch.set_num_threads(1)  # small MLPs: more threads only contend with the kernel (as train.py)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     env_kwargs = {"history": cfg.history}
     venv = make_vec_env(ENV_ID, "ppo", 8, seed, env_kwargs, normalize=True)
-    model = PPO("MlpPolicy", venv, seed=seed, device="cpu", policy_kwargs={"net_arch": list(cfg.net_arch)})
+    if cfg.policy not in POLICIES:
+        raise ValueError(f"policy {cfg.policy!r}: expected one of {sorted(POLICIES)}")
+    pol_name, pol_kwargs = POLICIES[cfg.policy](cfg.net_arch)
+    model = PPO(policy_class(pol_name), venv, seed=seed, device="cpu", policy_kwargs=pol_kwargs)
     policy = model.policy
     teach = make(teacher)
     student, first = None, 0
@@ -242,12 +266,13 @@ def distill(cfg: DistillConfig = DistillConfig(), seed: int = 1, out: str | Path
     n_axles = venv.action_space.shape[0]
     observer = EcuObserver(n_axles, cfg.history)
     opt = torch.optim.Adam(policy.parameters(), lr=cfg.learning_rate)
-    h_runs, h_cfgs = training_runs(seed * 1000 + 999, cfg.holdout_runs, cfg.hard_share, dry_share=cfg.dry_share)
+    draw = {"dry_share": cfg.dry_share, "effects": cfg.effects, "p_effect": cfg.p_effect}
+    h_runs, h_cfgs = training_runs(seed * 1000 + 999, cfg.holdout_runs, cfg.hard_share, **draw)
     h_obs, h_lv, _ = collect(h_runs, h_cfgs, teach, observer)
     X, Y, rounds = [], [], []
     t0 = time.time()
     for k in range(first, first + cfg.rounds + (1 if init is None else 0)):
-        runs, cfgs = training_runs(seed * 1000 + k, cfg.runs_per_round, cfg.hard_share, dry_share=cfg.dry_share)
+        runs, cfgs = training_runs(seed * 1000 + k, cfg.runs_per_round, cfg.hard_share, **draw)
         x, y, st = collect(runs, cfgs, teach, observer, student, cfg.beta(k), rng)
         X.append(x)
         Y.append(y)
@@ -263,8 +288,7 @@ def distill(cfg: DistillConfig = DistillConfig(), seed: int = 1, out: str | Path
     venv.obs_rms.mean = student.mean.copy()
     venv.obs_rms.var = student.var.copy()
     venv.obs_rms.count = float(len(X[0]))
-    hp = {"policy": "MlpPolicy", "n_envs": 8, "normalize": True, "env_kwargs": env_kwargs,
-          "policy_kwargs": {"net_arch": list(cfg.net_arch)}}
+    hp = {"policy": pol_name, "n_envs": 8, "normalize": True, "env_kwargs": env_kwargs, "policy_kwargs": pol_kwargs}
     args = {"recipe": "distill", "teacher": teacher, "seed": seed, "out": str(out),
             "init": None if init is None else str(init), **asdict(cfg)}
     run_dir = start_run(out, ENV_ID, "ppo", seed, hp, venv, args, argv, tag="distill")
@@ -317,10 +341,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--dry-share", type=float, default=d.dry_share, help="share of plain dry runs per round")
     ap.add_argument("--learning-rate", type=float, default=d.learning_rate)
     ap.add_argument("--init-from", default=None, metavar="RUN", help="go on from a distilled run (DAgger rounds)")
+    ap.add_argument("--policy", choices=sorted(POLICIES), default=d.policy, help="the student's network")
+    ap.add_argument("--effects", default="", help="model effects randomised in the training runs, comma-separated "
+                    "(each on with probability --p-effect); default none: the nominal model")
+    ap.add_argument("--p-effect", type=float, default=d.p_effect)
     ap.add_argument("--out", default="runs")
     a = ap.parse_args(argv)
+    from envs.effects import parse_effects
+
+    try:
+        effects = tuple(sorted(parse_effects(a.effects, where="--effects")))
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     cfg = DistillConfig(rounds=a.rounds, runs_per_round=a.runs_per_round, epochs=a.epochs, history=a.history,
-                        dry_share=a.dry_share, learning_rate=a.learning_rate)
+                        dry_share=a.dry_share, learning_rate=a.learning_rate, policy=a.policy, effects=effects,
+                        p_effect=a.p_effect)
     cmd = [sys.argv[0], *(argv if argv is not None else sys.argv[1:])]
     print(distill(cfg, a.seed, a.out, a.teacher, argv=cmd, init=a.init_from))
     return 0

@@ -354,6 +354,8 @@ _PLAIN_KWARGS = {"ppo": {"net_arch", "ortho_init", "log_std_init", "share_featur
                          "clip_mean", "normalize_images"}}
 _POLICY_CLASS = {"ppo": ("stable_baselines3.common.policies", "ActorCriticPolicy"),
                  "sac": ("stable_baselines3.sac.policies", "SACPolicy")}
+# the project's own PPO policy class, rebuilt from data like SB3's (agents/axle_shared.py)
+_AXLE_SHARED = ("agents.axle_shared", "AxleSharedPolicy")
 _TRUST = ("pass --trust-pickle (trust_pickle=True) only for a file you trust: "
           "unpickling runs code stored in it")
 
@@ -379,14 +381,16 @@ def _policy_from_data(p: Path, rec: dict, rec_path: Path, osp, asp):
     init = _readable(pc, "__init__") or ""
     m = re.match(r"<function (\w+)\.__init__", init)
     got = (_readable(pc, "__module__"), m.group(1) if m else None)
-    if got != (mod, cls_name):
+    shared = algo == "ppo" and got == _AXLE_SHARED
+    if got != (mod, cls_name) and not shared:
         raise ValueError(f"{p}: cannot be loaded as an {kind} model: its policy class is "
-                         f"{got[0]}.{got[1]}, but {rec_path.name} ('algo' {algo!r}) expects {mod}.{cls_name}")
+                         f"{got[0]}.{got[1]}, but {rec_path.name} ('algo' {algo!r}) expects {mod}.{cls_name}"
+                         + (" or the project's axle-shared policy" if algo == "ppo" else ""))
     kwargs = data.get("policy_kwargs") or {}
     if not isinstance(kwargs, dict) or ":serialized:" in kwargs:
         raise NeedsPickle(f"{p}: its 'policy_kwargs' are a pickle (an activation or extractor class JSON cannot "
                           "hold), so the policy cannot be rebuilt from data")
-    extra = sorted(set(kwargs) - _PLAIN_KWARGS[algo])
+    extra = sorted(set(kwargs) - _PLAIN_KWARGS[algo] - ({"hidden"} if shared else set()))
     if extra:
         raise NeedsPickle(f"{p}: its 'policy_kwargs' set {extra}, which a data-only load does not rebuild")
     if kwargs.get("use_sde") or data.get("use_sde"):
@@ -409,7 +413,9 @@ def _policy_from_data(p: Path, rec: dict, rec_path: Path, osp, asp):
         if val.shape == ref.shape and not np.array_equal(val, ref):
             raise ValueError(f"{p}: the model's observation bounds differ from the env's of {rec_path.name}: "
                              "it was trained on another observation layout")
-    if algo == "ppo":
+    if shared:
+        from .axle_shared import AxleSharedPolicy as Cls
+    elif algo == "ppo":
         from stable_baselines3.common.policies import ActorCriticPolicy as Cls
     else:
         from stable_baselines3.sac.policies import SACPolicy as Cls
@@ -509,7 +515,7 @@ def load_controller(path: str | Path, torch_threads: int | None = 1, trust_pickl
 
     A policy folder with ``gate.json`` (:mod:`agents.gated`) is the network
     inside the WSP activation logic; the exports (:mod:`agents.export`) hold
-    the network only.
+    both, the gate's state included.
     """
     from .gated import GatedPolicy, load_gate
 

@@ -52,6 +52,7 @@ ALLOWED_GLOBALS = {
     ("stable_baselines3.common.utils", "LinearSchedule"),
     ("stable_baselines3.common.type_aliases", "TrainFreq"),
     ("stable_baselines3.common.type_aliases", "TrainFrequencyUnit"),
+    ("agents.axle_shared", "AxleSharedPolicy"),  # the project's own policy class (agents/axle_shared.py)
 }
 ALLOWED_MODULES = {  # classes (public names) of these modules
     "gymnasium.spaces.box", "gymnasium.spaces.discrete", "gymnasium.spaces.multi_discrete",

@@ -87,6 +87,13 @@ def make_vec_env(env_id: str, algo: str, n_envs: int, seed: int, env_kwargs: dic
     return venv
 
 
+def policy_class(name: str):
+    """SB3's policy name (``MlpPolicy``) as is, or the project's axle-shared policy class for its name."""
+    from .axle_shared import POLICY_NAME, AxleSharedPolicy
+
+    return AxleSharedPolicy if name == POLICY_NAME else name
+
+
 def set_action_prior(model, level: int, logit: float = 3.0) -> None:
     """Bias a fresh policy towards one level on every axle (e.g. +3: start from a plain braking, no WSP).
 
@@ -103,7 +110,10 @@ def set_action_prior(model, level: int, logit: float = 3.0) -> None:
     if not 0 <= idx <= 6:
         raise ValueError(f"prior_level={level}: expected a level in -3..3")
     with torch.no_grad():
-        if hasattr(model.policy, "action_net"):  # PPO
+        last = getattr(getattr(model.policy, "mlp_extractor", None), "policy_net", None)
+        if hasattr(model.policy, "action_net") and not hasattr(model.policy.action_net, "bias"):  # axle-shared
+            last[-1].bias[idx] += float(logit)  # its one 7-logit head serves every axle
+        elif hasattr(model.policy, "action_net"):  # PPO
             bias = model.policy.action_net.bias
             n_axles = bias.shape[0] // 7
             for i in range(n_axles):
@@ -246,7 +256,7 @@ def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None
                 "init_from": None if init is None else str(init), "critic_warmup": int(critic_warmup)}
         run_dir = start_run(out, env_id, algo, seed, hp, venv, args, argv)
     cls = {"ppo": PPO, "sac": SAC}[algo]
-    model = cls(hp.get("policy", "MlpPolicy"), venv, seed=seed + done, verbose=verbose, device="cpu",
+    model = cls(policy_class(hp.get("policy", "MlpPolicy")), venv, seed=seed + done, verbose=verbose, device="cpu",
                 tensorboard_log=_tensorboard_dir(run_dir), **_algo_kwargs(algo, hp))
     if resume is not None:
         model.set_parameters(str(ckpt / "model.zip"), exact_match=True, device="cpu")  # weights and optimiser

@@ -192,6 +192,12 @@ PRESETS: dict[str, VehicleParams] = {
         name="emu_trailer", m=61_400.0, axle_offsets=(0.0, 3.0, 17.4, 20.4),
         n_d=3.0, mu_p=0.42, p_max_R=270e3, p_max_P=200e3, v_max_kmh=250.0,
         c0=900.0, c1=10.0, c2=2.6),
+    # ``coach_2ax`` and ``coach_6ax`` (ours): the coach's axles, wheels and brake equipment on two and on six
+    # axles, with the coach's 12 t per axle; rolling resistance scales with the axles, the aerodynamic term
+    # stays.  They exist to test a policy on another axle count with everything per axle unchanged.
+    "coach_2ax": VehicleParams(name="coach_2ax", m=24_000.0, axle_offsets=(0.0, 10.0), c0=350.0, c1=4.0),
+    "coach_6ax": VehicleParams(name="coach_6ax", m=72_000.0, axle_offsets=(0.0, 2.5, 11.0, 13.5, 22.0, 24.5),
+                               c0=1050.0, c1=12.0),
 }
 
 
