@@ -7,6 +7,13 @@ programme, 10 repetitions each, seed 0, the nominal model, into
     python evaluate.py [--controllers none,msg1,fuzzy,oracle] [--policy [NAME=]PATH ...] [--trust-pickle]
                        [--suite coach] [--tests T06,T07] [--reps N] [--seed S]
                        [--out DIR] [--effects a,-b | none] [--no-figures] [--threads auto|N] [--quiet]
+                       [--ray [ADDRESS]] [--block-reps N]
+
+``--ray`` runs the campaign as Ray tasks (controller x test x block of
+repetitions) on the cluster at ADDRESS (default: ``RAY_ADDRESS``, a running
+local cluster, else a new local one), with the same ``results.json`` apart
+from its timing (:mod:`envs.suite.distributed`, docs/ray.md); it needs the
+optional extra ``ray``.
 
 Bad arguments (an unknown suite, test, controller or effect, an unreadable
 policy) print one clear line and exit with status 2 before any simulation.
@@ -50,6 +57,11 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--threads", default="auto",
                     help="numba threads: a number, or 'auto' (fewer on a loaded machine; default)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar, no summary on stdout")
+    ap.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                    help="run the campaign as Ray tasks on the cluster at ADDRESS (default: RAY_ADDRESS, a running "
+                         "local cluster, else a new local one); needs pip install -e '.[ray]' (docs/ray.md)")
+    ap.add_argument("--block-reps", type=int, default=None, metavar="N",
+                    help="with --ray: repetitions per task (default: all of a test)")
     return ap
 
 
@@ -89,7 +101,7 @@ def _prepare(a) -> dict:
     """Check every argument and load what they name; raises ValueError before any simulation."""
     from baselines.registry import CONTROLLERS, canonical, choices
 
-    from .policy import load_policy
+    from .policy import load_policy, split_policy_arg
     from .programme import load_suite, suite_effects
 
     suite = load_suite(a.suite)
@@ -103,13 +115,21 @@ def _prepare(a) -> dict:
         raise ValueError(f"--controllers: unknown controller(s) {bad}; expected some of {choices()}")
     if len(set(names)) != len(names):
         raise ValueError(f"--controllers: a controller is named twice in {names}")
+    if a.ray is not None:
+        from .distributed import require_ray
+
+        require_ray()
+    if a.block_reps is not None and (a.ray is None or a.block_reps < 1):
+        raise ValueError(f"--block-reps {a.block_reps}: expected a positive number, with --ray")
     ctrls: dict = {n: CONTROLLERS[n] for n in names}
+    policy_paths = {}
     for p in a.policy:
         name, ctrl = load_policy(p, trust_pickle=a.trust_pickle)
         if name in ctrls or name in CONTROLLERS:
             raise ValueError(f"--policy {p!r}: its name {name!r} clashes with a controller's or another "
                              "policy's; name it with --policy NAME=PATH")
         ctrls[name] = ctrl
+        policy_paths[name] = split_policy_arg(p)[1]
     if not ctrls:
         raise ValueError("nothing to evaluate: give --controllers or --policy")
     if a.reps is not None and a.reps < 1:
@@ -123,7 +143,8 @@ def _prepare(a) -> dict:
         raise ValueError(f"--out {a.out!r}: cannot be created ({e.strerror or e})") from None
     if not os.access(out, os.W_OK):
         raise ValueError(f"--out {a.out!r}: not writable")
-    return {"suite": suite, "tests": tests, "controllers": ctrls, "effects": effects, "threads": threads, "out": out}
+    return {"suite": suite, "tests": tests, "controllers": ctrls, "effects": effects, "threads": threads, "out": out,
+            "policy_paths": policy_paths}
 
 
 def _print_table(results: dict) -> None:
@@ -142,6 +163,30 @@ def _print_table(results: dict) -> None:
         for n in names))
 
 
+def _run_on_ray(a, prep: dict, keep: tuple):
+    """The campaign as Ray tasks (:mod:`envs.suite.distributed`): baselines by name, policies as their files' bytes."""
+    from .distributed import RayPlan, connect, policy_files, run_campaign_ray
+
+    specs: dict = {}
+    for n in prep["controllers"]:
+        path = prep["policy_paths"].get(n)
+        specs[n] = n if path is None else policy_files(path, trust_pickle=a.trust_pickle)
+    t0 = time.perf_counter()
+    started = connect(a.ray or None)
+    connect_s = time.perf_counter() - t0
+    try:
+        camp = run_campaign_ray(prep["suite"], specs, tests=prep["tests"], reps=a.reps, seed=a.seed,
+                                effects=prep["effects"], progress=not a.quiet, keep_reps=keep,
+                                plan=RayPlan(block_reps=a.block_reps))
+        camp.timing["ray"]["connect_s"] = round(connect_s, 3)
+        return camp
+    finally:
+        if started:
+            import ray
+
+            ray.shutdown()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line of ``evaluate.py``; returns the exit status (2 for bad arguments)."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -158,11 +203,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .report import build_results, write_report, write_results
     from .runner import run_campaign
 
-    numba.set_num_threads(prep["threads"])
-    compile_notice.prepare_suite()  # a cold cache compiles here, announced, before the progress bar
     t0 = time.perf_counter()
-    camp = run_campaign(prep["suite"], prep["controllers"], tests=prep["tests"], reps=a.reps, seed=a.seed,
-                        effects=prep["effects"], progress=not a.quiet, keep_reps=() if a.no_figures else (0,))
+    keep = () if a.no_figures else (0,)
+    if a.ray is not None:
+        camp = _run_on_ray(a, prep, keep)
+    else:
+        numba.set_num_threads(prep["threads"])
+        compile_notice.prepare_suite()  # a cold cache compiles here, announced, before the progress bar
+        t0 = time.perf_counter()
+        camp = run_campaign(prep["suite"], prep["controllers"], tests=prep["tests"], reps=a.reps, seed=a.seed,
+                            effects=prep["effects"], progress=not a.quiet, keep_reps=keep)
     try:
         load = round(os.getloadavg()[0], 2)
     except OSError:
@@ -181,6 +231,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not a.quiet:
         _print_table(results)
         t = results["timing"]
+        how = (f"{prep['threads']} numba thread(s)" if "ray" not in t else
+               f"{t['ray']['tasks']} Ray tasks on {t['ray']['cluster_cpus']:g} CPUs")
         print(f"{t['env_steps']:,} env-steps in {t['simulate_s']:.1f} s simulation, {t['total_s']:.1f} s in all "
-              f"({prep['threads']} numba thread(s)); wrote {out / 'results.json'}, {out / 'report.md'}")
+              f"({how}); wrote {out / 'results.json'}, {out / 'report.md'}")
     return 0

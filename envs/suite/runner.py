@@ -123,21 +123,72 @@ def run_campaign(suite: Suite, controllers: Sequence[str] | Mapping[str, object]
     metrics (:func:`envs.suite.metrics.run_metrics`) gain ``seed`` (the
     repetition index), ``air_rel``, ``eta``, ``t_rest_s``, ``noise_seed``,
     ``criteria`` (criterion -> met) and ``passed``.
+
+    The campaign is :func:`simulate_block` of every run, then
+    :func:`merge_blocks`; :mod:`envs.suite.distributed` runs the same two
+    steps with the block split into Ray tasks.
     """
     t_start = time.perf_counter()
     cpu_start = time.process_time()
+    reps = check_reps(suite, reps)
+    ids, added = suite.select(list(tests) if tests is not None else None)
+    ctrls, roles = resolve_controllers(controllers)
+    block = simulate_block(suite, ctrls, ids, range(reps), seed=seed, effects=effects, progress=progress,
+                           keep_reps=keep_reps, max_time_s=max_time_s)
+    camp = merge_blocks(suite, ids, added, reps, seed, effects, list(ctrls), roles, [block])
+    t_sim, t_met = block.timing["simulate_s"], block.timing["metrics_s"] + camp.timing["merge_s"]
+    wall = time.perf_counter() - t_start
+    env_steps, cycles, n_runs = block.env_steps, block.timing["cycles"], len(block.rows)
+    camp.timing = {"wall_s": round(wall, 3), "cpu_s": round(time.process_time() - cpu_start, 3),
+                   "simulate_s": round(t_sim, 3), "metrics_s": round(t_met, 3),
+                   "env_steps": env_steps, "runs": n_runs, "cycles": cycles,
+                   "vehicle_cycles_stepped": cycles * n_runs,
+                   "env_steps_per_s": round(env_steps / t_sim, 1) if t_sim > 0 else math.nan}
+    return camp
+
+
+def check_reps(suite: Suite, reps: int | None) -> int:
+    """The repetitions of a campaign: ``reps``, default the suite's; at least 1 (``ValueError`` otherwise)."""
     reps = suite.reps if reps is None else int(reps)
     if reps < 1:
         raise ValueError(f"reps={reps} must be at least 1")
-    ids, added = suite.select(list(tests) if tests is not None else None)
-    ctrls, roles = resolve_controllers(controllers)
+    return reps
+
+
+@dataclass
+class Block:
+    """The runs of part of a campaign (:func:`simulate_block`): metrics before the references and the criteria."""
+
+    rows: list[tuple[str, str, int]]  # (test id, controller, repetition), in the plant's order
+    metrics: list[dict]  # per row: run_metrics plus the private keys merge_blocks reads (see simulate_block)
+    traces: dict[tuple[str, str, int], RunTrace]  # (name, test, k) kept
+    params: dict[str, dict]  # name -> the controller's constants, where it has them
+    env_steps: int
+    timing: dict  # [s] simulate_s, metrics_s, cycles (not reproducible)
+
+
+def simulate_block(suite: Suite, ctrls: Mapping[str, object], ids: Sequence[str], ks: Sequence[int], seed: int = 0,
+                   effects: frozenset | None = None, progress: bool = False, keep_reps: Sequence[int] = (0,),
+                   max_time_s: float = DEFAULT_MAX_TIME_S) -> Block:
+    """Simulate the runs ``ids x ctrls x ks`` (tests, controllers, repetition indices) in one plant.
+
+    ``ctrls``: name -> controller, controller class or factory (no references
+    are added).  Every run is independent of the others in the plant, and
+    repetition ``k`` of a test is the same for every ``ks`` it appears in, so
+    a campaign may be simulated in any split into blocks.  Each row's metrics
+    are :func:`envs.suite.metrics.run_metrics` plus ``_air`` (its total air),
+    ``_finished``, ``_stop_m`` (stopping distance), ``t_rest_s``,
+    ``noise_seed`` and ``_lock_above_crit_s``.
+    """
     names = list(ctrls)
+    ks = [int(k) for k in ks]
     objs = {n: _make(c) for n, c in ctrls.items()}
     cfg0 = suite.config(effects)
     # --- rows: (test, controller, repetition), long runs together -----------------------------
+    ids = list(ids)
     order = sorted(ids, key=lambda i: (_expected_s(suite.test(i)), ids.index(i)))
-    reps_of = {(i, k): suite.repetition(suite.test(i), seed, k, cfg0.effects) for i in ids for k in range(reps)}
-    rows = [(i, n, k) for i in order for n in names for k in range(reps)]
+    reps_of = {(i, k): suite.repetition(suite.test(i), seed, k, cfg0.effects) for i in ids for k in ks}
+    rows = [(i, n, k) for i in order for n in names for k in ks]
     plant = Plant.build([reps_of[(i, k)][0] for i, _, k in rows], [reps_of[(i, k)][1] for i, _, k in rows])
     groups = {n: np.array([j for j, r in enumerate(rows) if r[1] == n]) for n in names}
     any_priv = any(getattr(o, "privileged", False) for o in objs.values())
@@ -181,11 +232,10 @@ def run_campaign(suite: Suite, controllers: Sequence[str] | Mapping[str, object]
     if bar is not None:
         bar.update(plant.n - state["done"])
         bar.close()
-    # --- metrics ----------------------------------------------------------------------------
+    # --- metrics of each run on its own -----------------------------------------------------
     t_met = time.perf_counter()
     veh = cfg0.vehicle
-    at = {r: j for j, r in enumerate(rows)}
-    runs: dict[str, dict[str, list[dict]]] = {n: {i: [] for i in ids} for n in names}
+    metrics: list[dict] = []
     kept: dict[tuple[str, str, int], RunTrace] = {}
     env_steps = 0
     for j, (i, n, k) in enumerate(rows):
@@ -193,27 +243,72 @@ def run_campaign(suite: Suite, controllers: Sequence[str] | Mapping[str, object]
         env_steps += len(tr.t) - 1
         test = suite.test(i)
         m = run_metrics(tr, veh, test.kind)
-        ref_air = traces[at[(i, REF_AIR, k)]]
-        ref_eta = traces[at[(i, REF_ETA, k)]]
-        air_ref = float(np.sum(ref_air.air_nl))
-        m["air_rel"] = round(float(np.sum(tr.air_nl)) / air_ref, 5) if air_ref > 0 else None
-        if test.kind == "stop" and tr.finished and ref_eta.finished and tr.stopping_distance_m > 0:
-            m["eta"] = round(ref_eta.stopping_distance_m / tr.stopping_distance_m, 5)
-        else:
-            m["eta"] = None
         run, cfg = reps_of[(i, k)]
+        m["_air"] = float(np.sum(tr.air_nl))
+        m["_finished"] = bool(tr.finished)
+        m["_stop_m"] = tr.stopping_distance_m
         m["t_rest_s"] = round(cfg.recovery.t_rest, 6)
         m["noise_seed"] = int(run.contamination().seed)
         lock_speed = test.criteria.no_lock_above_kmh
         m["_lock_above_crit_s"] = (None if lock_speed is None or abs(lock_speed - 30.0) < 1e-9
                                    else lock_time_above(tr, lock_speed))
-        runs[n][i].append((k, m))
+        metrics.append(m)
         if k in keep_reps:
             kept[(n, i, k)] = tr
     del traces
-    for n in names:
-        for i in ids:
-            runs[n][i] = [m for _, m in sorted(runs[n][i], key=lambda km: km[0])]
+    t_met = time.perf_counter() - t_met
+    return Block(rows=rows, metrics=metrics, traces=kept, params=_params(objs), env_steps=env_steps,
+                 timing={"simulate_s": t_sim, "metrics_s": t_met, "cycles": state["cycles"]})
+
+
+def merge_blocks(suite: Suite, ids: Sequence[str], added: Sequence[str], reps: int, seed: int,
+                 effects: frozenset | None, names: Sequence[str], roles: Mapping[str, str],
+                 blocks: Sequence[Block]) -> Campaign:
+    """The campaign of ``blocks`` that together hold every run ``ids x names x range(reps)`` once.
+
+    The references (air of ``none``, distance of ``oracle``, the mean
+    distance of ``none`` in a ``max_ratio_to`` test) are read across blocks,
+    then every run's criteria are checked: the same numbers whatever the split.
+    ``timing`` holds ``merge_s`` only.
+    """
+    t_met = time.perf_counter()
+    names = list(names)
+    cfg0 = suite.config(effects)
+    at: dict[tuple[str, str, int], dict] = {}
+    kept: dict[tuple[str, str, int], RunTrace] = {}
+    params: dict[str, dict] = {}
+    env_steps = 0
+    for b in blocks:
+        for r, m in zip(b.rows, b.metrics, strict=True):
+            if r in at:
+                raise ValueError(f"run {r} is in two blocks")
+            at[r] = m
+        kept.update(b.traces)
+        for n, p in b.params.items():
+            params.setdefault(n, p)
+        env_steps += b.env_steps
+    missing = [(i, n, k) for i in ids for n in names for k in range(reps) if (i, n, k) not in at]
+    if missing or len(at) != len(ids) * len(names) * reps:
+        raise ValueError(f"the blocks do not hold the campaign's runs once each (missing {missing[:3]} ...)")
+    runs: dict[str, dict[str, list[dict]]] = {n: {i: [] for i in ids} for n in names}
+    for i in ids:
+        test = suite.test(i)
+        for n in names:
+            for k in range(reps):
+                raw = at[(i, n, k)]
+                m = {key: v for key, v in raw.items() if key not in ("_air", "_finished", "_stop_m", "t_rest_s",
+                                                                      "noise_seed", "_lock_above_crit_s")}
+                ref_air = at[(i, REF_AIR, k)]
+                ref_eta = at[(i, REF_ETA, k)]
+                air_ref = ref_air["_air"]
+                m["air_rel"] = round(raw["_air"] / air_ref, 5) if air_ref > 0 else None
+                if test.kind == "stop" and raw["_finished"] and ref_eta["_finished"] and raw["_stop_m"] > 0:
+                    m["eta"] = round(ref_eta["_stop_m"] / raw["_stop_m"], 5)
+                else:
+                    m["eta"] = None
+                for key in ("t_rest_s", "noise_seed", "_lock_above_crit_s"):
+                    m[key] = raw[key]
+                runs[n][i].append(m)
     for n in names:  # criteria, once every run is known (max_ratio_to compares with `none`'s mean distance)
         for i in ids:
             crit = suite.test(i).criteria
@@ -229,16 +324,10 @@ def run_campaign(suite: Suite, controllers: Sequence[str] | Mapping[str, object]
                 out["criteria"] = c
                 out["passed"] = bool(all(c.values()))
                 runs[n][i][k] = out
-    t_met = time.perf_counter() - t_met
-    wall = time.perf_counter() - t_start
-    timing = {"wall_s": round(wall, 3), "cpu_s": round(time.process_time() - cpu_start, 3),
-              "simulate_s": round(t_sim, 3), "metrics_s": round(t_met, 3),
-              "env_steps": env_steps, "runs": plant.n, "cycles": state["cycles"],
-              "vehicle_cycles_stepped": state["cycles"] * plant.n,
-              "env_steps_per_s": round(env_steps / t_sim, 1) if t_sim > 0 else math.nan}
-    return Campaign(suite=suite, tests=ids, added=added, reps=reps, seed=int(seed), effects=cfg0.effects,
-                    controllers=names, roles=roles, runs=runs, traces=kept, params=_params(objs),
-                    env_steps=env_steps, timing=timing)
+    return Campaign(suite=suite, tests=list(ids), added=list(added), reps=int(reps), seed=int(seed),
+                    effects=cfg0.effects, controllers=names, roles=dict(roles), runs=runs, traces=kept,
+                    params={n: params[n] for n in names if n in params}, env_steps=env_steps,
+                    timing={"merge_s": time.perf_counter() - t_met})
 
 
 def _params(objs: dict) -> dict[str, dict]:

@@ -1,0 +1,266 @@
+"""Suite campaigns on a Ray cluster: ``evaluate.py --ray [ADDRESS]`` (docs/ray.md).
+
+A campaign (:func:`envs.suite.runner.run_campaign`) is split into Ray tasks,
+one per controller x test x block of repetitions
+(:func:`plan_tasks`); each task simulates its runs in a plant of its own
+(:func:`envs.suite.runner.simulate_block`) and the driver merges the blocks
+with :func:`envs.suite.runner.merge_blocks`, the merge of the local run: every
+run is independent of the others in a plant, and repetition ``k`` of a test
+has the same conditions in any block, so ``results.json`` is byte-identical
+to the local run's apart from its ``"timing"`` key, and the figures and the
+report are the same.
+
+Controllers travel as data: a baseline by its name, a policy
+(``--policy [NAME=]PATH``) as the bytes of its files, read on the driver
+(:func:`policy_files`) and put once into Ray's object store; a worker writes
+them into a temporary folder of its own and loads them there
+(:func:`envs.suite.policy.load_policy`), so the cluster needs no shared disk,
+only this package installed (the same commit).  A task whose worker dies is
+run again by Ray (``max_retries``); its result does not depend on the attempt.
+
+Ray is an optional extra (``pip install -e '.[ray]'``): :func:`require_ray`
+says so in one line where it is missing.
+
+>>> plan_tasks(["T01", "EN6"], ["msg1", "none"], reps=3, block_reps=2)[:3]
+[('T01', 'msg1', (0, 1)), ('T01', 'msg1', (2,)), ('T01', 'none', (0, 1))]
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import tempfile
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..simulate import DEFAULT_MAX_TIME_S
+from .programme import Suite
+from .runner import Block, Campaign, check_reps, merge_blocks, resolve_controllers, simulate_block
+
+#: what a missing extra says (evaluate.py and train.py print it and exit with status 2)
+RAY_MISSING = "--ray needs the optional extra 'ray', which is not installed: pip install -e '.[ray]'"
+#: size above which a policy's files are refused for shipping [bytes]
+MAX_POLICY_BYTES = 256 * 2**20
+DEFAULT_MAX_RETRIES = 3
+
+
+def require_ray():
+    """The ``ray`` module; ``ValueError`` with :data:`RAY_MISSING` when the extra is not installed."""
+    try:
+        import ray
+    except ImportError:
+        raise ValueError(RAY_MISSING) from None
+    return ray
+
+
+def connect(address: str | None = None, **init_kw) -> bool:
+    """Connect to the Ray cluster at ``address`` (``None``: ``RAY_ADDRESS``, a running local one, else a new one).
+
+    Returns True when this call started the connection (the caller then shuts
+    it down), False when Ray was already initialised in this process.
+    """
+    ray = require_ray()
+    if ray.is_initialized():
+        return False
+    kw = {"log_to_driver": True, "include_dashboard": False}
+    kw.update(init_kw)
+    if address:
+        kw.pop("include_dashboard")  # a setting of a new cluster only
+    ray.init(address=address or None, **kw)
+    return True
+
+
+# --- controllers as data ---------------------------------------------------------------------
+@dataclass(frozen=True)
+class PolicyFiles:
+    """A policy's files as bytes: ``files`` (relative name -> bytes) and the ``entry`` to load among them."""
+
+    files: dict[str, bytes]
+    entry: str  # "." for the folder itself, else a file name in it
+    trust_pickle: bool = False
+
+    @property
+    def digest(self) -> str:
+        """A hash of the names and contents (a worker's cache key)."""
+        h = hashlib.sha256()
+        for name in sorted(self.files):
+            h.update(name.encode() + b"\0" + hashlib.sha256(self.files[name]).digest())
+        h.update(self.entry.encode() + (b"\1" if self.trust_pickle else b"\0"))
+        return h.hexdigest()
+
+
+def policy_files(path: str | Path, trust_pickle: bool = False) -> PolicyFiles:
+    """The bytes of what ``load_policy(path)`` reads: a folder's (or a ``.zip``'s folder's) files, else the file.
+
+    A run or policy folder ships its own files, not its subfolders
+    (``checkpoints/``, ``best/``, ``tb/``): ``model.zip``, ``env.json``, the
+    normalisation and ``gate.json`` are beside each other.
+    """
+    p = Path(path)
+    if p.is_dir():
+        folder, entry = p, "."
+    elif p.suffix == ".zip":  # model.zip reads env.json, the normalisation and gate.json beside it
+        folder, entry = p.parent, p.name
+    else:
+        folder, entry = None, p.name
+    files = {}
+    paths = sorted(f for f in folder.iterdir() if f.is_file()) if folder is not None else [p]
+    for f in paths:
+        files[f.name] = f.read_bytes()
+    size = sum(len(b) for b in files.values())
+    if size > MAX_POLICY_BYTES:
+        raise ValueError(f"--policy {str(path)!r}: {size / 2**20:.0f} MiB of files to ship to the workers "
+                         f"(at most {MAX_POLICY_BYTES / 2**20:.0f} MiB)")
+    return PolicyFiles(files=files, entry=entry, trust_pickle=bool(trust_pickle))
+
+
+_MATERIALISED: dict[str, Path] = {}  # digest -> folder, per worker process
+
+
+def _materialise(pf: PolicyFiles) -> Path:
+    """The path to load of ``pf``, written once per process into a temporary folder."""
+    d = pf.digest
+    if d not in _MATERIALISED:
+        folder = Path(tempfile.mkdtemp(prefix=f"wsp_policy_{d[:12]}_"))
+        for name, data in pf.files.items():
+            (folder / name).write_bytes(data)
+        _MATERIALISED[d] = folder
+    folder = _MATERIALISED[d]
+    return folder if pf.entry == "." else folder / pf.entry
+
+
+def build_controller(name: str, spec):
+    """A controller from its spec: a baseline's name (str), or :class:`PolicyFiles` (loaded here)."""
+    if isinstance(spec, PolicyFiles):
+        from .policy import load_policy
+
+        got, ctrl = load_policy(f"{name}={_materialise(spec)}", trust_pickle=spec.trust_pickle)
+        return ctrl
+    from baselines.registry import CONTROLLERS
+
+    if spec not in CONTROLLERS:
+        raise ValueError(f"unknown controller {spec!r}")
+    return CONTROLLERS[spec]
+
+
+# --- the tasks -------------------------------------------------------------------------------
+def plan_tasks(ids: Sequence[str], names: Sequence[str], reps: int,
+               block_reps: int | None = None) -> list[tuple[str, str, tuple[int, ...]]]:
+    """The campaign's tasks ``(test, controller, repetitions)``: blocks of ``block_reps`` (default all) repetitions."""
+    b = reps if block_reps is None else int(block_reps)
+    if b < 1:
+        raise ValueError(f"block_reps={b}: expected a positive number")
+    return [(i, n, tuple(range(k0, min(k0 + b, reps)))) for i in ids for n in names for k0 in range(0, reps, b)]
+
+
+def run_task(suite: Suite, name: str, spec, test: str, ks: Sequence[int], seed: int, effects: frozenset | None,
+             keep_reps: Sequence[int], max_time_s: float) -> tuple[Block, dict]:
+    """One task: controller ``name`` on repetitions ``ks`` of ``test`` (what a Ray worker runs); block and timing."""
+    import numba
+
+    t0 = time.perf_counter()
+    numba.set_num_threads(1)  # a task holds one CPU of the cluster
+    ctrl = build_controller(name, spec)
+    block = simulate_block(suite, {name: ctrl}, [test], ks, seed=seed, effects=effects,
+                           keep_reps=[k for k in keep_reps if k in ks], max_time_s=max_time_s)
+    return block, {"task_s": time.perf_counter() - t0, "pid": os.getpid(), "node": _node()}
+
+
+def _node() -> str:
+    try:
+        import ray
+    except ImportError:
+        return "local"
+    if not ray.is_initialized():  # outside a worker (get_runtime_context would start Ray)
+        return "local"
+    return ray.get_runtime_context().get_node_id()[:12]
+
+
+@dataclass
+class RayPlan:
+    """How a campaign is split and run on the cluster."""
+
+    block_reps: int | None = None  # repetitions per task (default: all of a test)
+    max_retries: int = DEFAULT_MAX_RETRIES  # runs of a task again after its worker died
+    num_cpus: float = 1.0  # CPUs a task holds
+    extra: dict = field(default_factory=dict)  # more options of the remote function
+
+
+def run_campaign_ray(suite: Suite, controllers: Mapping[str, object], tests: Sequence[str] | None = None,
+                     reps: int | None = None, seed: int = 0, effects: frozenset | None = None,
+                     progress: bool = False, keep_reps: Sequence[int] = (0,),
+                     max_time_s: float = DEFAULT_MAX_TIME_S, plan: RayPlan | None = None) -> Campaign:
+    """:func:`envs.suite.runner.run_campaign` as Ray tasks on the connected cluster (:func:`connect` first).
+
+    ``controllers``: name -> a baseline's name or :class:`PolicyFiles` (the
+    references are added as baselines).  The campaign equals the local one
+    except for its ``timing``, which holds the driver's wall and CPU time,
+    the tasks' summed simulation time and each task's time (``task_s``).
+    """
+    ray = require_ray()
+    plan = plan or RayPlan()
+    t_start = time.perf_counter()
+    cpu_start = time.process_time()
+    reps = check_reps(suite, reps)
+    ids, added = suite.select(list(tests) if tests is not None else None)
+    given = {}
+    for n, spec in controllers.items():
+        if not isinstance(spec, (str, PolicyFiles)):
+            raise ValueError(f"controller {n!r}: on Ray a controller is a baseline's name or PolicyFiles, "
+                             f"not {type(spec).__name__}")
+        given[n] = spec
+    ctrls, roles = resolve_controllers(given)  # the references added, by name
+    specs = {n: given.get(n, n) for n in ctrls}
+    for n, s in specs.items():
+        if isinstance(s, str):
+            build_controller(n, s)  # an unknown baseline fails here, before any task
+    names = list(ctrls)
+    suite_ref = ray.put(suite)
+    spec_refs = {n: ray.put(s) if isinstance(s, PolicyFiles) else s for n, s in specs.items()}
+    remote = ray.remote(num_cpus=plan.num_cpus, max_retries=plan.max_retries, **plan.extra)(run_task)
+    tasks = plan_tasks(ids, names, reps, plan.block_reps)
+    # the longest runs first, so that the last tasks to start are short ones
+    from .runner import _expected_s
+
+    order = sorted(range(len(tasks)), key=lambda j: (-_expected_s(suite.test(tasks[j][0])) * len(tasks[j][2]), j))
+    refs = {}
+    for j in order:
+        i, n, ks = tasks[j]
+        refs[j] = remote.remote(suite_ref, n, spec_refs[n], i, ks, int(seed), effects, tuple(keep_reps),
+                                float(max_time_s))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=len(tasks), unit="task", desc=f"suite {suite.name} on ray", leave=False)
+    pending = {r: j for j, r in refs.items()}
+    results: dict[int, tuple[Block, dict]] = {}
+    while pending:
+        ready, _ = ray.wait(list(pending), num_returns=1)
+        for r in ready:
+            results[pending.pop(r)] = ray.get(r)
+            if bar is not None:
+                bar.update(1)
+    if bar is not None:
+        bar.close()
+    blocks = [results[j][0] for j in range(len(tasks))]
+    camp = merge_blocks(suite, ids, added, reps, seed, effects, names, roles, blocks)
+    t_sim = sum(b.timing["simulate_s"] for b in blocks)
+    env_steps = sum(b.env_steps for b in blocks)
+    n_runs = sum(len(b.rows) for b in blocks)
+    cycles = sum(b.timing["cycles"] for b in blocks)
+    task_s = [results[j][1]["task_s"] for j in range(len(tasks))]
+    wall = time.perf_counter() - t_start
+    camp.timing = {"wall_s": round(wall, 3), "cpu_s": round(time.process_time() - cpu_start, 3),
+                   "simulate_s": round(t_sim, 3),
+                   "metrics_s": round(sum(b.timing["metrics_s"] for b in blocks) + camp.timing["merge_s"], 3),
+                   "env_steps": env_steps, "runs": n_runs, "cycles": cycles,
+                   "env_steps_per_s": round(env_steps / t_sim, 1) if t_sim > 0 else math.nan,
+                   "ray": {"tasks": len(tasks), "block_reps": plan.block_reps or reps,
+                           "cluster_cpus": ray.cluster_resources().get("CPU"),
+                           "workers": len({(r[1]["node"], r[1]["pid"]) for r in results.values()}),
+                           "task_s_sum": round(sum(task_s), 3), "task_s_max": round(max(task_s), 3),
+                           "task_s": [round(t, 3) for t in task_s]}}
+    return camp

@@ -1,0 +1,120 @@
+"""Campaigns on Ray (docs/ray.md): evaluate.py --ray equals the local run, a dead task is retried, a sweep runs.
+
+A module fixture starts a local Ray cluster of two CPUs (no dashboard) and
+shuts it down at the end; the tests that need Ray are skipped, with the
+reason, only where the optional extra ``ray`` is not installed.
+"""
+
+import json
+import shutil
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from envs.suite.cli import main as evaluate_main
+
+ROOT = Path(__file__).resolve().parent.parent
+try:
+    import ray
+except ImportError:
+    ray = None
+needs_ray = pytest.mark.skipif(ray is None, reason="the optional extra 'ray' is not installed "
+                                                   "(pip install -e '.[ray]')")
+SMALL = ["--tests", "EN6,T01", "--reps", "2", "--seed", "3", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """A local Ray cluster of two CPUs for the module."""
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+def _before_timing(path: Path) -> str:
+    return path.read_text().split('\n "timing"')[0]
+
+
+def _report(path: Path) -> list[str]:
+    """report.md without its command line and timing line (the only lines that differ between runs)."""
+    return [ln for ln in path.read_text().splitlines() if not ln.startswith(("- command:", "- simulated"))]
+
+
+@needs_ray
+def test_ray_evaluation_equals_local(cluster, tmp_path):
+    pol = tmp_path / "pol"
+    shutil.copytree(ROOT / "policies" / "distilled_oracle_gated", pol)
+    args = SMALL + ["--controllers", "msg1,none", "--policy", f"shipped={pol}"]
+    assert evaluate_main(args + ["--out", str(tmp_path / "local")]) == 0
+    assert evaluate_main(args + ["--out", str(tmp_path / "ray"), "--ray", "--block-reps", "1"]) == 0
+    local, dist = tmp_path / "local", tmp_path / "ray"
+    assert _before_timing(dist / "results.json") == _before_timing(local / "results.json")
+    assert _report(dist / "report.md") == _report(local / "report.md")
+    for f in ("summary_distance.png", "EN6.png", "T01.png"):  # the figures from the workers' traces
+        assert (dist / "figures" / f).stat().st_size > 10_000
+    t = json.loads((dist / "results.json").read_text())["timing"]["ray"]
+    # (msg1, none, shipped, oracle) x 2 tests x 2 blocks of one repetition
+    assert t["tasks"] == 16 and t["cluster_cpus"] == 2 and len(t["task_s"]) == 16
+
+
+@needs_ray
+def test_ray_policy_files_travel_by_object_store(cluster, tmp_path):
+    from envs.suite.distributed import policy_files, run_campaign_ray
+    from envs.suite.programme import load_suite
+    from envs.suite.report import build_results, strip_timing
+    from envs.suite.runner import run_campaign
+
+    pol = tmp_path / "pol"
+    shutil.copytree(ROOT / "policies" / "distilled_oracle_gated", pol)
+    files = policy_files(pol)
+    assert {"model.zip", "env.json", "gate.json", "vecnormalize.json"} <= set(files.files)
+    shutil.rmtree(pol)  # the workers cannot read it from disk
+    suite = load_suite("coach")
+    dist = run_campaign_ray(suite, {"p": files}, tests=["EN6"], reps=2, seed=1, keep_reps=())
+    from envs.suite.distributed import build_controller
+
+    local = run_campaign(suite, {"p": build_controller("p", files)}, tests=["EN6"], reps=2, seed=1, keep_reps=())
+    assert strip_timing(build_results(dist)) == strip_timing(build_results(local))
+    assert dist.controllers == ["p", "none", "oracle", "msg1"]
+
+
+DIES_ONCE = '''
+import os
+from pathlib import Path
+
+from baselines.msg1 import Msg1
+
+MARK = Path({mark!r})
+
+
+class Policy(Msg1):
+    """MSG1, whose worker process dies the first time it starts a run (then leaves a mark)."""
+
+    def reset(self, n, n_axles, seed=None):
+        if not MARK.exists():
+            MARK.write_text(str(os.getpid()))
+            os._exit(1)
+        super().reset(n, n_axles, seed)
+'''
+
+
+@needs_ray
+def test_ray_task_killed_mid_campaign_is_retried(cluster, tmp_path):
+    mark = tmp_path / "died"
+    py = tmp_path / "dies_once.py"
+    py.write_text(textwrap.dedent(DIES_ONCE.format(mark=str(mark))))
+    args = SMALL + ["--controllers", "none", "--policy", f"dies={py}", "--no-figures"]
+    assert evaluate_main(args + ["--out", str(tmp_path / "ray"), "--ray"]) == 0  # one worker died, its task ran again
+    assert mark.is_file() and mark.read_text().isdigit()
+    assert evaluate_main(args + ["--out", str(tmp_path / "local")]) == 0  # the mark is there: no death locally
+    assert _before_timing(tmp_path / "ray" / "results.json") == _before_timing(tmp_path / "local" / "results.json")
+
+
+def test_ray_missing_is_one_clear_line(monkeypatch, tmp_path, capsys):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray raises ImportError
+    assert evaluate_main(SMALL + ["--out", str(tmp_path), "--ray"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "pip install -e '.[ray]'" in err[0] and err[0].startswith("evaluate.py: error:")
+    assert not (tmp_path / "results.json").exists()
