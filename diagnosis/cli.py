@@ -1,7 +1,8 @@
 """``python diagnose.py``: diagnose a campaign, or run the withheld-effect benchmark.
 
     python diagnose.py --runs DIR [--base-effects none|none,a,b] [--candidates LIST] --out DIR [--seed N]
-    python diagnose.py --benchmark --out DIR [--bench-runs 8] [--scenarios a,b] [--jobs 1] [--seed N]
+    python diagnose.py --benchmark --out DIR [--bench-kind classic|suite] [--bench-runs 8] [--scenarios a,b]
+        [--jobs 1] [--seed N]
 
 Bad files are named and left out (docs/data.md §1).  Runs of different presets
 (vehicle name and ``vehicle_overrides``) are diagnosed per preset, each in
@@ -82,10 +83,10 @@ def diagnose_folder(runs_dir, out, base_effects=(), candidates=None, seed: int =
 
 # ------------------------------------------------------------------ benchmark
 def _bench_one(args) -> dict:
-    sid, folder, out, seed = args
+    sid, folder, out, seed, base = args
     os.environ.setdefault("MPLBACKEND", "Agg")
     t0 = time.perf_counter()
-    res = diagnose_folder(folder, out, (), None, seed=seed, log=lambda m: None)
+    res = diagnose_folder(folder, out, base, None, seed=seed, log=lambda m: None)
     v = res.get("verdict", {})
     top = res.get("ranking", [{}])[0] if res.get("ranking") else {}
     return {"id": sid, "verdict": v, "top1": top.get("effect"), "top1_closed": top.get("heldout_gap_closed"),
@@ -94,13 +95,31 @@ def _bench_one(args) -> dict:
 
 
 def benchmark(out, n_runs: int = 8, scenarios: Sequence[str] | None = None, seed: int = 0, jobs: int = 1,
-              log=print) -> dict:
-    """The withheld-effect benchmark: generate sealed scenarios, diagnose each, then score (module doc)."""
-    from .report import write_json
-    from .synth import SCENARIOS, generate
+              log=print, kind: str = "classic") -> dict:
+    """The withheld-effect benchmark: generate sealed scenarios, diagnose each, then score (module doc).
 
+    ``kind``: ``classic`` (campaigns of :func:`diagnosis.synth.generate` against the base model,
+    the controller named) or ``suite`` (campaigns like the independent ones,
+    :func:`diagnosis.synth.generate_suite`, against the nominal model; ``n_runs`` is rounded to
+    whole repetitions of the six tests).
+    """
+    from envs.effects import NOMINAL
+
+    from .report import write_json
+    from .synth import SCENARIOS, SUITE_TESTS, generate, generate_suite, suite_scenarios
+
+    if kind not in ("classic", "suite"):
+        raise ValueError(f"--bench-kind {kind!r}: expected classic or suite")
     out = Path(out)
-    names = list(scenarios) if scenarios else list(SCENARIOS)
+    pool = SCENARIOS if kind == "classic" else suite_scenarios()
+    names = list(scenarios) if scenarios else list(pool)
+    for nm in names:
+        if nm not in pool:
+            raise ValueError(f"--scenarios: {nm!r} is not a {kind} scenario; expected some of {list(pool)}")
+    base = frozenset() if kind == "classic" else NOMINAL
+    reps = max(1, int(round(n_runs / len(SUITE_TESTS))))
+    if kind == "suite":
+        n_runs = reps * len(SUITE_TESTS)
     rng = np.random.default_rng(seed)
     order = rng.permutation(len(names))
     sealed = out / "sealed"
@@ -110,10 +129,13 @@ def benchmark(out, n_runs: int = 8, scenarios: Sequence[str] | None = None, seed
         sid = f"S{k:02d}"
         truth = SCENARIOS[names[j]]
         folder = out / "campaigns" / sid
-        generate(folder, truth, n_runs=n_runs, seed=seed * 100 + k)
+        if kind == "classic":
+            generate(folder, truth, n_runs=n_runs, seed=seed * 100 + k)
+        else:
+            generate_suite(folder, truth, seed=seed * 100 + k, reps=reps)
         (sealed / f"{sid}.json").write_text(json.dumps({"scenario": truth.name, "label": truth.label,
                                                          "note": truth.note}))
-        tasks.append((sid, str(folder), str(out / "diagnoses" / sid), seed))
+        tasks.append((sid, str(folder), str(out / "diagnoses" / sid), seed, base))
     log(f"generated {len(tasks)} sealed scenarios of {n_runs} runs in {out / 'campaigns'}")
     t0 = time.perf_counter()
     if jobs > 1:
@@ -153,7 +175,8 @@ def benchmark(out, n_runs: int = 8, scenarios: Sequence[str] | None = None, seed
             out_v.append({"status": v.get("status"), "effect": v.get("effect")})
         per.append({**r, "scenario": lab["scenario"], "label": lab["label"], "predicted": pred})
     summary = {
-        "scenarios": len(rows), "runs_per_scenario": n_runs, "seed": seed,
+        "scenarios": len(rows), "runs_per_scenario": n_runs, "seed": seed, "kind": kind,
+        "base_effects": sorted(base),
         "top1_accuracy": round(n_ok / n_eff, 4) if n_eff else None, "effect_scenarios": n_eff,
         "correct": n_ok, "null_verdict": null_v, "outside_verdict": out_v,
         "median_heldout_gap_closed_identified": round(float(np.median(closed)), 4) if closed else None,
@@ -168,7 +191,8 @@ def benchmark(out, n_runs: int = 8, scenarios: Sequence[str] | None = None, seed
 
 def _bench_md(path: Path, s: dict, cols) -> None:
     L = ["# Withheld-effect benchmark", "",
-         f"{s['scenarios']} scenarios of {s['runs_per_scenario']} runs (seed {s['seed']}), wall {s['wall_s']} s.", "",
+         f"{s['scenarios']} {s.get('kind', 'classic')} scenarios of {s['runs_per_scenario']} runs (seed {s['seed']}, "
+         f"base effects {s.get('base_effects') or 'none'}), wall {s['wall_s']} s.", "",
          f"- top-1 accuracy on the effect scenarios: {s['top1_accuracy']} ({s['correct']}/{s['effect_scenarios']})",
          f"- null scenario verdict: {s['null_verdict']}",
          f"- outside-vocabulary verdict: {s['outside_verdict']}",
@@ -201,10 +225,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--bench-runs", type=int, default=8, help="runs per benchmark scenario")
     ap.add_argument("--scenarios", default=None, help="benchmark scenarios (default: all)")
     ap.add_argument("--jobs", type=int, default=1, help="benchmark scenarios diagnosed in parallel")
+    ap.add_argument("--bench-kind", default="classic", choices=("classic", "suite"),
+                    help="classic: the project's campaigns against the base model, controller named; suite: "
+                         "campaigns like the independent ones (the suite's tests, WSP unnamed, rails unknown, "
+                         "the truth on another step) against the nominal model")
     a = ap.parse_args(argv)
     try:
         if a.benchmark:
-            s = benchmark(a.out, a.bench_runs, a.scenarios.split(",") if a.scenarios else None, a.seed, a.jobs)
+            s = benchmark(a.out, a.bench_runs, a.scenarios.split(",") if a.scenarios else None, a.seed, a.jobs,
+                          kind=a.bench_kind)
             print(json.dumps({k: s[k] for k in ("top1_accuracy", "null_verdict", "outside_verdict",
                                                  "median_heldout_gap_closed_identified", "wall_s")}))
             return 0

@@ -3,20 +3,29 @@
 Steps (docs/diagnosis.md gives the reasons):
 
 1. *Nuisance first*: the unknown adhesion of every ``condition: null`` run is
-   estimated for the base model (:func:`diagnosis.nuisance.fit`).
+   estimated for the base model (:func:`diagnosis.nuisance.fit`: ``mu_min``'s
+   level and slope and, with recovery in the model, the clean rail ``mu_max``
+   and the restoration factor), then each run's *predictability* is measured
+   (the base model's own shooting predictions with the step halved, the rail's
+   noise, the level +-3 % and the restoration time perturbed): the residuals'
+   tolerances widen where the model cannot predict (slides), and the nuisance
+   is re-fitted once on the weighted residuals.
 2. *Evidence of the base model*: multiple-shooting residuals (horizon
    ``Options.horizon`` ECU cycles) by signal and the per-axle pattern,
    whole-run open-loop replays of the recorded cmd and closed-loop runs with
-   the recorded controller (sidecar key ``controller``, a registry name),
+   the recorded controller (sidecar key ``controller``, a registry name; none
+   where the sidecars do not name the WSP: the recorded ``cmd`` only),
    each run's conditioning (how far the whole run's EN metrics move under
    ``dt/2``, adhesion +-1 % and the rail's own adhesion noise), the EN 15595
    metrics and the ``where`` cells.  The per-run gap is
    ``G = S + w_open O + w_closed C`` (shooting loss plus the
    conditioning-weighted whole-run EN losses).
 3. *Noise floor*: the base model's own ``G`` on synthetic replicates of each
-   run (the fitted base model with the suite's adhesion noise, 5 % / 10 m,
-   and the measurement noise estimated from the recording).  The gap of a
-   run is ``G - floor``.
+   run (the fitted base model on another integration step, with the suite's
+   adhesion noise, 5 % / 10 m, the restoration time within +-20 % where the
+   nuisance has it, and the measurement noise estimated from the recording),
+   each scored as the recording is (its nuisance re-estimated, warm start).
+   The gap of a run is ``G - floor``.
 4. *Candidates*: each effect not in the base is fitted jointly with the
    nuisance (a data-independent design in its parameter box, the nuisance
    re-fitted at the best point, the design again) and scored by grouped
@@ -38,7 +47,10 @@ Steps (docs/diagnosis.md gives the reasons):
    pressures, per-axle pattern, whole-run metrics): every group that holds at
    least ``Options.group_share`` of the gap, or whose own gap is significant
    (the same interval test on that group alone), must be closed at least
-   ``Options.group_closed_min``; else ``unexplained``.
+   ``Options.group_closed_min``; else ``unexplained`` when the base gap's
+   interval lies above ``Options.unexplained_min`` (the gap above the floor
+   larger than the floor itself), and ``no_significant_gap`` when it reaches
+   that far down (a gap at its floor, :meth:`Diagnosis.base_significant`).
 """
 
 from __future__ import annotations
@@ -86,8 +98,8 @@ class Options:
     refine_rounds: int = 2  # surrogate rounds of the fit after the design (docs/diagnosis.md)
     group_share: float = 0.2  # an evidence group holding this share of the gap ...
     group_closed_min: float = 0.25  # ... must be closed at least this far by an identified effect
-    predictability: bool = False  # residual tolerances widened where the model cannot predict (docs/diagnosis.md)
-    perturb_replicates: bool = False  # the floor's replicates: another step, t_rest +-20 %, the nuisance re-fitted
+    predictability: bool = True  # residual tolerances widened where the model cannot predict (docs/diagnosis.md)
+    perturb_replicates: bool = True  # the floor's replicates: another step, t_rest +-20 %, the nuisance re-fitted
     log: object = None  # callable(str) for progress
 
 

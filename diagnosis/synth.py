@@ -161,6 +161,33 @@ def suite_specs(seed: int, reps: int = 2, tests=tuple(SUITE_TESTS), vary: bool =
     return specs, names, trf
 
 
+SUITE_DT = 5e-4  # [s] the suite benchmark's truth integrates with another step than the model's 1 ms
+
+
+def suite_scenarios() -> dict:
+    """The scenarios of the suite benchmark: every scenario whose withheld effect is not in the
+    nominal model (the base it is diagnosed against), with the null and outside ones."""
+    from envs.effects import NOMINAL
+
+    return {k: v for k, v in SCENARIOS.items() if v.label not in NOMINAL}
+
+
+def generate_suite(folder: str | Path, truth: Truth | str, seed: int = 0, reps: int = 1, **kw) -> list[Path]:
+    """A campaign like the independent ones (docs/diagnosis.md, "The suite benchmark").
+
+    The suite's tests T01, T06, T07, P06, EN5, EN13 (:data:`SUITE_TESTS`), ``reps`` runs of each;
+    the truth is the nominal model plus the scenario's effect, integrated with :data:`SUITE_DT`;
+    the WSP (``msg1``, its tuned constants) is not named in the sidecars; the wet runs' rails are
+    unknown (condition and clean rail varied, :func:`suite_specs`) with the suite's repetition
+    noise and ``t_rest`` within +-20 %.
+    """
+    from envs.effects import NOMINAL
+
+    specs, tests, trf = suite_specs(seed, reps)
+    return generate(folder, truth, seed=seed, base_effects=NOMINAL, specs=specs, tests=tests, t_rest_factors=trf,
+                    name_controller=False, dt=SUITE_DT, **kw)
+
+
 def truth_config(truth: Truth, base_effects, vehicle: str = "coach") -> ModelConfig:
     """The truth's model configuration: base effects + the withheld ones, hidden vehicle changes."""
     veh = preset(vehicle)

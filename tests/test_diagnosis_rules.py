@@ -89,3 +89,26 @@ def test_nuisance_recovers_level_shape_clean_rail_and_restoration(tmp_path):
         assert abs(p[2] / mm - 1) < 0.12, (p, mm)
         assert abs(p[3] / f - 1) < 0.2, (p, f)
     assert phi[2][0] > phi[2][1]  # the falling profile is seen as falling
+
+
+# ------------------------------------------------------- an unnamed WSP, predictability, the floor
+def test_unnamed_controller_is_diagnosed_on_the_recorded_cmd_with_its_predictability(tmp_path):
+    """A campaign whose sidecars do not name the WSP: the diagnosis has only the recorded cmd (open
+    loop, no closed-loop evidence), measures how predictable each run is and still names the effect
+    (load transfer, by the per-axle pattern of the axle speeds)."""
+    from diagnosis.synth import generate
+    from envs.recorded import read_campaign
+    from tests.test_diagnosis import SMALL
+
+    generate(tmp_path, "load_transfer", seed=3, controller_params=RECORDED_MSG1, name_controller=False, **SMALL)
+    runs, _ = read_campaign(tmp_path)
+    d = Diagnosis(runs, (), ["load_transfer", "wheel_diameter"],
+                  Options(folds=4, n_boot=400, replicates=1, design_n=(1, 4, 6, 6)))
+    res = d.run()
+    assert d.ctrls == [None] * 4 and not d.w_closed.any()
+    assert all(r["en_closed"] is None for r in res["per_run"])
+    assert res["verdict"]["status"] == "identified" and res["verdict"]["effect"] == "load_transfer", res["verdict"]
+    # the model's own spread: a dry run rolls (predictable), a wet run's axle speeds in a slide are not
+    wet = max(float(np.max(dd.pred_sd["w"])) for dd in d.datas if dd.run.meta.condition is None)
+    dry = max(float(np.max(dd.pred_sd["w"])) for dd in d.datas if dd.run.meta.condition == "dry")
+    assert wet > 1.0 and dry < 0.2, (wet, dry)
