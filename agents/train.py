@@ -206,11 +206,16 @@ def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None
           seed: int = 0, out: str | Path = "runs", hyperparams: str | Path | None = None, verbose: int = 0,
           argv: Sequence[str] | None = None, torch_threads: int = 1, eval_every: int | None = None,
           checkpoint_every: int | None = None, progress: bool = False, init: str | Path | None = None,
-          critic_warmup: int = 0, resume: str | Path | None = None, final_check: bool = True) -> Path:
+          critic_warmup: int = 0, resume: str | Path | None = None, final_check: bool = True,
+          on_eval=None) -> Path:
     """Train and write the run folder; return its path (see the module docstring).
 
     ``final_check=False`` skips the closing low-adhesion check (for tests that
     only need a model; the command line always runs it).
+
+    ``on_eval``: called with the figures of each suite evaluation during
+    training, after :class:`agents.callbacks.SuiteEval` wrote them (the sweep's
+    report to Ray Tune, :mod:`agents.sweep`); the closing check is not passed.
 
     ``resume``: an interrupted run folder; training goes on from its newest
     checkpoint with its own configuration up to its total of env-steps.
@@ -275,6 +280,8 @@ def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None
     warm = int(args.get("critic_warmup") or 0)
     if algo == "ppo" and warm > done:
         cbs.append(FreezeActor(warm))
+    if on_eval is not None:
+        cbs.append(_on_eval(evaluator, on_eval))
     if progress:
         cbs.append(Progress(total, evaluator))
     t0 = time.perf_counter()
@@ -295,6 +302,23 @@ def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None
         _report_check(final)
     venv.close()
     return run_dir
+
+
+def _on_eval(evaluator, fn):
+    """An SB3 callback passing each new evaluation of ``evaluator`` (a SuiteEval) to ``fn`` in the step that made it."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class OnEval(BaseCallback):
+        seen = None
+
+        def _on_step(self) -> bool:
+            last = evaluator.last
+            if last is not None and last is not self.seen:
+                self.seen = last
+                fn(dict(last))
+            return True
+
+    return OnEval()
 
 
 def _report_check(fig: dict) -> None:
@@ -332,7 +356,20 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="continue an interrupted run from its last checkpoint")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("-v", "--verbose", type=int, default=0)
+    ap.add_argument("--sweep", default=None, metavar="SWEEP.yaml",
+                    help="run the seeds x hyperparameter sets of this file as Ray Tune trials with ASHA into "
+                         "OUT/<sweep name>/ (agents.sweep, docs/ray.md); needs pip install -e '.[ray]'")
+    ap.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                    help="with --sweep: the Ray cluster (default: RAY_ADDRESS, a running local cluster, "
+                         "else a new local one)")
     a = ap.parse_args(argv)
+    if a.sweep is not None:
+        from .sweep import main_sweep
+
+        return main_sweep(a.sweep, a.out, a.ray, [sys.argv[0], *(argv if argv is not None else sys.argv[1:])])
+    if a.ray is not None:
+        print("train.py: error: --ray runs a sweep: give --sweep SWEEP.yaml", file=sys.stderr)
+        return 2
     import envs
 
     if a.env not in envs.ENV_IDS:

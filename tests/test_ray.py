@@ -118,3 +118,55 @@ def test_ray_missing_is_one_clear_line(monkeypatch, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "pip install -e '.[ray]'" in err[0] and err[0].startswith("evaluate.py: error:")
     assert not (tmp_path / "results.json").exists()
+
+
+SWEEP = """
+name: two
+timesteps: 2048
+n_envs: 8
+eval_every: 1024
+final_check: false
+seeds: [0]
+grid:
+  learning_rate: [3.0e-4, 1.0e-3]
+  n_steps: [64]
+asha: {grace_period: 1, reduction_factor: 2}
+"""
+
+
+@needs_ray
+def test_ray_sweep_of_two_trials(cluster, tmp_path, capsys):
+    from agents.policy import load_controller
+    from agents.train import main as train_main
+
+    sweep = tmp_path / "sweep.yaml"
+    sweep.write_text(SWEEP)
+    assert train_main(["--sweep", str(sweep), "--ray", "--out", str(tmp_path / "out")]) == 0
+    out = tmp_path / "out" / "two"
+    s = json.loads((out / "sweep.json").read_text())
+    assert [r["rank"] for r in s["trials"]] == [1, 2]
+    assert {r["set"] for r in s["trials"]} == {"learning_rate=0.0003_n_steps=64", "learning_rate=0.001_n_steps=64"}
+    figs = [r["best_figure"] for r in s["trials"]]
+    assert figs == sorted(figs)  # ranked, lower first
+    for r in s["trials"]:
+        assert r["status"] == "done" and r["evaluations"] == 2 and r["timesteps"] == 2048
+        run = Path(r["run_dir"])
+        assert run.parent == out / r["set"]  # an ordinary run folder, complete
+        for f in ("model.zip", "env.json", "config.yaml", "train.yaml", "vecnormalize.json", "best/model.zip"):
+            assert (run / f).is_file(), f
+        lines = [json.loads(x) for x in (run / "eval.jsonl").read_text().splitlines()]
+        assert [x["timesteps"] for x in lines] == [1024, 2048]
+        assert min(x["figure"] for x in lines) == pytest.approx(r["best_figure"])
+        load_controller(run / "best")  # evaluate.py --policy takes it
+    assert "| rank | trial |" in (out / "summary.md").read_text()
+    assert "| 1 | `learning_rate=" in capsys.readouterr().out
+
+
+def test_train_sweep_without_ray_is_one_clear_line(monkeypatch, tmp_path, capsys):
+    from agents.train import main as train_main
+
+    monkeypatch.setitem(sys.modules, "ray", None)
+    (tmp_path / "s.yaml").write_text(SWEEP)
+    assert train_main(["--sweep", str(tmp_path / "s.yaml"), "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "pip install -e '.[ray]'" in err[0]
