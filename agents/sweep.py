@@ -21,6 +21,7 @@ The sweep file (YAML)::
     eval_every: 200000         # env-steps between suite evaluations (default: a tenth of the run)
     checkpoint_every: 200000   # default: eval_every
     final_check: true          # the closing check of train.py (default true)
+    eval: {tests: [T06, EN5], reps: 2}   # the evaluation's tests and repetitions (default SuiteEval's)
     hyperparams: null          # base file (default agents/hyperparams.yaml)
     seeds: [0, 1, 2]           # default [0]
     grid:                      # every combination, keys of the hyperparameters (a.b for nested ones) ...
@@ -50,7 +51,7 @@ import yaml
 from .train import ALGOS, HYPERPARAMS, _merge, load_hyperparams
 
 KEYS = {"env", "algo", "timesteps", "n_envs", "eval_every", "checkpoint_every", "final_check", "hyperparams",
-        "seeds", "grid", "sets", "asha", "cpus_per_trial", "name"}
+        "seeds", "grid", "sets", "asha", "cpus_per_trial", "name", "eval"}
 _SAFE = re.compile(r"[^A-Za-z0-9_.=+-]+")
 
 
@@ -117,6 +118,13 @@ def load_sweep(path: str | Path) -> dict:
     seeds = spec.get("seeds", [0])
     if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) for s in seeds):
         raise ValueError("--sweep: 'seeds': expected a non-empty list of integers")
+    ev = spec.get("eval") or {}
+    if not isinstance(ev, dict) or set(ev) - {"tests", "reps"}:
+        raise ValueError("--sweep: 'eval': expected a mapping with 'tests' (a list of test ids) and/or 'reps'")
+    if "tests" in ev:
+        from envs.suite.programme import load_suite
+
+        load_suite("coach").select(list(ev["tests"]))  # an unknown test fails here
     asha = {"grace_period": 1, "reduction_factor": 2}
     asha.update(spec.get("asha") or {})
     trials = []
@@ -129,7 +137,8 @@ def load_sweep(path: str | Path) -> dict:
             trials.append({"name": f"{name}_s{seed}", "set": name, "seed": int(seed), "overrides": over, "hp": hp})
     return {"name": str(spec.get("name") or p.stem), "env": env_id, "algo": algo, "timesteps": total,
             "eval_every": eval_every, "checkpoint_every": int(spec.get("checkpoint_every") or eval_every),
-            "final_check": bool(spec.get("final_check", True)), "seeds": seeds, "asha": asha,
+            "final_check": bool(spec.get("final_check", True)), "eval_tests": ev.get("tests"),
+            "eval_reps": None if ev.get("reps") is None else int(ev["reps"]), "seeds": seeds, "asha": asha,
             "cpus_per_trial": float(spec.get("cpus_per_trial", 1)), "trials": trials}
 
 
@@ -164,7 +173,8 @@ def run_trial(config: dict) -> None:
 
     run_dir = train(s["env"], s["algo"], s["timesteps"], None, t["seed"], out, hp_file, argv=config["argv"],
                     eval_every=s["eval_every"], checkpoint_every=s["checkpoint_every"], progress=False,
-                    final_check=s["final_check"], on_eval=report)
+                    final_check=s["final_check"], on_eval=report, eval_tests=s["eval_tests"],
+                    eval_reps=s["eval_reps"])
     fig = held.get("fig")
     if fig is None:  # no evaluation at the last step: the closing check, else the best one
         done = yaml.safe_load((run_dir / "train.yaml").read_text())
@@ -252,7 +262,9 @@ def summary_table(summary: dict) -> str:
     """The ranking as a Markdown table (lower figure first)."""
     s = summary["sweep"]
     lines = [f"# Sweep `{s['name']}`: {s['env']} {s['algo']}, {s['timesteps']:,} env-steps per trial, "
-             f"evaluation every {s['eval_every']:,}", "",
+             f"evaluation every {s['eval_every']:,}"
+             + (f" on {', '.join(s['eval_tests'])}" if s.get("eval_tests") else "")
+             + (f", {s['eval_reps']} repetitions" if s.get("eval_reps") else ""), "",
              "Figure: mean paired stopping-distance ratio to MSG1 plus the share of runs failing a criterion "
              "(agents.callbacks.SuiteEval; lower is better); best over the run's evaluations.", "",
              "| rank | trial | seed | best figure | ratio | failed | last figure | evaluations | status | run folder |",

@@ -207,7 +207,7 @@ def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None
           argv: Sequence[str] | None = None, torch_threads: int = 1, eval_every: int | None = None,
           checkpoint_every: int | None = None, progress: bool = False, init: str | Path | None = None,
           critic_warmup: int = 0, resume: str | Path | None = None, final_check: bool = True,
-          on_eval=None) -> Path:
+          on_eval=None, eval_tests: Sequence[str] | None = None, eval_reps: int | None = None) -> Path:
     """Train and write the run folder; return its path (see the module docstring).
 
     ``final_check=False`` skips the closing low-adhesion check (for tests that
@@ -216,6 +216,9 @@ def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None
     ``on_eval``: called with the figures of each suite evaluation during
     training, after :class:`agents.callbacks.SuiteEval` wrote them (the sweep's
     report to Ray Tune, :mod:`agents.sweep`); the closing check is not passed.
+    ``eval_tests``/``eval_reps``: the evaluation's tests and repetitions
+    instead of :data:`agents.callbacks.EVAL_TESTS` x ``EVAL_REPS`` (recorded in
+    ``args.yaml`` when given; a sweep's cheaper or wider check).
 
     ``resume``: an interrupted run folder; training goes on from its newest
     checkpoint with its own configuration up to its total of env-steps.
@@ -259,6 +262,10 @@ def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None
                 "out": str(out), "hyperparams": str(hyperparams or HYPERPARAMS), "torch_threads": int(torch_threads),
                 "eval_every": eval_every, "checkpoint_every": checkpoint_every,
                 "init_from": None if init is None else str(init), "critic_warmup": int(critic_warmup)}
+        if eval_tests is not None:
+            args["eval_tests"] = list(eval_tests)
+        if eval_reps is not None:
+            args["eval_reps"] = int(eval_reps)
         run_dir = start_run(out, env_id, algo, seed, hp, venv, args, argv)
     cls = {"ppo": PPO, "sac": SAC}[algo]
     model = cls(policy_class(hp.get("policy", "MlpPolicy")), venv, seed=seed + done, verbose=verbose, device="cpu",
@@ -275,7 +282,8 @@ def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None
     if algo == "sac" and total <= int(hp.get("learning_starts", 100)):
         print(f"warning: --timesteps {total} <= learning_starts {hp.get('learning_starts', 100)}: SAC will not "
               "update its policy in this run (the saved model is the untrained one)", file=sys.stderr)
-    evaluator = SuiteEval(run_dir, eval_every)
+    ev_kw = {k: v for k, v in (("tests", args.get("eval_tests")), ("reps", args.get("eval_reps"))) if v is not None}
+    evaluator = SuiteEval(run_dir, eval_every, **ev_kw)
     cbs = [Checkpoints(run_dir, checkpoint_every), evaluator]
     warm = int(args.get("critic_warmup") or 0)
     if algo == "ppo" and warm > done:
@@ -299,7 +307,7 @@ def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None
         "fps": round((model.num_timesteps - done) / max(wall, 1e-9), 1), "resumed_at": done if resume else None,
         "final_check": final, "best_figure": evaluator.best}, sort_keys=False))
     if final is not None:
-        _report_check(final)
+        _report_check(final, evaluator.tests, evaluator.reps)
     venv.close()
     return run_dir
 
@@ -321,11 +329,12 @@ def _on_eval(evaluator, fn):
     return OnEval()
 
 
-def _report_check(fig: dict) -> None:
+def _report_check(fig: dict, tests=None, reps: int | None = None) -> None:
     """Print what the trained policy does on the low-adhesion check, and warn where it learned nothing useful."""
     from .callbacks import EVAL_REPS, EVAL_TESTS
 
-    print(f"low-adhesion check ({', '.join(EVAL_TESTS)}, {EVAL_REPS} repetitions): stopping distance "
+    tests, reps = tests or EVAL_TESTS, reps or EVAL_REPS
+    print(f"low-adhesion check ({', '.join(tests)}, {reps} repetitions): stopping distance "
           f"{fig['ratio']:.3f} x MSG1's, {fig['failed_share']:.0%} of runs fail a criterion, "
           f"{fig['vent_slots']} vent slots", file=sys.stderr)
     if fig["vent_slots"] == 0:

@@ -6,6 +6,7 @@ reason, only where the optional extra ``ray`` is not installed.
 """
 
 import json
+import re
 import shutil
 import sys
 import textwrap
@@ -28,7 +29,7 @@ SMALL = ["--tests", "EN6,T01", "--reps", "2", "--seed", "3", "--quiet"]
 @pytest.fixture(scope="module")
 def cluster():
     """A local Ray cluster of two CPUs for the module."""
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)  # never a running cluster
     yield ray
     ray.shutdown()
 
@@ -38,16 +39,15 @@ def _before_timing(path: Path) -> str:
 
 
 def _report(path: Path) -> list[str]:
-    """report.md without its command line and timing line (the only lines that differ between runs)."""
-    return [ln for ln in path.read_text().splitlines() if not ln.startswith(("- command:", "- simulated"))]
+    """report.md before its figures, without the command, timing and figure lines (what differs between runs)."""
+    text = path.read_text().split("\n## Figures")[0]
+    return [ln for ln in text.splitlines() if ln and not ln.startswith(("- command:", "- simulated", "!["))]
 
 
 @needs_ray
 def test_ray_evaluation_equals_local(cluster, tmp_path):
-    pol = tmp_path / "pol"
-    shutil.copytree(ROOT / "policies" / "distilled_oracle_gated", pol)
-    args = SMALL + ["--controllers", "msg1,none", "--policy", f"shipped={pol}"]
-    assert evaluate_main(args + ["--out", str(tmp_path / "local")]) == 0
+    args = SMALL + ["--controllers", "msg1,fuzzy"]
+    assert evaluate_main(args + ["--out", str(tmp_path / "local"), "--no-figures"]) == 0
     assert evaluate_main(args + ["--out", str(tmp_path / "ray"), "--ray", "--block-reps", "1"]) == 0
     local, dist = tmp_path / "local", tmp_path / "ray"
     assert _before_timing(dist / "results.json") == _before_timing(local / "results.json")
@@ -55,8 +55,8 @@ def test_ray_evaluation_equals_local(cluster, tmp_path):
     for f in ("summary_distance.png", "EN6.png", "T01.png"):  # the figures from the workers' traces
         assert (dist / "figures" / f).stat().st_size > 10_000
     t = json.loads((dist / "results.json").read_text())["timing"]["ray"]
-    # (msg1, none, shipped, oracle) x 2 tests x 2 blocks of one repetition
-    assert t["tasks"] == 16 and t["cluster_cpus"] == 2 and len(t["task_s"]) == 16
+    # (msg1, fuzzy, none, oracle) x 2 tests x 2 blocks of one repetition
+    assert t["tasks"] == 16 and t["cluster_cpus"] == 2 and len(t["task_s"]) == len(t["task_cpu_s"]) == 16
 
 
 @needs_ray
@@ -126,6 +126,7 @@ timesteps: 2048
 n_envs: 8
 eval_every: 1024
 final_check: false
+eval: {tests: [EN6], reps: 1}
 seeds: [0]
 grid:
   learning_rate: [3.0e-4, 1.0e-3]
@@ -170,3 +171,28 @@ def test_train_sweep_without_ray_is_one_clear_line(monkeypatch, tmp_path, capsys
     assert train_main(["--sweep", str(tmp_path / "s.yaml"), "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "pip install -e '.[ray]'" in err[0]
+
+
+@pytest.mark.parametrize("text, why", [
+    ("seeds: [0]\nlearning_rate: 1.0e-3\n", "unknown keys ['learning_rate']"),
+    ("grid: {n_epochs: [5]}\nsets: [{name: a}]\n", "'grid' or 'sets', not both"),
+    ("eval: {tests: [T99]}\n", "T99"),
+    ("seeds: []\n", "'seeds'"),
+])
+def test_sweep_file_is_checked(tmp_path, text, why):
+    from agents.sweep import load_sweep
+
+    (tmp_path / "s.yaml").write_text(text)
+    with pytest.raises(ValueError, match=re.escape(why)):
+        load_sweep(tmp_path / "s.yaml")
+
+
+def test_sweep_trials_are_sets_times_seeds(tmp_path):
+    from agents.sweep import load_sweep
+
+    (tmp_path / "s.yaml").write_text(SWEEP.replace("seeds: [0]", "seeds: [0, 4]"))
+    s = load_sweep(tmp_path / "s.yaml")
+    assert [t["name"] for t in s["trials"]] == [f"learning_rate={lr}_n_steps=64_s{seed}"
+                                                for lr in ("0.0003", "0.001") for seed in (0, 4)]
+    assert s["trials"][3]["hp"]["learning_rate"] == 1.0e-3 and s["trials"][3]["hp"]["n_timesteps"] == 2048
+    assert s["eval_tests"] == ["EN6"] and s["eval_reps"] == 1 and s["name"] == "two"

@@ -161,12 +161,13 @@ def run_task(suite: Suite, name: str, spec, test: str, ks: Sequence[int], seed: 
     """One task: controller ``name`` on repetitions ``ks`` of ``test`` (what a Ray worker runs); block and timing."""
     import numba
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     numba.set_num_threads(1)  # a task holds one CPU of the cluster
     ctrl = build_controller(name, spec)
     block = simulate_block(suite, {name: ctrl}, [test], ks, seed=seed, effects=effects,
                            keep_reps=[k for k in keep_reps if k in ks], max_time_s=max_time_s)
-    return block, {"task_s": time.perf_counter() - t0, "pid": os.getpid(), "node": _node()}
+    return block, {"task_s": time.perf_counter() - t0, "task_cpu_s": time.process_time() - c0, "pid": os.getpid(),
+                   "node": _node()}
 
 
 def _node() -> str:
@@ -198,7 +199,8 @@ def run_campaign_ray(suite: Suite, controllers: Mapping[str, object], tests: Seq
     ``controllers``: name -> a baseline's name or :class:`PolicyFiles` (the
     references are added as baselines).  The campaign equals the local one
     except for its ``timing``, which holds the driver's wall and CPU time,
-    the tasks' summed simulation time and each task's time (``task_s``).
+    the tasks' summed simulation time and each task's wall and CPU time
+    (``task_s``, ``task_cpu_s``).
     """
     ray = require_ray()
     plan = plan or RayPlan()
@@ -252,6 +254,7 @@ def run_campaign_ray(suite: Suite, controllers: Mapping[str, object], tests: Seq
     n_runs = sum(len(b.rows) for b in blocks)
     cycles = sum(b.timing["cycles"] for b in blocks)
     task_s = [results[j][1]["task_s"] for j in range(len(tasks))]
+    task_cpu_s = [results[j][1]["task_cpu_s"] for j in range(len(tasks))]
     wall = time.perf_counter() - t_start
     camp.timing = {"wall_s": round(wall, 3), "cpu_s": round(time.process_time() - cpu_start, 3),
                    "simulate_s": round(t_sim, 3),
@@ -262,5 +265,23 @@ def run_campaign_ray(suite: Suite, controllers: Mapping[str, object], tests: Seq
                            "cluster_cpus": ray.cluster_resources().get("CPU"),
                            "workers": len({(r[1]["node"], r[1]["pid"]) for r in results.values()}),
                            "task_s_sum": round(sum(task_s), 3), "task_s_max": round(max(task_s), 3),
-                           "task_s": [round(t, 3) for t in task_s]}}
+                           "task_cpu_s_sum": round(sum(task_cpu_s), 3),
+                           "task_s": [round(t, 3) for t in task_s], "task_cpu_s": [round(t, 3) for t in task_cpu_s]}}
     return camp
+
+
+def projected_wall(task_s: Sequence[float], workers: int, overhead_s: float = 0.0) -> float:
+    """[s] wall time of tasks of the given times on ``workers`` (longest first onto the least-loaded worker).
+
+    A projection for a larger cluster from one campaign's ``timing.ray.task_s``
+    (docs/ray.md), plus a fixed ``overhead_s`` (connecting, shipping, merging).
+
+    >>> projected_wall([4.0, 3.0, 2.0, 1.0], 2)
+    5.0
+    """
+    import heapq
+
+    load = [0.0] * max(1, int(workers))
+    for t in sorted(task_s, reverse=True):
+        heapq.heapreplace(load, load[0] + float(t))
+    return max(load) + overhead_s
