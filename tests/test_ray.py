@@ -149,14 +149,18 @@ def test_ray_sweep_of_two_trials(cluster, tmp_path, capsys):
     assert {r["set"] for r in s["trials"]} == {"learning_rate=0.0003_n_steps=64", "learning_rate=0.001_n_steps=64"}
     figs = [r["best_figure"] for r in s["trials"]]
     assert figs == sorted(figs)  # ranked, lower first
+    assert s["trials"][0]["status"] == "done"  # the best one ran to its end; ASHA may stop a worse one at 1,024
     for r in s["trials"]:
-        assert r["status"] == "done" and r["evaluations"] == 2 and r["timesteps"] == 2048
+        done = r["status"] == "done"
+        assert done or (r["status"] == "stopped by ASHA at 1,024" and r["rank"] == 2)
+        assert r["evaluations"] == (2 if done else 1) and r["timesteps"] == (2048 if done else 1024)
         run = Path(r["run_dir"])
-        assert run.parent == out / r["set"]  # an ordinary run folder, complete
-        for f in ("model.zip", "env.json", "config.yaml", "train.yaml", "vecnormalize.json", "best/model.zip"):
+        assert run.parent == out / r["set"]  # an ordinary run folder (complete when done)
+        for f in ("env.json", "config.yaml", "best/model.zip") + (("model.zip", "train.yaml", "vecnormalize.json")
+                                                                 if done else ()):
             assert (run / f).is_file(), f
         lines = [json.loads(x) for x in (run / "eval.jsonl").read_text().splitlines()]
-        assert [x["timesteps"] for x in lines] == [1024, 2048]
+        assert [x["timesteps"] for x in lines][:r["evaluations"]] == [1024, 2048][:r["evaluations"]]
         assert min(x["figure"] for x in lines) == pytest.approx(r["best_figure"])
         load_controller(run / "best")  # evaluate.py --policy takes it
     assert "| rank | trial |" in (out / "summary.md").read_text()
