@@ -209,3 +209,65 @@ def transfer(folder: str | Path, preset: str, torch_threads: int | None = 1):
     out = SB3Policy(pol, rec, norm, name=f"{src.name}@{preset}", v_scale=core.v_scale)
     gate = load_gate(model_path(folder).parent)
     return out if gate is None else GatedPolicy(out, gate, name=out.name)
+
+
+def transfer_table(folder: str | Path, presets=("coach", "coach_2ax", "coach_6ax"), seed: int = 20_241,
+                   n: int = 48, n_hard: int = 16, n_dry: int = 8) -> list[dict]:
+    """How far the policy of ``folder`` holds on other axle counts, next to MSG1 and the oracle.
+
+    Per preset, on the same randomised runs (the baselines' held-out set
+    make, :func:`baselines.tune.tuning_set`, of that vehicle; never the
+    suite's): the mean of ``s / s_MSG1`` over the contaminated stops, the
+    score of :mod:`baselines.score`, axle-seconds of lock above 30 km/h, and
+    the dry runs on which the controller was not silent.
+    """
+    from baselines import score as sc
+    from baselines.base import NoWsp
+    from baselines.registry import make
+    from baselines.tune import tuning_set
+    from envs.plant import Plant
+
+    rows = []
+    for preset in presets:
+        runs, cfgs = tuning_set(seed, n, preset=preset, n_hard=n_hard, n_dry=n_dry)
+        ref = sc.rollout(Plant.build(runs, cfgs), NoWsp())
+        tots = {name: sc.rollout(Plant.build(runs, cfgs), ctrl) for name, ctrl in
+                (("msg1", make("msg1")), ("oracle", make("oracle")), ("policy", transfer(folder, preset)))}
+        low = ~ref.dry_run & ~ref.drag
+        for name, tot in tots.items():
+            ok = low & tot.finished & tots["msg1"].finished
+            rows.append({"preset": preset, "n_axles": int(tot.lock30_s.shape[1]), "controller": name,
+                         "ratio_msg1": float(np.mean(tot.stop_m[ok] / tots["msg1"].stop_m[ok])),
+                         "score": float(sc.score(tot, ref)["score"]),
+                         "lock30_axle_s": float(tot.lock30_s.sum()),
+                         "dry_not_silent": int(((tot.wsp_cycles.sum(axis=1) > 0) & tot.dry_run).sum()),
+                         "dry_runs": int(tot.dry_run.sum()), "runs": len(runs)})
+    return rows
+
+
+def main(argv=None) -> int:
+    """``python -m agents.axle_shared FOLDER [--presets a,b]``: the transfer table of an axle-shared policy."""
+    import argparse
+    import sys
+
+    ap = argparse.ArgumentParser(prog="python -m agents.axle_shared", description=transfer_table.__doc__.split("\n")[0])
+    ap.add_argument("folder", help="an axle-shared run or policy folder")
+    ap.add_argument("--presets", default="coach,coach_2ax,coach_6ax")
+    ap.add_argument("--seed", type=int, default=20_241, help="seed of the randomised set (default: the held-out one)")
+    a = ap.parse_args(argv)
+    try:
+        rows = transfer_table(a.folder, tuple(p for p in a.presets.split(",") if p), a.seed)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print("| vehicle | axles | controller | s / s_MSG1 (contaminated stops) | score | lock > 30 km/h [axle-s] "
+          "| dry runs not silent |")
+    print("|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['preset']} | {r['n_axles']} | {r['controller']} | {r['ratio_msg1']:.3f} | {r['score']:.3f} | "
+              f"{r['lock30_axle_s']:.1f} | {r['dry_not_silent']}/{r['dry_runs']} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

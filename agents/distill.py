@@ -234,12 +234,15 @@ def agreement(student: Student, obs: np.ndarray, levels: np.ndarray) -> float:
 
 
 def distill(cfg: DistillConfig = DistillConfig(), seed: int = 1, out: str | Path = "runs", teacher: str = "oracle",
-            argv: Sequence[str] | None = None, log=print, init: str | Path | None = None) -> Path:
+            argv: Sequence[str] | None = None, log=print, init: str | Path | None = None,
+            teacher_set: dict | None = None) -> Path:
     """Run the recipe of the module docstring; write and return the run folder.
 
     ``init``: a distilled run to go on from: its student (weights and frozen
     normalisation) and its teacher's recorded constants; the rounds are then
-    all DAgger rounds (numbered on from 1), on new runs.
+    all DAgger rounds (numbered on from 1), on new runs.  ``teacher_set``:
+    teacher constants to change (e.g. ``{"v_cap_kmh": 20.0}`` for the oracle),
+    applied after those, and recorded with them.
     """
     import torch
     from stable_baselines3 import PPO
@@ -263,6 +266,13 @@ def distill(cfg: DistillConfig = DistillConfig(), seed: int = 1, out: str | Path
     student, first = None, 0
     if init is not None:
         teach, student, first = _go_on_from(Path(init), teacher, policy, venv)
+    if teacher_set:
+        from dataclasses import replace
+
+        try:
+            teach = type(teach)(replace(teach.params, **teacher_set))
+        except (TypeError, AttributeError) as e:
+            raise ValueError(f"teacher {teacher!r}: constants {sorted(teacher_set)} cannot be set ({e})") from None
     n_axles = venv.action_space.shape[0]
     observer = EcuObserver(n_axles, cfg.history)
     opt = torch.optim.Adam(policy.parameters(), lr=cfg.learning_rate)
@@ -290,7 +300,7 @@ def distill(cfg: DistillConfig = DistillConfig(), seed: int = 1, out: str | Path
     venv.obs_rms.count = float(len(X[0]))
     hp = {"policy": pol_name, "n_envs": 8, "normalize": True, "env_kwargs": env_kwargs, "policy_kwargs": pol_kwargs}
     args = {"recipe": "distill", "teacher": teacher, "seed": seed, "out": str(out),
-            "init": None if init is None else str(init), **asdict(cfg)}
+            "init": None if init is None else str(init), "teacher_set": teacher_set, **asdict(cfg)}
     run_dir = start_run(out, ENV_ID, "ppo", seed, hp, venv, args, argv, tag="distill")
     save_policy(run_dir, model, venv)
     import yaml
@@ -345,6 +355,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--effects", default="", help="model effects randomised in the training runs, comma-separated "
                     "(each on with probability --p-effect); default none: the nominal model")
     ap.add_argument("--p-effect", type=float, default=d.p_effect)
+    ap.add_argument("--teacher-set", default="", metavar="NAME=VALUE,...",
+                    help="teacher constants to change, e.g. v_cap_kmh=20 (the oracle's slide-speed cap)")
     ap.add_argument("--out", default="runs")
     a = ap.parse_args(argv)
     from envs.effects import parse_effects
@@ -357,8 +369,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     cfg = DistillConfig(rounds=a.rounds, runs_per_round=a.runs_per_round, epochs=a.epochs, history=a.history,
                         dry_share=a.dry_share, learning_rate=a.learning_rate, policy=a.policy, effects=effects,
                         p_effect=a.p_effect)
+    try:
+        tset = {k.strip(): float(v) for k, v in (x.split("=", 1) for x in a.teacher_set.split(",") if x.strip())}
+    except ValueError:
+        print(f"error: --teacher-set {a.teacher_set!r}: expected NAME=NUMBER,...", file=sys.stderr)
+        return 2
     cmd = [sys.argv[0], *(argv if argv is not None else sys.argv[1:])]
-    print(distill(cfg, a.seed, a.out, a.teacher, argv=cmd, init=a.init_from))
+    try:
+        print(distill(cfg, a.seed, a.out, a.teacher, argv=cmd, init=a.init_from, teacher_set=tset or None))
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     return 0
 
 

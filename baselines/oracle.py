@@ -151,6 +151,7 @@ class OracleParams:
     kd: float = 6.0  # [levels] per unit change of the relative error per cycle
     c_E: float = 0.0  # [-] cleaning floor: the slide whose own dissipation conditions the wheel
     #                   to c_E * E_min (0: off, the plain k * s_B target of controllers.md §4)
+    v_cap_kmh: float = 0.0  # [km/h] cap on the slide speed v * target (tread protection; 0: off, not tuned)
 
     def to_dict(self) -> dict:
         """Plain dict (JSON)."""
@@ -177,6 +178,7 @@ class Oracle(Controller):
         super().reset(n, n_axles, seed)
         p = self.params
         self._k = [column(v, n) for v in (p.k, p.kp, p.kd, p.c_E)]
+        self._v_cap = column(p.v_cap_kmh, n)
         self.err = np.zeros((n, n_axles))
         self.s_B = np.zeros((n, n_axles))
         self.fresh = np.ones(n, dtype=bool)
@@ -197,6 +199,8 @@ class Oracle(Controller):
         rc = self.recovery
         s_clean = c_E * rc.E_min / (rc.t_rest * np.maximum(psi_B, 1e-6) * obs.load)  # e = psi Q s, E_own = e t_rest
         self.target = np.minimum(np.maximum(k * self.s_B, s_clean), S_TARGET_MAX)
+        cap = self._v_cap / 3.6 / np.maximum(obs.v, 1.0)[:, None]  # the relative slide of v_cap at this speed
+        self.target = np.where(self._v_cap > 0.0, np.minimum(self.target, cap), self.target)
         err = (obs.slide - self.target) / self.target
         d = np.where(self.fresh[:, None], 0.0, err - self.err)
         self.err = err

@@ -75,3 +75,11 @@ def test_going_on_from_a_folder_that_is_not_a_distilled_run_is_refused(tmp_path)
     from agents.distill import _go_on_from
     with pytest.raises(ValueError, match="not a distilled run folder"):
         _go_on_from(tmp_path, "oracle", None, None)
+
+
+def test_bad_teacher_set_is_one_line_and_status_2(capsys):
+    """``--teacher-set`` that is not NAME=NUMBER is refused before anything runs."""
+    from agents.distill import main
+    assert main(["--teacher-set", "v_cap_kmh=fast", "--out", "/nonexistent"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--teacher-set" in err[0]

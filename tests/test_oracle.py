@@ -129,3 +129,28 @@ def test_tuned_oracle_stops_shortest_among_protected_stops(j, cond):
     if cond == "low":
         assert protected == ["msg1", "fuzzy"], info  # on low both baselines protect the wheels
         assert stop < s["none"][0][j]  # locked wheels are longer on low
+
+
+def test_slide_speed_cap_bounds_the_target_and_is_off_at_zero():
+    """With ``v_cap_kmh`` the target's slide speed ``v * target`` never exceeds the cap; 0 leaves the target."""
+    from dataclasses import replace
+
+    runs = [RunSpec(v0_kmh=160, condition="low"), RunSpec(v0_kmh=160, condition="very_low")]
+    base = make("oracle").params
+    seen = {}
+    for cap in (0.0, 12.0):
+        plant = Plant.build(runs)
+        plant.reset()
+        ctrl = Oracle(replace(base, v_cap_kmh=cap))
+        ctrl.reset(2, 4)
+        targets = []
+        for _ in range(300):
+            if plant.done.all():
+                break
+            obs = EcuObs.from_plant(plant, privileged=True)
+            lv = ctrl.act(obs)
+            targets.append(ctrl.target * np.maximum(obs.v, 1.0)[:, None] * 3.6)  # [km/h]
+            plant.step(lv)
+        seen[cap] = np.array(targets)
+    assert seen[12.0].max() <= 12.0 + 1e-9
+    assert seen[0.0].max() > 12.0  # uncapped, the target's slide speed goes above the cap at 160 km/h
