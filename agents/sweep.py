@@ -289,7 +289,11 @@ def main_sweep(path: str, out: str, address: str | None, argv: list[str]) -> int
     except ValueError as e:
         print(f"train.py: error: {e}", file=sys.stderr)
         return 2
-    started = connect(address or None)
+    try:
+        started = connect(address or None)
+    except ValueError as e:
+        print(f"train.py: error: {e}", file=sys.stderr)
+        return 2
     try:
         summary = run_sweep(sweep, out_dir, argv=argv)
     finally:

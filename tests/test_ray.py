@@ -200,3 +200,17 @@ def test_sweep_trials_are_sets_times_seeds(tmp_path):
                                                 for lr in ("0.0003", "0.001") for seed in (0, 4)]
     assert s["trials"][3]["hp"]["learning_rate"] == 1.0e-3 and s["trials"][3]["hp"]["n_timesteps"] == 2048
     assert s["eval_tests"] == ["EN6"] and s["eval_reps"] == 1 and s["name"] == "two"
+
+
+def test_unreachable_cluster_is_one_clear_line():
+    import socket
+
+    from envs.suite.distributed import _check_reachable
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    for addr in (f"127.0.0.1:{port}", f"ray://127.0.0.1:{port}"):
+        with pytest.raises(ValueError, match=f"--ray {re.escape(addr)}: no Ray cluster to connect to"):
+            _check_reachable(addr)
+    _check_reachable("auto")  # left to Ray

@@ -163,6 +163,10 @@ def _print_table(results: dict) -> None:
         for n in names))
 
 
+class _NoCluster(Exception):
+    """The Ray cluster of ``--ray ADDRESS`` cannot be reached."""
+
+
 def _run_on_ray(a, prep: dict, keep: tuple):
     """The campaign as Ray tasks (:mod:`envs.suite.distributed`): baselines by name, policies as their files' bytes."""
     from .distributed import RayPlan, connect, policy_files, run_campaign_ray
@@ -172,7 +176,10 @@ def _run_on_ray(a, prep: dict, keep: tuple):
         path = prep["policy_paths"].get(n)
         specs[n] = n if path is None else policy_files(path, trust_pickle=a.trust_pickle)
     t0 = time.perf_counter()
-    started = connect(a.ray or None)
+    try:
+        started = connect(a.ray or None)
+    except ValueError as e:
+        raise _NoCluster(str(e)) from None
     connect_s = time.perf_counter() - t0
     try:
         camp = run_campaign_ray(prep["suite"], specs, tests=prep["tests"], reps=a.reps, seed=a.seed,
@@ -206,7 +213,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     t0 = time.perf_counter()
     keep = () if a.no_figures else (0,)
     if a.ray is not None:
-        camp = _run_on_ray(a, prep, keep)
+        try:
+            camp = _run_on_ray(a, prep, keep)
+        except _NoCluster as e:
+            print(f"evaluate.py: error: {e}", file=sys.stderr)
+            return 2
     else:
         numba.set_num_threads(prep["threads"])
         compile_notice.prepare_suite()  # a cold cache compiles here, announced, before the progress bar

@@ -60,7 +60,8 @@ def connect(address: str | None = None, **init_kw) -> bool:
     """Connect to the Ray cluster at ``address`` (``None``: ``RAY_ADDRESS``, a running local one, else a new one).
 
     Returns True when this call started the connection (the caller then shuts
-    it down), False when Ray was already initialised in this process.
+    it down), False when Ray was already initialised in this process.  A
+    cluster that cannot be reached raises ``ValueError`` with one line.
     """
     ray = require_ray()
     if ray.is_initialized():
@@ -69,8 +70,29 @@ def connect(address: str | None = None, **init_kw) -> bool:
     kw.update(init_kw)
     if address:
         kw.pop("include_dashboard")  # a setting of a new cluster only
-    ray.init(address=address or None, **kw)
+        _check_reachable(address)
+    try:
+        ray.init(address=address or None, **kw)
+    except (ConnectionError, RuntimeError, ValueError) as e:
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise ValueError(f"--ray {address or ''}: no Ray cluster to connect to ({type(e).__name__}: {msg})".replace(
+            "--ray :", "--ray:")) from None
     return True
+
+
+def _check_reachable(address: str, timeout_s: float = 10.0) -> None:
+    """``ValueError`` when ``HOST:PORT`` (or ``ray://HOST:PORT``) does not accept a connection (Ray would retry on)."""
+    import socket
+
+    hostport = address.split("://", 1)[-1]
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not port.isdigit():
+        return  # "auto", "local" or a form Ray reads itself
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+    except OSError as e:
+        raise ValueError(f"--ray {address}: no Ray cluster to connect to ({e.strerror or type(e).__name__} at "
+                         f"{host}:{port}; start one with ray start --head, see docs/ray.md)") from None
 
 
 # --- controllers as data ---------------------------------------------------------------------
