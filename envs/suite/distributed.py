@@ -159,7 +159,7 @@ def build_controller(name: str, spec):
     if isinstance(spec, PolicyFiles):
         from .policy import load_policy
 
-        got, ctrl = load_policy(f"{name}={_materialise(spec)}", trust_pickle=spec.trust_pickle)
+        _, ctrl = load_policy(f"{name}={_materialise(spec)}", trust_pickle=spec.trust_pickle)
         return ctrl
     from baselines.registry import CONTROLLERS
 
