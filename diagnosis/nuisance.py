@@ -127,6 +127,7 @@ def job(d: RunData, model: Model, phi, mu_max: float | None = None, dt: float | 
 
 
 def losses(datas: Sequence[RunData], models: Sequence[Model], phis: Sequence, mu_max=None, horizon: int = 10):
+    """The shooting loss of each run ``datas[k]`` under ``models[k]`` with nuisance ``phis[k]`` (one batch)."""
     jobs = [job(d, m, p, mu_max) for d, m, p in zip(datas, models, phis)]
     preds = shoot(jobs, horizon=horizon)
     return np.array([shoot_loss(d, pr) for d, pr in zip(datas, preds)])

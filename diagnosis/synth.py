@@ -172,10 +172,12 @@ def suite_scenarios() -> dict:
     return {k: v for k, v in SCENARIOS.items() if v.label not in NOMINAL}
 
 
-def generate_suite(folder: str | Path, truth: Truth | str, seed: int = 0, reps: int = 1, **kw) -> list[Path]:
+def generate_suite(folder: str | Path, truth: Truth | str, seed: int = 0, reps: int = 1,
+                   suite_tests=tuple(SUITE_TESTS), **kw) -> list[Path]:
     """A campaign like the independent ones (docs/diagnosis.md, "The suite benchmark").
 
-    The suite's tests T01, T06, T07, P06, EN5, EN13 (:data:`SUITE_TESTS`), ``reps`` runs of each;
+    The suite's tests T01, T06, T07, P06, EN5, EN13 (:data:`SUITE_TESTS`, or ``suite_tests``), ``reps``
+    runs of each;
     the truth is the nominal model plus the scenario's effect, integrated with :data:`SUITE_DT`;
     the WSP (``msg1``, its tuned constants) is not named in the sidecars; the wet runs' rails are
     unknown (condition and clean rail varied, :func:`suite_specs`) with the suite's repetition
@@ -183,7 +185,7 @@ def generate_suite(folder: str | Path, truth: Truth | str, seed: int = 0, reps: 
     """
     from envs.effects import NOMINAL
 
-    specs, tests, trf = suite_specs(seed, reps)
+    specs, tests, trf = suite_specs(seed, reps, suite_tests)
     return generate(folder, truth, seed=seed, base_effects=NOMINAL, specs=specs, tests=tests, t_rest_factors=trf,
                     name_controller=False, dt=SUITE_DT, **kw)
 

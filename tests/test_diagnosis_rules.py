@@ -112,3 +112,23 @@ def test_unnamed_controller_is_diagnosed_on_the_recorded_cmd_with_its_predictabi
     wet = max(float(np.max(dd.pred_sd["w"])) for dd in d.datas if dd.run.meta.condition is None)
     dry = max(float(np.max(dd.pred_sd["w"])) for dd in d.datas if dd.run.meta.condition == "dry")
     assert wet > 1.0 and dry < 0.2, (wet, dry)
+
+
+def test_suite_campaigns_look_like_the_independent_ones(tmp_path):
+    """The suite benchmark's campaigns: the suite's tests, the WSP unnamed, only dry rails stated."""
+    import json
+
+    import pytest
+
+    from diagnosis.cli import benchmark
+    from diagnosis.synth import SUITE_TESTS, generate_suite, suite_scenarios
+    from envs.effects import NOMINAL
+
+    assert "null" in suite_scenarios() and not set(suite_scenarios()) & NOMINAL
+    paths = generate_suite(tmp_path, "null", seed=2, reps=1, suite_tests=("T01", "EN5"))
+    sides = [json.loads(p.with_suffix(".json").read_text()) for p in paths]
+    assert [s["test"] for s in sides] == ["T01", "EN5"] and [s["condition"] for s in sides] == ["dry", None]
+    assert all("controller" not in s and "contamination" not in s for s in sides)
+    assert sides[1]["v0_kmh"] == SUITE_TESTS["EN5"][0]
+    with pytest.raises(ValueError, match="not a suite scenario"):
+        benchmark(tmp_path / "b", scenarios=["lever_hysteresis"], kind="suite")
