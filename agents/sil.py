@@ -8,7 +8,9 @@ one state per vehicle: the C code's ``wsp_policy_state``, or one FMU instance.
 Loading either runs its native code, by intent: these are artefacts you built.
 An export of a policy with an activation gate (``gate.json``) carries the
 gate in that state: the harness is the same, and it is compared with the
-Python policy inside its gate (:func:`agents.policy.load_controller`).
+Python policy inside its gate (:func:`agents.policy.load_controller`).  The
+harness does not depend on the network (an MLP or the axle-shared one): it
+sees the same interface.
 
 :func:`closed_loop` runs policies through the suite's own closed loop
 (:func:`envs.suite.runner.run_campaign`) and :func:`identical` compares their

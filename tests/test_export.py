@@ -1,8 +1,13 @@
 """agents.export and agents.sil: what runs outside Python is what was evaluated inside.
 
 A tiny PPO (history 2) and a tiny SAC (history 3), both normalised, are
-trained with train.py's own ``train`` (seconds), exported to ONNX, C and an
-FMU, and checked against the torch policy loaded by ``agents.policy``:
+trained with train.py's own ``train`` (seconds), and a tiny axle-shared policy
+(:class:`agents.axle_shared.AxleSharedPolicy`, history 2, tied normalisation)
+distilled from the oracle by ``agents.distill`` (behaviour cloning on four
+runs) and put inside an activation gate (``gate.json``), the form the shipped
+policy takes.  Each is exported to ONNX, C and an FMU, and checked against the
+torch policy loaded by ``agents.policy`` (``load_controller``: inside its gate
+where the folder has one):
 
 - parity on at least 10^4 observations from suite runs (the policy's own
   rows, a no-WSP and an MSG1 row group, turned into the policy's observation
@@ -12,7 +17,10 @@ FMU, and checked against the torch policy loaded by ``agents.policy``:
 - the closed loop: torch, ONNX, C (ctypes) and FMU (FMPy) in one suite
   campaign on two tests x three repetitions: the same level in every cycle
   and the same stopping distance, bit for bit;
-- artefacts that are corrupt or do not fit are refused with the file named.
+- artefacts that are corrupt or do not fit are refused with the file named;
+- the axle-shared exports hold its structure: one shared MLP (its weights
+  once), the split per axle and the pooling over the axles in the graph and
+  in a C loop over the axles, equivariant to the axles' order.
 
 The campaign's reference slots (``none``, ``msg1``, ``oracle``) hold cheap
 controllers of this file (the oracle's per-cycle search would double the
@@ -43,7 +51,7 @@ from agents.export.fmu import build_fmu  # noqa: E402
 from agents.export.layout import raw_entries, raw_of  # noqa: E402
 from agents.export.onnx_policy import REQUIRED_META, export_onnx, load_onnx_policy, read_onnx  # noqa: E402
 from agents.export.source import compare, load_source  # noqa: E402
-from agents.policy import EnvObsController, load_policy  # noqa: E402
+from agents.policy import EnvObsController, load_controller, load_policy  # noqa: E402
 from agents.sil import CPolicy, FmuPolicy, closed_loop, identical  # noqa: E402
 from agents.train import train  # noqa: E402
 from baselines.base import Controller, NoWsp  # noqa: E402
@@ -59,21 +67,37 @@ HP = {
     "sac": {"policy": "MlpPolicy", "policy_kwargs": {"net_arch": [32, 32]}, "n_envs": 4, "n_timesteps": 512,
             "learning_starts": 128, "batch_size": 64, "normalize": True, "env_kwargs": {"history": 3}},
 }
+# the axle-shared policy: distilled in seconds (behaviour cloning on 4 teacher runs, one epoch), then gated
+AXLE_DISTILL = {"rounds": 0, "runs_per_round": 4, "epochs": 1, "holdout_runs": 2, "policy": "axle_shared",
+                "net_arch": (32, 32), "history": 2}
+AXLE_GATE = {"params": {"c_on": 3.15138, "q_on": 0.0105564, "a_on": -2.74333, "t_release": 2.77355}}
+KINDS = ("ppo", "sac", "axle_shared")  # "axle_shared": the gated axle-shared policy
 TESTS = ("T06", "T07")  # closed loop: two tests, three repetitions each
 REPS = 3
 N_PARITY = 10_000
 
 
+def _run_folder(kind: str, d: Path) -> Path:
+    """A freshly trained run folder of ``kind``."""
+    if kind == "axle_shared":
+        from agents.distill import DistillConfig, distill
+
+        run = distill(DistillConfig(**AXLE_DISTILL), seed=3, out=d / "runs", log=lambda *a, **k: None)
+        (run / "gate.json").write_text(json.dumps(AXLE_GATE))
+        return run
+    (d / "hp.yaml").write_text(yaml.safe_dump({"default": {kind: HP[kind]}}))
+    # no evaluations or checkpoints during these few steps (and no final check)
+    return train("wsp/Coach-v0", kind, seed=3, out=d / "runs", hyperparams=d / "hp.yaml", eval_every=10**9,
+                 checkpoint_every=10**9, final_check=False)
+
+
 @pytest.fixture(scope="session")
 def exported(tmp_path_factory):
-    """Per algorithm: the run folder, its Source, and the ONNX, C (folder and library) and FMU exports."""
+    """Per kind: the run folder, its Source, and the ONNX, C (folder and library) and FMU exports."""
     out = {}
-    for algo, hp in HP.items():
+    for algo in KINDS:
         d = tmp_path_factory.mktemp(f"export_{algo}")
-        (d / "hp.yaml").write_text(yaml.safe_dump({"default": {algo: hp}}))
-        # no evaluations or checkpoints during these few steps (and no final check)
-        run = train("wsp/Coach-v0", algo, seed=3, out=d / "runs", hyperparams=d / "hp.yaml", eval_every=10**9,
-                    checkpoint_every=10**9, final_check=False)
+        run = _run_folder(algo, d)
         src = load_source(run)
         c_dir = d / "c"
         _, c_file = write_c(src, c_dir)
@@ -104,14 +128,20 @@ class Recording(Controller):
 
 @pytest.fixture(scope="session")
 def loops(exported):
-    """Per algorithm: the closed-loop campaign of torch, ONNX, C and FMU, and the recorded ECU observations."""
+    """Per kind: the closed-loop campaign of torch, ONNX, C and FMU, and the recorded ECU observations.
+
+    ``torch`` is what ``evaluate.py --policy`` runs (inside its gate where there is one); a gated policy's
+    campaign also runs the bare network, to show that the gate changes the runs.
+    """
     out = {}
     for algo, e in exported.items():
-        torch_ctrl = Recording(load_policy(e["run"]), "torch")
+        torch_ctrl = Recording(load_controller(e["run"]), "torch")
         ctrls = {"torch": torch_ctrl, "onnx": load_onnx_policy(e["onnx"]), "c": CPolicy(e["lib"]),
                  "fmu": FmuPolicy(e["fmu"]),
                  "none": Recording(NoWsp(), "none"), "msg1": Recording(Msg1(Msg1Params()), "msg1"),
                  "oracle": NoWsp()}
+        if e["src"].gated:
+            ctrls["network"] = load_policy(e["run"])
         camp = closed_loop(ctrls, TESTS, REPS, seed=0)
         ctrls["fmu"].close()
         out[algo] = {"camp": camp, "recorded": [torch_ctrl.seen, ctrls["none"].seen, ctrls["msg1"].seen]}
@@ -133,8 +163,9 @@ def suite_observations(src, recorded):
     return np.concatenate(obs), np.concatenate(raw), np.concatenate(blocks)
 
 
-@pytest.mark.parametrize("algo", ["ppo", "sac"])
+@pytest.mark.parametrize("algo", KINDS)
 def test_onnx_and_c_give_the_torch_levels_on_suite_observations(exported, loops, algo):
+    """The network's levels and outputs (a gated policy's gate is compared along whole runs, below)."""
     e = exported[algo]
     src = e["src"]
     obs, raw, blocks = suite_observations(src, loops[algo]["recorded"])
@@ -145,7 +176,10 @@ def test_onnx_and_c_give_the_torch_levels_on_suite_observations(exported, loops,
     blob, _, _ = read_onnx(e["onnx"])
     from agents.export.onnx_policy import session
 
-    lv, y = session(blob).run(None, {"obs": obs})
+    if src.gated:  # the network's levels before the gate: output net_levels
+        _, y, lv, _ = load_onnx_policy(e["onnx"]).run(obs, raw)
+    else:
+        lv, y = session(blob).run(None, {"obs": obs})
     c_lv, c_y = c_forward(e["lib"], src, obs)
     for what, (levels, out) in {"onnx": (lv, y), "c": (c_lv, c_y)}.items():
         res = compare(levels, ref_levels, out, ref_out, src.head)
@@ -162,11 +196,13 @@ def test_onnx_and_c_give_the_torch_levels_on_suite_observations(exported, loops,
     assert np.array_equal(got.view(np.uint32), blocks.view(np.uint32))
 
 
-@pytest.mark.parametrize("algo", ["ppo", "sac"])
+@pytest.mark.parametrize("algo", KINDS)
 def test_torch_onnx_c_and_fmu_run_the_suite_identically(loops, algo):
     camp = loops[algo]["camp"]
     for other in ("onnx", "c", "fmu"):
         assert identical(camp, "torch", other) == [], other
+    if "network" in camp.controllers:  # a gated policy: the gate changes the runs, so the exports hold it
+        assert identical(camp, "torch", "network") != []
     ends, levels = set(), set()
     for i in TESTS:
         for k in range(REPS):
@@ -225,27 +261,124 @@ def test_evaluate_runs_an_onnx_policy_as_the_native_one(exported, tmp_path):
     assert a[0]["stopping_distance_m"] != a[1]["stopping_distance_m"]  # two different repetitions
 
 
-def test_c_source_compiles_strictly_with_no_heap_and_no_library_but_tanhf(exported, tmp_path):
-    for algo in ("ppo", "sac"):
-        e = exported[algo]
-        text = e["c_file"].read_text()
-        assert "static const float wsp_w0[" in text and "malloc" not in text and "static const double wsp_mean[" in text
-        obj = tmp_path / f"{algo}.o"
-        p = subprocess.run(["gcc", *CFLAGS, "-pedantic", "-c", str(e["c_file"]), "-o", str(obj)],
-                           capture_output=True, text=True)
-        assert p.returncode == 0, p.stderr
-        undef = subprocess.run(["nm", "-u", str(obj)], capture_output=True, text=True).stdout.split()
-        # tanhf from libm; gcc may turn the history's copy loops into memmove/memcpy, which every C toolchain
-        # provides (freestanding included)
-        assert set(undef) - {"U"} <= {"tanhf", "memmove", "memcpy", "memset"}, undef
-        fp = footprint(e["src"], e["c_file"])
-        assert fp["macs_per_cycle"] == sum(a * b for a, b in zip([e["src"].obs_size, 32, 32],
-                                                                 [32, 32, e["src"].out_size]))
-        assert fp["weight_bytes"] == 4 * (fp["macs_per_cycle"] + 32 + 32 + e["src"].out_size)
-        assert 0 < fp["stack_bytes_step"] < 4096
-        us = bench_step(e["c_dir"], reps=2000)
-        print(f"{algo}: {fp}, {us:.2f} us per step")
-        assert 0 < us < 10_000  # [us] on this machine; the cycle is 100 ms
+@pytest.mark.parametrize("algo", KINDS)
+def test_c_source_compiles_strictly_with_no_heap_and_no_library_but_tanhf(exported, tmp_path, algo):
+    e = exported[algo]
+    src = e["src"]
+    text = e["c_file"].read_text()
+    assert "static const float wsp_w0[" in text and "malloc" not in text and "static const double wsp_mean[" in text
+    obj = tmp_path / f"{algo}.o"
+    p = subprocess.run(["gcc", *CFLAGS, "-pedantic", "-c", str(e["c_file"]), "-o", str(obj)],
+                       capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    undef = subprocess.run(["nm", "-u", str(obj)], capture_output=True, text=True).stdout.split()
+    # tanhf from libm; gcc may turn the history's copy loops into memmove/memcpy, which every C toolchain
+    # provides (freestanding included)
+    assert set(undef) - {"U"} <= {"tanhf", "memmove", "memcpy", "memset"}, undef
+    fp = footprint(src, e["c_file"])
+    if algo == "axle_shared":  # one MLP of 27 H inputs and 7 outputs, its weights once, run once per axle
+        sizes = [27 * src.history, 32, 32, 7]
+        assert "static void wsp_axle_net(" in text and "static void wsp_pool(" in text
+        assert f"static const float wsp_w0[{sizes[0] * 32}]" in text and "wsp_w3" not in text
+    else:
+        sizes = [src.obs_size, 32, 32, src.out_size]
+    one = sum(a * b for a, b in zip(sizes[:-1], sizes[1:]))
+    assert fp["macs_per_cycle"] == one * (src.n_axles if algo == "axle_shared" else 1)
+    assert fp["weight_bytes"] == 4 * (one + sum(sizes[1:]))
+    assert fp["network"] == src.network and (fp["pool_ops_per_cycle"] > 0) == (algo == "axle_shared")
+    assert 0 < fp["stack_bytes_step"] < 4096
+    us = bench_step(e["c_dir"], reps=2000)
+    print(f"{algo}: {fp}, {us:.2f} us per step")
+    assert 0 < us < 10_000  # [us] on this machine; the cycle is 100 ms
+
+
+def _permute_axles(obs: np.ndarray, perm, n: int, history: int) -> np.ndarray:
+    """Observations with the axles reordered (axle ``i`` of the result is axle ``perm[i]``), by the env's names."""
+    import re
+
+    nm = names(n, history)
+    pos = {x: k for k, x in enumerate(nm)}
+    idx = []
+    for x in nm:
+        m = re.fullmatch(r"(\w+)\[(\d+)\](.*)", x)
+        idx.append(pos[f"{m[1]}[{perm[int(m[2])]}]{m[3]}"] if m else pos[x])
+    return np.ascontiguousarray(obs[:, idx])
+
+
+def test_axle_shared_exports_hold_one_shared_mlp_the_split_and_the_pooling(exported, loops):
+    from onnx import TensorProto, numpy_helper
+
+    from agents.export.onnx_policy import GATE_STATE
+
+    e = exported["axle_shared"]
+    src = e["src"]
+    assert src.network == "axle_shared" and src.gated
+    _, meta, model = read_onnx(e["onnx"])
+    # the conventions of the MLP export: the same inputs, outputs and metadata
+    assert set(REQUIRED_META) <= set(meta) and meta["wsp.algo"] == "ppo" and meta["wsp.obs_size"] == "54"
+    assert [i.name for i in model.graph.input] == ["obs", "raw", *GATE_STATE]
+    assert [o.name for o in model.graph.output] == ["levels", "net_levels", "logits",
+                                                    *(f"{s}_out" for s in GATE_STATE)]
+    # the network in the graph: the split per axle, the pooling over the axle dimension, the MLP once
+    ops = [nd.op_type for nd in model.graph.node]
+    assert {"Gather", "ReduceMean", "ReduceMax", "ReduceMin", "Tanh", "ArgMax"} <= set(ops)
+    assert ops.count("MatMul") == len(src.layers) == 3 and ops.count("Tanh") == 2
+    f32 = [numpy_helper.to_array(t) for t in model.graph.initializer if t.data_type == TensorProto.FLOAT]
+    assert sum(a.size for a in f32) == sum(x.weight.size + x.bias.size for x in src.layers)  # once, not per axle
+    net = json.loads(meta["wsp.network"])
+    assert net["kind"] == "axle_shared" and [x["in"] for x in net["layers"]] == [54, 32, 32]
+    assert len(net["axle_input"]) == 54 and net["axle_input"][:2] == ["v_meas[i]", "acc[i]"]
+    assert net["axle_input"][12] == "mean_axles(v_meas)" and net["axle_input"][-1] == "t@-1"
+    # equivariance: permuting the axles permutes the logits (torch, ONNX and C alike), on suite observations
+    obs, raw, _ = suite_observations(src, loops["axle_shared"]["recorded"])
+    obs, raw = obs[:2000], raw[:2000]
+    perm = [2, 0, 3, 1]
+    po = _permute_axles(obs, perm, 4, src.history)
+    assert not np.array_equal(po, obs)
+    pol = load_onnx_policy(e["onnx"])
+    nets = {"torch": src.torch_net_out, "onnx": lambda o: pol.run(o, raw)[1],
+            "c": lambda o: c_forward(e["lib"], src, o)[1]}
+    for what, f in nets.items():
+        y, yp = f(obs).reshape(-1, 4, 7), f(po).reshape(-1, 4, 7)
+        assert np.max(np.abs(yp - y[:, perm])) <= 1e-5, what  # the mean's sum runs in another order: rounding
+
+
+def test_an_axle_shared_network_the_export_does_not_read_is_refused(exported, monkeypatch):
+    """A changed AxleSharedPolicy (here: the maximum pooled where the minimum was) is refused, not exported wrong."""
+    import torch
+
+    from agents.axle_shared import AxleSharedExtractor, split
+
+    def max_twice(self, x):
+        per, veh = split(x, self.n, self.H)
+        pooled = torch.cat([per.mean(1), per.max(1).values, per.max(1).values], dim=-1)
+        inp = torch.cat([per, pooled[:, None, :].expand(-1, self.n, -1), veh[:, None, :].expand(-1, self.n, -1)], -1)
+        return self.policy_net(inp).reshape(x.shape[0], 7 * self.n)
+
+    run = exported["axle_shared"]["run"]
+    monkeypatch.setattr(AxleSharedExtractor, "forward_actor", max_twice)
+    with pytest.raises(ValueError) as err:
+        load_source(run)
+    assert str(err.value).startswith(str(run / "model.zip")) and "not the network the export reads" in str(err.value)
+
+
+def test_export_writes_and_checks_the_gated_axle_shared_policy_in_each_format(exported, tmp_path):
+    """What ``python -m agents.export`` runs: every format written, checked against torch and along the gate."""
+    from fmpy import read_model_description
+
+    from agents.export.cli import export
+
+    e = exported["axle_shared"]
+    for fmt, out in (("onnx", tmp_path / "p.onnx"), ("c", tmp_path / "c"), ("fmu", tmp_path / "p.fmu")):
+        lines = export(e["src"], fmt, out, bench=False)  # raises when a level or an output differs
+        assert lines[0].startswith("network: axle-shared, one MLP 54 -> 32 -> 32 -> 7 (tanh) applied to each of the 4")
+        assert any("gate vs the Python gated policy" in x for x in lines)
+        if fmt == "c":
+            assert any("(4 passes of the shared MLP)" in x for x in lines)
+    # deterministic: the same policy gives the same artefact
+    assert (tmp_path / "p.onnx").read_bytes() == e["onnx"].read_bytes()
+    assert (tmp_path / "c" / "wsp_policy.c").read_text() == e["c_file"].read_text()
+    assert "axle-shared network" in read_model_description(str(tmp_path / "p.fmu")).description
 
 
 def test_c_step_keeps_the_history_and_refuses_non_finite_input(exported):

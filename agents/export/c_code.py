@@ -30,6 +30,12 @@ tanh), and:
 ``int wsp_policy_gate_params(double *params)``
     1 and the activation gate's four constants, or 0 for a policy without one.
 
+An axle-shared network (:mod:`agents.axle_shared`; the reading of
+:mod:`agents.export.source`) has its one MLP's weights once, ``static void
+wsp_pool`` (mean, maximum and minimum of each feature over the axles) and
+``static void wsp_axle_net`` (one axle's input, then the MLP), which
+``wsp_policy_forward`` loops over the axles; everything else is as for an MLP.
+
 A policy with an activation gate (``gate.json``, :mod:`agents.export.gate`)
 has it after the network in every step: ``static void wsp_gate`` with the
 Python gate's double operations in its order, and its state (per axle
@@ -70,10 +76,11 @@ from .source import Source
 CFLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-O2"]
 BASENAME = "wsp_policy"
 # the chain of calls of one wsp_policy_step (for the stack figure)
-STEP_CHAIN = ("wsp_policy_step", "wsp_policy_step_r", "wsp_net_step", "wsp_gate", "wsp_policy_forward", "wsp_dense",
-              "wsp_activate", "wsp_head")
+STEP_CHAIN = ("wsp_policy_step", "wsp_policy_step_r", "wsp_net_step", "wsp_gate", "wsp_policy_forward", "wsp_pool",
+              "wsp_axle_net", "wsp_dense", "wsp_activate", "wsp_head")
 STEP_CHAIN_RAW = ("wsp_policy_step_raw", "wsp_policy_step_raw_r", "wsp_policy_step_r", "wsp_net_step", "wsp_gate",
-                  "wsp_policy_forward", "wsp_dense", "wsp_activate", "wsp_head")  # step_r: ungated only
+                  "wsp_policy_forward", "wsp_pool", "wsp_axle_net", "wsp_dense", "wsp_activate",
+                  "wsp_head")  # step_r: ungated only; wsp_pool and wsp_axle_net: the axle-shared network
 
 
 def _f32(x: float) -> str:
@@ -103,6 +110,12 @@ def _header(src: Source) -> str:
     raws = [f" *   [{k:3d}] {e['name']:<14} {e['definition']:<50} [{e['unit']}]"
             for k, e in enumerate(raw_entries(n))]
     out_what = "7 logits per axle" if src.head == "argmax" else "the squashed action u in [-1, 1] per axle"
+    net_doc = ""
+    if src.shared:
+        widths = ", ".join(str(layer.n_out) for layer in src.layers[:-1])
+        net_doc = (f"\n * Network: axle-shared (agents.axle_shared.AxleSharedPolicy), one MLP [{widths}] applied to "
+                   f"each axle on\n * its own features, their mean, max and min over the axles and the vehicle's "
+                   f"features (wsp_policy.c).")
     m = src.meta
     gate_doc, gate_defs, gate_fields = "", "#define WSP_GATED 0\n", ""
     gate_state = ", and the activation gate" if src.gated else ""
@@ -147,7 +160,7 @@ def _header(src: Source) -> str:
 {chr(10).join(raws)}
  *
  * Levels: one int8_t per axle, -3..3 (U3 = vent fast ... P3 = full pressure).
- * Network output (wsp_policy_forward, the network alone): {out_what}.{gate_doc}
+ * Network output (wsp_policy_forward, the network alone): {out_what}.{net_doc}{gate_doc}
  */
 #ifndef WSP_POLICY_H
 #define WSP_POLICY_H
@@ -193,7 +206,10 @@ int wsp_policy_gate_params(double *params);
 
 def _source(src: Source) -> str:
     n = src.n_axles
-    width = max([src.obs_size] + [layer.n_out for layer in src.layers])
+    if src.shared:  # the per-axle MLP's buffers: its input (27 H) and its layers
+        width = max([src.layers[0].n_in] + [layer.n_out for layer in src.layers])
+    else:
+        width = max([src.obs_size] + [layer.n_out for layer in src.layers])
     libm = any(layer.activation == "tanh" for layer in src.layers) or src.head == "squash"
     parts = [f"""/* {BASENAME}.c: the policy of {BASENAME}.h (generated; do not edit).
  *
@@ -203,7 +219,7 @@ def _source(src: Source) -> str:
  */
 #include "{BASENAME}.h"
 """ + ("#include <math.h>\n" if libm else "") + f"""
-#define WSP_WIDTH {width} /* the widest layer (or the input) */
+#define WSP_WIDTH {width} /* the widest layer (or the {"per-axle input" if src.shared else "input"}) */
 #define WSP_V_SCALE {_f64(src.v_scale)} /* [m/s] V_s of the preset */
 #define WSP_SIGMA_PER_MPS {_f64(3.6 / 30.0)} /* km/h per m/s over the slide scale of 30 km/h */
 """]
@@ -212,8 +228,21 @@ def _source(src: Source) -> str:
         parts.append("/* normalisation: (obs - mean) / std in double, std = sqrt(var + epsilon) */\n")
         parts.append(_array("double", "wsp_mean", src.mean, _f64, 4))
         parts.append(_array("double", "wsp_std", src.std, _f64, 4))
+    if src.shared:
+        F, G = src.axle_features, src.vehicle_features
+        parts.append(f"""
+/* The axle-shared network: one MLP (the layers below) applied to each axle, the same weights for every axle.
+   Axle i's input (WSP_AXLE_IN = 27 H values): its own features (6 H: feature f of block j, obs[j B + f n + i], at
+   6 j + f), the mean, the maximum and the minimum of the same features over all axles (6 H each), then the
+   vehicle's features (3 H: feature g of block j, obs[j B + 6 n + g], at 3 j + g).  Its 7 outputs are axle i's
+   logits, net_out[7 i .. 7 i + 6]. */
+#define WSP_AXLE_FEATURES {F}
+#define WSP_VEHICLE_FEATURES {G}
+#define WSP_AXLE_IN {4 * F + G}
+""")
     for k, layer in enumerate(src.layers):
-        parts.append(f"\n/* layer {k}: {layer.n_in} -> {layer.n_out}, {layer.activation or 'linear'}; "
+        what = "per-axle layer" if src.shared else "layer"
+        parts.append(f"\n/* {what} {k}: {layer.n_in} -> {layer.n_out}, {layer.activation or 'linear'}; "
                      "weights row-major (out, in) */\n")
         parts.append(_array("float", f"wsp_w{k}", layer.weight, _f32))
         parts.append(_array("float", f"wsp_b{k}", layer.bias, _f32))
@@ -304,6 +333,10 @@ static void wsp_head(float *y, int8_t *levels)
 """
     else:
         norm = "        a[i] = obs_full[i];\n"
+    if src.shared:
+        parts.append(_shared_forward(src, norm.replace("a[i]", "x[i]")))
+        parts.append(_state_code(src))
+        return "".join(parts)
     calls = []
     cur, other = "a", "b"
     for k, layer in enumerate(src.layers):
@@ -332,6 +365,88 @@ int wsp_policy_forward(const float *obs_full, float *net_out, int8_t *levels)
 """)
     parts.append(_state_code(src))
     return "".join(parts)
+
+
+def _layer_calls(src: Source, first: str, last: str) -> str:
+    """The dense layers from buffer ``first`` on, through ``a`` and ``b``, the last one into ``last``."""
+    calls, cur = [], first
+    for k, layer in enumerate(src.layers):
+        dst = last if k == len(src.layers) - 1 else ("b" if cur == "a" else "a")
+        kind = {"tanh": 1, "relu": 2}.get(layer.activation or "", 0)
+        calls.append(f"    wsp_dense(wsp_w{k}, wsp_b{k}, {cur}, {layer.n_in}, {layer.n_out}, {dst});\n")
+        if kind:
+            calls.append(f"    wsp_activate({dst}, {layer.n_out}, {kind});\n")
+        cur = dst
+    return "".join(calls)
+
+
+def _shared_forward(src: Source, norm: str) -> str:
+    """``wsp_policy_forward`` of the axle-shared network: normalise, pool over the axles, the MLP per axle, head."""
+    return f"""
+/* mean, maximum and minimum over the axles of each own feature of the (normalised) observation x:
+   pooled[k], pooled[WSP_AXLE_FEATURES + k], pooled[2 WSP_AXLE_FEATURES + k] for feature k = 6 j + f;
+   the mean is the sum in axle order over the axle count, in float */
+static void wsp_pool(const float *x, float *pooled)
+{{
+    int j, f, i;
+    for (j = 0; j < WSP_HISTORY; ++j) {{
+        for (f = 0; f < 6; ++f) {{
+            const float *v = x + j * WSP_BLOCK_SIZE + f * WSP_N_AXLES;
+            const int k = 6 * j + f;
+            float sum = v[0], hi = v[0], lo = v[0];
+            for (i = 1; i < WSP_N_AXLES; ++i) {{
+                sum += v[i];
+                hi = v[i] > hi ? v[i] : hi;
+                lo = v[i] < lo ? v[i] : lo;
+            }}
+            pooled[k] = sum / (float)WSP_N_AXLES;
+            pooled[WSP_AXLE_FEATURES + k] = hi;
+            pooled[2 * WSP_AXLE_FEATURES + k] = lo;
+        }}
+    }}
+}}
+
+/* the shared MLP on axle `axle`: its input from x and the pooled features, its 7 logits into out */
+static void wsp_axle_net(const float *x, const float *pooled, int axle, float *out)
+{{
+    float a[WSP_WIDTH];
+    float b[WSP_WIDTH];
+    int j, f, k;
+    for (j = 0; j < WSP_HISTORY; ++j) {{
+        for (f = 0; f < 6; ++f) {{
+            a[6 * j + f] = x[j * WSP_BLOCK_SIZE + f * WSP_N_AXLES + axle];
+        }}
+        for (f = 0; f < 3; ++f) {{
+            a[4 * WSP_AXLE_FEATURES + 3 * j + f] = x[j * WSP_BLOCK_SIZE + 6 * WSP_N_AXLES + f];
+        }}
+    }}
+    for (k = 0; k < 3 * WSP_AXLE_FEATURES; ++k) {{
+        a[WSP_AXLE_FEATURES + k] = pooled[k];
+    }}
+{_layer_calls(src, "a", "out")}}}
+
+int wsp_policy_forward(const float *obs_full, float *net_out, int8_t *levels)
+{{
+    float x[WSP_OBS_SIZE];
+    float pooled[3 * WSP_AXLE_FEATURES];
+    float y[WSP_NET_OUT_SIZE];
+    int i;
+    for (i = 0; i < WSP_OBS_SIZE; ++i) {{
+{norm}    }}
+    wsp_pool(x, pooled);
+    for (i = 0; i < WSP_N_AXLES; ++i) {{
+        wsp_axle_net(x, pooled, i, y + 7 * i);
+    }}
+    wsp_head(y, levels);
+    if (net_out) {{
+        for (i = 0; i < WSP_NET_OUT_SIZE; ++i) {{
+            net_out[i] = y[i];
+        }}
+    }}
+    return WSP_OK;
+}}
+
+"""
 
 
 def _state_code(src: Source) -> str:
@@ -614,9 +729,9 @@ def footprint(src: Source, c_file: Path) -> dict:
     chain = sum(stack.get(f, 0) for f in STEP_CHAIN)  # upper bound: functions inlined into others count 0
     chain_raw = sum(stack.get(f, 0) for f in STEP_CHAIN_RAW if not (src.gated and f == "wsp_policy_step_r"))
     n = src.n_axles
-    return {"weight_bytes": int(weights), "normalisation_bytes": int(norm), "macs_per_cycle": src.macs(),
-            "activations_per_cycle": sum(layer.n_out for layer in src.layers if layer.activation == "tanh")
-            + (src.n_axles if src.head == "squash" else 0),
+    return {"network": src.network, "weight_bytes": int(weights), "normalisation_bytes": int(norm),
+            "macs_per_cycle": src.macs(), "activations_per_cycle": src.tanh_count(),
+            "pool_ops_per_cycle": src.pool_ops(),
             "stack_bytes_step": int(chain), "stack_bytes_step_raw": int(chain_raw), "stack_by_function": stack,
             "state_bytes": state_bytes(src),
             "gated": src.gated,
@@ -706,11 +821,12 @@ def mcu_estimate_ms(fp: dict, mhz: float = 100.0, cycles_per_mac: float = 4.0, c
                     cycles_per_norm: float = 300.0, obs_size: int = 0) -> float:
     """[ms] A rough step time on a small MCU; an estimate for sizing, not a measurement.
 
-    ``cycles_per_mac`` per MAC (float32 FPU, flash wait states),
+    ``cycles_per_mac`` per MAC (float32 FPU, flash wait states) and per operation of the axle-shared pooling,
     ``cycles_per_tanh`` per ``tanhf``, ``cycles_per_norm`` per normalised
     input and per double operation of the gate (software double).
     """
-    cycles = fp["macs_per_cycle"] * cycles_per_mac + fp["activations_per_cycle"] * cycles_per_tanh
+    cycles = (fp["macs_per_cycle"] + fp.get("pool_ops_per_cycle", 0)) * cycles_per_mac
+    cycles += fp["activations_per_cycle"] * cycles_per_tanh
     cycles += ((obs_size if fp["normalisation_bytes"] else 0) + fp.get("gate_double_ops", 0)) * cycles_per_norm
     return cycles / (mhz * 1e3)
 

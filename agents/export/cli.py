@@ -72,10 +72,21 @@ def _gate_line(src: Source, ctrl, what: str) -> str:
             f"{res['gate_overrides']} network levels at +3")
 
 
+def network_line(src: Source) -> str:
+    """What the network is, in one line."""
+    widths = " -> ".join([str(src.layers[0].n_in)] + [str(layer.n_out) for layer in src.layers])
+    acts = sorted({layer.activation for layer in src.layers} - {None})
+    if src.shared:
+        return (f"network: axle-shared, one MLP {widths} ({', '.join(acts)}) applied to each of the {src.n_axles} "
+                f"axles on its own {src.axle_features} features, their mean, max and min over the axles and the "
+                f"vehicle's {src.vehicle_features}; 7 logits per axle")
+    return f"network: MLP {widths} ({', '.join(acts) or 'linear'}) on the whole observation, head {src.head}"
+
+
 def export(src: Source, fmt: str, out: Path, n_check: int = 4096, bench: bool = True) -> list[str]:
     """Write the ``fmt`` export of ``src`` to ``out`` and check it; return the lines to print."""
     obs = random_observations(src, n_check, seed=0)
-    lines = []
+    lines = [network_line(src)]
     if src.gated:
         g = src.gate
         lines.append(f"inside its activation gate ({src.gate_file}: c_on {g.c_on!r} km/h, q_on {g.q_on!r}, "
@@ -114,6 +125,8 @@ def export(src: Source, fmt: str, out: Path, n_check: int = 4096, bench: bool = 
                   f"C vs torch on {_report(res)}" + (" (wsp_policy_forward, the network)" if src.gated else ""),
                   f"footprint: weights {fp['weight_bytes']} bytes (+{fp['normalisation_bytes']} normalisation), "
                   f"{fp['macs_per_cycle']} multiply-accumulates and {fp['activations_per_cycle']} tanhf per cycle"
+                  + (f" ({src.n_axles} passes of the shared MLP), {fp['pool_ops_per_cycle']} operations of the "
+                     "pooling" if src.shared else "")
                   + (f", {fp['gate_double_ops']} double operations of the gate" if src.gated else "")
                   + f", stack {fp['stack_bytes_step']} bytes per step, state {fp['state_bytes']} bytes per vehicle"]
         if src.gated:
@@ -125,7 +138,8 @@ def export(src: Source, fmt: str, out: Path, n_check: int = 4096, bench: bool = 
             est = mcu_estimate_ms(fp, obs_size=src.obs_size)
             raw = f" ({bench_step(out, raw=True):.2f} us from the raw signals)" if src.gated else ""
             lines.append(f"one step: {us:.2f} us on this machine{raw}; about {est:.2f} ms estimated on a 100 MHz MCU "
-                         f"(4 cycles per MAC, 200 per tanhf, 300 per normalised input"
+                         f"(4 cycles per MAC{' or pooling operation' if src.shared else ''}, 200 per tanhf, "
+                         "300 per normalised input"
                          + (" or double operation of the gate" if src.gated else "") + "): "
                          f"{100 * est / (1e3 * src.ecu_cycle_s):.1f} % of the "
                          f"{src.ecu_cycle_s * 1e3:g} ms cycle")

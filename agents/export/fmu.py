@@ -418,6 +418,10 @@ def model_description(src: Source, guid: str, stop_time: float = 60.0) -> str:
     rec, m = src.record, src.meta
     desc = (f"WSP policy of run {m.get('source_run')} ({rec['algo']}, env {rec['env_id']}, preset {rec['preset']}, "
             f"history {src.history}; model sha256 {m.get('source_model_sha256')}, commit {m.get('source_commit')})")
+    if src.shared:
+        widths = ", ".join(str(layer.n_out) for layer in src.layers[:-1])
+        desc += (f", an axle-shared network (one MLP [{widths}] applied to each axle on its own features, their mean, "
+                 "max and min over the axles and the vehicle's features)")
     if src.gated:
         g = src.gate
         desc += (f", inside its activation gate (gate.json sha256 {m.get('source_gate_sha256')}: c_on {g.c_on!r} km/h, "

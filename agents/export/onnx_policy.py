@@ -8,6 +8,10 @@ squashed mean in [-1, 1], for SAC).  Everything between is in the graph:
 
 - normalisation in float64, as SB3 computes it: ``clip((obs - mean) / std, +-clip_obs)``, rounded to float32;
 - the actor network (float32), exported by ``torch.onnx.export`` from the SB3 modules themselves;
+  an axle-shared network (:mod:`agents.axle_shared`) as the split per axle
+  (``Gather``), the pooling over the axles (``ReduceMean``, ``ReduceMax``,
+  ``ReduceMin``) and its one MLP applied to all axles at once, the weights
+  held once (:func:`_axle_shared_module`; metadata ``wsp.network``);
 - PPO: ``argmax`` over each axle's 7 logits, level = index - 3;
   SAC: SB3's unscaling of ``u`` in float32 (``-1 + 0.5 (u + 1) 2``), then the continuous wrapper's
   ``rint(3 (x + 1))`` in float64, clipped to 0..6, level = index - 3.
@@ -63,17 +67,54 @@ REQUIRED_META = ("wsp.format", "wsp.env_id", "wsp.preset", "wsp.algo", "wsp.n_ax
                  "wsp.project_version", "wsp.source_run", "wsp.source_model_sha256", "wsp.source_commit")
 
 
+def _axle_shared_module(src: Source, mlp):
+    """The axle-shared network as a torch module of its own: split per axle, pool, the shared MLP on each axle.
+
+    ``mlp`` is the policy's per-axle ``Sequential`` itself; the split and the
+    pooling are the export's reading (:func:`agents.export.source.axle_index`),
+    so the graph holds ``Gather`` (the per-axle and vehicle features),
+    ``ReduceMean`` / ``ReduceMax`` / ``ReduceMin`` over the axle dimension,
+    the MLP once, on ``(batch, n, 27 H)`` (``MatMul``, ``Add``, ``Tanh``: its
+    weights are in the graph once, whatever the axle count) and a ``Reshape``
+    to the logits ``(batch, 7 n)``, axle-major.
+    """
+    import torch
+    import torch.nn as nn
+
+    from .source import axle_index, vehicle_index
+
+    n, H = src.n_axles, src.history
+
+    class AxleShared(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.mlp = mlp
+            self.register_buffer("axle_idx", torch.as_tensor(axle_index(n, H).ravel()))
+            self.register_buffer("vehicle_idx", torch.as_tensor(vehicle_index(n, H)))
+
+        def forward(self, x):
+            per = torch.index_select(x, 1, self.axle_idx).reshape(-1, n, src.axle_features)  # (B, n, 6 H)
+            veh = torch.index_select(x, 1, self.vehicle_idx)  # (B, 3 H)
+            pooled = torch.cat([per.mean(dim=1), per.amax(dim=1), per.amin(dim=1)], dim=1)  # (B, 18 H)
+            ctx = torch.cat([pooled, veh], dim=1).unsqueeze(1).expand(-1, n, -1)  # the same for every axle
+            return self.mlp(torch.cat([per, ctx], dim=2)).reshape(-1, 7 * n)
+
+    return AxleShared()
+
+
 def _module(src: Source):
     """The torch module the graph is exported from (normalisation, network, head; see the module docstring)."""
     import torch
     import torch.nn as nn
 
     pol = src.ctrl.policy
-    if src.head == "argmax":
+    n = src.n_axles
+    if src.shared:
+        net = _axle_shared_module(src, pol.mlp_extractor.policy_net)
+    elif src.head == "argmax":
         net = nn.Sequential(pol.mlp_extractor.policy_net, pol.action_net)
     else:
         net = nn.Sequential(pol.actor.latent_pi, pol.actor.mu, nn.Tanh())
-    n = src.n_axles
 
     class Exported(nn.Module):
         def __init__(self):
@@ -114,12 +155,41 @@ def metadata(src: Source) -> dict[str, str]:
         "wsp.obs_layout": json.dumps(obs_entries(src.n_axles, src.history, src.v_scale)),
         "wsp.net_output": json.dumps({"name": out_name, "head": src.head,
                                       "levels": "int8, one per axle, -3..3 (U3..P3)"}),
+        "wsp.network": json.dumps(network_description(src)),
         "wsp.project_version": project_version(),
         **{f"wsp.{k}": str(v) for k, v in src.meta.items()},
         **({} if src.gate is None else {
             "wsp.gate": json.dumps(_gate_description(src)),
             "wsp.raw_layout": json.dumps(raw_entries(src.n_axles))}),
     }
+
+
+def network_description(src: Source) -> dict:
+    """The network as the metadata ``wsp.network`` records it: its kind, layers and (axle-shared) per-axle input."""
+    layers = [{"in": layer.n_in, "out": layer.n_out, "activation": layer.activation or "linear"}
+              for layer in src.layers]
+    if not src.shared:
+        return {"kind": "mlp", "layers": layers, "input": INPUT + " (normalised)"}
+    from envs.observation import names
+
+    from .source import POOLS, axle_index, vehicle_index
+
+    n, H = src.n_axles, src.history
+    obs_names = names(n, H)
+    own = [obs_names[k].replace("[0]", "[i]") for k in axle_index(n, H)[0]]
+    generic = [x.replace("[i]", "") for x in own]
+    return {"kind": "axle_shared", "layers": layers, "applied": f"to each of the {n} axles, the same weights",
+            "axle_input": own + [f"{p}_axles({x})" for p in POOLS for x in generic]
+            + [obs_names[k] for k in vehicle_index(n, H)],
+            "axle_entries": "own feature 6 j + f of axle i is obs[j (6 n + 3) + f n + i]; vehicle feature 3 j + g "
+                            "is obs[j (6 n + 3) + 6 n + g]",
+            "output": f"7 logits per axle, {out_name_of(src)}[7 i .. 7 i + 6] for axle i",
+            "input": INPUT + " (normalised)"}
+
+
+def out_name_of(src: Source) -> str:
+    """The name of the graph's network output: ``logits`` (PPO) or ``action`` (SAC)."""
+    return "logits" if src.head == "argmax" else "action"
 
 
 def _gate_description(src: Source) -> dict:
@@ -451,4 +521,4 @@ def load_onnx_policy(path: str | Path) -> OnnxPolicy:
 
 
 __all__ = ["GATE_STATE", "INPUT", "LEVELS", "NET_LEVELS", "OnnxPolicy", "RAW", "REQUIRED_META", "export_onnx",
-           "gate_reset_state", "load_onnx_policy", "metadata", "read_onnx", "session"]
+           "gate_reset_state", "load_onnx_policy", "metadata", "network_description", "read_onnx", "session"]

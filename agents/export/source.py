@@ -5,7 +5,12 @@ folder under ``policies/``), loads it as :func:`agents.policy.load_policy`
 does (no unpickling unless ``trust_pickle``) and reads off:
 
 - the normalisation ``clip((obs - mean) / std, +-clip_obs)`` in float64 (``std = sqrt(var + epsilon)``), or none;
-- the dense layers of the actor (float32 ``W`` as torch stores it, ``(out, in)``, and ``b``), each with its activation;
+- the network (:attr:`Source.network`): ``"mlp"``, SB3's ``MlpPolicy``, whose
+  dense layers map the whole (normalised) observation to the outputs, or
+  ``"axle_shared"``, :class:`agents.axle_shared.AxleSharedPolicy`, whose dense
+  layers are one MLP applied to every axle (:func:`axle_index`,
+  :func:`vehicle_index`, :func:`axle_shared_forward`);
+- the dense layers (float32 ``W`` as torch stores it, ``(out, in)``, and ``b``), each with its activation;
 - the head: ``argmax`` (PPO: 7 logits per axle, level = index - 3) or
   ``squash`` (SAC: ``u = tanh(mu)``, SB3's unscaling, then the continuous
   wrapper's bins, level = ``rint(3 (u + 1))`` - 3);
@@ -14,8 +19,21 @@ does (no unpickling unless ``trust_pickle``) and reads off:
   export applies after the network as :class:`agents.gated.GatedPolicy` does
   (:mod:`agents.export.gate`).
 
-Only what SB3's ``MlpPolicy`` builds is accepted (``Linear`` with ``Tanh`` or
-``ReLU``, a flattening feature extractor); anything else raises ``ValueError``.
+The axle-shared network, as the export reads it (``H`` history blocks of
+``B = 6 n + 3`` entries, ``F = 6 H``, ``G = 3 H``): axle ``i``'s own features are
+the entries ``j B + f n + i`` (block ``j``, feature ``f`` of
+:data:`envs.observation.N_AXLE_FEATURES`), in the order ``6 j + f``; the
+vehicle's are ``j B + 6 n + g``, in the order ``3 j + g``.  Each axle's MLP
+input is ``[own (F), mean (F), max (F), min (F) over the axles, vehicle (G)]``
+(``27 H`` values); its 7 outputs are the axle's logits, axle-major as SB3
+orders ``MultiDiscrete`` (``action_net`` is the identity).  No weight depends
+on the axle count.  :func:`load_source` checks this reading against the torch
+policy's own forward pass on random inputs and refuses a policy it does not
+reproduce (a changed definition of the class).
+
+Only what SB3's ``MlpPolicy`` and the axle-shared policy build is accepted
+(``Linear`` with ``Tanh`` or ``ReLU``, a flattening feature extractor);
+anything else raises ``ValueError``.
 """
 
 from __future__ import annotations
@@ -31,6 +49,9 @@ from ..policy import SB3Policy, load_policy, model_path
 
 FORMAT = "wsp-policy/1"  # the metadata's format version
 ACTIVATIONS = ("tanh", "relu")
+NETWORKS = ("mlp", "axle_shared")
+POOLS = ("mean", "max", "min")  # the axle-shared input's pooled features over the axles, in order
+N_AXLE_FEATURES, N_VEHICLE_FEATURES = 6, 3  # per block (envs.observation.N_AXLE_FEATURES, N_GLOBAL_FEATURES)
 
 
 @dataclass
@@ -69,7 +90,28 @@ class Source:
     meta: dict = field(default_factory=dict)
     gate: GateParams | None = None  # the activation gate of gate.json, or None
     gate_file: Path | None = None
+    network: str = "mlp"  # "mlp" (SB3's MlpPolicy) or "axle_shared" (one MLP per axle; see the module docstring)
     cache: dict = field(default_factory=dict, repr=False)  # computed once per source (the gate's check)
+
+    @property
+    def shared(self) -> bool:
+        """Whether the network is the axle-shared one (:attr:`layers` applied to each axle)."""
+        return self.network == "axle_shared"
+
+    @property
+    def axle_features(self) -> int:
+        """Axle-shared: an axle's own features, ``6 H`` (also the width of each pooled part)."""
+        return N_AXLE_FEATURES * self.history
+
+    @property
+    def vehicle_features(self) -> int:
+        """Axle-shared: the vehicle's features, ``3 H``."""
+        return N_VEHICLE_FEATURES * self.history
+
+    @property
+    def net_passes(self) -> int:
+        """How often :attr:`layers` run per cycle: once (MLP), once per axle (axle-shared)."""
+        return self.n_axles if self.shared else 1
 
     @property
     def gated(self) -> bool:
@@ -111,8 +153,17 @@ class Source:
         return 7 * self.n_axles if self.head == "argmax" else self.n_axles
 
     def macs(self) -> int:
-        """Multiply-accumulates of one forward pass."""
-        return sum(layer.n_in * layer.n_out for layer in self.layers)
+        """Multiply-accumulates of one forward pass (axle-shared: the MLP once per axle)."""
+        return self.net_passes * sum(layer.n_in * layer.n_out for layer in self.layers)
+
+    def tanh_count(self) -> int:
+        """``tanhf`` calls of one forward pass (the network's activations, and SAC's squashing)."""
+        hidden = sum(layer.n_out for layer in self.layers if layer.activation == "tanh")
+        return self.net_passes * hidden + (self.n_axles if self.head == "squash" else 0)
+
+    def pool_ops(self) -> int:
+        """Axle-shared: additions, comparisons and divisions of the pooling per cycle (0 for an MLP)."""
+        return 0 if not self.shared else self.axle_features * (3 * (self.n_axles - 1) + 1)
 
     def torch_net_out(self, obs: np.ndarray) -> np.ndarray:
         """The torch policy's outputs on raw observations ``obs`` (n, obs_size): logits (PPO) or ``tanh(mu)`` (SAC).
@@ -163,6 +214,75 @@ def _layers(seq, where: str) -> list[Layer]:
     return out
 
 
+def axle_index(n_axles: int, history: int) -> np.ndarray:
+    """``(n, 6 H)`` int64: the observation entry of each axle's own features (see the module docstring)."""
+    B = N_AXLE_FEATURES * n_axles + N_VEHICLE_FEATURES
+    j, f, i = np.meshgrid(np.arange(history), np.arange(N_AXLE_FEATURES), np.arange(n_axles), indexing="ij")
+    return np.ascontiguousarray((j * B + f * n_axles + i).reshape(-1, n_axles).T.astype(np.int64))
+
+
+def vehicle_index(n_axles: int, history: int) -> np.ndarray:
+    """``(3 H,)`` int64: the observation entry of each vehicle feature (see the module docstring)."""
+    B = N_AXLE_FEATURES * n_axles + N_VEHICLE_FEATURES
+    j, g = np.meshgrid(np.arange(history), np.arange(N_VEHICLE_FEATURES), indexing="ij")
+    return (j * B + N_AXLE_FEATURES * n_axles + g).ravel().astype(np.int64)
+
+
+def axle_inputs(x: np.ndarray, n_axles: int, history: int) -> np.ndarray:
+    """``(batch, n, 27 H)``: each axle's MLP input of normalised observations ``x`` ``(batch, H (6 n + 3))``."""
+    per = x[:, axle_index(n_axles, history)]
+    veh = x[:, vehicle_index(n_axles, history)]
+    pooled = np.concatenate([per.mean(axis=1), per.max(axis=1), per.min(axis=1)], axis=1)
+    return np.concatenate([per, np.repeat(pooled[:, None], n_axles, 1), np.repeat(veh[:, None], n_axles, 1)], axis=2)
+
+
+def _dense_forward(layers: list[Layer], x: np.ndarray) -> np.ndarray:
+    for layer in layers:
+        x = x @ layer.weight.T.astype(np.float64) + layer.bias
+        if layer.activation == "tanh":
+            x = np.tanh(x)
+        elif layer.activation == "relu":
+            x = np.maximum(x, 0.0)
+    return x
+
+
+def axle_shared_forward(layers: list[Layer], x: np.ndarray, n_axles: int, history: int) -> np.ndarray:
+    """The export's reading of the axle-shared network, in float64: logits ``(batch, 7 n)`` of normalised ``x``."""
+    inp = axle_inputs(np.asarray(x, dtype=np.float64), n_axles, history)
+    return _dense_forward(layers, inp).reshape(len(x), -1)
+
+
+def _shared_layers(pol, n: int, H: int, where: str) -> list[Layer]:
+    """The per-axle MLP of an axle-shared policy, checked against the policy's own forward pass."""
+    import torch
+    import torch.nn as nn
+
+    ext = pol.mlp_extractor
+    if not isinstance(pol.action_net, nn.Identity):
+        raise ValueError(f"{where}: an axle-shared policy whose action_net is {type(pol.action_net).__name__}; "
+                         "the export takes the identity (the per-axle MLP gives the logits)")
+    if (int(getattr(ext, "n", -1)), int(getattr(ext, "H", -1))) != (n, H):
+        raise ValueError(f"{where}: an axle-shared network for {getattr(ext, 'n', '?')} axles and history "
+                         f"{getattr(ext, 'H', '?')}; its env.json has {n} axles, history {H}")
+    layers = _layers(ext.policy_net, where)
+    F, G = N_AXLE_FEATURES * H, N_VEHICLE_FEATURES * H
+    if layers[0].n_in != 4 * F + G or layers[-1].n_out != 7:
+        raise ValueError(f"{where}: the per-axle network maps {layers[0].n_in} inputs to {layers[-1].n_out} outputs; "
+                         f"the export reads an axle-shared network of {4 * F + G} inputs (own, mean, max and min "
+                         f"over the axles: {F} each; vehicle: {G}) and 7 logits")
+    rng = np.random.default_rng(0)
+    x = rng.normal(0.0, 1.5, size=(64, H * (N_AXLE_FEATURES * n + N_VEHICLE_FEATURES))).astype(np.float32)
+    with torch.no_grad():
+        ref = pol.action_net(ext.forward_actor(torch.as_tensor(x))).numpy().astype(np.float64)
+    got = axle_shared_forward(layers, x, n, H)
+    if ref.shape != got.shape or not np.allclose(got, ref, rtol=0.0, atol=1e-4):
+        err = float(np.max(np.abs(got - ref))) if ref.shape == got.shape else float("inf")
+        raise ValueError(f"{where}: the axle-shared policy's forward pass is not the network the export reads "
+                         f"(per axle: own, mean, max, min, vehicle features, then the MLP; largest difference "
+                         f"{err:.3g}): agents.export does not know this version of the class")
+    return layers
+
+
 def _check_extractor(ext, where: str) -> None:
     from stable_baselines3.common.torch_layers import FlattenExtractor
 
@@ -190,7 +310,15 @@ def load_source(policy: str | Path, trust_pickle: bool = False) -> Source:
     rec = ctrl.record
     pol = ctrl.policy
     where = str(zp)
-    if rec["algo"] == "ppo":
+    from ..axle_shared import AxleSharedPolicy
+
+    n = int(rec["n_axles"])
+    network = "mlp"
+    if rec["algo"] == "ppo" and isinstance(pol, AxleSharedPolicy):
+        _check_extractor(pol.pi_features_extractor, where)
+        layers = _shared_layers(pol, n, int(rec["history"]), where)
+        head, network = "argmax", "axle_shared"
+    elif rec["algo"] == "ppo":
         _check_extractor(pol.pi_features_extractor, where)
         layers = _layers(pol.mlp_extractor.policy_net, where) + _layers([pol.action_net], where)
         head = "argmax"
@@ -201,10 +329,9 @@ def load_source(policy: str | Path, trust_pickle: bool = False) -> Source:
             raise ValueError(f"{where}: an actor with gSDE; the export takes use_sde=False")
         layers = _layers(actor.latent_pi, where) + _layers([actor.mu], where)
         head = "squash"
-    n = int(rec["n_axles"])
     core = EpisodeBatch(1, preset=rec["preset"], obs_mode="ecu", history=int(rec["history"]))
     d = int(core.obs.shape[1])
-    if layers[0].n_in != d or layers[-1].n_out != (7 * n if head == "argmax" else n):
+    if network == "mlp" and (layers[0].n_in != d or layers[-1].n_out != (7 * n if head == "argmax" else n)):
         raise ValueError(f"{where}: the network maps {layers[0].n_in} inputs to {layers[-1].n_out} outputs; "
                          f"the env of its env.json has {d} inputs and {n} axles")
     if layers[-1].activation is not None:
@@ -229,7 +356,7 @@ def load_source(policy: str | Path, trust_pickle: bool = False) -> Source:
         meta["source_gate_sha256"] = _sha256(gate_file)
     return Source(ctrl=ctrl, record=rec, model_file=zp, layers=layers, head=head, mean=mean, std=std,
                   clip_obs=clip, v_scale=float(core.v_scale), ecu_cycle_s=float(core.T_c), meta=meta, gate=gate,
-                  gate_file=gate_file)
+                  gate_file=gate_file, network=network)
 
 
 def random_observations(src: Source, n: int, seed: int = 0) -> np.ndarray:
@@ -291,5 +418,6 @@ def project_version() -> str:
         return "unknown"
 
 
-__all__ = ["ACTIVATIONS", "FORMAT", "Layer", "Source", "compare", "load_source", "margins", "project_version",
-           "random_observations"]
+__all__ = ["ACTIVATIONS", "FORMAT", "NETWORKS", "POOLS", "Layer", "Source", "axle_index", "axle_inputs",
+           "axle_shared_forward", "compare", "load_source", "margins", "project_version", "random_observations",
+           "vehicle_index"]
