@@ -255,8 +255,9 @@ def main(argv=None) -> int:
     ap.add_argument("--presets", default="coach,coach_2ax,coach_6ax")
     ap.add_argument("--seed", type=int, default=20_241, help="seed of the randomised set (default: the held-out one)")
     a = ap.parse_args(argv)
+    from agents.axle_shared import transfer_table as table  # the module's own classes, not __main__'s copies
     try:
-        rows = transfer_table(a.folder, tuple(p for p in a.presets.split(",") if p), a.seed)
+        rows = table(a.folder, tuple(p for p in a.presets.split(",") if p), a.seed)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -74,7 +74,8 @@ class Checkpoints(BaseCallback):
     def save(self) -> Path:
         """Write a checkpoint now and return its folder."""
         root = self.run_dir / "checkpoints"
-        folder = save_policy(root / f"step_{self.num_timesteps}", self.model, self.training_env)
+        folder = save_policy(root / f"step_{self.num_timesteps}", self.model, self.training_env,
+                             files_from=self.run_dir)  # a policy folder of its own (evaluate.py --policy)
         (root / "latest.json").write_text(json.dumps({"timesteps": int(self.num_timesteps),
                                                       "folder": folder.name}) + "\n")
         old = sorted((p for p in root.glob("step_*") if p.is_dir()), key=lambda p: int(p.name.split("_")[1]))

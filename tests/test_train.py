@@ -52,6 +52,7 @@ def test_a_run_folder_holds_everything_a_user_needs(ppo_run):
     assert rec["env_id"] == "wsp/Coach-v0" and rec["history"] == 2 and "commit" in rec
     latest = json.loads((run / "checkpoints" / "latest.json").read_text())
     assert latest["timesteps"] == 2048 and (run / "checkpoints" / latest["folder"] / "model.zip").is_file()
+    assert (run / "checkpoints" / latest["folder"] / "env.json").is_file()  # a checkpoint is a policy folder
     evals = [json.loads(line) for line in (run / "eval.jsonl").read_text().splitlines()]
     assert len(evals) >= 2 and all(np.isfinite(e["ratio"]) and 0 <= e["failed_share"] <= 1 for e in evals)
     best = json.loads((run / "best" / "eval.json").read_text())
