@@ -46,7 +46,8 @@ from agents.export.source import load_source  # noqa: E402
 from agents.gated import GatedPolicy  # noqa: E402
 from agents.policy import load_controller, load_policy  # noqa: E402
 from agents.sil import CPolicy, FmuPolicy, closed_loop, identical  # noqa: E402
-from baselines.base import Controller, NoWsp  # noqa: E402
+from baselines.base import NoWsp  # noqa: E402
+from tests.test_export import Recording  # noqa: E402  (one copy of the recording controller)
 from baselines.msg1 import Msg1, Msg1Params  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -68,28 +69,6 @@ def gated(tmp_path_factory):
     return {"src": src, "onnx": export_onnx(src, d / "policy.onnx"), "c_dir": d / "c", "c_file": c_file,
             "lib": build_shared([c_file], d / "c" / "libwsp_policy.so"), "fmu": build_fmu(src, d / "policy.fmu"),
             "dir": d}
-
-
-class Recording(Controller):
-    """A controller that keeps every EcuObs it is given, delegating the levels to ``inner``."""
-
-    def __init__(self, inner: Controller, name: str):
-        self.inner, self.name, self.seen = inner, name, []
-        self.privileged = getattr(inner, "privileged", False)
-
-    def reset(self, n, n_axles, seed=None):
-        """Reset ``inner``; forget what was seen."""
-        self.inner.reset(n, n_axles, seed)
-        self.seen = []
-
-    def reset_some(self, mask):
-        """Reset ``inner``'s rows of ``mask``."""
-        self.inner.reset_some(mask)
-
-    def act(self, obs):
-        """``inner``'s levels, keeping ``obs``."""
-        self.seen.append(obs)  # the runner hands each controller fresh copies of its rows
-        return self.inner.act(obs)
 
 
 @pytest.fixture(scope="module")
