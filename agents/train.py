@@ -279,6 +279,10 @@ def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None
         init_from(model, venv, init, env_id, algo)
     elif hp.get("prior_level") is not None:
         set_action_prior(model, hp["prior_level"], float(hp.get("prior_logit", 3.0)))
+    if hp.get("normalize") and (init is not None or args.get("init_from")):
+        # an inherited policy keeps the observation statistics it was trained with: updating them would
+        # move its inputs under it (even while its actor is frozen) and untie an axle-shared one's
+        venv.training = False
     if algo == "sac" and total <= int(hp.get("learning_starts", 100)):
         print(f"warning: --timesteps {total} <= learning_starts {hp.get('learning_starts', 100)}: SAC will not "
               "update its policy in this run (the saved model is the untrained one)", file=sys.stderr)

@@ -101,7 +101,8 @@ def test_init_from_starts_from_the_source_policy_and_the_warmup_keeps_the_actor(
                  eval_every=10 ** 9, checkpoint_every=10 ** 9, init=run, critic_warmup=10 ** 9, final_check=False)
     a, b = _actor(run / "model.zip"), _actor(run2 / "model.zip")
     assert all(torch.equal(a[k], b[k]) for k in a)
-    assert json.loads((run2 / "vecnormalize.json").read_text())["mean"] != []
+    src, dst = (json.loads((r / "vecnormalize.json").read_text()) for r in (run, run2))
+    assert dst["mean"] != [] and dst["mean"] == src["mean"] and dst["var"] == src["var"]  # inherited, frozen
 
 
 def test_init_from_refuses_another_observation_layout(ppo_run):
