@@ -23,8 +23,8 @@ SB3 load the file instead.
 >>> import pickle
 >>> globals_of(pickle.dumps({"a": [1, 2.0]}))
 []
->>> globals_of(pickle.dumps(print))
-[('builtins', 'print')]
+>>> globals_of(pickle.dumps(exec))
+[('builtins', 'exec')]
 """
 
 from __future__ import annotations

@@ -349,6 +349,10 @@ def test_diagnosis_replay_commands_carry_the_model_and_adhesion(tmp_path, capsys
         def fitted_contaminations():
             return [rail]
 
+        @staticmethod
+        def fitted_run_params():
+            return [None]  # no run-own restoration time: the replay takes fitted_effect_params.json
+
     rows = _replay_runs(Fit(), tmp_path / "out", ["pad_friction"])
     (tmp_path / "out" / "fitted_effect_params.json").write_text("{}")
     words = shlex.split(rows["r0.csv"]["replay"])
