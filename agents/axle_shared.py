@@ -40,6 +40,7 @@ import torch
 from stable_baselines3.common.policies import ActorCriticPolicy
 from torch import nn
 
+from agents.distill import actor_logits as logits  # per-axle logits (B, n, 7) of any MultiDiscrete policy
 from envs.observation import N_AXLE_FEATURES, N_GLOBAL_FEATURES, block_size
 
 POLICY_NAME = "AxleSharedPolicy"  # what config.yaml's `policy` names (agents.train resolves it)
@@ -133,12 +134,6 @@ class AxleSharedPolicy(ActorCriticPolicy):
         data = super()._get_constructor_parameters()
         data["hidden"] = self.hidden
         return data
-
-
-def logits(policy, x: torch.Tensor) -> torch.Tensor:
-    """Per-axle logits ``(B, n, 7)`` of an SB3 MultiDiscrete policy (MLP or axle-shared) at normalised ``x``."""
-    lat = policy.mlp_extractor.forward_actor(policy.extract_features(x, policy.pi_features_extractor))
-    return policy.action_net(lat).reshape(len(x), -1, 7)
 
 
 def _feature_index(n: int, H: int) -> np.ndarray:

@@ -95,9 +95,9 @@ def training_runs(seed: int, n: int, hard_share: float = 0.25, preset: str = "co
 
     n_hard = int(round(hard_share * n))
     n_dry = int(round(dry_share * n))
-    base, hard, dry = ((replace(r, effects=tuple(effects), p_effect=p_effect) for r in (DEFAULT_RANGES, HARD_RANGES,
-                                                                                       DRY_RANGES))
-                       if effects else (DEFAULT_RANGES, HARD_RANGES, DRY_RANGES))
+    # with no effects the draws are the plain ranges' (draw_run only draws effects that are listed)
+    base, hard, dry = (replace(r, effects=tuple(effects), p_effect=p_effect)
+                       for r in (DEFAULT_RANGES, HARD_RANGES, DRY_RANGES))
     pairs = (draw_runs(seed, n - n_hard - n_dry, preset, base) + draw_runs(seed + 500_000, n_hard, preset, hard)
              + draw_runs(seed + 700_000, n_dry, preset, dry))
     return [r for r, _ in pairs], [c for _, c in pairs]
@@ -130,10 +130,9 @@ POLICIES = {"mlp": lambda h: ("MlpPolicy", {"net_arch": list(h)}),
 
 
 def actor_logits(policy, x):
-    """Per-axle logits ``(n, n_axles, 7)`` of an SB3 MultiDiscrete policy at normalised observations ``x``."""
-    from .axle_shared import logits
-
-    return logits(policy, x)
+    """Per-axle logits ``(n, n_axles, 7)`` of an SB3 MultiDiscrete policy (MLP or axle-shared) at normalised ``x``."""
+    lat = policy.mlp_extractor.forward_actor(policy.extract_features(x, policy.pi_features_extractor))
+    return policy.action_net(lat).reshape(len(x), -1, 7)
 
 
 class Student:

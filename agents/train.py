@@ -110,9 +110,10 @@ def set_action_prior(model, level: int, logit: float = 3.0) -> None:
     if not 0 <= idx <= 6:
         raise ValueError(f"prior_level={level}: expected a level in -3..3")
     with torch.no_grad():
-        last = getattr(getattr(model.policy, "mlp_extractor", None), "policy_net", None)
-        if hasattr(model.policy, "action_net") and not hasattr(model.policy.action_net, "bias"):  # axle-shared
-            last[-1].bias[idx] += float(logit)  # its one 7-logit head serves every axle
+        from .axle_shared import AxleSharedPolicy
+
+        if isinstance(model.policy, AxleSharedPolicy):  # its one 7-logit head serves every axle
+            model.policy.mlp_extractor.policy_net[-1].bias[idx] += float(logit)
         elif hasattr(model.policy, "action_net"):  # PPO
             bias = model.policy.action_net.bias
             n_axles = bias.shape[0] // 7
