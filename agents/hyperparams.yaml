@@ -2,7 +2,9 @@
 # Per algorithm: `policy`, `n_envs`, `n_timesteps` (used when --timesteps is not given),
 # `normalize` (VecNormalize of observations; its statistics are saved next to the model),
 # `prior_level`/`prior_logit` (start the policy biased to one level, +3: plain braking; see
-# agents.train.set_action_prior),
+# agents.train.set_action_prior; SAC's `prior_log_std`: its initial spread),
+# `target_entropy_per_axle` (SAC: the entropy target, times the axles), `dither` (SAC: round its
+# continuous actions to levels stochastically while training, envs.sb3_vec.Sb3VecEnv),
 # `env_kwargs` (passed to the env: conditions, obs_mode, history, reward, ...) and the
 # keyword arguments of the SB3 algorithm (`policy_kwargs` may name `net_arch`).
 default:
@@ -30,6 +32,10 @@ default:
     normalize: true
     env_kwargs: {history: 2}
     prior_level: 3
+    prior_log_std: -1.2
+    dither: true
+    ent_coef: auto_0.001
+    target_entropy_per_axle: -3.0
     learning_rate: 3.0e-4
     buffer_size: 1000000
     batch_size: 256

@@ -51,7 +51,8 @@ import yaml
 
 HYPERPARAMS = Path(__file__).with_name("hyperparams.yaml")
 ALGOS = ("ppo", "sac")
-_OWN_KEYS = ("policy", "n_envs", "n_timesteps", "normalize", "env_kwargs", "prior_level", "prior_logit")
+_OWN_KEYS = ("policy", "n_envs", "n_timesteps", "normalize", "env_kwargs", "prior_level", "prior_logit",
+              "prior_log_std", "target_entropy_per_axle", "dither")
 
 
 def _merge(base: dict, over: dict) -> dict:
@@ -73,13 +74,18 @@ def load_hyperparams(env_id: str, algo: str, path: str | Path | None = None) -> 
     return _merge(base, own)
 
 
-def make_vec_env(env_id: str, algo: str, n_envs: int, seed: int, env_kwargs: dict, normalize: bool):
-    """The SB3 vector env: the native vector env behind the adapter, with VecMonitor and optional VecNormalize."""
+def make_vec_env(env_id: str, algo: str, n_envs: int, seed: int, env_kwargs: dict, normalize: bool,
+                 dither: bool = False):
+    """The SB3 vector env: the native vector env behind the adapter, with VecMonitor and optional VecNormalize.
+
+    ``dither`` (SAC): continuous actions are rounded to levels stochastically (:class:`envs.sb3_vec.Sb3VecEnv`).
+    """
     from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
     from envs.sb3_vec import Sb3VecEnv
 
-    venv = Sb3VecEnv(num_envs=n_envs, env_id=env_id, continuous=(algo == "sac"), **env_kwargs)
+    venv = Sb3VecEnv(num_envs=n_envs, env_id=env_id, continuous=(algo == "sac"), dither=dither and algo == "sac",
+                     **env_kwargs)
     venv.seed(seed)
     venv = VecMonitor(venv)
     if normalize:
@@ -94,12 +100,15 @@ def policy_class(name: str):
     return AxleSharedPolicy if name == POLICY_NAME else name
 
 
-def set_action_prior(model, level: int, logit: float = 3.0) -> None:
+def set_action_prior(model, level: int, logit: float = 3.0, log_std: float | None = None) -> None:
     """Bias a fresh policy towards one level on every axle (e.g. +3: start from a plain braking, no WSP).
 
     PPO (MultiDiscrete): ``logit`` is added to that level's logit of every
     axle (3.0 makes it about 77 % likely among 7).  SAC (continuous): the
-    actor's mean starts at the centre of that level's bin.  Exploration then
+    actor's mean starts at the centre of that level's bin and, with
+    ``log_std``, its pre-squash standard deviation at ``exp(log_std)`` (SB3
+    starts it near 1, which at the +3 bin's centre puts a quarter of the
+    samples in other bins: a vent or hold on every axle every second cycle).  Exploration then
     starts from a braking that only vents where the wheels slide, instead of
     from uniformly random levels (which vent or hold most of the time).
     """
@@ -120,8 +129,11 @@ def set_action_prior(model, level: int, logit: float = 3.0) -> None:
             for i in range(n_axles):
                 bias[7 * i + idx] += float(logit)
         else:  # SAC: mean action u = tanh(mu); the bin centre of the level, kept inside (-1, 1)
-            u = float(np.clip(idx / 3.0 - 1.0, -0.95, 0.95))
+            u = float(np.clip(idx / 3.0 - 1.0, -0.99, 0.99))
             model.actor.mu.bias.fill_(float(np.arctanh(u)))
+            if log_std is not None and hasattr(model.actor, "log_std"):
+                model.actor.log_std.weight.mul_(0.1)  # the spread starts (nearly) the same in every state
+                model.actor.log_std.bias.fill_(float(log_std))
 
 
 def start_run(out: str | Path, env_id: str, algo: str, seed: int, hp: dict, venv, args: dict,
@@ -144,10 +156,15 @@ def start_run(out: str | Path, env_id: str, algo: str, seed: int, hp: dict, venv
     return run_dir
 
 
-def _algo_kwargs(algo: str, hp: dict) -> dict:
+def _algo_kwargs(algo: str, hp: dict, n_axles: int | None = None) -> dict:
     kw = {k: v for k, v in hp.items() if k not in _OWN_KEYS}
     if algo == "ppo":  # a rollout must hold at least one minibatch
         kw["batch_size"] = min(int(kw.get("batch_size", 64)), int(kw.get("n_steps", 2048)) * hp["n_envs"])
+    if algo == "sac" and hp.get("target_entropy_per_axle") is not None and n_axles:
+        # SB3's default target (-1 per action dimension) is far above the entropy of a policy that brakes
+        # plainly (+3 sits at the squashed edge, where tanh flattens): the entropy term would push it
+        # towards the middle levels, which hold and vent, all run long
+        kw["target_entropy"] = float(hp["target_entropy_per_axle"]) * n_axles
     return kw
 
 
@@ -257,7 +274,7 @@ def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None
     torch.set_num_threads(max(1, int(torch_threads)))  # small MLPs: more threads only contend with the kernel
     # a resumed run draws new episodes: its env seed moves on with the steps already done
     venv = make_vec_env(env_id, algo, hp["n_envs"], seed + done, hp.get("env_kwargs") or {},
-                        bool(hp.get("normalize")))
+                        bool(hp.get("normalize")), bool(hp.get("dither")))
     if resume is None:
         args = {"env_id": env_id, "algo": algo, "timesteps": total, "n_envs": hp["n_envs"], "seed": seed,
                 "out": str(out), "hyperparams": str(hyperparams or HYPERPARAMS), "torch_threads": int(torch_threads),
@@ -270,7 +287,7 @@ def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None
         run_dir = start_run(out, env_id, algo, seed, hp, venv, args, argv)
     cls = {"ppo": PPO, "sac": SAC}[algo]
     model = cls(policy_class(hp.get("policy", "MlpPolicy")), venv, seed=seed + done, verbose=verbose, device="cpu",
-                tensorboard_log=_tensorboard_dir(run_dir), **_algo_kwargs(algo, hp))
+                tensorboard_log=_tensorboard_dir(run_dir), **_algo_kwargs(algo, hp, int(venv.action_space.shape[0])))
     if resume is not None:
         model.set_parameters(str(ckpt / "model.zip"), exact_match=True, device="cpu")  # weights and optimiser
         if hp.get("normalize"):
@@ -279,7 +296,7 @@ def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None
     elif init is not None:
         init_from(model, venv, init, env_id, algo)
     elif hp.get("prior_level") is not None:
-        set_action_prior(model, hp["prior_level"], float(hp.get("prior_logit", 3.0)))
+        set_action_prior(model, hp["prior_level"], float(hp.get("prior_logit", 3.0)), hp.get("prior_log_std"))
     if hp.get("normalize") and (init is not None or args.get("init_from")):
         # an inherited policy keeps the observation statistics it was trained with: updating them would
         # move its inputs under it (even while its actor is frozen) and untie an axle-shared one's

@@ -63,11 +63,11 @@ class RefSpeed:
         """Restart the rows in ``mask``."""
         self.fresh |= np.asarray(mask, dtype=bool)
 
-    def update(self, obs: EcuObs) -> np.ndarray:
-        """[m/s] the reference speed of this cycle, shape ``(n,)``."""
+    def update(self, obs: EcuObs, a_dec: np.ndarray | None = None) -> np.ndarray:
+        """[m/s] the reference speed of this cycle, shape ``(n,)``; ``a_dec`` ``(n,)`` overrides this cycle's fall."""
         vmax = obs.v_meas.max(axis=1)
         dt = np.maximum(obs.t - self.t, 0.0)
-        lo = self.v - self.dec * dt
+        lo = self.v - (self.dec if a_dec is None else a_dec) * dt
         hi = self.v + self.acc * dt
         v = np.minimum(np.maximum(vmax, lo), hi)
         self.v = np.where(self.fresh, obs.v_ref, v)

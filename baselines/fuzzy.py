@@ -25,6 +25,19 @@ How we read the sources (controllers.md §3):
   of quiet; the fuzzy block acts only on active axles and starts each
   activation with ``de = 0``.  So the controller is silent on dry rail and
   does not answer the speed sensor's noise.
+- the reference speed (ours): the ECU's estimator (``max`` of the wheel
+  speeds, falling at most ``a_dec``) with two rules for the moment the wheels
+  stop telling the vehicle's speed.  While all axles but ``k_passive`` are
+  active the reference is *lost*: it falls at ``a_lost`` (a deceleration a
+  very low rail allows) instead of ``a_dec`` (which must follow a dry stop);
+  and while every axle is active the fastest one, the **reference axle**,
+  aims at ``r_ref`` of the slide target, so that one wheel runs near the
+  vehicle's speed and brings the reference back.  The sources give the
+  reference-speed subsystem (Barna, Fig. 8; the WSP Simulink model paper) but
+  not these rules: both are ours, with their constants tuned.
+  Without them a fuzzy controller that regulates a slide large enough to use
+  the rail's adhesion (and to clean it) lets its reference fall with the
+  sliding wheels and locks them on a very low rail.
 
 Run time: :func:`surface` evaluates that Mamdani system once on a
 ``GRID x GRID`` grid of the scaled inputs; :class:`Fuzzy` looks the nearest
@@ -33,7 +46,7 @@ checks the surface against an independent slow Mamdani implementation.
 
 Constants that are ours (the sources give none): the grid, ``e_scale``,
 ``de_scale``, the slide target ``sigma_target(v) = max(c_t, q_t * v)``, the
-activation constants and the reference-speed slopes; all are tuned by :mod:`baselines.tune`
+activation constants, the reference-speed slopes and the reference-axle share; all are tuned by :mod:`baselines.tune`
 (``baselines/data/tuned.json``).
 
 >>> lv = surface()
@@ -132,6 +145,8 @@ class FuzzyParams:
     t_release: float = 1.0  # [s] quiet time before an active axle is passive again
     a_dec: float = 2.0  # [m/s^2] reference-speed estimator, model.md §10
     a_acc: float = 0.5  # [m/s^2]
+    a_lost: float = 0.0  # [m/s^2] the reference's fall while the axles slide (0: a_dec, none of its own)
+    r_ref: float = 1.0  # [-] the reference axle's share of the slide target while every axle is active (1: none)
 
     def to_dict(self) -> dict:
         """Plain dict (JSON)."""
@@ -146,6 +161,9 @@ class Fuzzy(Controller):
     """
 
     name = "fuzzy"
+    #: the reference counts as lost (it falls at ``a_lost``) while all axles but this many are active:
+    #: one passive axle on a very low rail slides as well, at full pressure, and drags the reference down
+    k_passive = 1
 
     def __init__(self, params: FuzzyParams | None = None):
         self.params = params or FuzzyParams()
@@ -157,7 +175,9 @@ class Fuzzy(Controller):
         p = self.params
         self.ref = RefSpeed(p.a_dec, p.a_acc)
         self.ref.reset(n)
-        self._k = [column(v, n) for v in (p.e_scale, p.de_scale, p.c_t, p.q_t)]
+        self._k = [column(v, n) for v in (p.e_scale, p.de_scale, p.c_t, p.q_t, p.r_ref)]
+        a_lost, a_dec = column(p.a_lost, n)[:, 0], column(p.a_dec, n)[:, 0]
+        self._a_lost = np.where(a_lost > 0.0, np.minimum(a_lost, a_dec), a_dec)
         self.activation = SlideActivation(p.c_on, p.q_on, p.a_on, p.t_release)
         self.activation.reset(n, n_axles)
         self.e = np.zeros((n, n_axles))
@@ -174,11 +194,20 @@ class Fuzzy(Controller):
 
     def act(self, obs: EcuObs) -> np.ndarray:
         """Levels from the control surface at the scaled slide error and its difference; +3 where passive."""
-        e_scale, de_scale, c_t, q_t = self._k
-        v_ref = self.ref.update(obs)
+        e_scale, de_scale, c_t, q_t, r_ref = self._k
+        # while every axle was active last cycle no wheel shows the vehicle's speed: the reference falls
+        # at a_lost (a plausible deceleration on a low rail), not at a_dec
+        n_axles = self.active.shape[1]
+        lost = (self.active.sum(axis=1) >= n_axles - self.k_passive) & ~self.fresh
+        v_ref = self.ref.update(obs, np.where(lost, self._a_lost, self.ref.dec))
         sigma = (v_ref[:, None] - obs.v_meas) / KMH
         active, new = self.activation.update(sigma, obs.acc, v_ref / KMH, obs.t)
         target = np.maximum(c_t, q_t * (v_ref[:, None] / KMH))
+        # the reference axle: while every axle is active, the fastest one (the one that sets v_ref) aims at
+        # r_ref of the target, so that one wheel stays near the vehicle's speed and the reference stays true
+        ref_axle = (np.arange(obs.v_meas.shape[1]) == obs.v_meas.argmax(axis=1)[:, None]) & active.all(axis=1,
+                                                                                                          keepdims=True)
+        target = np.where(ref_axle, r_ref * target, target)
         e = target - sigma
         de = np.where(self.fresh[:, None] | new, 0.0, e - self.e)
         self.e, self.de, self.active = e, de, active

@@ -31,7 +31,8 @@ and prints the result without writing (``--out PATH`` writes it anyway);
 ``--only msg1,fuzzy`` tunes some controllers and keeps the others' entries;
 ``--from-tuned --generations N`` goes on from the constants already recorded
 (the file then lists every command that contributed, in order);
-``--report`` prints the suite-style table (T06, T07, EN5) of the tuned
+``--start-from FILE --start-set q_t=0.05,...`` starts from another file's
+constants with some of them changed; ``--report`` prints the suite-style table (T06, T07, EN5) of the tuned
 baselines without tuning.
 """
 
@@ -89,7 +90,7 @@ SPACES: dict[str, list[tuple[str, float, float, bool]]] = {
     "fuzzy": [("e_scale", 0.05, 40.0, True), ("de_scale", 0.05, 10.0, True),
               ("c_t", 0.3, 20.0, True), ("q_t", 0.001, 0.4, True), ("a_dec", A_DEC_MIN, 3.0, False),
               ("c_on", 0.5, 10.0, True), ("q_on", 0.005, 0.15, True), ("a_on", -8.0, -1.6, False),
-              ("t_release", 0.2, 8.0, True)],
+              ("t_release", 0.2, 8.0, True), ("a_lost", 0.2, 2.0, True), ("r_ref", 0.0, 1.0, False)],
     "oracle": [("k", 1.0, 30.0, True), ("kp", 3.0, 60.0, True), ("kd", 0.1, 60.0, True),
                ("c_E", 0.0, 6.0, False)],
 }
@@ -271,7 +272,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--start-from", default=None, metavar="TUNED_JSON",
                     help="start each search from the constants recorded in this file (a fresh record, unlike "
                          "--from-tuned: its scores are not carried over)")
+    ap.add_argument("--start-set", default="", metavar="K=V,...",
+                    help="override some start constants (after --start-from), e.g. q_t=0.05,a_lost=0.5")
     a = ap.parse_args(argv)
+    try:
+        overrides = {k.strip(): float(v) for k, v in (kv.split("=", 1) for kv in a.start_set.split(",") if kv.strip())}
+    except ValueError:
+        print(f"error: --start-set {a.start_set!r}: expected NAME=NUMBER,...", file=sys.stderr)
+        return 2
     if a.report:
         rows = report()
         print(f"{'test':5} {'controller':10} {'stop_m':>8} {'lock30_s':>9} {'GM_%':>6} {'air_rel':>8} {'vents':>6}")
@@ -306,9 +314,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         start = load_params_from(name, prev["params"]) if prev else None
         if a.start_from and not prev:
             start = load_params_from(name, load_tuned(a.start_from)["controllers"][name]["params"])
+        if overrides:
+            base = start if start is not None else CLASSES[name][1]()
+            known = {f.name for f in fields(base)}
+            if set(overrides) - known:
+                print(f"error: --start-set {sorted(set(overrides) - known)}: not constants of {name} "
+                      f"(expected some of {sorted(known)})", file=sys.stderr)
+                return 2
+            start = replace(base, **overrides)
         entry = tune_one(name, runs, cfgs, gens, seed=a.seed, start=start)
-        if a.start_from and not prev:
-            entry["start"] = {"from": a.start_from, "params": start.to_dict()}
+        if (a.start_from or overrides) and not prev:
+            entry["start"] = {"from": " ".join(x for x in (a.start_from or "", a.start_set and f"with {a.start_set}")
+                                              if x), "params": start.to_dict()}
         if prev:  # the search went on from an earlier one: keep the better, and the first initial score
             if prev["tuning_score"]["score"] < entry["tuning_score"]["score"] and _inside(name, start):
                 entry.update({k: prev[k] for k in ("params", "tuning_score")})

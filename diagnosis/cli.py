@@ -2,7 +2,7 @@
 
     python diagnose.py --runs DIR [--base-effects none|none,a,b] [--candidates LIST] --out DIR [--seed N]
     python diagnose.py --benchmark --out DIR [--bench-kind classic|suite] [--bench-runs 8] [--scenarios a,b]
-        [--jobs 1] [--seed N]
+        [--jobs 1 | --ray [ADDRESS]] [--seed N]
 
 Bad files are named and left out (docs/data.md §1).  Runs of different presets
 (vehicle name and ``vehicle_overrides``) are diagnosed per preset, each in
@@ -83,10 +83,10 @@ def diagnose_folder(runs_dir, out, base_effects=(), candidates=None, seed: int =
 
 # ------------------------------------------------------------------ benchmark
 def _bench_one(args) -> dict:
-    sid, folder, out, seed, base = args
+    sid, folder, out, seed, base, options, candidates = (tuple(args) + (None, None))[:7]
     os.environ.setdefault("MPLBACKEND", "Agg")
     t0 = time.perf_counter()
-    res = diagnose_folder(folder, out, base, None, seed=seed, log=lambda m: None)
+    res = diagnose_folder(folder, out, base, candidates, seed=seed, options=options, log=lambda m: None)
     v = res.get("verdict", {})
     top = res.get("ranking", [{}])[0] if res.get("ranking") else {}
     return {"id": sid, "verdict": v, "top1": top.get("effect"), "top1_closed": top.get("heldout_gap_closed"),
@@ -94,14 +94,76 @@ def _bench_one(args) -> dict:
             "time_s": round(time.perf_counter() - t0, 1)}
 
 
+def _folder_files(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+#: outputs whose text names the folders they were written from (rewritten to the driver's folders)
+_TEXT_SUFFIXES = (".json", ".md", ".txt", ".csv", ".yaml")
+
+
+def _bench_one_shipped(sid: str, files: dict[str, bytes], seed: int, base, options, candidates,
+                       folders: tuple[str, str]) -> tuple[dict, dict[str, bytes]]:
+    """One benchmark scenario on a Ray worker: the campaign comes as bytes, the diagnosis goes back as bytes.
+
+    No disk is shared with the driver: the campaign is written into a
+    temporary folder, diagnosed there, and every output file returned, with
+    the temporary folders' names in its text replaced by the driver's
+    ``folders`` (campaign, output), so the files equal the local run's.
+    """
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="wsp-bench-") as tmp:
+        camp, out = Path(tmp) / "campaign", Path(tmp) / "out"
+        for name, data in files.items():
+            (camp / name).parent.mkdir(parents=True, exist_ok=True)
+            (camp / name).write_bytes(data)
+        row = _bench_one((sid, str(camp), str(out), seed, base, options, candidates))
+        back = {}
+        for name, data in _folder_files(out).items():
+            if name.endswith(_TEXT_SUFFIXES):
+                data = data.replace(str(out).encode(), folders[1].encode()).replace(str(camp).encode(),
+                                                                                    folders[0].encode())
+            back[name] = data
+    return row, back
+
+
+def _bench_ray(tasks: list, address: str | None, options, candidates, log=print) -> list[dict]:
+    """Diagnose the benchmark's scenarios as Ray tasks (one CPU each, retried if a worker dies)."""
+    from envs.suite.distributed import DEFAULT_MAX_RETRIES, connect, require_ray
+
+    ray = require_ray()
+    started = connect(address or None)
+    try:
+        remote = ray.remote(num_cpus=1, max_retries=DEFAULT_MAX_RETRIES)(_bench_one_shipped)
+        refs = [remote.remote(sid, _folder_files(Path(folder)), seed, base, options, candidates, (folder, out))
+                for sid, folder, out, seed, base in tasks]
+        rows = []
+        for (sid, folder, out, *_), ref in zip(tasks, refs):
+            row, files = ray.get(ref)
+            for name, data in files.items():
+                (Path(out) / name).parent.mkdir(parents=True, exist_ok=True)
+                (Path(out) / name).write_bytes(data)
+            rows.append(row)
+            log(f"  {sid}: {row['verdict'].get('status')} {row['verdict'].get('effect') or ''} ({row['time_s']} s)")
+        return rows
+    finally:
+        if started:
+            ray.shutdown()
+
+
 def benchmark(out, n_runs: int = 8, scenarios: Sequence[str] | None = None, seed: int = 0, jobs: int = 1,
-              log=print, kind: str = "classic") -> dict:
+              log=print, kind: str = "classic", ray_address: str | None = None, options=None,
+              candidates: Sequence[str] | None = None) -> dict:
     """The withheld-effect benchmark: generate sealed scenarios, diagnose each, then score (module doc).
 
     ``kind``: ``classic`` (campaigns of :func:`diagnosis.synth.generate` against the base model,
     the controller named) or ``suite`` (campaigns like the independent ones,
     :func:`diagnosis.synth.generate_suite`, against the nominal model; ``n_runs`` is rounded to
-    whole repetitions of the six tests).
+    whole repetitions of the six tests).  ``ray_address`` (not None; ``""``: the default cluster)
+    diagnoses the scenarios as Ray tasks instead (:func:`_bench_ray`); ``options`` and ``candidates``
+    are passed to every scenario's diagnosis (default: :class:`diagnosis.core.Options` of ``seed``,
+    every effect outside the base).
     """
     from envs.effects import NOMINAL
 
@@ -138,17 +200,19 @@ def benchmark(out, n_runs: int = 8, scenarios: Sequence[str] | None = None, seed
         tasks.append((sid, str(folder), str(out / "diagnoses" / sid), seed, base))
     log(f"generated {len(tasks)} sealed scenarios of {n_runs} runs in {out / 'campaigns'}")
     t0 = time.perf_counter()
-    if jobs > 1:
+    if ray_address is not None:
+        rows = _bench_ray(tasks, ray_address, options, candidates, log)
+    elif jobs > 1:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
         # spawn, not fork: the parent's numba/OpenMP threads must not be forked
         with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as ex:
-            rows = list(ex.map(_bench_one, tasks))
+            rows = list(ex.map(_bench_one, [t + (options, candidates) for t in tasks]))
     else:
         rows = []
         for t in tasks:
-            rows.append(_bench_one(t))
+            rows.append(_bench_one(t + (options, candidates)))
             log(f"  {t[0]}: {rows[-1]['verdict'].get('status')} {rows[-1]['verdict'].get('effect') or ''} "
                 f"({rows[-1]['time_s']} s)")
     # scoring: unseal
@@ -181,7 +245,7 @@ def benchmark(out, n_runs: int = 8, scenarios: Sequence[str] | None = None, seed
         "correct": n_ok, "null_verdict": null_v, "outside_verdict": out_v,
         "median_heldout_gap_closed_identified": round(float(np.median(closed)), 4) if closed else None,
         "confusion": conf, "per_scenario": sorted(per, key=lambda r: r["scenario"]),
-        "wall_s": round(time.perf_counter() - t0, 1), "jobs": jobs,
+        "wall_s": round(time.perf_counter() - t0, 1), "jobs": jobs, "ray": ray_address is not None,
         "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
     }
     write_json(out / "benchmark.json", summary)
@@ -225,6 +289,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--bench-runs", type=int, default=8, help="runs per benchmark scenario")
     ap.add_argument("--scenarios", default=None, help="benchmark scenarios (default: all)")
     ap.add_argument("--jobs", type=int, default=1, help="benchmark scenarios diagnosed in parallel")
+    ap.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                    help="with --benchmark: diagnose the scenarios as Ray tasks on the cluster at ADDRESS (default: "
+                         "RAY_ADDRESS, a running local cluster, else a new local one); needs pip install -e '.[ray]'")
     ap.add_argument("--bench-kind", default="classic", choices=("classic", "suite"),
                     help="classic: the project's campaigns against the base model, controller named; suite: "
                          "campaigns like the independent ones (the suite's tests, WSP unnamed, rails unknown, "
@@ -233,12 +300,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if a.benchmark:
             s = benchmark(a.out, a.bench_runs, a.scenarios.split(",") if a.scenarios else None, a.seed, a.jobs,
-                          kind=a.bench_kind)
+                          kind=a.bench_kind, ray_address=a.ray)
             print(json.dumps({k: s[k] for k in ("top1_accuracy", "null_verdict", "outside_verdict",
                                                  "median_heldout_gap_closed_identified", "wall_s")}))
             return 0
         if not a.runs:
             ap.error("--runs DIR is required (or --benchmark)")
+        if a.ray is not None:
+            raise ValueError("--ray: only with --benchmark for now (a campaign's candidate fits run locally)")
         base = model_effects(a.base_effects, "--base-effects")
         cands = None if a.candidates is None else sorted(parse_effects(a.candidates, "--candidates"),
                                                          key=EFFECTS.index)

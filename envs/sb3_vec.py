@@ -10,7 +10,12 @@ finishes it and its last observation is in ``infos[i]["terminal_observation"]``
 :class:`ContinuousLevels` (a Gymnasium ``ActionWrapper``) and
 ``Sb3VecEnv(continuous=True)`` give SAC its ``Box(-1, 1, (n_axles,))``: a value
 ``u`` maps to level index ``round(3 (u + 1))``, so -1 is U3, 0 is H and +1 is P3,
-each level a bin of width 1/3.
+each level a bin of width 1/3.  With ``dither=True`` (training) the value is
+rounded stochastically instead: ``x = 3 (u + 1)`` becomes ``floor(x)`` or
+``floor(x) + 1`` with probability ``x - floor(x)``, so the expected level moves
+linearly with ``u`` and a critic sees a smooth effect of the action, where
+plain rounding makes every return flat inside a bin (no gradient for SAC's
+actor) and steep at its edges.  The deployed policy rounds.
 
 >>> import numpy as np
 >>> venv = Sb3VecEnv(num_envs=2, conditions="low")
@@ -86,7 +91,7 @@ class Sb3VecEnv(VecEnv):
     """
 
     def __init__(self, num_envs: int = 8, env_id: str = "wsp/Coach-v0", continuous: bool = False,
-                 vector_env: CoachVectorEnv | None = None, **env_kwargs):
+                 vector_env: CoachVectorEnv | None = None, dither: bool = False, **env_kwargs):
         if vector_env is None:
             import envs  # noqa: F401  (registers the ids)
 
@@ -98,6 +103,8 @@ class Sb3VecEnv(VecEnv):
             raise ValueError("Sb3VecEnv needs a vector env in autoreset_mode='same_step'")
         self.venv = vector_env
         self.continuous = bool(continuous)
+        self.dither = bool(dither)
+        self._rng = np.random.default_rng(0)  # the dither's; reseeded with the envs' seeds at reset
         n_ax = vector_env.n_axles
         act = spaces.Box(-1.0, 1.0, (n_ax,), dtype=np.float32) if continuous else vector_env.single_action_space
         self.render_mode = None
@@ -110,6 +117,8 @@ class Sb3VecEnv(VecEnv):
         seeds = None if all(s is None for s in self._seeds) else list(self._seeds)
         opts = self._options[0] if self._options and self._options[0] else None
         obs, info = self.venv.reset(seed=seeds, options=opts)
+        if seeds is not None:
+            self._rng = np.random.default_rng([int(s) % 2**63 for s in seeds])
         self.reset_infos = [{} for _ in range(self.num_envs)]
         self._reset_seeds()
         self._reset_options()
@@ -119,7 +128,11 @@ class Sb3VecEnv(VecEnv):
         """Store the actions of the next step (index arrays, or [-1, 1] values when continuous)."""
         a = np.reshape(actions, self._actions.shape)
         if self.continuous:
-            self._actions[...] = continuous_to_index(a, "actions")
+            self._actions[...] = continuous_to_index(a, "actions")  # checks the values too
+            if self.dither:
+                x = np.clip((np.asarray(a, dtype=np.float64) + 1.0) * 3.0, 0.0, 6.0)
+                lo = np.floor(x)
+                self._actions[...] = np.minimum(lo + (self._rng.random(x.shape) < x - lo), 6).astype(np.int64)
         elif a.dtype.kind not in "iu":  # never cast: 5.5 or NaN would silently become some level
             raise ValueError(dtype_fault(a, "actions"))
         else:

@@ -109,6 +109,8 @@ def test_tune_encode_decode_round_trip():
         p = CLASSES[name][1]()
         if name == "oracle":
             p = CLASSES[name][1](c_E=1.0)
+        if name == "fuzzy":  # its defaults switch the lost-reference slope off (0), outside the searched box
+            p = CLASSES[name][1](a_lost=0.5, r_ref=0.3)
         z = encode(name, p)
         assert ((z >= 0) & (z <= 1)).all()
         back = decode(name, z[None, :])

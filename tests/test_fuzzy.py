@@ -192,3 +192,105 @@ def test_fuzzy_passive_axles_brake_plainly_and_active_ones_regulate():
     first = int(np.flatnonzero((tr.level < 3).any(axis=1))[0])
     assert first > 0 and (tr.level[:first] == 3).all()
     assert tr.vent_slots.sum() > 0
+
+
+def _ecu_obs(t: float, v_ref: float, v_axles, acc=None):
+    from baselines.base import EcuObs
+
+    v = np.asarray(v_axles, float)[None, :]
+    na = v.shape[1]
+    return EcuObs(t=np.array([t]), v_ref=np.array([v_ref]), v_meas=v,
+                  acc=np.zeros((1, na)) if acc is None else np.asarray(acc, float)[None, :],
+                  sigma_kmh=(v_ref - v) / fuzzy.KMH, level=np.full((1, na), 3), phase=np.zeros((1, na), int),
+                  demand=np.ones(1), done=np.zeros(1, bool))
+
+
+def _fuzzy(**kw):
+    base = dict(e_scale=1.0, de_scale=1.0, c_t=0.5, q_t=0.05, c_on=2.0, q_on=0.02, a_on=-3.0, t_release=1.0,
+                a_dec=2.0, a_acc=0.5)
+    ctrl = fuzzy.Fuzzy(fuzzy.FuzzyParams(**{**base, **kw}))
+    ctrl.reset(1, 4)
+    return ctrl
+
+
+def test_reference_axle_aims_lower_only_while_every_axle_is_active():
+    """While all four axles slide, the fastest one's slide error is measured from ``r_ref`` of the target."""
+    v0 = 100.0 * fuzzy.KMH
+    for r_ref in (1.0, 0.25, 0.0):
+        ctrl = _fuzzy(r_ref=r_ref)
+        ctrl.act(_ecu_obs(0.0, v0, [v0] * 4))
+        # cycle 2: every axle 8-14 km/h below the reference (all activate), axle 2 the fastest
+        sig = np.array([12.0, 14.0, 8.0, 10.0])
+        ctrl.act(_ecu_obs(0.1, v0, v0 - sig * fuzzy.KMH))
+        assert ctrl.active.all()
+        v_ref = ctrl.ref.v[0] / fuzzy.KMH
+        target = max(0.5, 0.05 * v_ref)
+        sigma = v_ref - (v0 / fuzzy.KMH - sig)
+        expect = target - sigma
+        expect[2] = r_ref * target - sigma[2]
+        np.testing.assert_allclose(ctrl.e[0], expect, rtol=0, atol=1e-9)
+    # three of four active: nobody is the reference axle, every target the same
+    ctrl = _fuzzy(r_ref=0.0)
+    ctrl.act(_ecu_obs(0.0, v0, [v0] * 4))
+    sig = np.array([12.0, 14.0, 0.0, 10.0])
+    ctrl.act(_ecu_obs(0.1, v0, v0 - sig * fuzzy.KMH))
+    assert ctrl.active.tolist() == [[True, True, False, True]]
+    target = max(0.5, 0.05 * ctrl.ref.v[0] / fuzzy.KMH)
+    np.testing.assert_allclose(ctrl.e[0], target - (ctrl.ref.v[0] / fuzzy.KMH - (v0 / fuzzy.KMH - sig)), atol=1e-9)
+
+
+@pytest.mark.parametrize("a_lost", [0.0, 0.5])
+def test_lost_reference_falls_at_a_lost_while_every_axle_is_active(a_lost):
+    """Every axle far below the reference: it falls at ``a_lost`` per second (``a_dec`` when 0), not at ``a_dec``."""
+    v0 = 100.0 * fuzzy.KMH
+    ctrl = _fuzzy(a_lost=a_lost)
+    ctrl.act(_ecu_obs(0.0, v0, [v0] * 4))
+    ctrl.act(_ecu_obs(0.1, v0, [v0 - 5.0] * 4))  # all slide by 18 km/h: activated this cycle, a_dec still
+    assert ctrl.active.all()
+    np.testing.assert_allclose(ctrl.ref.v[0], v0 - 2.0 * 0.1, atol=1e-12)
+    for k in range(2, 7):
+        ctrl.act(_ecu_obs(0.1 * k, v0, [v0 - 5.0] * 4))
+    fall = a_lost if a_lost > 0 else 2.0
+    np.testing.assert_allclose(ctrl.ref.v[0], v0 - 2.0 * 0.1 - fall * 0.5, atol=1e-9)
+    # three of four axles active (k_passive = 1): lost too; two of four: the reference follows a_dec
+    for n_sliding, expect in ((3, fall), (2, 2.0)):
+        ctrl = _fuzzy(a_lost=a_lost)
+        ctrl.act(_ecu_obs(0.0, v0, [v0] * 4))
+        v = np.array([v0 - 5.0] * n_sliding + [v0 - 0.3] * (4 - n_sliding))  # the rest within 0.4 km/h: passive
+        ctrl.act(_ecu_obs(0.1, v0, v))
+        assert ctrl.active.sum() == n_sliding
+        v_1 = ctrl.ref.v[0]
+        ctrl.act(_ecu_obs(0.2, v0, v - 1.0))
+        np.testing.assert_allclose(v_1 - ctrl.ref.v[0], expect * 0.1, atol=1e-9)
+
+
+def test_tuned_fuzzy_keeps_a_true_reference_on_a_very_low_rail():
+    """On EN5's rail at 120 km/h the tuned fuzzy controller's own reference stays within 20 km/h of the vehicle's.
+
+    Without the two rules (``a_lost = 0``, ``r_ref = 1``, the rest as tuned) the same constants let it
+    fall far below: that is what locked the axles of a fuzzy controller with a large slide target.
+    """
+    from dataclasses import replace
+
+    from baselines.registry import load_params
+    from envs.plant import RunSpec
+    from envs.simulate import simulate
+
+    class Recording(fuzzy.Fuzzy):
+        privileged = True  # only to log the true speed beside the controller's own reference
+
+        def act(self, obs):
+            out = super().act(obs)
+            self.log.append((float(obs.v[0]), float(self.ref.v[0])))
+            return out
+
+    gaps = []
+    for p in (load_params("fuzzy"), replace(load_params("fuzzy"), a_lost=0.0, r_ref=1.0)):
+        ctrl = Recording(p)
+        ctrl.log = []
+        tr = simulate(RunSpec(v0_kmh=120, condition="very_low"), controller=ctrl)[0]
+        v, v_ref = np.array(ctrl.log).T
+        moving = v > 30.0 * fuzzy.KMH
+        assert moving.sum() > 100
+        gaps.append(float(((v - v_ref)[moving] / fuzzy.KMH).max()))
+    assert tr is not None and gaps[0] < 20.0 < 50.0 < gaps[1], gaps  # measured: 14 and 86 km/h

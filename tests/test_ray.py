@@ -6,6 +6,7 @@ reason, only where the optional extra ``ray`` is not installed.
 """
 
 import json
+import os
 import re
 import shutil
 import sys
@@ -214,3 +215,64 @@ def test_unreachable_cluster_is_one_clear_line():
         with pytest.raises(ValueError, match=f"--ray {re.escape(addr)}: no Ray cluster to connect to"):
             _check_reachable(addr)
     _check_reachable("auto")  # left to Ray
+
+
+def _bench_kw():
+    from diagnosis.core import Options
+
+    return dict(n_runs=4, scenarios=["pad_friction"], seed=3, candidates=["pad_friction", "sensor"],
+                options=Options(folds=4, n_boot=400, replicates=1, design_n=(1, 4, 6, 6)), log=lambda m: None)
+
+
+def _diagnosis_text(root: Path, folder: Path | None = None) -> str:
+    """A benchmark's diagnosis.json, its output root named ROOT, without its timings (``timing_s``, ``fit_time_s``)."""
+    def strip(x):
+        if isinstance(x, dict):
+            return {k: strip(v) for k, v in x.items() if k not in ("timing_s", "fit_time_s")}
+        return [strip(v) for v in x] if isinstance(x, list) else x
+
+    t = ((folder or root / "diagnoses" / "S00") / "diagnosis.json").read_text()
+    return json.dumps(strip(json.loads(t)), indent=1).replace(str(root), "ROOT")
+
+
+def test_benchmark_scenario_shipped_as_bytes_equals_the_local_one(tmp_path):
+    """What a Ray worker runs (campaign in as bytes, diagnosis out as bytes) gives the local files exactly."""
+    from diagnosis.cli import _bench_one_shipped, _folder_files, benchmark
+
+    kw = _bench_kw()
+    local = benchmark(tmp_path / "local", **kw)
+    camp = tmp_path / "local" / "campaigns" / "S00"
+    out = tmp_path / "shipped" / "diagnoses" / "S00"
+    row, files = _bench_one_shipped("S00", _folder_files(camp), 3, frozenset(), kw["options"], kw["candidates"],
+                                    (str(camp), str(out)))
+    assert row["verdict"] == local["per_scenario"][0]["verdict"]
+    assert sorted(files) == sorted(_folder_files(tmp_path / "local" / "diagnoses" / "S00"))
+    for name, data in files.items():
+        (out / name).parent.mkdir(parents=True, exist_ok=True)
+        (out / name).write_bytes(data)
+    # the shipped files name the driver's campaign folder and their own output folder, as a local run's do
+    shipped = _diagnosis_text(tmp_path / "shipped").replace(str(camp), str(tmp_path / "local" / "campaigns" / "S00"))
+    assert _diagnosis_text(tmp_path / "local") == shipped.replace(str(tmp_path / "local"), "ROOT")
+
+
+@needs_ray
+@pytest.mark.skipif(not os.environ.get("WSP_SLOW_TESTS"), reason="about 12 min on 2 cores (the Ray worker's "
+                    "diagnosis is far slower than the local one here; docs/ray.md): set WSP_SLOW_TESTS=1")
+def test_ray_diagnosis_benchmark_equals_local(cluster, tmp_path):
+    """A one-scenario diagnosis benchmark through Ray gives the local verdict and the same files."""
+    from diagnosis.cli import benchmark
+
+    local = benchmark(tmp_path / "local", **_bench_kw())
+    dist = benchmark(tmp_path / "ray", ray_address="", **_bench_kw())
+    assert dist["ray"] is True and local["ray"] is False
+    rows = [[{k: v for k, v in r.items() if k != "time_s"} for r in s["per_scenario"]] for s in (local, dist)]
+    assert rows[0] == rows[1] and rows[0][0]["predicted"] == "pad_friction"
+    assert _diagnosis_text(tmp_path / "local") == _diagnosis_text(tmp_path / "ray")
+
+
+def test_diagnose_ray_without_benchmark_is_one_clear_line(tmp_path, capsys):
+    from diagnosis.cli import main as diagnose_main
+
+    assert diagnose_main(["--runs", str(tmp_path), "--out", str(tmp_path / "o"), "--ray"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--ray" in err[0] and "--benchmark" in err[0]

@@ -127,3 +127,26 @@ def test_action_prior_starts_from_plain_braking():
     assert (acts == 6).mean() > 0.6
     with pytest.raises(ValueError, match="prior_level"):
         set_action_prior(model, 5)
+
+
+def test_dithered_continuous_actions_average_to_the_value_and_repeat_with_the_seed():
+    """With dither the level index is floor(x) or floor(x)+1, x = 3 (u + 1), averaging to x; a seed repeats it."""
+    def draw(seed, u, n=400):
+        venv = Sb3VecEnv(num_envs=2, continuous=True, dither=True)
+        venv.seed(seed)
+        venv.reset()
+        out = []
+        for _ in range(n):
+            venv.step_async(np.full((2, 4), u, dtype=np.float32))
+            out.append(venv._actions.copy())
+        return np.array(out)
+
+    a = draw(5, 0.5)
+    assert set(np.unique(a)) == {4, 5} and abs(a.mean() - 4.5) < 0.05
+    np.testing.assert_array_equal(a, draw(5, 0.5))
+    assert not np.array_equal(a, draw(6, 0.5))
+    assert set(np.unique(draw(5, 1.0, 20))) == {6} and set(np.unique(draw(5, -1.0, 20))) == {0}
+    venv = Sb3VecEnv(num_envs=2, continuous=True, dither=True)
+    venv.reset()
+    with pytest.raises(ValueError, match="not a number"):
+        venv.step_async(np.full((2, 4), np.nan, dtype=np.float32))
