@@ -11,30 +11,18 @@ the fitted model with the adhesion its fit estimated, ``OUT/replay/NAME.adhesion
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np
 
 from envs.effect_params import to_dict
 from envs.effects import effects_spec
+from envs.json_safe import json_safe
 from envs.params import KMH
 
 from .evidence import PHASES, SPEED_BANDS, band_label
 
-
-def _clean(x):
-    if isinstance(x, dict):
-        return {str(k): _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(x) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
+_clean = json_safe  # the one copy of the rule: envs.json_safe
 
 
 def write_json(path: Path, obj) -> None:

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, replace
@@ -42,6 +41,7 @@ from .effect_params import effect_params as effect_params_of
 from .effect_params import load_effect_params as effect_params_file
 from .effect_params import params_set
 from .effects import EFFECTS_HELP, model_effects
+from .json_safe import json_safe
 from .params import ModelConfig
 from .plant import Plant
 from .rail import Contamination
@@ -125,16 +125,8 @@ def simulate_recorded(run: RecordedRun, cfg: ModelConfig, condition_default: str
 
 
 def _clean(x):
-    """JSON-safe copy: non-finite floats become ``None``, numpy scalars plain Python."""
-    if isinstance(x, dict):
-        return {k: _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    if isinstance(x, (float, np.floating)):
-        return float(x) if math.isfinite(x) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    return x
+    """JSON-safe copy (:func:`envs.json_safe.json_safe`)."""
+    return json_safe(x)
 
 
 def replay(run: RecordedRun, effects=None, effect_params: dict | None = None,

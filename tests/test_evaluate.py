@@ -112,3 +112,56 @@ def test_the_script_itself_exits_2_on_a_bad_test():
     p = subprocess.run([sys.executable, "evaluate.py", "--tests", "NOPE"], cwd=ROOT, capture_output=True, text=True,
                        timeout=120)
     assert p.returncode == 2 and "unknown test(s) ['NOPE']" in p.stderr and p.stdout == ""
+
+
+SWEEP = """name: small
+controllers: msg1
+effects: [nominal, "pneumatic_lag"]
+seeds: [3, 4]
+tests: EN6
+reps: 2
+"""
+
+
+def test_sweep_cells_are_the_single_campaigns_and_are_tabulated(tmp_path):
+    """Each cell of a sweep equals evaluate.py alone with its arguments; sweep.json: a row per cell and controller."""
+    sweep = tmp_path / "s.yaml"
+    sweep.write_text(SWEEP)
+    assert main(["--sweep", str(sweep), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    alone = tmp_path / "alone"
+    assert main(["--controllers", "msg1", "--tests", "EN6", "--reps", "2", "--seed", "4", "--effects",
+                 "pneumatic_lag", "--out", str(alone), "--no-figures", "--quiet"]) == 0
+    cell = tmp_path / "out" / "pneumatic+lag_seed4" / "results.json"
+    assert strip_timing(json.loads(cell.read_text())) == strip_timing(json.loads((alone / "results.json").read_text()))
+    summary = json.loads((tmp_path / "out" / "sweep.json").read_text())
+    assert [(c["effects"], c["seed"]) for c in summary["cells"]] == [("nominal", 3), ("nominal", 4),
+                                                                     ("pneumatic_lag", 3), ("pneumatic_lag", 4)]
+    rows = {(r["effects"], r["seed"], r["controller"]): r for r in summary["rows"]}
+    ctrls = ("msg1", "none", "oracle")  # the suite adds its references
+    assert set(rows) == {(e, s, c) for e in ("nominal", "pneumatic_lag") for s in (3, 4) for c in ctrls}
+    assert rows[("nominal", 3, "msg1")]["ratio"] == 1.0 and rows[("nominal", 3, "none")]["ratio"] > 1.0
+    assert "## effects `pneumatic_lag`, campaign seed 4" in (tmp_path / "out" / "sweep.md").read_text()
+
+
+@pytest.mark.parametrize("text,why", [
+    ("effects: pneumatic_lag\n", "'effects' must be a list"),
+    ("seeds: [0, 0]\n", "listed twice"),
+    ("colour: red\n", "unknown key"),
+    ("controllers: msg2\n", "unknown controller"),
+    ("policies: {p: /nonexistent/policy}\n", "/nonexistent/policy"),
+    ("reps: 0\n", "positive integer"),
+])
+def test_bad_sweep_file_is_one_line_and_nothing_runs(tmp_path, capsys, text, why):
+    sweep = tmp_path / "s.yaml"
+    sweep.write_text(text)
+    assert main(["--sweep", str(sweep), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and why in err[0], err
+    assert not list((tmp_path / "out").glob("*/results.json"))
+
+
+def test_sweep_refuses_arguments_the_file_sets(tmp_path, capsys):
+    sweep = tmp_path / "s.yaml"
+    sweep.write_text(SWEEP)
+    assert main(["--sweep", str(sweep), "--seed", "1", "--out", str(tmp_path)]) == 2
+    assert "--seed" in capsys.readouterr().err

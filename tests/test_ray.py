@@ -276,3 +276,18 @@ def test_diagnose_ray_without_benchmark_is_one_clear_line(tmp_path, capsys):
     assert diagnose_main(["--runs", str(tmp_path), "--out", str(tmp_path / "o"), "--ray"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--ray" in err[0] and "--benchmark" in err[0]
+
+
+@needs_ray
+def test_ray_sweep_equals_local(cluster, tmp_path):
+    """evaluate.py --sweep --ray: every cell's results.json equals the local sweep's before its timing."""
+    sweep = tmp_path / "s.yaml"
+    sweep.write_text("controllers: msg1\neffects: [nominal, pneumatic_lag]\nseeds: [2]\ntests: EN6\nreps: 1\n")
+    assert evaluate_main(["--sweep", str(sweep), "--out", str(tmp_path / "local"), "--quiet"]) == 0
+    assert evaluate_main(["--sweep", str(sweep), "--out", str(tmp_path / "ray"), "--ray", "--quiet"]) == 0
+    for cell in ("nominal_seed2", "pneumatic+lag_seed2"):
+        assert _before_timing(tmp_path / "ray" / cell / "results.json") == \
+            _before_timing(tmp_path / "local" / cell / "results.json")
+        assert "ray" in json.loads((tmp_path / "ray" / cell / "results.json").read_text())["timing"]
+    assert json.loads((tmp_path / "ray" / "sweep.json").read_text())["rows"] == \
+        json.loads((tmp_path / "local" / "sweep.json").read_text())["rows"]

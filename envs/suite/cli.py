@@ -8,12 +8,14 @@ programme, 10 repetitions each, seed 0, the nominal model, into
                        [--suite coach] [--tests T06,T07] [--reps N] [--seed S]
                        [--out DIR] [--effects a,-b | none] [--no-figures] [--threads auto|N] [--quiet]
                        [--ray [ADDRESS]] [--block-reps N]
+    python evaluate.py --sweep SWEEP.yaml [--out DIR] [--ray [ADDRESS]] [--trust-pickle]
 
 ``--ray`` runs the campaign as Ray tasks (controller x test x block of
 repetitions) on the cluster at ADDRESS (default: ``RAY_ADDRESS``, a running
 local cluster, else a new local one), with the same ``results.json`` apart
 from its timing (:mod:`envs.suite.distributed`, docs/ray.md); it needs the
-optional extra ``ray``.
+optional extra ``ray``.  ``--sweep`` runs one campaign per effects x campaign
+seed of a sweep file and tabulates them (:mod:`envs.suite.sweep`).
 
 Bad arguments (an unknown suite, test, controller or effect, an unreadable
 policy) print one clear line and exit with status 2 before any simulation.
@@ -62,7 +64,62 @@ def _parser() -> argparse.ArgumentParser:
                          "local cluster, else a new local one); needs pip install -e '.[ray]' (docs/ray.md)")
     ap.add_argument("--block-reps", type=int, default=None, metavar="N",
                     help="with --ray: repetitions per task (default: all of a test)")
+    ap.add_argument("--sweep", default=None, metavar="SWEEP.yaml",
+                    help="one campaign per effects x campaign seed of this file into OUT/<effects>_seed<S>/, and "
+                         "OUT/sweep.md (envs.suite.sweep); the file names the controllers, policies, tests, reps")
     return ap
+
+
+#: arguments a sweep file sets itself (given with --sweep they would be ignored, so they are refused)
+_SWEEP_OWN = ("controllers", "policy", "tests", "reps", "seed", "effects")
+
+
+def _run_sweep(a) -> int:
+    """``--sweep``: check every cell's arguments, then run the cells one after another and tabulate them."""
+    from .sweep import cell_argv, cell_name, cells, load_sweep, summarise
+
+    given = [k for k in _SWEEP_OWN if getattr(a, k) != _parser().get_default(k)]
+    try:
+        if given:
+            raise ValueError(f"--sweep: {', '.join('--' + k for k in given)} come(s) from the sweep file")
+        sweep = load_sweep(a.sweep)
+        out = Path(a.out if a.out != DEFAULT_OUT else "out/sweep")
+        todo = cells(sweep)
+        for eff, seed in todo:  # every cell's arguments checked before anything runs
+            _prepare(_parser().parse_args(cell_argv(sweep, eff, seed, out / cell_name(eff, seed), a.ray,
+                                                    a.trust_pickle)))
+    except ValueError as e:
+        print(f"evaluate.py: error: {e}", file=sys.stderr)
+        return 2
+    started = False
+    if a.ray is not None:  # one connection serves every cell
+        from .distributed import connect
+
+        try:
+            started = connect(a.ray or None)
+        except ValueError as e:
+            print(f"evaluate.py: error: {e}", file=sys.stderr)
+            return 2
+    done = []
+    try:
+        for k, (eff, seed) in enumerate(todo):
+            folder = out / cell_name(eff, seed)
+            if not a.quiet:
+                print(f"sweep {sweep['name']}: cell {k + 1}/{len(todo)}: effects {eff}, seed {seed} -> {folder}")
+            rc = main(cell_argv(sweep, eff, seed, folder, a.ray, a.trust_pickle))
+            if rc != 0:
+                return rc
+            done.append((eff, seed))
+    finally:
+        if done:  # what finished is tabulated even when a later cell fails
+            summarise(sweep, out, done)
+        if started:
+            import ray
+
+            ray.shutdown()
+    if not a.quiet:
+        print(f"wrote {out / 'sweep.md'} and {out / 'sweep.json'} ({len(done)} campaigns)")
+    return 0
 
 
 def _split(s: str | None) -> list[str] | None:
@@ -198,6 +255,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Command line of ``evaluate.py``; returns the exit status (2 for bad arguments)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     a = _parser().parse_args(argv)
+    if a.sweep is not None:
+        return _run_sweep(a)
     try:
         prep = _prepare(a)
     except ValueError as e:
