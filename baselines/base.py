@@ -21,8 +21,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-KMH = 1.0 / 3.6
-
 
 @dataclass
 class EcuObs:

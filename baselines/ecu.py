@@ -22,9 +22,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import EcuObs
+from envs.params import KMH  # noqa: F401  [m/s per km/h], the one copy; the controllers import it from here
 
-KMH = 1.0 / 3.6  # [m/s per km/h]
+from .base import EcuObs
 
 
 def column(value, n: int) -> np.ndarray:

@@ -53,9 +53,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from envs.params import KMH  # the one copy of the unit
+
 from .base import Controller, EcuObs
 
-KMH = 1.0 / 3.6
 W_LOCK = 1.0  # [1 / axle-s] lock above 30 km/h
 W_SLIDE = 0.03  # [1 / axle-s] slide speed above SLIDE_LIMIT_KMH
 W_AIR = 0.005  # [-] per unit of relative air

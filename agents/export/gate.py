@@ -41,9 +41,10 @@ from pathlib import Path
 
 import numpy as np
 
+from envs.params import KMH  # [m/s per km/h]: the one copy of the unit
+
 from ..gated import GATE_FILE, GateParams, load_gate
 
-KMH = 1.0 / 3.6  # [m/s per km/h], as baselines.base and baselines.ecu
 RELEASE_EPS = 1e-9  # [s] SlideActivation's rounding allowance on t_release
 FIELDS = ("c_on", "q_on", "a_on", "t_release")
 # the gate's state, per vehicle: name, dtype, shape (n: axles), what it is
