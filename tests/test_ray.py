@@ -6,7 +6,6 @@ reason, only where the optional extra ``ray`` is not installed.
 """
 
 import json
-import os
 import re
 import shutil
 import sys
@@ -224,42 +223,24 @@ def _bench_kw():
                 options=Options(folds=4, n_boot=400, replicates=1, design_n=(1, 4, 6, 6)), log=lambda m: None)
 
 
-def _diagnosis_text(root: Path, folder: Path | None = None) -> str:
+def _diagnosis_text(root: Path) -> str:
     """A benchmark's diagnosis.json, its output root named ROOT, without its timings (``timing_s``, ``fit_time_s``)."""
     def strip(x):
         if isinstance(x, dict):
             return {k: strip(v) for k, v in x.items() if k not in ("timing_s", "fit_time_s")}
         return [strip(v) for v in x] if isinstance(x, list) else x
 
-    t = ((folder or root / "diagnoses" / "S00") / "diagnosis.json").read_text()
+    t = (root / "diagnoses" / "S00" / "diagnosis.json").read_text()
     return json.dumps(strip(json.loads(t)), indent=1).replace(str(root), "ROOT")
 
 
-def test_benchmark_scenario_shipped_as_bytes_equals_the_local_one(tmp_path):
-    """What a Ray worker runs (campaign in as bytes, diagnosis out as bytes) gives the local files exactly."""
-    from diagnosis.cli import _bench_one_shipped, _folder_files, benchmark
-
-    kw = _bench_kw()
-    local = benchmark(tmp_path / "local", **kw)
-    camp = tmp_path / "local" / "campaigns" / "S00"
-    out = tmp_path / "shipped" / "diagnoses" / "S00"
-    row, files = _bench_one_shipped("S00", _folder_files(camp), 3, frozenset(), kw["options"], kw["candidates"],
-                                    (str(camp), str(out)))
-    assert row["verdict"] == local["per_scenario"][0]["verdict"]
-    assert sorted(files) == sorted(_folder_files(tmp_path / "local" / "diagnoses" / "S00"))
-    for name, data in files.items():
-        (out / name).parent.mkdir(parents=True, exist_ok=True)
-        (out / name).write_bytes(data)
-    # the shipped files name the driver's campaign folder and their own output folder, as a local run's do
-    shipped = _diagnosis_text(tmp_path / "shipped").replace(str(camp), str(tmp_path / "local" / "campaigns" / "S00"))
-    assert _diagnosis_text(tmp_path / "local") == shipped.replace(str(tmp_path / "local"), "ROOT")
-
-
 @needs_ray
-@pytest.mark.skipif(not os.environ.get("WSP_SLOW_TESTS"), reason="about 12 min on 2 cores (the Ray worker's "
-                    "diagnosis is far slower than the local one here; docs/ray.md): set WSP_SLOW_TESTS=1")
 def test_ray_diagnosis_benchmark_equals_local(cluster, tmp_path):
-    """A one-scenario diagnosis benchmark through Ray gives the local verdict and the same files."""
+    """A one-scenario diagnosis benchmark through Ray gives the local verdict and the same files.
+
+    The worker gets the campaign as bytes and returns the diagnosis as bytes (no shared disk); only the
+    timings and the output root differ.
+    """
     from diagnosis.cli import benchmark
 
     local = benchmark(tmp_path / "local", **_bench_kw())
@@ -268,6 +249,9 @@ def test_ray_diagnosis_benchmark_equals_local(cluster, tmp_path):
     rows = [[{k: v for k, v in r.items() if k != "time_s"} for r in s["per_scenario"]] for s in (local, dist)]
     assert rows[0] == rows[1] and rows[0][0]["predicted"] == "pad_friction"
     assert _diagnosis_text(tmp_path / "local") == _diagnosis_text(tmp_path / "ray")
+    files = [sorted(str(p.relative_to(r)) for p in (r / "diagnoses").rglob("*")) for r in (tmp_path / "local",
+                                                                                         tmp_path / "ray")]
+    assert files[0] == files[1] and "diagnoses/S00/report.md" in files[0]
 
 
 def test_diagnose_ray_without_benchmark_is_one_clear_line(tmp_path, capsys):
