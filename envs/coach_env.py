@@ -12,10 +12,10 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+
 from .batch import EpisodeBatch, to_levels
 from .layout import SV_DONE
 from .reward import PARTS
-
 
 #: The keys ``CoachEnv.reset(options=...)`` understands.
 RESET_OPTIONS = ("run", "config")
@@ -52,6 +52,11 @@ def dtype_fault(a: np.ndarray, name: str) -> str:
                     f"(dtype {a.dtype}; actions are never cast)")
     verb = "has" if name == "action" else "have"
     return f"{name} {verb} dtype {a.dtype}, expected integers (index k + 3 of level k in -3..3)"
+
+
+def range_fault(where: str, value) -> str:
+    """The message for a level index outside 0..6 at ``where`` (``action[2]``, ``actions[0, 1]``)."""
+    return f"{where} = {value} is outside 0..6 (index k + 3 of level k in -3..3)"
 
 
 def check_action(action, n_axles: int) -> np.ndarray:
@@ -246,7 +251,7 @@ class CoachEnv(gym.Env):
         a = check_action(action, self.n_axles)
         bad = to_levels(a, self._levels)
         if bad >= 0:
-            raise ValueError(f"action[{bad}] = {a[bad]} is outside 0..6 (index k + 3 of level k in -3..3)")
+            raise ValueError(range_fault(f"action[{bad}]", a[bad]))
         if not self._started:
             raise gym.error.ResetNeeded("call reset() before step()")
         core = self.core

@@ -36,8 +36,9 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from . import MAX_EPISODE_STEPS
 from .batch import EpisodeBatch, to_levels2d
-from .coach_env import check_options, dtype_fault
+from .coach_env import check_options, dtype_fault, range_fault
 
 #: The keys ``CoachVectorEnv.reset(options=...)`` understands.
 RESET_OPTIONS = ("reset_mask", "runs")
@@ -64,7 +65,7 @@ class CoachVectorEnv(VectorEnv):
 
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
 
-    def __init__(self, num_envs: int = 1, max_episode_steps: int | None = 3000, autoreset_mode="next_step",
+    def __init__(self, num_envs: int = 1, max_episode_steps: int | None = MAX_EPISODE_STEPS, autoreset_mode="next_step",
                  preset: str = "coach", conditions=None, obs_mode: str = "ecu", history: int = 1, reward=None,
                  effects=None, render_mode: str | None = None):
         if render_mode is not None:
@@ -143,7 +144,7 @@ class CoachVectorEnv(VectorEnv):
         bad = to_levels2d(a, self.core.levels)
         if bad >= 0:
             k, i = divmod(bad, self.n_axles)
-            raise ValueError(f"actions[{k}, {i}] = {a[k, i]} is outside 0..6 (index k + 3 of level k in -3..3)")
+            raise ValueError(range_fault(f"actions[{k}, {i}]", a[k, i]))
         if not self._started:
             raise RuntimeError("call reset() before step()")
         core = self.core
@@ -211,7 +212,7 @@ def _masked(info: dict, mask: np.ndarray) -> dict:
     return out
 
 
-def run_controller(controller, runs, max_steps: int = 3000, **env_kwargs) -> dict:
+def run_controller(controller, runs, max_steps: int = MAX_EPISODE_STEPS, **env_kwargs) -> dict:
     """Run a :class:`baselines.base.Controller` on the given ``(RunSpec, ModelConfig)`` runs, one per sub-env.
 
     Returns per-run arrays: ``return`` (sum of rewards), one array per reward
