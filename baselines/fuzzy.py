@@ -195,18 +195,17 @@ class Fuzzy(Controller):
     def act(self, obs: EcuObs) -> np.ndarray:
         """Levels from the control surface at the scaled slide error and its difference; +3 where passive."""
         e_scale, de_scale, c_t, q_t, r_ref = self._k
-        # while every axle was active last cycle no wheel shows the vehicle's speed: the reference falls
-        # at a_lost (a plausible deceleration on a low rail), not at a_dec
-        n_axles = self.active.shape[1]
-        lost = (self.active.sum(axis=1) >= n_axles - self.k_passive) & ~self.fresh
+        # while all axles but k_passive were active last cycle no wheel shows the vehicle's speed: the
+        # reference falls at a_lost (a plausible deceleration on a low rail), not at a_dec
+        lost = (self.active.sum(axis=1) >= self.active.shape[1] - self.k_passive) & ~self.fresh
         v_ref = self.ref.update(obs, np.where(lost, self._a_lost, self.ref.dec))
         sigma = (v_ref[:, None] - obs.v_meas) / KMH
         active, new = self.activation.update(sigma, obs.acc, v_ref / KMH, obs.t)
         target = np.maximum(c_t, q_t * (v_ref[:, None] / KMH))
         # the reference axle: while every axle is active, the fastest one (the one that sets v_ref) aims at
         # r_ref of the target, so that one wheel stays near the vehicle's speed and the reference stays true
-        ref_axle = (np.arange(obs.v_meas.shape[1]) == obs.v_meas.argmax(axis=1)[:, None]) & active.all(axis=1,
-                                                                                                          keepdims=True)
+        fastest = np.arange(obs.v_meas.shape[1]) == obs.v_meas.argmax(axis=1)[:, None]
+        ref_axle = fastest & active.all(axis=1, keepdims=True)
         target = np.where(ref_axle, r_ref * target, target)
         e = target - sigma
         de = np.where(self.fresh[:, None] | new, 0.0, e - self.e)

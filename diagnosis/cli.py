@@ -83,7 +83,7 @@ def diagnose_folder(runs_dir, out, base_effects=(), candidates=None, seed: int =
 
 # ------------------------------------------------------------------ benchmark
 def _bench_one(args) -> dict:
-    sid, folder, out, seed, base, options, candidates = (tuple(args) + (None, None))[:7]
+    sid, folder, out, seed, base, options, candidates = args
     os.environ.setdefault("MPLBACKEND", "Agg")
     t0 = time.perf_counter()
     res = diagnose_folder(folder, out, base, candidates, seed=seed, options=options, log=lambda m: None)
@@ -96,6 +96,13 @@ def _bench_one(args) -> dict:
 
 def _folder_files(folder: Path) -> dict[str, bytes]:
     return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def _write_files(folder: Path, files: dict[str, bytes]) -> None:
+    """The inverse of :func:`_folder_files`."""
+    for name, data in files.items():
+        (folder / name).parent.mkdir(parents=True, exist_ok=True)
+        (folder / name).write_bytes(data)
 
 
 #: outputs whose text names the folders they were written from (rewritten to the driver's folders)
@@ -115,9 +122,7 @@ def _bench_one_shipped(sid: str, files: dict[str, bytes], seed: int, base, optio
 
     with tempfile.TemporaryDirectory(prefix="wsp-bench-") as tmp:
         camp, out = Path(tmp) / "campaign", Path(tmp) / "out"
-        for name, data in files.items():
-            (camp / name).parent.mkdir(parents=True, exist_ok=True)
-            (camp / name).write_bytes(data)
+        _write_files(camp, files)
         row = _bench_one((sid, str(camp), str(out), seed, base, options, candidates))
         back = {}
         for name, data in _folder_files(out).items():
@@ -128,7 +133,7 @@ def _bench_one_shipped(sid: str, files: dict[str, bytes], seed: int, base, optio
     return row, back
 
 
-def _bench_ray(tasks: list, address: str | None, options, candidates, log=print) -> list[dict]:
+def _bench_ray(tasks: list, address: str | None, log=print) -> list[dict]:
     """Diagnose the benchmark's scenarios as Ray tasks (one CPU each, retried if a worker dies)."""
     from envs.suite.distributed import DEFAULT_MAX_RETRIES, connect, require_ray
 
@@ -137,13 +142,11 @@ def _bench_ray(tasks: list, address: str | None, options, candidates, log=print)
     try:
         remote = ray.remote(num_cpus=1, max_retries=DEFAULT_MAX_RETRIES)(_bench_one_shipped)
         refs = [remote.remote(sid, _folder_files(Path(folder)), seed, base, options, candidates, (folder, out))
-                for sid, folder, out, seed, base in tasks]
+                for sid, folder, out, seed, base, options, candidates in tasks]
         rows = []
         for (sid, folder, out, *_), ref in zip(tasks, refs):
             row, files = ray.get(ref)
-            for name, data in files.items():
-                (Path(out) / name).parent.mkdir(parents=True, exist_ok=True)
-                (Path(out) / name).write_bytes(data)
+            _write_files(Path(out), files)
             rows.append(row)
             log(f"  {sid}: {row['verdict'].get('status')} {row['verdict'].get('effect') or ''} ({row['time_s']} s)")
         return rows
@@ -197,22 +200,22 @@ def benchmark(out, n_runs: int = 8, scenarios: Sequence[str] | None = None, seed
             generate_suite(folder, truth, seed=seed * 100 + k, reps=reps)
         (sealed / f"{sid}.json").write_text(json.dumps({"scenario": truth.name, "label": truth.label,
                                                          "note": truth.note}))
-        tasks.append((sid, str(folder), str(out / "diagnoses" / sid), seed, base))
+        tasks.append((sid, str(folder), str(out / "diagnoses" / sid), seed, base, options, candidates))
     log(f"generated {len(tasks)} sealed scenarios of {n_runs} runs in {out / 'campaigns'}")
     t0 = time.perf_counter()
     if ray_address is not None:
-        rows = _bench_ray(tasks, ray_address, options, candidates, log)
+        rows = _bench_ray(tasks, ray_address, log)
     elif jobs > 1:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
         # spawn, not fork: the parent's numba/OpenMP threads must not be forked
         with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as ex:
-            rows = list(ex.map(_bench_one, [t + (options, candidates) for t in tasks]))
+            rows = list(ex.map(_bench_one, tasks))
     else:
         rows = []
         for t in tasks:
-            rows.append(_bench_one(t + (options, candidates)))
+            rows.append(_bench_one(t))
             log(f"  {t[0]}: {rows[-1]['verdict'].get('status')} {rows[-1]['verdict'].get('effect') or ''} "
                 f"({rows[-1]['time_s']} s)")
     # scoring: unseal

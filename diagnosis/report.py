@@ -22,12 +22,10 @@ from envs.params import KMH
 
 from .evidence import PHASES, SPEED_BANDS, band_label
 
-_clean = json_safe  # the one copy of the rule: envs.json_safe
-
 
 def write_json(path: Path, obj) -> None:
     """JSON with non-finite floats as null."""
-    path.write_text(json.dumps(_clean(obj), indent=2) + "\n")
+    path.write_text(json.dumps(json_safe(obj), indent=2) + "\n")
 
 
 def _heatmap(diag, path: Path) -> None:

@@ -124,11 +124,6 @@ def simulate_recorded(run: RecordedRun, cfg: ModelConfig, condition_default: str
     return from_trace(trace, run.meta)
 
 
-def _clean(x):
-    """JSON-safe copy (:func:`envs.json_safe.json_safe`)."""
-    return json_safe(x)
-
-
 def replay(run: RecordedRun, effects=None, effect_params: dict | None = None,
            condition_default: str = DEFAULT_CONDITION, adhesion: Contamination | None = None,
            adhesion_source: str | None = None) -> dict:
@@ -157,7 +152,7 @@ def replay(run: RecordedRun, effects=None, effect_params: dict | None = None,
             "effects": sorted(cfg.effects), "effect_params": params_set(cfg), "condition": cond,
             "condition_assumed": assumed, "adhesion": None if adhesion is None else asdict(adhesion),
             "note": note, "cmd_recorded": run.cmd is not None}
-    return _clean({**head, **validate(run, sim)})
+    return json_safe({**head, **validate(run, sim)})
 
 
 SUMMARY_KEYS = ("file", "test", "effects", "condition", "note", "distance_real_m", "distance_sim_m",

@@ -78,16 +78,19 @@ def _run_sweep(a) -> int:
     """``--sweep``: check every cell's arguments, then run the cells one after another and tabulate them."""
     from .sweep import cell_argv, cell_name, cells, load_sweep, summarise
 
-    given = [k for k in _SWEEP_OWN if getattr(a, k) != _parser().get_default(k)]
+    ap = _parser()
+    given = [k for k in _SWEEP_OWN if getattr(a, k) != ap.get_default(k)]
     try:
         if given:
             raise ValueError(f"--sweep: {', '.join('--' + k for k in given)} come(s) from the sweep file")
         sweep = load_sweep(a.sweep)
         out = Path(a.out if a.out != DEFAULT_OUT else "out/sweep")
         todo = cells(sweep)
-        for eff, seed in todo:  # every cell's arguments checked before anything runs
-            _prepare(_parser().parse_args(cell_argv(sweep, eff, seed, out / cell_name(eff, seed), a.ray,
-                                                    a.trust_pickle)))
+        runs = []  # every cell's arguments checked (and its policies loaded) before anything runs
+        for eff, seed in todo:
+            argv = cell_argv(sweep, eff, seed, out / cell_name(eff, seed), a.ray, a.trust_pickle)
+            cell = ap.parse_args(argv)
+            runs.append((argv, cell, _prepare(cell)))
     except ValueError as e:
         print(f"evaluate.py: error: {e}", file=sys.stderr)
         return 2
@@ -102,11 +105,10 @@ def _run_sweep(a) -> int:
             return 2
     done = []
     try:
-        for k, (eff, seed) in enumerate(todo):
-            folder = out / cell_name(eff, seed)
+        for k, ((eff, seed), (argv, cell, prep)) in enumerate(zip(todo, runs)):
             if not a.quiet:
-                print(f"sweep {sweep['name']}: cell {k + 1}/{len(todo)}: effects {eff}, seed {seed} -> {folder}")
-            rc = main(cell_argv(sweep, eff, seed, folder, a.ray, a.trust_pickle))
+                print(f"sweep {sweep['name']}: cell {k + 1}/{len(todo)}: effects {eff}, seed {seed} -> {prep['out']}")
+            rc = _evaluate(cell, argv, prep)
             if rc != 0:
                 return rc
             done.append((eff, seed))
@@ -262,6 +264,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as e:
         print(f"evaluate.py: error: {e}", file=sys.stderr)
         return 2
+    return _evaluate(a, argv, prep)
+
+
+def _evaluate(a, argv: list[str], prep: dict) -> int:
+    """Run the campaign of parsed arguments ``a`` (prepared as ``prep``) and write its results and report."""
     import numba
 
     from .. import compile_notice
