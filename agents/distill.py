@@ -47,7 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
-from baselines.base import Controller, EcuObs
+from envs.ecu import Controller, EcuObs
 
 ENV_ID = "wsp/Coach-v0"
 

@@ -30,8 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
-from baselines.base import Controller, EcuObs
 from baselines.ecu import KMH, SlideActivation
+from envs.ecu import Controller, EcuObs
+
+from .policy import load_policy, model_path
 
 GATE_FILE = "gate.json"
 
@@ -100,11 +102,9 @@ def tune_gate(policy_path: str | Path, generations: int = 6, seed: int = 1, log=
     import cma
 
     from baselines import score as sc
-    from baselines.base import NoWsp
     from baselines.tune import HOLDOUT_SEED, TUNE_SEED, tuning_set
+    from envs.ecu import NoWsp
     from envs.plant import Plant
-
-    from .policy import load_policy
 
     runs, cfgs = tuning_set(TUNE_SEED)
     h_runs, h_cfgs = tuning_set(HOLDOUT_SEED)
@@ -155,6 +155,18 @@ def load_gate(folder: str | Path) -> GateParams | None:
         raise ValueError(f"{path}: expected {{'params': {{c_on, q_on, a_on, t_release}}}} ({e})") from None
 
 
+def load_controller(path: str | Path, torch_threads: int | None = 1, trust_pickle: bool = False):
+    """What ``evaluate.py --policy`` runs: :func:`load_policy`, inside its activation gate where the folder has one.
+
+    A policy folder with ``gate.json`` (:mod:`agents.gated`) is the network
+    inside the WSP activation logic; the exports (:mod:`agents.export`) hold
+    both, the gate's state included.
+    """
+    pol = load_policy(path, torch_threads, trust_pickle)
+    gate = load_gate(model_path(path).parent)
+    return pol if gate is None else GatedPolicy(pol, gate, name=pol.name)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line (see the module docstring)."""
     ap = argparse.ArgumentParser(prog="python -m agents.gated", description=__doc__.split("\n\n")[0])
@@ -162,8 +174,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--generations", type=int, default=6)
     ap.add_argument("--seed", type=int, default=1)
     a = ap.parse_args(argv)
-    from .policy import model_path
-
     try:
         zp = model_path(a.policy)
         rec = tune_gate(zp, a.generations, a.seed)

@@ -1,4 +1,4 @@
-"""A model trained by ``train.py`` as a :class:`baselines.base.Controller` (``evaluate.py --policy PATH``).
+"""A model trained by ``train.py`` as a :class:`envs.ecu.Controller` (``evaluate.py --policy PATH``).
 
 :func:`load_policy` takes a run folder or its ``model.zip`` and reads, from
 data only (nothing in the files is run):
@@ -24,7 +24,7 @@ only ``vecnormalize.pkl``) is refused unless ``trust_pickle=True``
 (``evaluate.py --trust-pickle``), which loads the zip with SB3's ``load`` and
 unpickles ``vecnormalize.pkl``: that runs code stored in the files.
 
-Every ECU cycle the controller turns the suite's :class:`baselines.base.EcuObs`
+Every ECU cycle the controller turns the suite's :class:`envs.ecu.EcuObs`
 into exactly the env's observation: it copies the ECU fields into arrays
 laid out like the plant's and calls the env's own
 :func:`envs.observation.write_obs` (history blocks shifted, newest first, all
@@ -50,7 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
-from baselines.base import Controller, EcuObs
+from envs.ecu import Controller, EcuObs
 from envs.layout import P_DT, P_PMAX, SA_ACC, SA_LEVEL, SA_P, SA_PHASE, SA_VS, SV_PIN, SV_STEP, SV_V, SV_VREF
 from envs.observation import obs_size, write_obs
 
@@ -510,20 +510,6 @@ def load_policy(path: str | Path, torch_threads: int | None = 1, trust_pickle: b
     return SB3Policy(model, rec, vecnorm, name=p.stem, v_scale=core.v_scale)
 
 
-def load_controller(path: str | Path, torch_threads: int | None = 1, trust_pickle: bool = False):
-    """What ``evaluate.py --policy`` runs: :func:`load_policy`, inside its activation gate where the folder has one.
-
-    A policy folder with ``gate.json`` (:mod:`agents.gated`) is the network
-    inside the WSP activation logic; the exports (:mod:`agents.export`) hold
-    both, the gate's state included.
-    """
-    from .gated import GatedPolicy, load_gate
-
-    pol = load_policy(path, torch_threads, trust_pickle)
-    gate = load_gate(model_path(path).parent)
-    return pol if gate is None else GatedPolicy(pol, gate, name=pol.name)
-
-
 def _load_normalizer(folder: Path, rec_path: Path, shape: tuple, trust_pickle: bool) -> ObsNormalizer:
     """The observation statistics of a run folder: ``vecnormalize.json``, else (trusted) ``vecnormalize.pkl``."""
     from .safe_zip import NeedsPickle
@@ -577,5 +563,5 @@ def git_commit(root: str | Path | None = None) -> str:
 
 
 __all__ = ["ENV_FILE", "EnvObsController", "MODEL_FILE", "ObsNormalizer", "SB3Policy", "VECNORM_FILE",
-           "VECNORM_JSON", "env_record", "git_commit", "load_controller", "load_policy", "model_path",
+           "VECNORM_JSON", "env_record", "git_commit", "load_policy", "model_path",
            "read_env_record", "read_vecnormalize_json", "vecnormalize_record", "write_vecnormalize_json"]

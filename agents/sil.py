@@ -3,12 +3,12 @@
 :class:`CPolicy` loads the shared library of the C export (``python -m
 agents.export POLICY --format c``) and :class:`FmuPolicy` the FMU (``--format
 fmu``); both take the raw ECU signals of each cycle from the suite's
-:class:`baselines.base.EcuObs` (:func:`agents.export.layout.raw_of`) and keep
+:class:`envs.ecu.EcuObs` (:func:`agents.export.layout.raw_of`) and keep
 one state per vehicle: the C code's ``wsp_policy_state``, or one FMU instance.
 Loading either runs its native code, by intent: these are artefacts you built.
 An export of a policy with an activation gate (``gate.json``) carries the
 gate in that state: the harness is the same, and it is compared with the
-Python policy inside its gate (:func:`agents.policy.load_controller`).  The
+Python policy inside its gate (:func:`agents.gated.load_controller`).  The
 harness does not depend on the network (an MLP or the axle-shared one): it
 sees the same interface.
 
@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from baselines.base import Controller, EcuObs
+from envs.ecu import Controller, EcuObs
 
 from .export.layout import raw_entries, raw_of
 
@@ -219,7 +219,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--trust-pickle", action="store_true", help="let SB3 unpickle the model (runs code in it)")
     a = ap.parse_args(argv)
     from .export.onnx_policy import load_onnx_policy
-    from .policy import load_controller
+    from .gated import load_controller
 
     try:  # the Python policy, inside its activation gate where the folder has gate.json
         ctrls: dict = {"torch": load_controller(a.policy, trust_pickle=a.trust_pickle)}

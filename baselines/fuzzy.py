@@ -61,7 +61,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from .base import Controller, EcuObs
+from envs.ecu import Controller, EcuObs
+
 from .ecu import KMH, RefSpeed, SlideActivation, column
 
 GRID = 100  # grid points per scaled input on [-1, 1] (even: no grid point lies on a rounding tie)

@@ -50,7 +50,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .base import Controller, EcuObs
+from envs.ecu import Controller, EcuObs
+
 from .ecu import KMH, RefSpeed, column
 
 #: Seed 002 table 1: level by slide row (0..3) and phase column (0..4).

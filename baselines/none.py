@@ -2,7 +2,7 @@
 
 The lower bound; shows what the wheels do unprotected (Barna §2: locking,
 longer stops).  It reads nothing and has no constants; the class lives in
-:mod:`baselines.base` as :class:`~baselines.base.NoWsp`.
+:mod:`baselines.base` as :class:`~envs.ecu.NoWsp`.
 
 >>> import numpy as np
 >>> from envs.plant import RunSpec
@@ -14,6 +14,6 @@ True
 
 from __future__ import annotations
 
-from .base import NoWsp
+from envs.ecu import NoWsp
 
 __all__ = ["NoWsp"]

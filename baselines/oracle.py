@@ -4,7 +4,7 @@ How we read the source: the reference controllers of Barna §6.3
 (figs. 22-23) take two signals a real WSP never has, the true vehicle speed
 ``v_T`` and the optimal relative slide ``s_B`` of the current adhesion curve,
 and regulate the slide to it with the seven levels.  Ours, per axle and ECU
-cycle, from the privileged fields of :class:`baselines.base.EcuObs`:
+cycle, from the privileged fields of :class:`envs.ecu.EcuObs`:
 
 - ``s_B`` = the slide of the peak of the Polach curve (model.md §6,
   :func:`polach_psi`, the plant's law) at the axle's current friction
@@ -43,10 +43,11 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from numba import njit, prange
 
+import envs.jit_cache  # noqa: F401  (before any @njit: the cache's stamp covers every source)
+from envs.ecu import Controller, EcuObs
 from envs.params import AdhesionParams, RecoveryParams
 from envs.rail import MU_FLOOR
 
-from .base import Controller, EcuObs
 from .ecu import column
 
 S_LO, S_HI = 1e-4, 0.6  # [-] bracket of the peak search
@@ -152,6 +153,9 @@ class OracleParams:
     c_E: float = 0.0  # [-] cleaning floor: the slide whose own dissipation conditions the wheel
     #                   to c_E * E_min (0: off, the plain k * s_B target of controllers.md §4)
     v_cap_kmh: float = 0.0  # [km/h] cap on the slide speed v * target (tread protection; 0: off, not tuned)
+    r_ref: float = 1.0  # [-] the reference axle's share of the target: the axle the ECU measures fastest
+    #                     aims at r_ref * target, so the ECU's reference speed stays near the vehicle's
+    #                     (a teacher an ECU-only student can follow; 1: off, not tuned)
 
     def to_dict(self) -> dict:
         """Plain dict (JSON)."""
@@ -179,6 +183,7 @@ class Oracle(Controller):
         p = self.params
         self._k = [column(v, n) for v in (p.k, p.kp, p.kd, p.c_E)]
         self._v_cap = column(p.v_cap_kmh, n)
+        self._r_ref = column(p.r_ref, n)
         self.err = np.zeros((n, n_axles))
         self.s_B = np.zeros((n, n_axles))
         self.fresh = np.ones(n, dtype=bool)
@@ -201,7 +206,11 @@ class Oracle(Controller):
         self.target = np.minimum(np.maximum(k * self.s_B, s_clean), S_TARGET_MAX)
         cap = self._v_cap / 3.6 / np.maximum(obs.v, 1.0)[:, None]  # the relative slide of v_cap at this speed
         self.target = np.where(self._v_cap > 0.0, np.minimum(self.target, cap), self.target)
-        err = (obs.slide - self.target) / self.target
+        norm = self.target  # the error is relative to the axle's own target, the reference axle's too
+        if np.any(self._r_ref != 1.0):  # the reference axle: the one that sets max_i v_meas, as the ECU's v_ref does
+            fastest = np.arange(obs.n_axles)[None, :] == np.argmax(obs.v_meas, axis=1)[:, None]
+            self.target = np.where(fastest, self._r_ref * self.target, self.target)
+        err = (obs.slide - self.target) / norm
         d = np.where(self.fresh[:, None], 0.0, err - self.err)
         self.err = err
         self.fresh[:] = False

@@ -19,7 +19,8 @@ from collections.abc import Callable
 from dataclasses import fields
 from pathlib import Path
 
-from .base import Controller, NoWsp
+from envs.ecu import Controller, NoWsp
+
 from .fuzzy import Fuzzy, FuzzyParams
 from .msg1 import Msg1, Msg1Params
 from .oracle import Oracle, OracleParams

@@ -1,6 +1,6 @@
 """The tuning score of the baselines and the lean batched rollout it is computed from.
 
-:func:`rollout` runs a :class:`baselines.base.Controller` over one
+:func:`rollout` runs a :class:`envs.ecu.Controller` over one
 :class:`envs.plant.Plant` (many rows) to the end and keeps only totals (no
 per-cycle trace), so that a whole CMA population times the tuning set fits in
 one plant.  Its totals equal those of :func:`envs.simulate.simulate`
@@ -40,7 +40,7 @@ the slide time); air is a tie-breaker (relative air 3 costs as much as
 
 >>> from envs.plant import Plant, RunSpec
 >>> from envs.simulate import simulate
->>> from baselines.base import NoWsp
+>>> from envs.ecu import NoWsp
 >>> run = RunSpec(v0_kmh=50, condition="dry")
 >>> tot = rollout(Plant.build([run]), NoWsp())
 >>> bool(tot.finished[0]) and float(tot.stop_m[0]) == simulate(run)[0].stopping_distance_m
@@ -53,9 +53,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from envs.ecu import Controller, EcuObs
 from envs.params import KMH  # the one copy of the unit
-
-from .base import Controller, EcuObs
 
 W_LOCK = 1.0  # [1 / axle-s] lock above 30 km/h
 W_SLIDE = 0.03  # [1 / axle-s] slide speed above SLIDE_LIMIT_KMH

@@ -50,10 +50,10 @@ import cma
 import numpy as np
 
 from envs.conditions import DEFAULT_RANGES, draw_runs
+from envs.ecu import NoWsp
 from envs.plant import Plant, RunSpec
 
 from . import score as sc
-from .base import NoWsp
 from .fuzzy import Fuzzy, FuzzyParams
 from .msg1 import Msg1, Msg1Params
 from .oracle import Oracle, OracleParams

@@ -45,7 +45,6 @@ import numpy as np
 from envs.effect_params import PadFrictionParams, effect_params
 from envs.params import RecoveryParams
 
-
 PAD_PIVOT_KMH = 120.0  # [km/h] the pad-friction shape is 1 here; its amplitudes below and above are fitted
 
 

@@ -1,6 +1,7 @@
 """``python diagnose.py``: diagnose a campaign, or run the withheld-effect benchmark.
 
     python diagnose.py --runs DIR [--base-effects none|none,a,b] [--candidates LIST] --out DIR [--seed N]
+        [--ray [ADDRESS]]
     python diagnose.py --benchmark --out DIR [--bench-kind classic|suite] [--bench-runs 8] [--scenarios a,b]
         [--jobs 1 | --ray [ADDRESS]] [--seed N]
 
@@ -20,6 +21,7 @@ import os
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -42,8 +44,11 @@ def preset_key(run) -> str:
 
 
 def diagnose_folder(runs_dir, out, base_effects=(), candidates=None, seed: int = 0, options=None,
-                    log=print, command: str = "") -> dict:
-    """Diagnose the campaign in ``runs_dir`` and write the outputs into ``out``; returns the top-level JSON."""
+                    log=print, command: str = "", fit_map=None) -> dict:
+    """Diagnose the campaign in ``runs_dir`` and write the outputs into ``out``; returns the top-level JSON.
+
+    ``fit_map``: where the candidate fits run (:meth:`diagnosis.core.Diagnosis.run`; :func:`ray_fit_map`).
+    """
     from .core import Diagnosis, Options
     from .report import write_all, write_json
 
@@ -66,7 +71,7 @@ def diagnose_folder(runs_dir, out, base_effects=(), candidates=None, seed: int =
             continue
         t0 = time.perf_counter()
         d = Diagnosis(rs, base_effects, candidates, opt)
-        res = d.run()
+        res = d.run(fit_map)
         res = write_all(d, res, sub, refused, command)
         results[key] = {"folder": str(sub), "runs": len(rs), "verdict": res["verdict"],
                         "time_s": round(time.perf_counter() - t0, 1)}
@@ -131,6 +136,40 @@ def _bench_one_shipped(sid: str, files: dict[str, bytes], seed: int, base, optio
                                                                                     folders[0].encode())
             back[name] = data
     return row, back
+
+
+def _fit_remote(diag, cands, seed: int) -> dict:
+    """One candidate fit of a campaign's diagnosis (what a Ray worker runs); the diagnosis arrives by object store."""
+    diag.opt = replace(diag.opt, log=lambda m: None)  # the worker's log would go nowhere useful
+    return diag.fit(cands, seed=seed)
+
+
+def ray_fit_map(address: str | None, log=print):
+    """A ``fit_map`` for :meth:`diagnosis.core.Diagnosis.run` that fits each candidate as a Ray task.
+
+    The diagnosis after its base model and noise floor (the recorded runs, their fitted nuisance, the
+    floor replicates) goes to the object store once; each task fits one candidate (one CPU, retried if its
+    worker dies) and returns the fit.  The fits are those of the local run: same seeds, same inputs.
+    """
+    from envs.suite.distributed import DEFAULT_MAX_RETRIES, connect, require_ray
+
+    ray = require_ray()
+
+    def fit_map(diag, tasks: list) -> list[dict]:
+        started = connect(address or None)
+        try:
+            remote = ray.remote(num_cpus=1, max_retries=DEFAULT_MAX_RETRIES)(_fit_remote)
+            ref = ray.put(diag)
+            t0 = time.perf_counter()
+            refs = [remote.remote(ref, cands, seed) for cands, seed in tasks]
+            out = ray.get(refs)
+            log(f"candidate fits: {len(tasks)} Ray tasks, {time.perf_counter() - t0:.1f} s")
+            return out
+        finally:
+            if started:
+                ray.shutdown()
+
+    return fit_map
 
 
 def _bench_ray(tasks: list, address: str | None, log=print) -> list[dict]:
@@ -293,8 +332,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--scenarios", default=None, help="benchmark scenarios (default: all)")
     ap.add_argument("--jobs", type=int, default=1, help="benchmark scenarios diagnosed in parallel")
     ap.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
-                    help="with --benchmark: diagnose the scenarios as Ray tasks on the cluster at ADDRESS (default: "
-                         "RAY_ADDRESS, a running local cluster, else a new local one); needs pip install -e '.[ray]'")
+                    help="run on the Ray cluster at ADDRESS (default: RAY_ADDRESS, a running local cluster, else a "
+                         "new local one): with --benchmark the scenarios, with --runs the candidate fits, as Ray "
+                         "tasks; needs pip install -e '.[ray]'")
     ap.add_argument("--bench-kind", default="classic", choices=("classic", "suite"),
                     help="classic: the project's campaigns against the base model, controller named; suite: "
                          "campaigns like the independent ones (the suite's tests, WSP unnamed, rails unknown, "
@@ -309,15 +349,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 0
         if not a.runs:
             ap.error("--runs DIR is required (or --benchmark)")
-        if a.ray is not None:
-            raise ValueError("--ray: only with --benchmark for now (a campaign's candidate fits run locally)")
         base = model_effects(a.base_effects, "--base-effects")
         cands = None if a.candidates is None else sorted(parse_effects(a.candidates, "--candidates"),
                                                          key=EFFECTS.index)
         if cands is not None and set(cands) & base:
             raise ValueError(f"--candidates {sorted(set(cands) & base)} already in --base-effects")
         cmd = "python diagnose.py " + " ".join(sys.argv[1:] if argv is None else argv)
-        res = diagnose_folder(a.runs, a.out, base, cands, a.seed, command=cmd)
+        fit_map = None if a.ray is None else ray_fit_map(a.ray)
+        res = diagnose_folder(a.runs, a.out, base, cands, a.seed, command=cmd, fit_map=fit_map)
     except (RecordedRunError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

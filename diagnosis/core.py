@@ -612,8 +612,14 @@ class Diagnosis:
         return lo + u * (hi - lo)
 
     # ------------------------------------------------------------------ all
-    def run(self) -> dict:
-        """Run the whole diagnosis; returns the result dict (docs/data.md §4 keys and more)."""
+    def run(self, fit_map=None) -> dict:
+        """Run the whole diagnosis; returns the result dict (docs/data.md §4 keys and more).
+
+        ``fit_map(diagnosis, tasks)`` fits the candidates one by one: ``tasks`` is a list of
+        ``(candidates, seed)`` pairs and the results come back in their order (default: here, in turn;
+        :func:`diagnosis.cli.ray_fit_map` sends them to a Ray cluster).  Each fit reads only what
+        :meth:`_base` and :meth:`_floor` left, so the order and the place do not change a result.
+        """
         opt = self.opt
         t0 = time.perf_counter()
         self._base()
@@ -622,8 +628,9 @@ class Diagnosis:
         excess, excess_ci = self._boot(gap, self.floor, opt.seed)
         self.fits = {}
         closure = {}
-        for k, c in enumerate(self.cands):
-            res = self.fit([c], seed=opt.seed + 101 * k)
+        tasks = [([c], opt.seed + 101 * k) for k, c in enumerate(self.cands)]
+        fitted = (fit_map or _fit_here)(self, tasks)
+        for k, (c, res) in enumerate(zip(self.cands, fitted, strict=True)):
             self.fits[c.effect] = res
             num = res["G"] - self.floor
             den = self.G_base - self.floor
@@ -875,6 +882,11 @@ class Diagnosis:
         for c, t in zip(best["cands"], th):
             params.update(c.params(t, self.m_vehicle))
         return params
+
+
+def _fit_here(diag: "Diagnosis", tasks: list) -> list[dict]:
+    """The candidate fits of :meth:`Diagnosis.run` in this process, in turn."""
+    return [diag.fit(cands, seed=seed) for cands, seed in tasks]
 
 
 def known_condition_default(d: RunData):

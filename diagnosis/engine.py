@@ -32,14 +32,14 @@ import numpy as np
 
 from envs.layout import SA_OM, SA_P, SA_VPREV, SA_VS, SV_DONE, SV_V, SV_VT
 from envs.params import KMH, ModelConfig, TimeParams
-from envs.plant import Plant, RunSpec
+from envs.plant import Plant
 from envs.rail import Contamination
-from envs.recorded import RecordedRun, from_trace
-from envs.replay import cmd_schedule
+from envs.recorded import RecordedRun, cmd_schedule, from_trace
 from envs.simulate import controller_levels, run_plant
 
+from .data import EVAL_END_KMH, RunData  # noqa: F401  (RunData: engine's input, in diagnosis.data)
+
 BATCH_MAX = 192  # vehicles per kernel batch
-EVAL_END_KMH = 3.0  # [km/h] residuals are taken while the recorded vehicle speed is above this
 
 
 @dataclass
@@ -56,59 +56,6 @@ class Model:
         if dt is not None:
             cfg = replace(cfg, time=TimeParams(dt=dt))
         return cfg
-
-
-def _smooth(a: np.ndarray, n: int) -> np.ndarray:
-    """Centred moving average over ``n`` samples along axis 0 (edges: shorter windows)."""
-    if n <= 1:
-        return a
-    k = np.ones(n) / n
-    if a.ndim == 1:
-        num = np.convolve(a, k, mode="same")
-        den = np.convolve(np.ones_like(a), k, mode="same")
-        return num / den
-    return np.stack([_smooth(a[:, i], n) for i in range(a.shape[1])], axis=1)
-
-
-class RunData:
-    """A recorded run resampled onto the sensor grid ``t_j = (j + 1) T_s`` of the model, with its cmd schedule."""
-
-    def __init__(self, run: RecordedRun, T_s: float = 0.01, T_c: float = 0.1):
-        self.run = run
-        self.T_s, self.T_c = T_s, T_c
-        self.per_cycle = int(round(T_c / T_s))
-        t_end = float(run.t[-1])
-        self.n_cycles = max(1, int(np.floor(t_end / T_c + 1e-9)))
-        n = self.n_cycles * self.per_cycle
-        self.t = T_s * np.arange(1, n + 1)
-        self.v = np.interp(self.t, run.t, run.v_ms)  # [m/s]
-        self.w = np.stack([np.interp(self.t, run.t, run.v_axles_ms[:, i]) for i in range(run.n_axles)], axis=1)
-        self.p = None if run.p_pa is None else np.stack(
-            [np.interp(self.t, run.t, run.p_pa[:, i]) for i in range(run.n_axles)], axis=1)
-        # restart values at the end of each cycle c (grid index (c + 1) * per_cycle - 1): lightly smoothed
-        v_s, w_s = _smooth(self.v, 11), _smooth(self.w, 3)
-        p_s = None if self.p is None else _smooth(self.p, 3)
-        idx = np.arange(1, self.n_cycles + 1) * self.per_cycle - 1
-        self.reset_v = np.concatenate([[run.meta.v0_kmh * KMH], v_s[idx]])  # state at the start of cycle c
-        w0 = np.full((1, run.n_axles), run.meta.v0_kmh * KMH)
-        self.reset_w = np.concatenate([w0, np.maximum(w_s[idx], 0.0)])
-        self.reset_p = None if p_s is None else np.concatenate([np.zeros((1, run.n_axles)), p_s[idx]])
-        self.sched = cmd_schedule(run, T_c, self.n_cycles)
-        below = np.flatnonzero(self.v < EVAL_END_KMH * KMH)
-        self.n_eval = int(below[0]) if below.size else n  # grid samples used by the residuals
-        self.n_axles = run.n_axles
-
-    def phase_labels(self) -> tuple[np.ndarray, np.ndarray]:
-        """Braking phase and speed band of every grid sample (:func:`diagnosis.evidence.labels`), cached."""
-        if getattr(self, "_labels", None) is None:
-            from .evidence import labels
-
-            self._labels = labels(self)
-        return self._labels
-
-    def spec(self, cont: Contamination) -> RunSpec:
-        """The run's test on contamination ``cont``."""
-        return replace(self.run.run_spec(), condition=cont)
 
 
 @dataclass

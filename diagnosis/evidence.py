@@ -32,22 +32,25 @@ from functools import lru_cache
 
 import numpy as np
 
-from envs.metrics import slide_pct
 from envs.params import KMH
 from envs.validation import DRY_LIMIT_PCT, distance_error_pct, theoretical_distance, validate
 
-from .engine import RunData
+from .data import (  # noqa: F401  (the phase labels and their constants live in diagnosis.data)
+    APPLY_MAX_S,
+    LOW_SPEED_KMH,
+    PHASES,
+    SLIDE_OFF_PCT,
+    SLIDE_ON_PCT,
+    SPEED_BANDS,
+    RunData,
+    band_label,
+    labels,
+)
 
 TOL_V_KMH = 0.5  # [km/h] vehicle-speed residual scale (radar noise 0.2 km/h, EN limit 3 km/h)
 TOL_W_KMH = 1.0  # [km/h] axle-speed residual scale
 TOL_P_KPA = 10.0  # [kPa] pressure residual scale
 COND_TOL_PCT = 0.5  # [%] a probe that moves the EN metrics as much as this distance change gets weight 1/2
-SPEED_BANDS = ((0.0, 40.0), (40.0, 80.0), (80.0, 120.0), (120.0, 160.0), (160.0, 400.0))  # [km/h]
-PHASES = ("application", "first_slide", "modulation", "steady", "low_speed")
-LOW_SPEED_KMH = 20.0  # [km/h] the low-speed phase
-SLIDE_ON_PCT = 5.0  # [%] a slide begins
-SLIDE_OFF_PCT = 2.0  # [%] a slide is over
-APPLY_MAX_S = 4.0  # [s] the application phase ends at the first slide or after this
 TOL_BIAS_KMH = 0.5  # [km/h] scale of a systematic per-axle bias of the axle-speed predictions
 BIAS_BLOCK_S = 1.0  # [s] blocks for the standard error of a per-axle bias (one shooting horizon)
 BIAS_MIN_BLOCKS = 3  # a phase needs this many blocks for its per-axle pattern to count
@@ -214,39 +217,6 @@ def noise_levels(d: RunData) -> dict:
     out = {"v": sd(r.v_ms), "w": sd(r.v_axles_ms)}
     out["p"] = sd(r.p_pa) if r.p_pa is not None else None
     return out
-
-
-def labels(d: RunData) -> tuple[np.ndarray, np.ndarray]:
-    """Per grid sample: the braking phase (index into :data:`PHASES`) and the speed band (index)."""
-    t, v = d.t, d.v
-    s = slide_pct(v, d.w).max(axis=1)
-    s[v < 5.0 * KMH] = 0.0
-    on = np.flatnonzero(s >= SLIDE_ON_PCT)
-    n = len(t)
-    phase = np.full(n, PHASES.index("steady"))
-    if on.size:
-        j0 = int(on[0])
-        app_end = min(j0, int(np.searchsorted(t, APPLY_MAX_S)))
-        after = np.flatnonzero((s < SLIDE_OFF_PCT) & (t >= t[j0] + 1.0))
-        j1 = int(after[0]) if after.size else n
-        j1 = min(j1, int(np.searchsorted(t, t[j0] + 4.0)))
-        phase[:] = PHASES.index("modulation")
-        phase[j0:j1] = PHASES.index("first_slide")
-        phase[:app_end] = PHASES.index("application")
-    else:
-        phase[:int(np.searchsorted(t, APPLY_MAX_S))] = PHASES.index("application")
-    phase[(v <= LOW_SPEED_KMH * KMH) & (phase != PHASES.index("application"))] = PHASES.index("low_speed")
-    vk = v / KMH
-    band = np.zeros(n, dtype=int)
-    for b, (lo, hi) in enumerate(SPEED_BANDS):
-        band[(vk >= lo) & (vk < hi)] = b
-    return phase, band
-
-
-def band_label(b: int) -> str:
-    """Label of speed band ``b`` [km/h]."""
-    lo, hi = SPEED_BANDS[b]
-    return f"{lo:g}-{hi:g}" if hi < 400 else f">={lo:g}"
 
 
 def cell_contributions(d: RunData, pred: dict) -> dict:

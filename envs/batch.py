@@ -24,7 +24,10 @@ from dataclasses import replace
 import numpy as np
 from numba import njit
 
-from . import compile_notice
+from . import (
+    compile_notice,
+    jit_cache,  # noqa: F401  (before any @njit: the cache's stamp covers every source)
+)
 from .conditions import make_conditions
 from .effects import model_effects
 from .layout import (

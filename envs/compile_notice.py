@@ -159,29 +159,6 @@ def prepare(items: Iterable[tuple[object, Sequence]], what: str | None = None) -
     return names
 
 
-def prepare_suite() -> list[str]:
-    """Prepare what every suite campaign runs, in one line: the batch stepper, the reset and the oracle's search.
-
-    The runner always simulates the oracle (the reference of the adhesion
-    utilisation, suite.md §3), so ``evaluate.py`` calls this before its
-    progress bar starts.  Returns the names compiled now.
-    """
-    import numpy as np
-
-    from .plant import Plant, RunSpec
-
-    plant = Plant.build([RunSpec()] * 2, prepare=False)  # any batch of more than one runs the blocks stepper
-    calls = plant.kernel_calls()
-    try:
-        from baselines import oracle
-
-        a = np.ones((2, plant.n_axles))
-        calls.append((oracle._peak_slide, (a, a, a, a, 1.0, 1.0, 1.0, 30)))
-    except (ImportError, AttributeError):  # the oracle changed: the listener still announces its compile
-        pass
-    return prepare(calls, what="the plant kernel and the oracle for the suite")
-
-
 class _Listener(event.Listener):
     """Announce the outermost compile of the project's own code that :func:`prepare` did not."""
 

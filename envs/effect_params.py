@@ -19,7 +19,15 @@ from pathlib import Path
 
 import numpy as np
 
-from .params import RecoveryParams
+
+@dataclass(frozen=True)
+class RecoveryParams:
+    """Energetic adhesion recovery (model.md §7, HIL-WSP rig eqs. 2-5)."""
+
+    t_rest: float = 3.0  # [s] restoration / conditioning time constant, HIL-WSP rig eq. 4
+    E_min: float = 1_000.0  # [J/m] energy below which the rail is not cleaned, HIL-WSP rig eq. 5
+    E_lim: float = 7_500.0  # [J/m] energy above which the rail is clean, HIL-WSP rig eq. 5
+    dx_c: float = 0.5  # [m] rail cell length
 
 
 @dataclass(frozen=True)
@@ -189,8 +197,13 @@ def effect_params(name: str, overrides: dict | None = None, where: str = "effect
     return obj
 
 
-def load_effect_params(path: str | Path) -> dict:
-    """Read ``{effect: {field: value}}`` from a YAML or JSON file; bad content raises ``ValueError`` naming it."""
+def load_effect_params(path: str | Path | None) -> dict:
+    """Read ``{effect: {field: value}}`` from a YAML or JSON file (``None``: ``{}``).
+
+    Bad content raises ``ValueError`` naming the file.
+    """
+    if path is None:
+        return {}
     p = Path(path)
     from .textfile import read_json_or_yaml
 
@@ -198,6 +211,16 @@ def load_effect_params(path: str | Path) -> dict:
     if not isinstance(data, dict) or not all(isinstance(v, dict) for v in data.values()):
         raise ValueError(f"{p}: expected a mapping {{effect: {{parameter: value}}}}")
     return {name: effect_params(name, vals, where=str(p)) for name, vals in data.items()}
+
+
+def checked_effect_params(given: dict, effects) -> dict:
+    """``{effect: parameters}`` from plain mappings or parameter objects (``--effect-params``); each effect must be on."""
+    out = {}
+    for name, vals in given.items():
+        if name not in effects:
+            raise ValueError(f"--effect-params: {name} parameters given but the effect is off")
+        out[name] = effect_params(name, vals, where="--effect-params") if isinstance(vals, dict) else vals
+    return out
 
 
 def draw_effect_params(rng: np.random.Generator, effects, n_axles: int = 4) -> dict:
@@ -232,9 +255,7 @@ def params_set(cfg) -> dict:
     Plain ``{effect: {field: value}}`` (:func:`to_dict`) of the effects that are
     on: what a JSON output prints as the model's ``effect_params``.
     """
-    from .params import ModelConfig
-
     given = dict(cfg.effect_params)
-    if cfg.recovery != ModelConfig().recovery:
+    if cfg.recovery != RecoveryParams():  # ModelConfig's default
         given["adhesion_recovery"] = cfg.recovery
     return to_dict({k: v for k, v in given.items() if k in cfg.effects})

@@ -60,6 +60,7 @@ import os
 import numpy as np
 from numba import njit
 
+from . import jit_cache  # noqa: F401  (before any @njit: the cache's stamp covers every source)
 from .layout import (
     AX_D,
     AX_Q,

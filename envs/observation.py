@@ -53,6 +53,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from . import jit_cache  # noqa: F401  (before any @njit: the cache's stamp covers every source)
 from .layout import (
     OA_MU,
     OA_PSI,

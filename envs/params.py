@@ -11,6 +11,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, fields, replace
 
+from .effect_params import RecoveryParams, effect_params  # RecoveryParams: the model config's and an effect's
+
 G_ACC = 9.80665  # [m/s^2] standard gravity
 P_ATM = 101_325.0  # [Pa] model.md §11 (normal litres)
 KMH = 1.0 / 3.6  # [m/s per km/h]
@@ -54,16 +56,6 @@ class AdhesionParams:
     def c_eps(self) -> float:
         """[N] G * pi * a * b * c11 / 4 (model.md §6)."""
         return self.G * math.pi * self.a * self.b * self.c11 / 4.0
-
-
-@dataclass(frozen=True)
-class RecoveryParams:
-    """Energetic adhesion recovery (model.md §7, HIL-WSP rig eqs. 2-5)."""
-
-    t_rest: float = 3.0  # [s] restoration / conditioning time constant, HIL-WSP rig eq. 4
-    E_min: float = 1_000.0  # [J/m] energy below which the rail is not cleaned, HIL-WSP rig eq. 5
-    E_lim: float = 7_500.0  # [J/m] energy above which the rail is clean, HIL-WSP rig eq. 5
-    dx_c: float = 0.5  # [m] rail cell length
 
 
 @dataclass(frozen=True)
@@ -168,8 +160,6 @@ class ModelConfig:
             return self.recovery
         if name in self.effect_params:
             return self.effect_params[name]
-        from .effect_params import effect_params
-
         return effect_params(name)
 
     def with_effect_params(self, params: dict) -> "ModelConfig":

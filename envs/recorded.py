@@ -535,3 +535,17 @@ def write_run(path: str | Path, trace, run: RunSpec, vehicle: str = "coach", veh
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     meta = meta_for(run, vehicle, vehicle_overrides, test, notes, effects, **extra)
     return save_run(path, from_trace(trace, meta))
+
+
+CMD_TOL_S = 1e-4  # [s] a sample this close after k T_c still counts as "at" k T_c
+
+
+def cmd_schedule(run: RecordedRun, T_c: float, n_cycles: int) -> np.ndarray:
+    """Levels ``(n_cycles, n_axles)`` per ECU cycle: the recorded cmd in force at ``k T_c``."""
+    if run.cmd is None:
+        return np.full((n_cycles, run.n_axles), 3, dtype=np.int64)
+    tk = np.arange(n_cycles) * T_c  # [s]
+    idx = np.searchsorted(run.t, tk + CMD_TOL_S, side="right") - 1
+    out = run.cmd[np.clip(idx, 0, len(run.t) - 1)].astype(np.int64)
+    out[idx < 0] = 3
+    return out

@@ -31,52 +31,23 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
 
-from .effect_params import effect_params as effect_params_of
-from .effect_params import load_effect_params as effect_params_file
-from .effect_params import params_set
+from .effect_params import checked_effect_params, load_effect_params, params_set
 from .effects import EFFECTS_HELP, model_effects
 from .json_safe import json_safe
 from .params import ModelConfig
 from .plant import Plant
 from .rail import Contamination
-from .recorded import RecordedRun, RecordedRunError, from_trace, read_run
+from .recorded import RecordedRun, RecordedRunError, cmd_schedule, from_trace, read_run  # noqa: F401  (cmd_schedule: the replay's level schedule)
 from .simulate import DEFAULT_MAX_TIME_S, run_plant
 
 DEFAULT_CONDITION = "low"  # suite.md §1: what an unknown adhesion is replayed on
-CMD_TOL_S = 1e-4  # [s] a sample this close after k T_c still counts as "at" k T_c
 RECOVERY_KEYS = ("t_rest", "E_min", "E_lim")  # RecoveryParams fields --effect-params may set
-
-
-def cmd_schedule(run: RecordedRun, T_c: float, n_cycles: int) -> np.ndarray:
-    """Levels ``(n_cycles, n_axles)`` per ECU cycle: the recorded cmd in force at ``k T_c``."""
-    if run.cmd is None:
-        return np.full((n_cycles, run.n_axles), 3, dtype=np.int64)
-    tk = np.arange(n_cycles) * T_c  # [s]
-    idx = np.searchsorted(run.t, tk + CMD_TOL_S, side="right") - 1
-    out = run.cmd[np.clip(idx, 0, len(run.t) - 1)].astype(np.int64)
-    out[idx < 0] = 3
-    return out
-
-
-def load_effect_params(path: str | Path | None) -> dict:
-    """Read an ``--effect-params`` file (YAML or JSON, ``{effect: {parameter: value}}``); ``None`` gives ``{}``."""
-    return {} if path is None else effect_params_file(path)
-
-
-def checked_effect_params(effect_params: dict, effects: Iterable[str]) -> dict:
-    """``{effect: parameters}`` from plain mappings or parameter objects; each effect must be on."""
-    out = {}
-    for name, vals in effect_params.items():
-        if name not in effects:
-            raise ValueError(f"--effect-params: {name} parameters given but the effect is off")
-        out[name] = effect_params_of(name, vals, where="--effect-params") if isinstance(vals, dict) else vals
-    return out
 
 
 def config_for(run: RecordedRun, effects=None, effect_params: dict | None = None) -> ModelConfig:

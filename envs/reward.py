@@ -64,6 +64,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numba import njit
 
+from . import jit_cache  # noqa: F401  (before any @njit: the cache's stamp covers every source)
 from .layout import (
     OA_AIR,
     OA_DVMAX,

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .effect_params import params_set
+from .effect_params import checked_effect_params, load_effect_params, params_set
 from .params import KMH, ModelConfig, preset
 from .plant import Plant, RunSpec
 from .rail import CONDITIONS
@@ -155,8 +155,8 @@ def run_plant(plant: Plant, levels: LevelSource, max_time_s: float = DEFAULT_MAX
 
 
 def controller_levels(controller) -> LevelSource:
-    """A level source from a :class:`baselines.base.Controller` (reset here)."""
-    from baselines.base import EcuObs
+    """A level source from a :class:`envs.ecu.Controller` (reset here)."""
+    from envs.ecu import EcuObs
 
     def levels(plant: Plant, cycle: int) -> np.ndarray:
         if cycle == 0:
@@ -254,8 +254,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ValueError(f"--record {a.record!r}: expected a file name ending in .csv or .parquet")
         cfg = ModelConfig(vehicle=preset(a.preset), effects=model_effects(a.effects))
         if a.effect_params:
-            from .replay import checked_effect_params, load_effect_params
-
             cfg = cfg.with_effect_params(checked_effect_params(load_effect_params(a.effect_params), cfg.effects))
         if a.condition not in CONDITIONS:
             raise ValueError(f"--condition {a.condition!r}: expected one of {sorted(CONDITIONS)}")

@@ -213,18 +213,18 @@ def _masked(info: dict, mask: np.ndarray) -> dict:
 
 
 def run_controller(controller, runs, max_steps: int = MAX_EPISODE_STEPS, **env_kwargs) -> dict:
-    """Run a :class:`baselines.base.Controller` on the given ``(RunSpec, ModelConfig)`` runs, one per sub-env.
+    """Run a :class:`envs.ecu.Controller` on the given ``(RunSpec, ModelConfig)`` runs, one per sub-env.
 
     Returns per-run arrays: ``return`` (sum of rewards), one array per reward
     part (``parts[name]``), ``distance_m``, ``steps`` and ``finished``.
 
-    >>> from baselines.base import NoWsp
+    >>> from envs.ecu import NoWsp
     >>> from envs.conditions import draw_runs
     >>> out = run_controller(NoWsp(), draw_runs(0, 3))
     >>> out["return"].shape, bool(out["finished"].all())
     ((3,), True)
     """
-    from baselines.base import EcuObs
+    from envs.ecu import EcuObs
 
     from .reward import PARTS
 

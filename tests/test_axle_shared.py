@@ -7,10 +7,11 @@ import pytest
 import torch
 from gymnasium import spaces
 
-from agents.axle_shared import (AxleSharedPolicy, logits, permute_axles, split, tie_statistics, tile_statistics,
-                                transfer)
+from agents.axle_shared import AxleSharedPolicy, permute_axles, split, tie_statistics, tile_statistics
 from agents.distill import EcuObserver, Student, agreement, collect, fit, training_runs
-from baselines.base import Controller
+from agents.distill import actor_logits as logits
+from agents.transfer import transfer
+from envs.ecu import Controller
 from envs.observation import names, obs_size
 
 

@@ -11,10 +11,10 @@ from functools import lru_cache
 import numpy as np
 import pytest
 
-from baselines.base import EcuObs, NoWsp
 from baselines.msg1 import Msg1, Msg1Params
 from baselines.registry import CONTROLLERS, PARAMS, load_params, load_tuned, make
 from baselines.score import block_scores, rollout, score
+from envs.ecu import EcuObs, NoWsp
 from envs.plant import Plant, RunSpec
 from envs.simulate import simulate
 
@@ -197,8 +197,8 @@ def test_tuned_baseline_never_locks_above_30_on_random_very_low_runs(name):
 
 def test_score_counts_a_broken_criterion_as_a_violation():
     """A dry run with one held cycle, or a lock above 30 km/h, is a violation; plain braking on dry is not."""
-    from baselines.base import Controller
     from baselines.score import W_VIOLATION, score_parts
+    from envs.ecu import Controller
 
     class HoldOnce(Controller):
         def act(self, obs):

@@ -115,3 +115,49 @@ def test_listener_announces_an_unprepared_compile_of_the_projects_code(capsys, m
     monkeypatch.delenv("WSP_COMPILE_NOTICE")
     njit(own)(1.0)
     assert capsys.readouterr().err == ""
+
+
+# A jitted function in the copy that reads a constant of another module at compile time, as the kernel reads
+# envs/layout.py and envs/params.py; numba alone would stamp its cache with envs/_probe.py only.
+PROBE = '''
+from numba import njit
+
+from . import jit_cache  # noqa: F401
+from .params import KMH
+
+
+@njit(cache=True)
+def kmh():
+    return KMH
+'''
+PROBE_SCRIPT = "from envs._probe import kmh; import envs.kernel as k; print(repr(kmh())); print(type(k.step_cycle_one._cache._impl.locator).__name__)"
+
+
+def test_editing_a_constant_another_module_reads_recompiles_the_cached_function(tmp_path):
+    """Edit ``KMH`` in a copy of ``envs/params.py``: the cached probe (defined in another file) sees the new value."""
+    import shutil
+
+    pkg = tmp_path / "pkg"
+    for name in ("envs", "baselines"):
+        shutil.copytree(ROOT / name, pkg / name, ignore=shutil.ignore_patterns("__pycache__"))
+    (pkg / "envs" / "_probe.py").write_text(PROBE)
+    cache = tmp_path / "numba"
+
+    def probe():
+        e = {**os.environ, "NUMBA_CACHE_DIR": str(cache), "PYTHONPATH": str(pkg), "WSP_COMPILE_NOTICE": "0"}
+        r = subprocess.run([sys.executable, "-c", PROBE_SCRIPT], cwd=pkg, env=e, capture_output=True, text=True,
+                           timeout=600)
+        assert r.returncode == 0, r.stderr
+        value, locator = r.stdout.split()
+        return float(value), locator
+
+    value, locator = probe()
+    assert value == 1.0 / 3.6 and locator == "ProjectUserLocator"
+    assert any(cache.rglob("_probe*.nbi")), "the probe was not cached"
+    params = pkg / "envs" / "params.py"
+    src = params.read_text()
+    assert src.count("KMH = 1.0 / 3.6") == 1
+    params.write_text(src.replace("KMH = 1.0 / 3.6", "KMH = 1.0 / 3.5"))
+    assert probe()[0] == 1.0 / 3.5  # numba's own stamp (envs/_probe.py unchanged) would load 1/3.6
+    params.write_text(src)
+    assert probe()[0] == 1.0 / 3.6

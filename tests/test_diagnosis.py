@@ -9,13 +9,12 @@ from __future__ import annotations
 
 import json
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from diagnosis.cli import diagnose_folder
 from diagnosis import nuisance
+from diagnosis.cli import diagnose_folder
 from diagnosis.core import Diagnosis, Options, _boot_ratio, _folds
 from diagnosis.engine import Job, Model, RunData, shoot
 from diagnosis.evidence import axle_bias, shoot_parts

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from agents.distill import DistillConfig, EcuObserver, Student, agreement, collect, fit, training_runs
-from baselines.base import Controller
+from envs.ecu import Controller
 
 
 class SlideRule(Controller):

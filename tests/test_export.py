@@ -6,7 +6,7 @@ trained with train.py's own ``train`` (seconds), and a tiny axle-shared policy
 distilled from the oracle by ``agents.distill`` (behaviour cloning on four
 runs) and put inside an activation gate (``gate.json``), the form the shipped
 policy takes.  Each is exported to ONNX, C and an FMU, and checked against the
-torch policy loaded by ``agents.policy`` (``load_controller``: inside its gate
+torch policy loaded by ``agents.gated.load_controller`` (inside its gate
 where the folder has one):
 
 - parity on at least 10^4 observations from suite runs (the policy's own
@@ -51,11 +51,12 @@ from agents.export.fmu import build_fmu  # noqa: E402
 from agents.export.layout import raw_entries, raw_of  # noqa: E402
 from agents.export.onnx_policy import REQUIRED_META, export_onnx, load_onnx_policy, read_onnx  # noqa: E402
 from agents.export.source import compare, load_source  # noqa: E402
-from agents.policy import EnvObsController, load_controller, load_policy  # noqa: E402
+from agents.gated import load_controller  # noqa: E402
+from agents.policy import EnvObsController, load_policy  # noqa: E402
 from agents.sil import CPolicy, FmuPolicy, closed_loop, identical  # noqa: E402
 from agents.train import train  # noqa: E402
-from baselines.base import Controller, NoWsp  # noqa: E402
 from baselines.msg1 import Msg1, Msg1Params  # noqa: E402
+from envs.ecu import Controller, NoWsp  # noqa: E402
 from envs.observation import names  # noqa: E402
 from envs.suite.cli import main as evaluate_main  # noqa: E402
 

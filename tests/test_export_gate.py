@@ -43,12 +43,12 @@ from agents.export.gate import check_gated, gate_check_reference, gate_trajector
 from agents.export.layout import raw_entries, raw_of  # noqa: E402
 from agents.export.onnx_policy import GATE_STATE, export_onnx, load_onnx_policy  # noqa: E402
 from agents.export.source import load_source  # noqa: E402
-from agents.gated import GatedPolicy  # noqa: E402
-from agents.policy import load_controller, load_policy  # noqa: E402
+from agents.gated import GatedPolicy, load_controller  # noqa: E402
+from agents.policy import load_policy  # noqa: E402
 from agents.sil import CPolicy, FmuPolicy, closed_loop, identical  # noqa: E402
-from baselines.base import NoWsp  # noqa: E402
-from tests.test_export import Recording  # noqa: E402  (one copy of the recording controller)
 from baselines.msg1 import Msg1, Msg1Params  # noqa: E402
+from envs.ecu import NoWsp  # noqa: E402
+from tests.test_export import Recording  # noqa: E402  (one copy of the recording controller)
 
 ROOT = Path(__file__).resolve().parent.parent
 SHIPPED = ROOT / "policies" / "distilled_oracle_gated"

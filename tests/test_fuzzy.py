@@ -97,7 +97,7 @@ def test_vectorised_mamdani_matches_reference_crisp_output():
 
 def test_controller_directions():
     """Large slide vents (U3), no slide with a target fills (P3), on target and steady holds (H)."""
-    from baselines.base import EcuObs
+    from envs.ecu import EcuObs
     p = fuzzy.FuzzyParams(e_scale=5.0, de_scale=1.0, c_t=5.0, q_t=0.0)
     ctrl = fuzzy.Fuzzy(p)
     ctrl.reset(3, 1)
@@ -195,7 +195,7 @@ def test_fuzzy_passive_axles_brake_plainly_and_active_ones_regulate():
 
 
 def _ecu_obs(t: float, v_ref: float, v_axles, acc=None):
-    from baselines.base import EcuObs
+    from envs.ecu import EcuObs
 
     v = np.asarray(v_axles, float)[None, :]
     na = v.shape[1]

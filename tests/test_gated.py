@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from agents.gated import GatedPolicy, GateParams, load_gate
-from baselines.base import Controller
 from baselines.score import rollout
+from envs.ecu import Controller
 from envs.plant import Plant, RunSpec
 
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from baselines.base import EcuObs
 from baselines.msg1 import PASSIVE, Msg1, Msg1Params
+from envs.ecu import EcuObs
 
 KMH = 1.0 / 3.6
 

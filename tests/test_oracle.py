@@ -7,10 +7,10 @@ from functools import lru_cache
 import numpy as np
 import pytest
 
-from baselines.base import EcuObs
 from baselines.oracle import Oracle, OracleParams, peak_slide, polach_psi
 from baselines.registry import make
 from baselines.score import rollout
+from envs.ecu import EcuObs
 from envs.params import G_ACC, AdhesionParams
 from envs.plant import Plant, RunSpec
 
@@ -154,3 +154,38 @@ def test_slide_speed_cap_bounds_the_target_and_is_off_at_zero():
         seen[cap] = np.array(targets)
     assert seen[12.0].max() <= 12.0 + 1e-9
     assert seen[0.0].max() > 12.0  # uncapped, the target's slide speed goes above the cap at 160 km/h
+
+
+def test_reference_axle_keeps_the_ecu_reference_nearer_the_vehicle_speed():
+    """``r_ref < 1`` lowers the target of the axle the ECU measures fastest, and only its; the ECU's
+    reference speed then stays nearer the true speed on a low-adhesion stop than with ``r_ref = 1``."""
+    from dataclasses import replace
+
+    runs = [RunSpec(v0_kmh=160, condition="low"), RunSpec(v0_kmh=120, condition="very_low")]
+    base = replace(make("oracle").params, v_cap_kmh=25.0)
+    drift, ratio_seen = {}, []
+    for r in (1.0, 0.3):
+        plant = Plant.build(runs)
+        plant.reset()
+        ctrl, full = Oracle(replace(base, r_ref=r)), Oracle(base)
+        ctrl.reset(2, 4)
+        full.reset(2, 4)
+        d = []
+        for _ in range(1500):
+            if plant.done.all():
+                break
+            obs = EcuObs.from_plant(plant, privileged=True)
+            lv = ctrl.act(obs)
+            full.act(obs)
+            if r != 1.0:
+                fastest = np.argmax(obs.v_meas, axis=1)
+                rows = np.arange(2)
+                ratio_seen.append(ctrl.target[rows, fastest] / full.target[rows, fastest])
+                others = np.ones_like(ctrl.target, dtype=bool)
+                others[rows, fastest] = False
+                assert np.array_equal(ctrl.target[others], full.target[others])
+            d.append(np.where(plant.done, 0.0, plant.v - plant.v_ref))
+            plant.step(lv)
+        drift[r] = np.mean(d)
+    assert np.allclose(ratio_seen, 0.3)
+    assert drift[0.3] < 0.6 * drift[1.0], drift  # [m/s] mean v - v_ref

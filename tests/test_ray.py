@@ -137,8 +137,8 @@ asha: {grace_period: 1, reduction_factor: 2}
 
 @needs_ray
 def test_ray_sweep_of_two_trials(cluster, tmp_path, capsys):
-    from agents.policy import load_controller
-    from agents.train import main as train_main
+    from agents.gated import load_controller
+    from agents.train_cli import main as train_main
 
     sweep = tmp_path / "sweep.yaml"
     sweep.write_text(SWEEP)
@@ -168,7 +168,7 @@ def test_ray_sweep_of_two_trials(cluster, tmp_path, capsys):
 
 
 def test_train_sweep_without_ray_is_one_clear_line(monkeypatch, tmp_path, capsys):
-    from agents.train import main as train_main
+    from agents.train_cli import main as train_main
 
     monkeypatch.setitem(sys.modules, "ray", None)
     (tmp_path / "s.yaml").write_text(SWEEP)
@@ -223,20 +223,24 @@ def _bench_kw():
                 options=Options(folds=4, n_boot=400, replicates=1, design_n=(1, 4, 6, 6)), log=lambda m: None)
 
 
-def _diagnosis_text(root: Path) -> str:
-    """A benchmark's diagnosis.json, its output root named ROOT, without its timings (``timing_s``, ``fit_time_s``)."""
-    def strip(x):
-        if isinstance(x, dict):
-            return {k: strip(v) for k, v in x.items() if k not in ("timing_s", "fit_time_s")}
-        return [strip(v) for v in x] if isinstance(x, list) else x
+def _strip_timing(x):
+    """A parsed diagnosis.json without its timings (``timing_s``, ``fit_time_s``)."""
+    if isinstance(x, dict):
+        return {k: _strip_timing(v) for k, v in x.items() if k not in ("timing_s", "fit_time_s")}
+    return [_strip_timing(v) for v in x] if isinstance(x, list) else x
 
+
+def _diagnosis_text(root: Path) -> str:
+    """A benchmark's diagnosis.json, its output root named ROOT, without its timings."""
     t = (root / "diagnoses" / "S00" / "diagnosis.json").read_text()
-    return json.dumps(strip(json.loads(t)), indent=1).replace(str(root), "ROOT")
+    return json.dumps(_strip_timing(json.loads(t)), indent=1).replace(str(root), "ROOT")
 
 
 @needs_ray
 def test_ray_diagnosis_benchmark_equals_local(cluster, tmp_path):
-    """A one-scenario diagnosis benchmark through Ray gives the local verdict and the same files.
+    """A one-scenario benchmark through Ray gives the local verdict and files; so does ``--runs DIR --ray``.
+
+    ``diagnose.py --runs DIR --ray`` fits the candidates of that campaign as Ray tasks.
 
     The worker gets the campaign as bytes and returns the diagnosis as bytes (no shared disk); only the
     timings and the output root differ.
@@ -253,13 +257,18 @@ def test_ray_diagnosis_benchmark_equals_local(cluster, tmp_path):
                                                                                          tmp_path / "ray")]
     assert files[0] == files[1] and "diagnoses/S00/report.md" in files[0]
 
+    # diagnose.py --runs DIR --ray: the same campaign's candidate fits as Ray tasks, the local diagnosis
+    from diagnosis.cli import diagnose_folder, ray_fit_map
 
-def test_diagnose_ray_without_benchmark_is_one_clear_line(tmp_path, capsys):
-    from diagnosis.cli import main as diagnose_main
-
-    assert diagnose_main(["--runs", str(tmp_path), "--out", str(tmp_path / "o"), "--ray"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--ray" in err[0] and "--benchmark" in err[0]
+    kw = _bench_kw()
+    campaign, out = tmp_path / "local" / "campaigns" / "S00", tmp_path / "runs_ray" / "diagnoses" / "S00"
+    res = diagnose_folder(campaign, out, frozenset(), kw["candidates"], seed=kw["seed"], options=kw["options"],
+                          log=lambda m: None, fit_map=ray_fit_map(""))
+    assert res["verdict"]["effect"] == "pad_friction"
+    local_out = tmp_path / "local" / "diagnoses" / "S00"
+    texts = [json.dumps(_strip_timing(json.loads((o / "diagnosis.json").read_text())), indent=1)
+             .replace(str(o), "OUT") for o in (local_out, out)]
+    assert texts[0] == texts[1]
 
 
 @needs_ray

@@ -7,9 +7,9 @@ import functools
 import numpy as np
 import pytest
 
-from baselines.base import Controller, NoWsp
 from envs.coach_env import CoachEnv
 from envs.conditions import draw_runs
+from envs.ecu import Controller, NoWsp
 from envs.params import KMH
 from envs.plant import RunSpec
 from envs.reward import DEFAULT_WEIGHTS, PARTS, RewardConfig

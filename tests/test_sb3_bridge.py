@@ -81,7 +81,8 @@ def test_ppo_and_sac_train_through_the_adapter():
 def test_train_script_smoke(tmp_path):
     from stable_baselines3 import PPO
 
-    from agents.train import load_hyperparams, main
+    from agents.train import load_hyperparams
+    from agents.train_cli import main
 
     hp = {"default": {"ppo": {"policy": "MlpPolicy", "n_envs": 4, "n_timesteps": 10, "normalize": True,
                               "env_kwargs": {"history": 2, "conditions": SHORT}, "n_steps": 32, "batch_size": 64,

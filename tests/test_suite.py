@@ -116,7 +116,7 @@ def test_results_do_not_depend_on_the_rest_of_the_batch(camp):
 
 
 def test_a_controller_with_bad_levels_is_named():
-    from baselines.base import Controller
+    from envs.ecu import Controller
 
     class Floats(Controller):
         def act(self, obs):

@@ -10,7 +10,7 @@ signals of :func:`agents.export.layout.raw_entries` (``n`` axles):
 - it reads ``v_meas[i]`` (raw entry ``i``), ``acc[i]`` (``n + i``), ``v_ref``
   (``4 n``) and ``t`` (``4 n + 2``), in double.  The slide is
   ``sigma_i = (v_ref - v_meas[i]) / (1 / 3.6)`` km/h and the reference speed
-  ``v_ref / (1 / 3.6)`` km/h, the divisions :class:`baselines.base.EcuObs`
+  ``v_ref / (1 / 3.6)`` km/h, the divisions :class:`envs.ecu.EcuObs`
   (``Plant.sigma_kmh``) and :meth:`agents.gated.GatedPolicy.act` do;
 - it keeps per axle ``active`` (bool) and ``quiet`` (double, s), and per
   vehicle the time of its previous cycle ``t_prev`` and whether it has run
@@ -95,7 +95,7 @@ def description(gate: GateParams, n_axles: int) -> dict:
 
 def gate_trajectories(n_axles: int, v_scale: float, gate: GateParams | None = None, n: int = 64, cycles: int = 240,
                       seed: int = 0, cycle_s: float = 0.1):
-    """``cycles`` :class:`baselines.base.EcuObs` of ``n`` vehicles that activate and release a gate.
+    """``cycles`` :class:`envs.ecu.EcuObs` of ``n`` vehicles that activate and release a gate.
 
     Slides and decelerations come in bursts of a few cycles, with long quiet
     spans between, so that axles turn active and, after their quiet time,
@@ -107,7 +107,7 @@ def gate_trajectories(n_axles: int, v_scale: float, gate: GateParams | None = No
     there only the same double arithmetic gives the same decision.  Time is
     ``k T_c`` as in the plant; ``sigma_kmh`` is computed as the plant does.
     """
-    from baselines.base import EcuObs
+    from envs.ecu import EcuObs
 
     rng = np.random.default_rng(seed)
     v = rng.uniform(0.3, 0.95, n) * v_scale
@@ -162,10 +162,10 @@ def reference_levels(src, trajectory) -> dict[str, np.ndarray]:
 
     ``levels`` ``(cycles, n, n_axles)``: :class:`agents.gated.GatedPolicy`'s;
     ``active``: its gate's mask; ``net``: the network's own levels; ``margin``: the torch network's decision
-    margin (:func:`agents.export.source.margins`) on each cycle's observation.
+    margin (:func:`agents.export.layout.margins`) on each cycle's observation.
     """
     from ..policy import EnvObsController
-    from .source import margins
+    from .layout import margins
 
     ctrl = src.controller()
     view = EnvObsController(src.record, v_scale=src.v_scale)

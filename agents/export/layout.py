@@ -21,6 +21,8 @@ Two layouts, both for a vehicle of ``n`` axles (``i`` = axle, leading first):
 
 from __future__ import annotations
 
+import numpy as np
+
 from envs.observation import ACC_SCALE, SIGMA_SCALE_KMH, T_SCALE, V_EPS, bounds
 
 # per-axle features of a block: name, what it is, unit of the quantity, scale (None: the preset's V_s)
@@ -81,14 +83,30 @@ def raw_entries(n_axles: int) -> list[dict]:
     return out
 
 
-def raw_of(obs) -> "np.ndarray":  # noqa: F821
-    """The raw signals ``(n, 4 n_axles + 3)`` float64 of an :class:`baselines.base.EcuObs`, in input order."""
-    import numpy as np
-
+def raw_of(obs) -> np.ndarray:
+    """The raw signals ``(n, 4 n_axles + 3)`` float64 of an :class:`envs.ecu.EcuObs`, in input order."""
     n = obs.n
     cols = [obs.v_meas, obs.acc, obs.level, obs.phase, np.reshape(obs.v_ref, (n, 1)),
             np.reshape(obs.demand, (n, 1)), np.reshape(obs.t, (n, 1))]
     return np.ascontiguousarray(np.concatenate([np.asarray(c, dtype=np.float64).reshape(n, -1) for c in cols], axis=1))
 
 
-__all__ = ["block_entries", "obs_entries", "raw_entries", "raw_of"]
+def margins(net_out: np.ndarray, head: str) -> np.ndarray:
+    """How far each axle's decision is from flipping ``(n, n_axles)``, in the network's output units.
+
+    ``argmax``: the best logit minus the second best; ``squash``: the distance
+    of ``u`` to the nearest edge of its level's bin (edges at ``-1 + (k + 1/2) / 3``).
+    Rounding differences between implementations (float32 sums in another
+    order: about 1e-7 of the values) can flip a level only where this is
+    about as small.
+    """
+    y = np.asarray(net_out, dtype=np.float64)
+    if head == "argmax":
+        z = np.sort(y.reshape(len(y), -1, 7), axis=2)
+        return z[:, :, -1] - z[:, :, -2]
+    e = (y + 1.0) * 3.0
+    edge = np.abs(e - (np.floor(e) + 0.5)) / 3.0
+    return np.where((e <= 0.5) | (e >= 5.5), np.maximum(edge, np.abs(np.clip(e, 0.5, 5.5) - e) / 3.0), edge)
+
+
+__all__ = ["block_entries", "margins", "obs_entries", "raw_entries", "raw_of"]

@@ -46,6 +46,7 @@ import numpy as np
 
 from ..gated import GATE_FILE, GatedPolicy, GateParams
 from ..policy import SB3Policy, load_policy, model_path
+from .layout import margins  # noqa: F401  (re-exported: agents.export.source.margins)
 
 FORMAT = "wsp-policy/1"  # the metadata's format version
 ACTIVATIONS = ("tanh", "relu")
@@ -371,24 +372,6 @@ def random_observations(src: Source, n: int, seed: int = 0) -> np.ndarray:
         obs[:, j * B + 4 * na: j * B + 5 * na] = rng.integers(-3, 4, size=(n, na)) / 3.0
         obs[:, j * B + 5 * na: j * B + 6 * na] = rng.integers(0, 3, size=(n, na)) / 2.0
     return obs
-
-
-def margins(net_out: np.ndarray, head: str) -> np.ndarray:
-    """How far each axle's decision is from flipping ``(n, n_axles)``, in the network's output units.
-
-    ``argmax``: the best logit minus the second best; ``squash``: the distance
-    of ``u`` to the nearest edge of its level's bin (edges at ``-1 + (k + 1/2) / 3``).
-    Rounding differences between implementations (float32 sums in another
-    order: about 1e-7 of the values) can flip a level only where this is
-    about as small.
-    """
-    y = np.asarray(net_out, dtype=np.float64)
-    if head == "argmax":
-        z = np.sort(y.reshape(len(y), -1, 7), axis=2)
-        return z[:, :, -1] - z[:, :, -2]
-    e = (y + 1.0) * 3.0
-    edge = np.abs(e - (np.floor(e) + 0.5)) / 3.0
-    return np.where((e <= 0.5) | (e >= 5.5), np.maximum(edge, np.abs(np.clip(e, 0.5, 5.5) - e) / 3.0), edge)
 
 
 def compare(levels: np.ndarray, ref_levels: np.ndarray, net_out: np.ndarray, ref_out: np.ndarray, head: str,

@@ -37,6 +37,30 @@ DEFAULT_CONTROLLERS = "none,msg1,fuzzy,oracle"
 DEFAULT_OUT = "out/evaluation"
 
 
+def prepare_suite() -> list[str]:
+    """Prepare what every suite campaign runs, in one line: the batch stepper, the reset and the oracle's search.
+
+    The runner always simulates the oracle (the reference of the adhesion
+    utilisation, suite.md §3), so ``evaluate.py`` calls this before its
+    progress bar starts.  Returns the names compiled now.
+    """
+    import numpy as np
+
+    from .. import compile_notice
+    from ..plant import Plant, RunSpec
+
+    plant = Plant.build([RunSpec()] * 2, prepare=False)  # any batch of more than one runs the blocks stepper
+    calls = plant.kernel_calls()
+    try:
+        from baselines import oracle
+
+        a = np.ones((2, plant.n_axles))
+        calls.append((oracle._peak_slide, (a, a, a, a, 1.0, 1.0, 1.0, 30)))
+    except (ImportError, AttributeError):  # the oracle changed: the listener still announces its compile
+        pass
+    return compile_notice.prepare(calls, what="the plant kernel and the oracle for the suite")
+
+
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="evaluate.py", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -271,7 +295,6 @@ def _evaluate(a, argv: list[str], prep: dict) -> int:
     """Run the campaign of parsed arguments ``a`` (prepared as ``prep``) and write its results and report."""
     import numba
 
-    from .. import compile_notice
     from .figures import write_figures
     from .report import build_results, write_report, write_results
     from .runner import run_campaign
@@ -286,7 +309,7 @@ def _evaluate(a, argv: list[str], prep: dict) -> int:
             return 2
     else:
         numba.set_num_threads(prep["threads"])
-        compile_notice.prepare_suite()  # a cold cache compiles here, announced, before the progress bar
+        prepare_suite()  # a cold cache compiles here, announced, before the progress bar
         t0 = time.perf_counter()
         camp = run_campaign(prep["suite"], prep["controllers"], tests=prep["tests"], reps=a.reps, seed=a.seed,
                             effects=prep["effects"], progress=not a.quiet, keep_reps=keep)

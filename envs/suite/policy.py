@@ -2,7 +2,7 @@
 
 Kinds of ``PATH``:
 
-- a Python file defining a :class:`baselines.base.Controller` subclass named
+- a Python file defining a :class:`envs.ecu.Controller` subclass named
   ``Policy`` (built with no arguments): this runs the file, by intent;
 - an SB3 run folder of ``train.py`` or its ``model.zip``: handed to
   ``agents.policy.load_policy``, which reads the model as data only (weights
@@ -63,7 +63,7 @@ def _agents_fn(module: str, fn_name: str, where: str, what: str):
 
 def load_policy(arg: str | Path, trust_pickle: bool = False):
     """``(name, controller)`` for ``--policy`` ``arg`` (``[NAME=]PATH``, see the module docstring)."""
-    from baselines.base import Controller
+    from envs.ecu import Controller
 
     name, path = split_policy_arg(str(arg))
     p = Path(path)
@@ -93,14 +93,14 @@ def load_policy(arg: str | Path, trust_pickle: bool = False):
             raise ValueError(f"{where}: importing it failed: {type(e).__name__}: {e}") from None
         cls = getattr(mod, "Policy", None)
         if not (isinstance(cls, type) and issubclass(cls, Controller)):
-            raise ValueError(f"{where}: must define a baselines.base.Controller subclass named 'Policy'")
+            raise ValueError(f"{where}: must define a envs.ecu.Controller subclass named 'Policy'")
         try:
             ctrl = cls()
         except Exception as e:
             raise ValueError(f"{where}: Policy() failed: {type(e).__name__}: {e}") from None
         return name, _check(ctrl, where)
     if p.suffix == ".zip":
-        fn = _agents_fn("agents.policy", "load_controller", where, "an SB3 .zip")
+        fn = _agents_fn("agents.gated", "load_controller", where, "an SB3 .zip")
         try:
             ctrl = fn(str(p), trust_pickle=trust_pickle)
         except Exception as e:

@@ -73,7 +73,7 @@ def _expected_s(test) -> float:
 
 
 def _subset(obs, idx: np.ndarray, privileged: bool):
-    """The rows ``idx`` of an :class:`baselines.base.EcuObs` (privileged fields only when allowed)."""
+    """The rows ``idx`` of an :class:`envs.ecu.EcuObs` (privileged fields only when allowed)."""
     kw = {}
     for f in fields(obs):
         val = getattr(obs, f.name)
@@ -116,7 +116,7 @@ def run_campaign(suite: Suite, controllers: Sequence[str] | Mapping[str, object]
                  keep_reps: Sequence[int] = (0,), max_time_s: float = DEFAULT_MAX_TIME_S) -> Campaign:
     """Run ``tests`` (default all) x ``reps`` x ``controllers`` of ``suite`` in one batch.
 
-    ``controllers``: baseline names, or a mapping name -> :class:`baselines.base.Controller`
+    ``controllers``: baseline names, or a mapping name -> :class:`envs.ecu.Controller`
     (or a factory of one); the references of :data:`REFERENCES` are added.
     ``effects`` (default the nominal model) apply to every run.  The traces of
     the repetitions in ``keep_reps`` are kept for the figures.  Each run's
@@ -200,7 +200,7 @@ def simulate_block(suite: Suite, ctrls: Mapping[str, object], ids: Sequence[str]
         bar = tqdm(total=plant.n, unit="run", desc=f"suite {suite.name}", leave=False)
     state = {"done": 0, "cycles": 0}
 
-    from baselines.base import EcuObs
+    from envs.ecu import EcuObs
 
     def source(p: Plant, cycle: int) -> np.ndarray:
         if cycle == 0:

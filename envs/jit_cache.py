@@ -1,0 +1,96 @@
+"""numba's on-disk cache keyed to every source the project's jitted code reads, not to its own file only.
+
+numba stamps a cached function with a hash of the one file that defines it.
+Our jitted functions read module constants of other files at compile time
+(the state layout of ``envs/layout.py``, ``KMH`` and ``P_ATM`` of
+``envs/params.py``, ``MU_FLOOR`` of ``envs/rail.py``): edit one of those and
+numba would go on loading the old machine code, which silently runs the old
+constants.  Importing this module puts two cache locators in front of
+numba's own for functions of the packages in :data:`PACKAGES`; they keep
+numba's places (``NUMBA_CACHE_DIR`` if set, else the package's
+``__pycache__``) and stamp every entry with :func:`source_stamp`: one hash of
+every ``.py`` file of those packages and of the Python, numba and NumPy
+versions.  Any edit or upgrade therefore recompiles everything once (about
+20 s here, announced by :mod:`envs.compile_notice`); an unchanged tree loads
+from the cache as before.
+
+Every module with ``@njit(cache=True)`` imports this module before its first
+decorator (the locator is chosen when the decorator runs).
+
+>>> import numba.core.caching as caching
+>>> caching.CacheImpl._locator_classes[0].__name__
+'ProjectUserLocator'
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import sys
+from functools import lru_cache
+from pathlib import Path
+
+import numba
+import numpy as np
+from numba.core import caching
+
+#: the packages whose jitted functions get the project-wide stamp, and whose sources make it
+PACKAGES = ("envs", "baselines")
+_ROOT = Path(__file__).resolve().parent.parent
+
+
+def _sources() -> list[Path]:
+    return sorted(p for pkg in PACKAGES for p in (_ROOT / pkg).rglob("*.py"))
+
+
+@lru_cache(maxsize=8)
+def _hash(stats: tuple) -> bytes:
+    h = hashlib.sha256(f"{sys.version} numba {numba.__version__} numpy {np.__version__}".encode())
+    for rel, _mtime, _size in stats:
+        h.update(rel.encode() + b"\0")
+        h.update((_ROOT / rel).read_bytes())
+    return h.digest()
+
+
+def source_stamp() -> bytes:
+    """SHA-256 over the sources of :data:`PACKAGES` and the versions (re-hashed when a file's time or size changes)."""
+    stats = []
+    for p in _sources():
+        st = p.stat()
+        stats.append((p.relative_to(_ROOT).as_posix(), st.st_mtime_ns, st.st_size))
+    return _hash(tuple(stats))
+
+
+def _ours(py_func) -> bool:
+    return getattr(py_func, "__module__", "").split(".")[0] in PACKAGES
+
+
+class _ProjectStamp:
+    """Mixin: the project-wide stamp instead of the defining file's hash, for the project's functions only."""
+
+    def get_source_stamp(self):
+        return source_stamp()
+
+    @classmethod
+    def from_function(cls, py_func, py_file):
+        return super().from_function(py_func, py_file) if _ours(py_func) else None
+
+
+class ProjectUserLocator(_ProjectStamp, caching.UserProvidedCacheLocator):
+    """``NUMBA_CACHE_DIR``'s place, the project's stamp."""
+
+
+class ProjectInTreeLocator(_ProjectStamp, caching.InTreeCacheLocator):
+    """The package's ``__pycache__``, the project's stamp."""
+
+
+def install() -> None:
+    """Put the two locators first in numba's list (idempotent)."""
+    classes = caching.CacheImpl._locator_classes
+    for cls in (ProjectInTreeLocator, ProjectUserLocator):
+        if cls not in classes:
+            classes.insert(0, cls)
+
+
+if os.environ.get("NUMBA_CACHE_LOCATOR_CLASSES") is None:  # numba honours an explicit list instead
+    install()
