@@ -150,7 +150,11 @@ def test_distilled_axle_shared_run_loads_from_data_and_transfers(distilled):
     assert np.array_equal(a.stop_m, b.stop_m)
 
 
-def test_transfer_refuses_an_mlp_policy():
+def test_transfer_refuses_an_mlp_policy(tmp_path):
     """Only an axle-shared policy runs on another axle count; an MLP run folder is refused by name."""
-    with pytest.raises(ValueError, match="not an axle-shared policy"):
-        transfer("policies/distilled_oracle_gated", "coach_2ax")
+    from agents.distill import DistillConfig, distill
+
+    mlp = distill(DistillConfig(rounds=0, runs_per_round=2, epochs=1, holdout_runs=1, policy="mlp"),
+                  seed=4, out=tmp_path, log=lambda *_: None)
+    with pytest.raises(ValueError, match=r"model\.zip: not an axle-shared policy \(ActorCriticPolicy\)"):
+        transfer(mlp, "coach_2ax")

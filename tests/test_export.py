@@ -187,7 +187,7 @@ def test_onnx_and_c_give_the_torch_levels_on_suite_observations(exported, loops,
         print(f"{algo} {what}: {res}")
         assert levels.dtype == np.int8 and levels.shape == ref_levels.shape
         assert res["mismatches"] == 0, res
-        assert res["max_abs_out"] <= 1e-5, res
+        assert res["max_rel_out"] <= 1e-5 and res["max_abs_out"] <= 1e-5 * max(1.0, np.abs(ref_out).max()), res
     # the C code's scaling of the raw signals is the env's write_obs, bit for bit
     lib = ctypes.CDLL(str(e["lib"]))
     got = np.zeros_like(blocks)

@@ -1,6 +1,6 @@
 """The shipped policy exports whole: the network inside its activation gate, in ONNX, C and the FMU.
 
-``policies/distilled_oracle_gated`` is a network plus ``gate.json``
+``policies/distilled_refaxle_gated`` is a network plus ``gate.json``
 (:class:`agents.gated.GatedPolicy`).  Its exports carry the gate
 (:mod:`agents.export.gate`), and since the gate has state, the levels are
 compared along trajectories, cycle by cycle:
@@ -51,7 +51,7 @@ from envs.ecu import NoWsp  # noqa: E402
 from tests.test_export import Recording  # noqa: E402  (one copy of the recording controller)
 
 ROOT = Path(__file__).resolve().parent.parent
-SHIPPED = ROOT / "policies" / "distilled_oracle_gated"
+SHIPPED = ROOT / "policies" / "distilled_refaxle_gated"
 TESTS = ("EN6", "SOAP")  # low adhesion, short; a soap patch: the gate activates and, after the patch, releases
 REPS = 2
 EXPORTS = ("onnx", "c", "fmu")
@@ -358,7 +358,7 @@ def test_a_release_time_of_whole_cycles_releases_on_the_same_cycle_everywhere(tm
     """
     gate = {"params": {"c_on": 2.0, "q_on": 0.02, "a_on": -3.0, "t_release": 1.5}}
     src = load_source(_folder_with_gate(tmp_path, json.dumps(gate)))
-    traj = gate_trajectories(src.n_axles, src.v_scale, src.gate, n=32, cycles=160, seed=3)
+    traj = gate_trajectories(src.n_axles, src.v_scale, src.gate, n=128, cycles=160, seed=3)
     ref = reference_levels(src, traj)
     a = ref["active"]
     assert (~a[1:] & a[:-1]).sum() > 20  # many releases

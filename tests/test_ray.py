@@ -67,7 +67,7 @@ def test_ray_policy_files_travel_by_object_store(cluster, tmp_path):
     from envs.suite.runner import run_campaign
 
     pol = tmp_path / "pol"
-    shutil.copytree(ROOT / "policies" / "distilled_oracle_gated", pol)
+    shutil.copytree(ROOT / "policies" / "distilled_refaxle_gated", pol)
     files = policy_files(pol)
     assert {"model.zip", "env.json", "gate.json", "vecnormalize.json"} <= set(files.files)
     shutil.rmtree(pol)  # the workers cannot read it from disk

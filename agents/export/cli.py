@@ -6,7 +6,7 @@ unpickle an older run).  ``--out`` is the ``.onnx`` file, the folder that
 receives ``wsp_policy.c``, ``wsp_policy.h`` and the compiled
 ``libwsp_policy.so``, or the ``.fmu`` file.  After writing, the artefact is
 run on observations drawn within the env's bounds and compared with the torch
-policy (levels, and the network outputs to 1e-5); the C export also prints
+policy (levels, and the network outputs to 1e-5 of their size); the C export also prints
 its footprint and the time of one step.  A policy folder with ``gate.json``
 is exported inside its activation gate (:mod:`agents.export.gate`), and each
 artefact is also run, cycle by cycle with its state, along ECU trajectories
@@ -27,7 +27,7 @@ import numpy as np
 from .source import Source, compare, load_source, random_observations
 
 FORMATS = ("onnx", "c", "fmu")
-TOL_OUT = 1e-5  # network outputs: the largest difference allowed against torch
+TOL_OUT = 1e-5  # network outputs: the largest difference allowed against torch, relative to max(1, |output|)
 
 
 def c_forward(lib_path: Path, src: Source, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -44,9 +44,10 @@ def c_forward(lib_path: Path, src: Source, obs: np.ndarray) -> tuple[np.ndarray,
 
 
 def check(src: Source, levels: np.ndarray, out: np.ndarray, obs: np.ndarray, what: str) -> dict:
-    """Compare with the torch policy; ``ValueError`` when a level differs beyond a near-tie or an output beyond 1e-5."""
+    """Compare with the torch policy; ``ValueError`` when a level differs beyond a near-tie or an output beyond 1e-5
+    of its size (:func:`agents.export.source.compare`'s ``max_rel_out``)."""
     res = compare(levels, src.torch_levels(obs), out, src.torch_net_out(obs), src.head, near=TOL_OUT)
-    if res["unexplained"] or res["max_abs_out"] > TOL_OUT:
+    if res["unexplained"] or res["max_rel_out"] > TOL_OUT:
         raise ValueError(f"{what}: differs from the torch policy: {res}")
     return res
 
@@ -55,7 +56,7 @@ def _report(res: dict) -> str:
     near = res["mismatches"]
     return (f"{res['observations']} observations: {res['decisions'] - near}/{res['decisions']} levels equal"
             + (f" ({near} at near-ties, torch margin < {TOL_OUT:g})" if near else "")
-            + f", outputs within {res['max_abs_out']:.2e}")
+            + f", outputs within {res['max_abs_out']:.2e} ({res['max_rel_out']:.2e} of their size)")
 
 
 def _gate_line(src: Source, ctrl, what: str) -> str:

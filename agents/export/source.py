@@ -380,15 +380,22 @@ def compare(levels: np.ndarray, ref_levels: np.ndarray, net_out: np.ndarray, ref
 
     ``mismatches``: levels that differ; ``unexplained``: those whose torch
     decision margin (:func:`margins`) exceeds ``near`` (a real difference, not
-    a near-tie); ``max_abs_out``: the largest difference of the network outputs.
+    a near-tie); ``max_abs_out``: the largest difference of the network outputs; ``max_rel_out``: the
+    largest difference relative to the size of that observation's outputs, ``|d| / max(1, max_j |y_j|)``
+    with ``y`` the torch outputs of the observation.  Float32 sums in another order round by some ulps
+    of the terms they add, which are of the size of the largest logits, not of the one they make, so a
+    network with logits near 17 differs by about 2e-5 with no real difference; where every output is
+    within 1 it is the absolute difference.
     """
     lv, ref = np.asarray(levels, dtype=np.int64), np.asarray(ref_levels, dtype=np.int64)
     m = margins(ref_out, head)
     bad = lv != ref
+    y, y_ref = np.asarray(net_out, np.float64), np.asarray(ref_out, np.float64)
+    d = np.abs(y - y_ref)
     return {"observations": int(len(ref)), "decisions": int(ref.size), "mismatches": int(bad.sum()),
-            "unexplained": int((bad & (m > near)).sum()),
-            "max_abs_out": float(np.max(np.abs(np.asarray(net_out, np.float64) - np.asarray(ref_out, np.float64)))),
-            "min_margin": float(m.min())}
+            "unexplained": int((bad & (m > near)).sum()), "max_abs_out": float(np.max(d)),
+            "max_rel_out": float(np.max(d / np.maximum(1.0, np.abs(y_ref).reshape(len(y_ref), -1).max(axis=1))
+                                        .reshape((-1,) + (1,) * (y_ref.ndim - 1)))), "min_margin": float(m.min())}
 
 
 def project_version() -> str:

@@ -6,7 +6,7 @@ campaigns; a sweep file names them once::
     name: robustness                  # optional: the summary's title
     controllers: msg1,oracle          # baselines in every campaign (default msg1: the paired ratios need it)
     policies:                         # NAME: PATH, as evaluate.py --policy NAME=PATH (optional)
-      shipped: policies/distilled_oracle_gated
+      shipped: policies/distilled_refaxle_gated
     effects: [nominal, "pad_friction,pneumatic_lag,sensor"]   # --effects values; "nominal": the default model
     seeds: [0, 1, 2]                  # campaign seeds
     tests: T06,EN6                    # optional, as --tests

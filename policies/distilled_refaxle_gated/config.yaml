@@ -1,11 +1,11 @@
 env_id: wsp/Coach-v0
 algo: ppo
-policy: MlpPolicy
+policy: AxleSharedPolicy
 n_envs: 8
 normalize: true
 env_kwargs:
   history: 2
 policy_kwargs:
-  net_arch:
+  hidden:
   - 128
   - 128

@@ -1,10 +1,15 @@
 recipe: distill
 teacher: oracle
 seed: 1
-out: /tmp/runs
+out: runs/d11
+init: null
+teacher_set:
+  v_cap_kmh: 22.5
+  r_ref: 0.3
 rounds: 5
 runs_per_round: 256
 hard_share: 0.25
+dry_share: 0.0
 beta0: 0.5
 epochs: 10
 batch_size: 4096
@@ -14,3 +19,6 @@ net_arch:
 - 128
 - 128
 holdout_runs: 64
+policy: axle_shared
+effects: []
+p_effect: 0.5
