@@ -82,7 +82,7 @@ def single_env(n_steps: int, reps: int) -> dict:
     env = gym.make("wsp/Coach-v0").unwrapped
     env.reset(seed=0)
     c, p = env.core, env.core.plant
-    step = c.kernel_step
+    step = c.plant._step
 
     def bare():  # a cycle's cost does not depend on the levels: the env's last ones are kept
         for _ in range(n_steps):
@@ -113,7 +113,7 @@ def vector_env(n: int, n_steps: int, reps: int) -> dict:
 
     def bare():
         for _ in range(n_steps):
-            c.kernel_step(p.P, p.AX, p.SEG, p.FOU, p.SV, p.SA, p.RE, p.RT, p.RC, p.RM, c.levels, p.OV, p.OA, p.TR,
+            c.plant._step(p.P, p.AX, p.SEG, p.FOU, p.SV, p.SA, p.RE, p.RT, p.RC, p.RM, c.levels, p.OV, p.OA, p.TR,
                           p.trace)
 
     vec.reset(seed=0)

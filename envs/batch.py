@@ -133,7 +133,6 @@ class EpisodeBatch:
         run0 = RunSpec(v0_kmh=min(120.0, self.vehicle.v_max_kmh))
         self.plant = Plant.build([run0] * self.n, cfg0, prepare=False)  # prepared below, with the env's functions
         self.T_c = self.plant.T_c
-        self.kernel_step = self.plant._step  # the stepper Plant.step uses (envs.plant.steppers)
         self.v_scale = 1.1 * self.vehicle.v_max_kmh * KMH
         self.p_scale = self.vehicle.p_max_R
         self.obs_low, self.obs_high = bounds(self.n_axles, self.history, self.privileged)
@@ -200,11 +199,7 @@ class EpisodeBatch:
     def step(self) -> None:
         """Advance one ECU cycle for every row not yet done (done rows stay as they are, reward 0)."""
         p = self.plant
-        bad = self.kernel_step(p.P, p.AX, p.SEG, p.FOU, p.SV, p.SA, p.RE, p.RT, p.RC, p.RM, self.levels, p.OV,
-                               p.OA, p.TR, p.trace)
-        if bad >= 0:  # nothing was stepped
-            k, i = divmod(int(bad), self.n_axles)
-            raise ValueError(f"levels[{k}, {i}] = {int(self.levels[k, i])}: levels must lie in -3..3")
+        p.advance(self.levels)  # the one kernel call (nothing stepped when a level is out of range)
         finish_step(p.P, p.SV, p.SA, p.OA, p.OV, self.prev, self._all, self._none, self.dref, self.aref, self.w,
                     self.lim, self.T_c, self.parts, self.reward, self.history, self.privileged, self.v_scale,
                     self.p_scale, self.obs)

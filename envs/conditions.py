@@ -251,12 +251,29 @@ class FixedConditions:
         cfg = ModelConfig(vehicle=_preset(self.preset), effects=frozenset(self.effects))
         if not self.perturb:
             return self.run, cfg
-        cont = self.run.contamination()
-        cont = cont.with_noise(self.noise_std, self.noise_corr_m, int(rng.integers(2 ** 31)))
-        rc = cfg.recovery
-        t_rest = rc.t_rest * (1.0 + self.t_rest_rel * (2.0 * rng.random() - 1.0))
-        cfg = replace(cfg, recovery=replace(rc, t_rest=t_rest))
-        return replace(self.run, condition=cont), cfg
+        return perturb_repetition(self.run, cfg, rng, self.noise_std, self.noise_corr_m, self.t_rest_rel)
+
+
+def perturb_repetition(run: RunSpec, cfg: ModelConfig, rng: np.random.Generator, noise_std: float,
+                       noise_corr_m: float, t_rest_rel: float) -> tuple[RunSpec, ModelConfig]:
+    """The suite's repetition perturbation (suite.md §1), drawn from ``rng``: the one copy of the rule.
+
+    Three draws, in this order: the seed of a smooth noise of relative std ``noise_std`` and
+    correlation ``noise_corr_m`` [m] on ``mu_min`` (none at ``noise_std = 0``), a factor uniform in
+    ``1 +- t_rest_rel`` on ``t_rest``, and the seed of the ``sensor`` effect's noise where that
+    effect is on.  The suite's repetitions (:meth:`envs.suite.programme.Suite.repetition`) and the
+    env's perturbed fixed conditions (:class:`FixedConditions`) both come here.
+    """
+    noise_seed = int(rng.integers(2 ** 31))
+    factor = 1.0 + t_rest_rel * (2.0 * float(rng.random()) - 1.0)
+    sensor_seed = int(rng.integers(2 ** 31))
+    cfg = replace(cfg, recovery=replace(cfg.recovery, t_rest=cfg.recovery.t_rest * factor))
+    if "sensor" in cfg.effects:
+        cfg = cfg.with_effect_params({"sensor": replace(cfg.params_of("sensor"), seed=float(sensor_seed))})
+    cont = run.contamination()
+    if noise_std > 0:
+        cont = cont.with_noise(noise_std, noise_corr_m, noise_seed)
+    return replace(run, condition=cont), cfg
 
 
 @dataclass(frozen=True)

@@ -30,6 +30,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .layout import LOCK_SPEED, LOCK_VEH_SPEED, STOP_SPEED  # the kernel's: one copy of each
 from .params import KMH
 
 #: Slide bands of AS(n) [%]: lower edges; band ``b`` is ``[edge_b, edge_{b+1})``, the last is ``>= 40``.
@@ -38,9 +39,7 @@ AS_LABELS: tuple[str, ...] = ("0-5", "5-10", "10-20", "20-30", "30-40", ">=40")
 AS_END_SPEED = 15.0 * KMH  # [m/s] AS(n) window ends at 15 km/h, HIL-bench 2020 eq. 12
 GM_END_SPEED = 60.0 * KMH  # [m/s] GM window ends at 60 km/h, HIL-WSP rig eq. 6
 GM_SLIDE_PCT = 10.0  # [%] GM counts the time above this slide
-LOCK_SPEED = 2.0 * KMH  # [m/s] an axle is locked below this circumferential speed, suite.md §3
-LOCK_SPLIT_SPEED = 30.0 * KMH  # [m/s] lock events are split at this vehicle speed
-STOP_SPEED = 0.5 * KMH  # [m/s] a stop test ends below this vehicle speed, model.md §8
+LOCK_SPLIT_SPEED = LOCK_VEH_SPEED  # [m/s] lock events are split at this vehicle speed (the kernel's)
 SLIDE_V_FLOOR = 0.1  # [m/s] floor of the vehicle speed in the slide's denominator
 
 

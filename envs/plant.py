@@ -192,12 +192,21 @@ class Plant:
             raise ValueError(f"levels have shape {lv.shape}, expected {(self.n, self.n_axles)}")
         if lv.dtype.kind not in "iu":
             raise ValueError(f"levels have dtype {lv.dtype}, expected integers in -3..3")
-        self._levels[...] = lv  # the kernel checks the range before it steps anything
+        self._levels[...] = lv
+        self.advance(self._levels)
+
+    def advance(self, levels: np.ndarray) -> None:
+        """Advance one ECU cycle with an int64 level buffer of the plant's shape: the one kernel call.
+
+        The kernel checks every level's range before it steps anything; a level outside -3..3 raises
+        ``ValueError`` naming it, with nothing stepped.  :meth:`step` (any integer array) and the env's
+        episode batch (its own level buffer) both come here.
+        """
         bad = self._step(self.P, self.AX, self.SEG, self.FOU, self.SV, self.SA, self.RE,
-                         self.RT, self.RC, self.RM, self._levels, self.OV, self.OA, self.TR, self.trace)
+                         self.RT, self.RC, self.RM, levels, self.OV, self.OA, self.TR, self.trace)
         if bad >= 0:
             k, i = divmod(int(bad), self.n_axles)
-            raise ValueError(f"levels[{k}, {i}] = {int(lv[k, i])}: levels must lie in -3..3")
+            raise ValueError(f"levels[{k}, {i}] = {int(levels[k, i])}: levels must lie in -3..3")
 
     # --- what the ECU sees (model.md §10) ---------------------------------------
     @property

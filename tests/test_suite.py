@@ -75,6 +75,24 @@ def test_repetitions_are_seeded_by_seed_test_and_k():
     assert r0.contamination().noise_std == 0.05 and r0.contamination().noise_corr_m == 10.0
 
 
+def test_the_env_perturbs_a_fixed_run_as_the_suite_perturbs_a_repetition():
+    """One rule: the env's perturbed fixed conditions, given the repetition's generator, give the suite's run
+    and model (contamination noise, t_rest, and the sensor noise seed where that effect is on)."""
+    from envs.conditions import FixedConditions
+    from envs.effect_params import SensorParams
+    from envs.effects import NOMINAL
+    from envs.suite.programme import rep_rng
+
+    s = load_suite("coach")
+    for tid, effects in (("T06", NOMINAL), ("EN5", NOMINAL | {"sensor"})):
+        t = s.test(tid)
+        for k in range(3):
+            env_run, env_cfg = FixedConditions(run=t.run_spec(), effects=effects, perturb=True).draw(rep_rng(0, tid, k))
+            assert (env_run, env_cfg) == s.repetition(t, 0, k, effects)
+        if "sensor" in effects:  # the sensor's noise is reseeded by the repetition, not left at its default
+            assert env_cfg.params_of("sensor").seed != SensorParams().seed
+
+
 def test_campaign_is_paired_across_controllers(camp):
     assert camp.controllers == ["none", "msg1", "oracle"] and camp.roles["oracle"] == "reference"
     for i in camp.tests:

@@ -41,6 +41,7 @@ brake: the estimate is then the brake demand (a lower bound) and
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import numpy as np
 
@@ -49,11 +50,24 @@ from ..params import G_ACC, KMH, P_ATM, VehicleParams
 from ..simulate import RunTrace
 from .programme import Criteria
 
-#: Valve pattern of each level (model.md §4): 1 F, 0 H, -1 V per slot.
-PATTERNS: dict[int, tuple[int, ...]] = {3: (1,), 2: (1, 0), 1: (1, 0, 0), 0: (0,), -1: (-1, 0, 0),
-                                        -2: (-1, 0), -3: (-1,)}
 SLIDE_SPEED_LIMIT = 30.0 * KMH  # [m/s] slide speed above which tread damage is a risk, Barna §2
 INIT_SLIDE_LIMIT = 0.10  # [-] ECU relative slide that ends the initial-adhesion window without WSP
+
+
+@lru_cache(maxsize=1)
+def patterns() -> dict[int, tuple[int, ...]]:
+    """Valve pattern of each level (model.md §4), 1 F, 0 H, -1 V per slot: the kernel's own rule.
+
+    Read from :func:`envs.kernel.valve_state` and :func:`envs.kernel.pattern_len`, so the
+    patterns the metrics replay are the ones the plant runs.
+
+    >>> patterns()[1], patterns()[-2]
+    ((1, 0, 0), (-1, 0))
+    """
+    from ..kernel import pattern_len, valve_state
+
+    return {L: tuple(int(valve_state(float(L), float(ph))) for ph in range(int(pattern_len(float(L)))))
+            for L in range(-3, 4)}
 
 
 def air_from_pressure(pressure: np.ndarray, V_c_l: float) -> np.ndarray:
@@ -90,7 +104,7 @@ def valve_states(levels: np.ndarray, slots_per_cycle: int = 1) -> np.ndarray:
     out = np.zeros((n * slots_per_cycle, nax), dtype=np.int8)
     phase = np.zeros(nax, dtype=np.int64)
     prev = np.full(nax, 99)
-    pats = {k: np.array(v) for k, v in PATTERNS.items()}
+    pats = {k: np.array(v) for k, v in patterns().items()}
     for c in range(n):
         for i in range(nax):
             L = int(lv[c, i])

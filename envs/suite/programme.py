@@ -23,12 +23,13 @@ from __future__ import annotations
 
 import math
 import zlib
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import yaml
 
+from ..conditions import perturb_repetition
 from ..effects import NOMINAL, model_effects
 from ..layout import pack_vehicle
 from ..params import ModelConfig, preset
@@ -174,20 +175,8 @@ class Suite:
         factor uniform in ``1 ± t_rest_rel``, and the seed of the ``sensor``
         effect's noise where that effect is on.
         """
-        rng = rep_rng(seed, test.id, k)
-        noise_seed = int(rng.integers(2 ** 31))
-        factor = 1.0 + self.t_rest_rel * (2.0 * float(rng.random()) - 1.0)
-        sensor_seed = int(rng.integers(2 ** 31))
-        cfg = self.config(effects)
-        cfg = replace(cfg, recovery=replace(cfg.recovery, t_rest=cfg.recovery.t_rest * factor))
-        if "sensor" in cfg.effects and hasattr(cfg, "with_effect_params"):  # the sensor noise seed (suite.md §1)
-            sp = cfg.params_of("sensor")
-            if hasattr(sp, "seed"):
-                cfg = cfg.with_effect_params({"sensor": replace(sp, seed=float(sensor_seed))})
-        cont = test.run_spec().contamination()
-        if self.noise_std > 0:
-            cont = cont.with_noise(self.noise_std, self.noise_corr_m, noise_seed)
-        return replace(test.run_spec(), condition=cont), cfg
+        return perturb_repetition(test.run_spec(), self.config(effects), rep_rng(seed, test.id, k), self.noise_std,
+                                  self.noise_corr_m, self.t_rest_rel)
 
 
 def suite_effects(spec: str | None, where: str = "--effects") -> frozenset:
