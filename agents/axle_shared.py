@@ -6,7 +6,7 @@ show of the rail and of the vehicle speed.  :class:`AxleSharedPolicy` (an SB3
 ``ActorCriticPolicy`` for PPO's ``MultiDiscrete`` levels) gives each axle's
 logits from one MLP of:
 
-- the axle's own features (:mod:`envs.observation`: speed, acceleration,
+- the axle's own features (:mod:`envs.rl.observation`: speed, acceleration,
   relative and absolute slide, last level, phase; every history block);
 - the mean, maximum and minimum of the same features over all axles
   (symmetric, so permuting the axles permutes the logits and nothing else);
@@ -20,7 +20,7 @@ not per axle (:func:`tie_statistics`), so it tiles to any axle count too.
 
 >>> import numpy as np, torch
 >>> from gymnasium import spaces
->>> from envs.observation import obs_size
+>>> from envs.rl.observation import obs_size
 >>> n, H = 4, 2
 >>> osp = spaces.Box(-10, 10, (obs_size(n, H),), dtype=np.float32)
 >>> pol = AxleSharedPolicy(osp, spaces.MultiDiscrete([7] * n), lambda _: 1e-3, hidden=[32, 32])
@@ -39,7 +39,7 @@ import torch
 from stable_baselines3.common.policies import ActorCriticPolicy
 from torch import nn
 
-from envs.observation import N_AXLE_FEATURES, N_GLOBAL_FEATURES, block_size
+from envs.rl.observation import N_AXLE_FEATURES, N_GLOBAL_FEATURES, block_size
 
 POLICY_NAME = "AxleSharedPolicy"  # what config.yaml's `policy` names (agents.train resolves it)
 

@@ -112,7 +112,7 @@ class SuiteEval(BaseCallback):
         self._record = None
 
     def _on_training_start(self) -> None:
-        from envs.batch import EpisodeBatch
+        from envs.rl.episodes import EpisodeBatch
 
         from .policy import read_env_record
 

@@ -47,7 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.ecu import Controller, EcuObs
+from envs.model.ecu import Controller, EcuObs
 
 ENV_ID = "wsp/Coach-v0"
 
@@ -86,12 +86,12 @@ def training_runs(seed: int, n: int, hard_share: float = 0.25, preset: str = "co
     gradients: where a WSP must stay silent); every part draws from
     generators of ``seed`` alone.  ``effects``: model effects each run
     switches on with probability ``p_effect``, their parameters drawn over
-    :data:`envs.effect_params.RANGES` (domain randomisation of the model).
+    :data:`envs.model.effect_params.RANGES` (domain randomisation of the model).
     """
     from dataclasses import replace
 
     from baselines.tune import DRY_RANGES, HARD_RANGES
-    from envs.conditions import DEFAULT_RANGES, draw_runs
+    from envs.rl.conditions import DEFAULT_RANGES, draw_runs
 
     n_hard = int(round(hard_share * n))
     n_dry = int(round(dry_share * n))
@@ -108,7 +108,7 @@ class EcuObserver:
 
     def __init__(self, n_axles: int, history: int, preset: str = "coach"):
         from agents.policy import EnvObsController
-        from envs.batch import EpisodeBatch
+        from envs.rl.episodes import EpisodeBatch
 
         core = EpisodeBatch(1, preset=preset, obs_mode="ecu", history=history)
         rec = {"n_axles": n_axles, "history": history, "continuous": False, "preset": preset}
@@ -171,7 +171,7 @@ def collect(runs, configs, teacher: Controller, observer: EcuObserver, student: 
     teacher, the others by ``student``; with no student every vehicle is.
     ``stats`` holds the teacher/student agreement on the student-driven cycles.
     """
-    from envs.plant import Plant
+    from envs.model.plant import Plant
 
     plant = Plant.build(list(runs), list(configs))
     plant.reset()
@@ -358,7 +358,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="teacher constants to change, e.g. v_cap_kmh=20 (the oracle's slide-speed cap)")
     ap.add_argument("--out", default="runs")
     a = ap.parse_args(argv)
-    from envs.effects import parse_effects
+    from envs.model.effects import parse_effects
 
     try:
         effects = tuple(sorted(parse_effects(a.effects, where="--effects")))

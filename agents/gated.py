@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from baselines.ecu import KMH, SlideActivation
-from envs.ecu import Controller, EcuObs
+from envs.model.ecu import Controller, EcuObs
 
 from .policy import load_policy, model_path
 
@@ -103,8 +103,8 @@ def tune_gate(policy_path: str | Path, generations: int = 6, seed: int = 1, log=
 
     from baselines import score as sc
     from baselines.tune import HOLDOUT_SEED, TUNE_SEED, tuning_set
-    from envs.ecu import NoWsp
-    from envs.plant import Plant
+    from envs.model.ecu import NoWsp
+    from envs.model.plant import Plant
 
     runs, cfgs = tuning_set(TUNE_SEED)
     h_runs, h_cfgs = tuning_set(HOLDOUT_SEED)

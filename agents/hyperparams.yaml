@@ -4,7 +4,7 @@
 # `prior_level`/`prior_logit` (start the policy biased to one level, +3: plain braking; see
 # agents.train.set_action_prior; SAC's `prior_log_std`: its initial spread),
 # `target_entropy_per_axle` (SAC: the entropy target, times the axles), `dither` (SAC: round its
-# continuous actions to levels stochastically while training, envs.sb3_vec.Sb3VecEnv),
+# continuous actions to levels stochastically while training, envs.rl.sb3_vec.Sb3VecEnv),
 # `env_kwargs` (passed to the env: conditions, obs_mode, history, reward, ...) and the
 # keyword arguments of the SB3 algorithm (`policy_kwargs` may name `net_arch`).
 default:

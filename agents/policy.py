@@ -1,4 +1,4 @@
-"""A model trained by ``train.py`` as a :class:`envs.ecu.Controller` (``evaluate.py --policy PATH``).
+"""A model trained by ``train.py`` as a :class:`envs.model.ecu.Controller` (``evaluate.py --policy PATH``).
 
 :func:`load_policy` takes a run folder or its ``model.zip`` and reads, from
 data only (nothing in the files is run):
@@ -24,15 +24,15 @@ only ``vecnormalize.pkl``) is refused unless ``trust_pickle=True``
 (``evaluate.py --trust-pickle``), which loads the zip with SB3's ``load`` and
 unpickles ``vecnormalize.pkl``: that runs code stored in the files.
 
-Every ECU cycle the controller turns the suite's :class:`envs.ecu.EcuObs`
+Every ECU cycle the controller turns the suite's :class:`envs.model.ecu.EcuObs`
 into exactly the env's observation: it copies the ECU fields into arrays
 laid out like the plant's and calls the env's own
-:func:`envs.observation.write_obs` (history blocks shifted, newest first, all
+:func:`envs.rl.observation.write_obs` (history blocks shifted, newest first, all
 filled with the onset view at a run's first cycle), so the scaling, clipping and
 history are the env's code, not a copy of it.  It then normalises, runs the
 policy deterministically and maps the action back to levels: ``MultiDiscrete``
 index ``k + 3`` is level ``k``; SAC's ``Box(-1, 1)`` goes through
-:func:`envs.sb3_vec.continuous_to_index`, the mapping its training wrapper used.
+:func:`envs.rl.sb3_vec.continuous_to_index`, the mapping its training wrapper used.
 
 Anything that does not fit (no ``env.json``, a missing or wrong field, an
 ``obs_mode="privileged"`` model, which needs values no ECU has, weights of
@@ -50,9 +50,9 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.ecu import Controller, EcuObs
-from envs.layout import P_DT, P_PMAX, SA_ACC, SA_LEVEL, SA_P, SA_PHASE, SA_VS, SV_PIN, SV_STEP, SV_V, SV_VREF
-from envs.observation import obs_size, write_obs
+from envs.model.ecu import Controller, EcuObs
+from envs.model.layout import P_DT, P_PMAX, SA_ACC, SA_LEVEL, SA_P, SA_PHASE, SA_VS, SV_PIN, SV_STEP, SV_V, SV_VREF
+from envs.rl.observation import obs_size, write_obs
 
 ENV_FILE = "env.json"
 LEGACY_FILE = "config.yaml"
@@ -153,7 +153,7 @@ def _from_legacy(path: Path) -> dict:
 
 
 def _plain_arrays(n: int, n_axles: int):
-    """Zeroed ``P, SV, SA, OA`` with room for the entries :func:`envs.observation.write_obs` reads (ECU part)."""
+    """Zeroed ``P, SV, SA, OA`` with room for the entries :func:`envs.rl.observation.write_obs` reads (ECU part)."""
     P = np.zeros((n, max(P_DT, P_PMAX) + 1))
     SV = np.zeros((n, max(SV_PIN, SV_STEP, SV_V, SV_VREF) + 1))
     SA = np.zeros((max(SA_ACC, SA_LEVEL, SA_P, SA_PHASE, SA_VS) + 1, n, n_axles))
@@ -246,7 +246,7 @@ class SB3Policy(EnvObsController):
 
 def continuous_levels(action) -> np.ndarray:
     """Level indices 0..6 of SAC's ``Box(-1, 1)`` actions (the continuous wrapper's mapping)."""
-    from envs.sb3_vec import continuous_to_index
+    from envs.rl.sb3_vec import continuous_to_index
 
     return continuous_to_index(action)
 
@@ -475,7 +475,7 @@ def load_policy(path: str | Path, torch_threads: int | None = 1, trust_pickle: b
     ``None`` leaves them).  ``trust_pickle`` lets SB3 unpickle the zip and
     ``vecnormalize.pkl`` (runs code stored in them): only for files you trust.
     """
-    from envs.batch import EpisodeBatch
+    from envs.rl.episodes import EpisodeBatch
 
     from .safe_zip import NeedsPickle
 

@@ -3,7 +3,7 @@
 :class:`CPolicy` loads the shared library of the C export (``python -m
 agents.export POLICY --format c``) and :class:`FmuPolicy` the FMU (``--format
 fmu``); both take the raw ECU signals of each cycle from the suite's
-:class:`envs.ecu.EcuObs` (:func:`agents.export.layout.raw_of`) and keep
+:class:`envs.model.ecu.EcuObs` (:func:`agents.export.layout.raw_of`) and keep
 one state per vehicle: the C code's ``wsp_policy_state``, or one FMU instance.
 Loading either runs its native code, by intent: these are artefacts you built.
 An export of a policy with an activation gate (``gate.json``) carries the
@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.ecu import Controller, EcuObs
+from envs.model.ecu import Controller, EcuObs
 
 from .export.layout import raw_entries, raw_of
 

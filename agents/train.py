@@ -1,7 +1,7 @@
 """Train PPO (MultiDiscrete levels) or SAC (continuous levels) on a WSP env through the SB3 bridge.
 
 ``python train.py --algo ppo --timesteps 200000 --n-envs 64 --seed 1 --out runs``
-trains on the native vector env (:class:`envs.sb3_vec.Sb3VecEnv`, no
+trains on the native vector env (:class:`envs.rl.sb3_vec.Sb3VecEnv`, no
 DummyVecEnv, no subprocesses) with the hyperparameters of
 ``agents/hyperparams.yaml`` (keyed by env id, ``default:`` for what an id
 leaves out; loaded with ``yaml.safe_load``), and writes a run folder::
@@ -77,11 +77,11 @@ def make_vec_env(env_id: str, algo: str, n_envs: int, seed: int, env_kwargs: dic
                  dither: bool = False):
     """The SB3 vector env: the native vector env behind the adapter, with VecMonitor and optional VecNormalize.
 
-    ``dither`` (SAC): continuous actions are rounded to levels stochastically (:class:`envs.sb3_vec.Sb3VecEnv`).
+    ``dither`` (SAC): continuous actions are rounded to levels stochastically (:class:`envs.rl.sb3_vec.Sb3VecEnv`).
     """
     from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
-    from envs.sb3_vec import Sb3VecEnv
+    from envs.rl.sb3_vec import Sb3VecEnv
 
     venv = Sb3VecEnv(num_envs=n_envs, env_id=env_id, continuous=(algo == "sac"), dither=dither and algo == "sac",
                      **env_kwargs)

@@ -24,7 +24,7 @@ def transfer(folder: str | Path, preset: str, torch_threads: int | None = 1):
     the action space and the normalisation are those of ``preset``'s axle
     count.  A folder with ``gate.json`` is returned inside its gate.
     """
-    from envs.batch import EpisodeBatch
+    from envs.rl.episodes import EpisodeBatch
 
     src = load_policy(folder, torch_threads)
     if not isinstance(src.policy, AxleSharedPolicy):
@@ -60,8 +60,8 @@ def transfer_table(folder: str | Path, presets=("coach", "coach_2ax", "coach_6ax
     from baselines import score as sc
     from baselines.registry import make
     from baselines.tune import tuning_set
-    from envs.ecu import NoWsp
-    from envs.plant import Plant
+    from envs.model.ecu import NoWsp
+    from envs.model.plant import Plant
 
     rows = []
     for preset in presets:

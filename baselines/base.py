@@ -1,13 +1,13 @@
-"""The controller interface, re-exported from :mod:`envs.ecu` (where it lives, below its users).
+"""The controller interface, re-exported from :mod:`envs.model.ecu` (where it lives, below its users).
 
 A controller file for ``evaluate.py --policy NAME=file.py`` may import it
-from here or from ``envs.ecu``: they are the same classes.
+from here or from ``envs.model.ecu``: they are the same classes.
 
->>> from envs.ecu import Controller as C
+>>> from envs.model.ecu import Controller as C
 >>> Controller is C
 True
 """
 
-from envs.ecu import Controller, EcuObs, NoWsp
+from envs.model.ecu import Controller, EcuObs, NoWsp
 
 __all__ = ["Controller", "EcuObs", "NoWsp"]

@@ -22,8 +22,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from envs.ecu import EcuObs
-from envs.params import KMH  # noqa: F401  [m/s per km/h], the one copy; the controllers import it from here
+from envs.model.ecu import EcuObs
+from envs.model.params import KMH  # noqa: F401  [m/s per km/h], the one copy; the controllers import it from here
 
 
 def column(value, n: int) -> np.ndarray:

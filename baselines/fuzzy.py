@@ -61,7 +61,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from envs.ecu import Controller, EcuObs
+from envs.model.ecu import Controller, EcuObs
 
 from .ecu import KMH, RefSpeed, SlideActivation, column
 

@@ -37,8 +37,8 @@ live in ``baselines/data/tuned.json`` and :func:`baselines.registry.load_params`
 loads them.
 
 >>> import numpy as np
->>> from envs.plant import RunSpec
->>> from envs.simulate import simulate
+>>> from envs.model.plant import RunSpec
+>>> from envs.model.run import simulate
 >>> tr = simulate(RunSpec(v0_kmh=80, condition="dry"), controller=Msg1())[0]
 >>> int(tr.vent_slots.sum())
 0
@@ -50,7 +50,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from envs.ecu import Controller, EcuObs
+from envs.model.ecu import Controller, EcuObs
 
 from .ecu import KMH, RefSpeed, column
 

@@ -2,11 +2,11 @@
 
 The lower bound; shows what the wheels do unprotected (Barna §2: locking,
 longer stops).  It reads nothing and has no constants; the class lives in
-:mod:`baselines.base` as :class:`~envs.ecu.NoWsp`.
+:mod:`baselines.base` as :class:`~envs.model.ecu.NoWsp`.
 
 >>> import numpy as np
->>> from envs.plant import RunSpec
->>> from envs.simulate import simulate
+>>> from envs.model.plant import RunSpec
+>>> from envs.model.run import simulate
 >>> tr = simulate(RunSpec(v0_kmh=120, condition="low"), controller=NoWsp())[0]
 >>> bool(tr.lock_time_30_s.max() > 1.0)
 True
@@ -14,6 +14,6 @@ True
 
 from __future__ import annotations
 
-from envs.ecu import NoWsp
+from envs.model.ecu import NoWsp
 
 __all__ = ["NoWsp"]

@@ -4,7 +4,7 @@ How we read the source: the reference controllers of Barna §6.3
 (figs. 22-23) take two signals a real WSP never has, the true vehicle speed
 ``v_T`` and the optimal relative slide ``s_B`` of the current adhesion curve,
 and regulate the slide to it with the seven levels.  Ours, per axle and ECU
-cycle, from the privileged fields of :class:`envs.ecu.EcuObs`:
+cycle, from the privileged fields of :class:`envs.model.ecu.EcuObs`:
 
 - ``s_B`` = the slide of the peak of the Polach curve (model.md §6,
   :func:`polach_psi`, the plant's law) at the axle's current friction
@@ -18,7 +18,7 @@ cycle, from the privileged fields of :class:`envs.ecu.EcuObs`:
   steady dissipation ``e = psi Q s`` conditions the wheel to ``e * t_rest``,
   which must pass ``E_min``), so the target is
   ``max(k * s_B, c_E * E_min / (t_rest * psi_B * Q))`` with the nominal
-  ``E_min``, ``t_rest`` (:class:`envs.params.RecoveryParams`), capped at
+  ``E_min``, ``t_rest`` (:class:`envs.model.params.RecoveryParams`), capped at
   :data:`S_TARGET_MAX`;
 - the law (ours): relative error ``err = (s - s*) / s*`` of the true slide
   ``s``, level ``= clip(rint(-(kp * err + kd * (err - err_prev))), -3, 3)``.
@@ -28,7 +28,7 @@ cycle, from the privileged fields of :class:`envs.ecu.EcuObs`:
 
 Constants that are ours: the law, the floor, ``kp``, ``kd``, ``c_E`` and ``k`` (all tuned by
 :mod:`baselines.tune`, ``baselines/data/tuned.json``) and the search bracket.
-The Polach contact constants are those of :class:`envs.params.AdhesionParams`
+The Polach contact constants are those of :class:`envs.model.params.AdhesionParams`
 (the oracle knows the plant; pass others if the plant's differ).
 
 >>> round(float(peak_slide(np.array([120 / 3.6]), np.array([0.08]), np.array([117_680.0]))[0]), 4)
@@ -43,10 +43,10 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from numba import njit, prange
 
-import envs.jit_cache  # noqa: F401  (before any @njit: the cache's stamp covers every source)
-from envs.ecu import Controller, EcuObs
-from envs.params import AdhesionParams, RecoveryParams
-from envs.rail import MU_FLOOR
+import envs.model.jit_cache  # noqa: F401  (before any @njit: the cache's stamp covers every source)
+from envs.model.ecu import Controller, EcuObs
+from envs.model.params import AdhesionParams, RecoveryParams
+from envs.model.rail import MU_FLOOR
 
 from .ecu import column
 
@@ -60,7 +60,7 @@ _GOLD = 0.5 * (math.sqrt(5.0) - 1.0)
 def polach_psi(w, v, mu, Q, c_eps, v_eps, A):
     """Adhesion coefficient ``psi`` of model.md §6 (Polach 2005; HIL-bench 2020, eq. 8) at slip velocity ``w`` [m/s].
 
-    The same law as the plant's :func:`envs.kernel.polach` (written here
+    The same law as the plant's :func:`envs.model.kernel.polach` (written here
     again so that the oracle does not depend on the kernel's call signature;
     ``tests/test_oracle.py`` checks it against the plant's own ``psi``).
     """

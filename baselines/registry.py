@@ -4,7 +4,7 @@
 to factories; each factory builds its controller with the constants that
 :mod:`baselines.tune` recorded in ``baselines/data/tuned.json`` (the initial
 constants of controllers.md where that file has none).
-``python -m envs.simulate --controller msg1`` looks the name up here.
+``python -m envs.runs.simulate --controller msg1`` looks the name up here.
 
 >>> sorted(CONTROLLERS)
 ['fuzzy', 'msg1', 'none', 'oracle']
@@ -19,7 +19,7 @@ from collections.abc import Callable
 from dataclasses import fields
 from pathlib import Path
 
-from envs.ecu import Controller, NoWsp
+from envs.model.ecu import Controller, NoWsp
 
 from .fuzzy import Fuzzy, FuzzyParams
 from .msg1 import Msg1, Msg1Params

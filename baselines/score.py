@@ -1,9 +1,9 @@
 """The tuning score of the baselines and the lean batched rollout it is computed from.
 
-:func:`rollout` runs a :class:`envs.ecu.Controller` over one
-:class:`envs.plant.Plant` (many rows) to the end and keeps only totals (no
+:func:`rollout` runs a :class:`envs.model.ecu.Controller` over one
+:class:`envs.model.plant.Plant` (many rows) to the end and keeps only totals (no
 per-cycle trace), so that a whole CMA population times the tuning set fits in
-one plant.  Its totals equal those of :func:`envs.simulate.simulate`
+one plant.  Its totals equal those of :func:`envs.model.run.simulate`
 (``tests/test_baselines.py`` checks it).
 
 :func:`score` is the one definition of what tuning minimises (lower is
@@ -38,9 +38,9 @@ set, the tuned MSG1 traded 10 % longer stops on the whole set for a third of
 the slide time); air is a tie-breaker (relative air 3 costs as much as
 1.5 % distance).
 
->>> from envs.plant import Plant, RunSpec
->>> from envs.simulate import simulate
->>> from envs.ecu import NoWsp
+>>> from envs.model.plant import Plant, RunSpec
+>>> from envs.model.run import simulate
+>>> from envs.model.ecu import NoWsp
 >>> run = RunSpec(v0_kmh=50, condition="dry")
 >>> tot = rollout(Plant.build([run]), NoWsp())
 >>> bool(tot.finished[0]) and float(tot.stop_m[0]) == simulate(run)[0].stopping_distance_m
@@ -53,8 +53,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from envs.ecu import Controller, EcuObs
-from envs.params import KMH  # the one copy of the unit
+from envs.model.ecu import Controller, EcuObs
+from envs.model.params import KMH  # the one copy of the unit
 
 W_LOCK = 1.0  # [1 / axle-s] lock above 30 km/h
 W_SLIDE = 0.03  # [1 / axle-s] slide speed above SLIDE_LIMIT_KMH
@@ -131,7 +131,7 @@ def rollout(plant, controller: Controller, max_time_s: float = MAX_TIME_S, seed:
 
 def is_dry_run(run) -> bool:
     """Whether ``run`` brakes on a dry rail with no contamination anywhere (where a WSP must stay silent)."""
-    from envs.rail import Contamination, condition
+    from envs.model.rail import Contamination, condition
 
     c = run.condition if isinstance(run.condition, Contamination) else condition(run.condition)
     return not c.segments and c.mu_min >= c.mu_max

@@ -2,7 +2,7 @@
 
 ``python -m baselines.tune`` reproduces ``baselines/data/tuned.json``:
 
-- the tuning set is ``envs.conditions.draw_runs(TUNE_SEED, N_TUNE, "coach")``,
+- the tuning set is ``envs.rl.conditions.draw_runs(TUNE_SEED, N_TUNE, "coach")``,
   the env's own randomisation (dry rails with and without sudden patches,
   contaminated rails with ``mu_min`` 0.02-0.15, patches, steps, noise, v0 up
   to 176 km/h, both brake modes, gradients, a few drag tests), plus
@@ -17,7 +17,7 @@
   to no WSP on the same run, air, and the suite's criteria as constraints:
   any activity on a dry run, any lock above 30 km/h, an unfinished stop;
   the time with slide speed above 30 km/h is weighted);
-- every candidate of a CMA generation runs in one :class:`envs.plant.Plant`
+- every candidate of a CMA generation runs in one :class:`envs.model.plant.Plant`
   together (``popsize x N_TUNE`` rows, each controller constant a per-row
   array), so a generation costs one batched braking of the whole set;
 - each search variable lives in ``[0, 1]`` and maps linearly or
@@ -49,9 +49,9 @@ from dataclasses import fields, replace
 import cma
 import numpy as np
 
-from envs.conditions import DEFAULT_RANGES, draw_runs
-from envs.ecu import NoWsp
-from envs.plant import Plant, RunSpec
+from envs.model.ecu import NoWsp
+from envs.model.plant import Plant, RunSpec
+from envs.rl.conditions import DEFAULT_RANGES, draw_runs
 
 from . import score as sc
 from .fuzzy import Fuzzy, FuzzyParams
@@ -59,7 +59,7 @@ from .msg1 import Msg1, Msg1Params
 from .oracle import Oracle, OracleParams
 from .registry import TUNED_PATH, load_tuned
 
-TUNE_SEED = 20_240  # seed of the tuning set (envs.conditions.draw_runs)
+TUNE_SEED = 20_240  # seed of the tuning set (envs.rl.conditions.draw_runs)
 HOLDOUT_SEED = 20_241  # seed of the held-out set
 N_TUNE = 96  # runs in the tuning set
 N_HOLDOUT = 96  # runs in the held-out set
@@ -158,7 +158,7 @@ def tuning_set(seed: int = TUNE_SEED, n: int = N_TUNE, preset: str = PRESET, n_h
 
 def set_record(seed: int, n: int, n_hard: int, n_dry: int) -> dict:
     """What ``tuned.json`` records of a tuning or held-out set (enough to draw it again)."""
-    return {"source": "baselines.tune.tuning_set (envs.conditions.draw_runs)", "preset": PRESET, "seed": seed,
+    return {"source": "baselines.tune.tuning_set (envs.rl.conditions.draw_runs)", "preset": PRESET, "seed": seed,
             "n": n, "n_hard": n_hard, "hard_seed": seed + HARD_SEED_OFFSET, "n_dry": n_dry,
             "dry_seed": seed + DRY_SEED_OFFSET}
 

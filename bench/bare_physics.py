@@ -15,7 +15,7 @@ Per physics step ``dt`` it does the least a plant of model.md must do:
   (model.md §3; valve always in F, i.e. no WSP);
 - clamping force on the apply ray (model.md §5, no hysteresis) and the
   brake torque with the nominal pad friction (Barna, eq. 7);
-- the kernel's own :func:`envs.kernel.polach` (polynomial ``exp`` and
+- the kernel's own :func:`envs.model.kernel.polach` (polynomial ``exp`` and
   ``atan``, its slope for the linearisation) at a constant ``mu``;
 - the semi-implicit wheel (model.md §6) and the vehicle's explicit step with
   running resistance (model.md §8).
@@ -38,11 +38,35 @@ import time
 import numpy as np
 from numba import njit, prange
 
-from envs.kernel import _JIT, polach
-from envs.layout import (AX_Q, AX_RT, P_AK, P_APOL, P_C0, P_C1, P_C2, P_CEPS, P_DT, P_ETA, P_FF, P_IP, P_J,
-                         P_M, P_MUP, P_NC, P_ND, P_PMAX, P_RB, P_TAU_IN, P_TF, P_V0, P_VEPS, STOP_SPEED)
-from envs.params import ModelConfig
-from envs.plant import Plant, RunSpec
+from envs.model.kernel import _JIT, polach
+from envs.model.layout import (
+    AX_Q,
+    AX_RT,
+    P_AK,
+    P_APOL,
+    P_C0,
+    P_C1,
+    P_C2,
+    P_CEPS,
+    P_DT,
+    P_ETA,
+    P_FF,
+    P_IP,
+    P_J,
+    P_M,
+    P_MUP,
+    P_NC,
+    P_ND,
+    P_PMAX,
+    P_RB,
+    P_TAU_IN,
+    P_TF,
+    P_V0,
+    P_VEPS,
+    STOP_SPEED,
+)
+from envs.model.params import ModelConfig
+from envs.model.plant import Plant, RunSpec
 
 BLOCK = 64  # vehicles per block
 NAX = 4  # axles per vehicle (the coach)

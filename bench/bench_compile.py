@@ -77,8 +77,8 @@ STEPPERS = REFERENCE + r'''
 import json, os
 import numpy as np
 ref = reference_compile_s()
-from envs import kernel
-from envs.plant import Plant, RunSpec
+from envs.model import kernel
+from envs.model.plant import Plant, RunSpec
 out = {"ref_s": ref, "load0": os.getloadavg()[0], "stages": []}
 for n in (1, 8):  # the block-of-one stepper, then the blocks stepper (serial and threaded batches alike)
     plant = Plant.build([RunSpec(v0_kmh=120, condition="low")] * n, prepare=False)
@@ -90,7 +90,7 @@ for n in (1, 8):  # the block-of-one stepper, then the blocks stepper (serial an
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         llvm = sum(c.metadata.get("timers", {}).get("llvm_lock", 0.0) for c in disp.overloads.values())
         out["stages"].append({"name": disp.py_func.__name__, "wall_s": wall, "cpu_s": cpu, "llvm_s": llvm})
-from envs.batch import EpisodeBatch
+from envs.rl.episodes import EpisodeBatch
 t0 = time.perf_counter(); c0 = time.process_time()
 EpisodeBatch(1)  # prepares the env's own functions (the kernel's are loaded by now)
 out["stages"].append({"name": "env functions", "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,

@@ -49,7 +49,7 @@ def single_env(n_steps: int, reps: int) -> dict:
     import gymnasium as gym
 
     import envs  # noqa: F401
-    from envs.layout import SV_DONE
+    from envs.model.layout import SV_DONE
 
     out = {}
     for name in ("wsp/Coach-v0", "CartPole-v1"):
@@ -97,7 +97,7 @@ def single_env(n_steps: int, reps: int) -> dict:
 
 def vector_env(n: int, n_steps: int, reps: int) -> dict:
     """Env-steps per second of the native vector env and of the bare kernel at ``n`` vehicles."""
-    from envs.vector_env import CoachVectorEnv
+    from envs.rl.vector_env import CoachVectorEnv
 
     vec = CoachVectorEnv(num_envs=n)
     vec.reset(seed=0)

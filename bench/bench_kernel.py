@@ -20,16 +20,15 @@ from __future__ import annotations
 import argparse
 import time
 
+import bare_physics  # noqa: E402  (bench/ is the script's directory)
 import gymnasium as gym
 import numba
 import numpy as np
 
-from envs.effects import EFFECTS
-from envs.params import ModelConfig
-from envs.plant import SERIAL_MAX, Plant, RunSpec
-from envs.rail import condition
-
-import bare_physics  # noqa: E402  (bench/ is the script's directory)
+from envs.model.effects import EFFECTS
+from envs.model.params import ModelConfig
+from envs.model.plant import SERIAL_MAX, Plant, RunSpec
+from envs.model.rail import condition
 
 
 def cartpole_step_us(n: int = 20_000) -> float:

@@ -20,10 +20,10 @@ from dataclasses import replace
 import numpy as np
 
 from baselines import registry
-from envs.params import ModelConfig, TimeParams
-from envs.plant import RunSpec
-from envs.rail import CONDITIONS
-from envs.simulate import simulate
+from envs.model.params import ModelConfig, TimeParams
+from envs.model.plant import RunSpec
+from envs.model.rail import CONDITIONS
+from envs.model.run import simulate
 
 DTS = (5e-4, 2e-3, 5e-3)  # [s] against the default 1 ms
 DV0 = (1e-6, 1e-3)  # [km/h] raises of v0

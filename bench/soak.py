@@ -2,7 +2,7 @@
 
     python bench/soak.py [--steps 10000000] [--num-envs 1024] [--seed 0] [--reset-every 5000] [--json]
 
-Runs :class:`envs.vector_env.CoachVectorEnv` for ``--steps`` env-steps (one
+Runs :class:`envs.rl.vector_env.CoachVectorEnv` for ``--steps`` env-steps (one
 env-step is one sub-env advanced one ECU cycle) with uniformly random level
 indices, the env's random run conditions (dry and contaminated rails,
 patches, sudden changes, noise, gradients, drag tests, both brake modes) and
@@ -71,7 +71,7 @@ def first_non_finite(arrays: dict) -> str | None:
 
 def soak_conditions() -> dict:
     """The env's default random conditions with every non-nominal effect drawn per episode (p = 1/2)."""
-    from envs.effects import EFFECTS, NOMINAL
+    from envs.model.effects import EFFECTS, NOMINAL
 
     return {"mode": "random", "effects": [e for e in EFFECTS if e not in NOMINAL], "p_effect": 0.5}
 
@@ -79,7 +79,7 @@ def soak_conditions() -> dict:
 def soak(steps: int, num_envs: int = 1024, seed: int = 0, reset_every: int = 5000,
          samples: int = 50, log=None) -> dict:
     """Run the soak for about ``steps`` env-steps; return its figures (see the module doc)."""
-    from envs.vector_env import CoachVectorEnv
+    from envs.rl.vector_env import CoachVectorEnv
 
     env = CoachVectorEnv(num_envs=num_envs, conditions=soak_conditions())
     rng = np.random.default_rng(seed)

@@ -1,8 +1,8 @@
 """The candidate library: for each effect of model.md §9, a few fittable parameters with physical bounds.
 
 Each :class:`Candidate` maps a parameter vector ``theta`` (inside its box) to
-the effect's parameter object of :mod:`envs.effect_params`.  Bounds use or
-narrow :data:`envs.effect_params.RANGES` where it has them, and stay in the
+the effect's parameter object of :mod:`envs.model.effect_params`.  Bounds use or
+narrow :data:`envs.model.effect_params.RANGES` where it has them, and stay in the
 physical range where it has none; every other parameter keeps its default.
 
 - ``adhesion_recovery``: ``t_rest`` 1.5-6 s, ``E_lim`` 3-15 kJ/m, and the
@@ -42,8 +42,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from envs.effect_params import PadFrictionParams, effect_params
-from envs.params import RecoveryParams
+from envs.model.effect_params import PadFrictionParams, effect_params
+from envs.model.params import RecoveryParams
 
 PAD_PIVOT_KMH = 120.0  # [km/h] the pad-friction shape is 1 here; its amplitudes below and above are fitted
 

@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.effects import EFFECTS, model_effects, parse_effects
-from envs.recorded import DATA_SUFFIXES, RecordedRunError, read_campaign
+from envs.model.effects import EFFECTS, model_effects, parse_effects
+from envs.runs.recorded import DATA_SUFFIXES, RecordedRunError, read_campaign
 
 MIN_RUNS = 2
 
@@ -207,7 +207,7 @@ def benchmark(out, n_runs: int = 8, scenarios: Sequence[str] | None = None, seed
     are passed to every scenario's diagnosis (default: :class:`diagnosis.core.Options` of ``seed``,
     every effect outside the base).
     """
-    from envs.effects import NOMINAL
+    from envs.model.effects import NOMINAL
 
     from .report import write_json
     from .synth import SCENARIOS, SUITE_TESTS, generate, generate_suite, suite_scenarios

@@ -61,8 +61,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from envs.effects import EFFECTS
-from envs.rail import condition
+from envs.model.effects import EFFECTS
+from envs.model.rail import condition
 
 from . import nuisance
 from .candidates import LIBRARY, Candidate, design, estimate
@@ -844,7 +844,7 @@ class Diagnosis:
         return Model(frozenset(self.base) | set(params), params)
 
     def fitted_contaminations(self) -> list:
-        """Per run, the adhesion the fitted model was scored with: a :class:`envs.rail.Contamination`
+        """Per run, the adhesion the fitted model was scored with: a :class:`envs.model.rail.Contamination`
         for a run of unknown condition (its nuisance, and the fitted ``mu_max`` of adhesion recovery),
         ``None`` where the sidecar names the condition (the replay uses that condition itself)."""
         best = self.chosen()

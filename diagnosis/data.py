@@ -12,11 +12,11 @@ from dataclasses import replace
 
 import numpy as np
 
-from envs.metrics import slide_pct
-from envs.params import KMH
-from envs.plant import RunSpec
-from envs.rail import Contamination
-from envs.recorded import RecordedRun, cmd_schedule
+from envs.model.params import KMH
+from envs.model.plant import RunSpec
+from envs.model.rail import Contamination
+from envs.runs.metrics import slide_pct
+from envs.runs.recorded import RecordedRun, cmd_schedule
 
 EVAL_END_KMH = 3.0  # [km/h] residuals are taken while the recorded vehicle speed is above this
 SPEED_BANDS = ((0.0, 40.0), (40.0, 80.0), (80.0, 120.0), (120.0, 160.0), (160.0, 400.0))  # [km/h]

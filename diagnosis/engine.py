@@ -1,7 +1,7 @@
 """Batched simulations of recorded runs: multiple shooting, open-loop replay, closed loop.
 
 Every simulation of the diagnosis goes through here, many model variants of
-many runs in one kernel batch (:class:`envs.plant.Plant`), so that one kernel
+many runs in one kernel batch (:class:`envs.model.plant.Plant`), so that one kernel
 call advances all of them.
 
 - :func:`shoot`: multiple shooting.  The recorded ``cmd`` sequence is applied
@@ -15,7 +15,7 @@ call advances all of them.
   prediction starts from measured values, so an error cannot grow beyond one
   horizon: this is the well-conditioned evidence;
 - :func:`replay_open`: the whole run with the recorded ``cmd`` open loop
-  (:func:`envs.replay.cmd_schedule`), as :func:`envs.replay.replay` does;
+  (:func:`envs.runs.replay.cmd_schedule`), as :func:`envs.runs.replay.replay` does;
 - :func:`replay_closed`: the whole run closed loop with a controller model
   (a name of :data:`baselines.registry.CONTROLLERS`).
 
@@ -30,12 +30,11 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from envs.layout import SA_OM, SA_P, SA_VPREV, SA_VS, SV_DONE, SV_V, SV_VT
-from envs.params import KMH, ModelConfig, TimeParams
-from envs.plant import Plant
-from envs.rail import Contamination
-from envs.recorded import RecordedRun, cmd_schedule, from_trace
-from envs.simulate import controller_levels, run_plant
+from envs.model.params import KMH, ModelConfig, TimeParams
+from envs.model.plant import Plant
+from envs.model.rail import Contamination
+from envs.model.run import controller_levels, run_plant
+from envs.runs.recorded import RecordedRun, cmd_schedule, from_trace
 
 from .data import EVAL_END_KMH, RunData  # noqa: F401  (RunData: engine's input, in diagnosis.data)
 
@@ -44,7 +43,7 @@ BATCH_MAX = 192  # vehicles per kernel batch
 
 @dataclass
 class Model:
-    """A model variant: the effects that are on and their parameter objects (envs.effect_params)."""
+    """A model variant: the effects that are on and their parameter objects (envs.model.effect_params)."""
 
     effects: frozenset
     params: dict
@@ -124,16 +123,11 @@ def shoot(jobs: Sequence[Job], horizon: int = 10, stride: int = 5) -> list[dict]
                 if ks.size:
                     # the rest of the train (train_coupling) moves with the restarted vehicle: the
                     # coupler keeps the model's own extension and relative speed
-                    vt = plant.SV[ks, SV_VT] + (rv[ks, c] - plant.SV[ks, SV_V])
-                    plant.SV[ks, SV_VT] = np.where(tc[ks], np.maximum(vt, 0.0), plant.SV[ks, SV_VT])
-                    plant.SV[ks, SV_V] = rv[ks, c]
-                    plant.SA[SA_OM, ks, :] = rw[ks, c] / r_s[ks]
-                    plant.SA[SA_VS, ks, :] = rw[ks, c]
-                    plant.SA[SA_VPREV, ks, :] = rw[ks, c]
+                    plant.restart(ks, rv[ks, c], rw[ks, c], r_s[ks], move_train=tc[ks], stopped_below=0.6 * KMH)
                     kp = ks[has_p[ks]]
-                    if kp.size:
-                        plant.SA[SA_P, kp, :] = np.maximum(rp[kp, c], 0.0)
-                    plant.SV[ks[rv[ks, c] > 0.6 * KMH], SV_DONE] = 0.0
+                    if kp.size:  # the recorded pressures where the runs have them
+                        plant.restart(kp, rv[kp, c], rw[kp, c], r_s[kp], pressure=rp[kp, c],
+                                      stopped_below=0.6 * KMH)
             plant.step(lv[:, c])
             rows[:, c] = plant.TR[:, keep, :]
         for k, j in enumerate(bj):

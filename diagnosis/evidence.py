@@ -32,8 +32,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from envs.params import KMH
-from envs.validation import DRY_LIMIT_PCT, distance_error_pct, theoretical_distance, validate
+from envs.model.params import KMH
+from envs.runs.validation import DRY_LIMIT_PCT, distance_error_pct, theoretical_distance, validate
 
 from .data import (  # noqa: F401  (the phase labels and their constants live in diagnosis.data)
     APPLY_MAX_S,
@@ -254,7 +254,7 @@ def _theory(veh, mode: str, v0_kmh: float, grad: float) -> float:
 def en_summary(real, sim) -> dict:
     """The EN 15595 validation metrics of ``sim`` against ``real`` (suite.md §4) that the diagnosis keeps.
 
-    The dry-rail check (HIL-bench 2020 §5.1.1) is that of :func:`envs.validation.validate` with the
+    The dry-rail check (HIL-bench 2020 §5.1.1) is that of :func:`envs.runs.validation.validate` with the
     theoretical distance of each test computed once.
     """
     m = validate(real, sim, dry=False)

@@ -41,8 +41,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from envs.params import ModelConfig
-from envs.rail import Contamination, condition
+from envs.model.params import ModelConfig
+from envs.model.rail import Contamination, condition
 
 from .engine import Job, Model, RunData, shoot
 from .evidence import shoot_loss

@@ -1,8 +1,8 @@
 """Write a diagnosis: ``diagnosis.json``, ``report.md`` with figures, the fitted configuration.
 
 The fitted configuration is ``fitted_effect_params.json`` (``{effect:
-{parameter: value}}`` from :func:`envs.effect_params.to_dict`, the file
-``python -m envs.replay RUN --effects ... --effect-params`` accepts; empty
+{parameter: value}}`` from :func:`envs.model.effect_params.to_dict`, the file
+``python -m envs.runs.replay RUN --effects ... --effect-params`` accepts; empty
 when nothing was identified) and ``fitted_config.json`` (the effects to turn
 on, the nuisance of each run, and per run the command that replays it on
 the fitted model with the adhesion its fit estimated, ``OUT/replay/NAME.adhesion.json``).
@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.effect_params import to_dict
-from envs.effects import effects_spec
-from envs.json_safe import json_safe
-from envs.params import KMH
+from envs.model.effect_params import to_dict
+from envs.model.effects import effects_spec
+from envs.model.json_safe import json_safe
+from envs.model.params import KMH
 
 from .evidence import PHASES, SPEED_BANDS, band_label
 
@@ -202,17 +202,17 @@ def write_report(diag, res: dict, out: Path, refused: list, command: str = "") -
         L += ["", "## Refused files", ""] + [f"- `{f}`: {e}" for f, e in refused]
     L += ["", "## Fitted configuration", "",
           "`fitted_effect_params.json` and `fitted_config.json`, whose `runs` give each run's replay command "
-          "(`python -m envs.replay RUN.csv --effects none,... --effect-params ... --adhesion ...`: the fitted "
+          "(`python -m envs.runs.replay RUN.csv --effects none,... --effect-params ... --adhesion ...`: the fitted "
           "model and, for a run of unknown condition, the adhesion its fit estimated). Method: docs/diagnosis.md.",
           ""]
     (out / "report.md").write_text("\n".join(L))
 
 
 def replay_command(run: str | Path, effects, params_file: Path, adhesion_file: Path | None = None) -> str:
-    """The ``python -m envs.replay`` command of a run on the fitted model (the effects given as the full set)."""
+    """The ``python -m envs.runs.replay`` command of a run on the fitted model (the effects given as the full set)."""
     import shlex
 
-    cmd = (f"python -m envs.replay {shlex.quote(str(run))} --effects {effects_spec(effects)} "
+    cmd = (f"python -m envs.runs.replay {shlex.quote(str(run))} --effects {effects_spec(effects)} "
            f"--effect-params {shlex.quote(str(params_file))}")
     if adhesion_file is not None:
         cmd += f" --adhesion {shlex.quote(str(adhesion_file))}"

@@ -4,12 +4,12 @@ A campaign is simulated with this project's own model (the *truth*), closed
 loop with a WSP controller (``msg1`` of the registry by default) that
 produces the recorded ``cmd`` sequence, then measured: Gaussian noise on the
 recorded speeds (radar ``v``: 0.2 km/h, axle speeds 0.1 km/h) and pressures
-(2 kPa), written with :func:`envs.recorded.save_run`.  Runs: coach, dry runs
+(2 kPa), written with :func:`envs.runs.recorded.save_run`.  Runs: coach, dry runs
 at 100-160 km/h with the condition known (``dry``), wet runs at 60-100 km/h
 with ``condition: null`` whose true contamination (``mu_min`` 0.05-0.11,
 ``mu_max`` 0.15-0.25, smooth noise 5 % / 10 m as the suite's repetitions) is
 never written.  The sidecar names the controller (key ``controller``, kept
-by :mod:`envs.recorded` as an unknown key).
+by :mod:`envs.runs.recorded` as an unknown key).
 
 Scenarios (:data:`SCENARIOS`) put into the truth an effect the diagnosis is
 not told about, in functional forms and values that differ from the
@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.effect_params import (
+from envs.model.effect_params import (
     LoadTransferParams,
     PadFrictionParams,
     PneumaticLagParams,
@@ -33,11 +33,11 @@ from envs.effect_params import (
     TrainCouplingParams,
     WheelDiameterParams,
 )
-from envs.params import KMH, ModelConfig, RecoveryParams, preset
-from envs.plant import Plant, RunSpec
-from envs.rail import Contamination, condition
-from envs.recorded import RecordedRun, from_trace, meta_for, save_run
-from envs.simulate import controller_levels, run_plant
+from envs.model.params import KMH, ModelConfig, RecoveryParams, preset
+from envs.model.plant import Plant, RunSpec
+from envs.model.rail import Contamination, condition
+from envs.model.run import controller_levels, run_plant
+from envs.runs.recorded import RecordedRun, from_trace, meta_for, save_run
 
 NOISE_V_KMH = 0.2  # [km/h] radar speed noise (Pugi 2013 table 3: +-1 km/h accuracy, mostly bias)
 NOISE_W_KMH = 0.1  # [km/h] axle speed noise
@@ -167,7 +167,7 @@ SUITE_DT = 5e-4  # [s] the suite benchmark's truth integrates with another step 
 def suite_scenarios() -> dict:
     """The scenarios of the suite benchmark: every scenario whose withheld effect is not in the
     nominal model (the base it is diagnosed against), with the null and outside ones."""
-    from envs.effects import NOMINAL
+    from envs.model.effects import NOMINAL
 
     return {k: v for k, v in SCENARIOS.items() if v.label not in NOMINAL}
 
@@ -183,7 +183,7 @@ def generate_suite(folder: str | Path, truth: Truth | str, seed: int = 0, reps: 
     unknown (condition and clean rail varied, :func:`suite_specs`) with the suite's repetition
     noise and ``t_rest`` within +-20 %.
     """
-    from envs.effects import NOMINAL
+    from envs.model.effects import NOMINAL
 
     specs, tests, trf = suite_specs(seed, reps, suite_tests)
     return generate(folder, truth, seed=seed, base_effects=NOMINAL, specs=specs, tests=tests, t_rest_factors=trf,

@@ -11,8 +11,8 @@ from agents.axle_shared import AxleSharedPolicy, permute_axles, split, tie_stati
 from agents.distill import EcuObserver, Student, agreement, collect, fit, training_runs
 from agents.distill import actor_logits as logits
 from agents.transfer import transfer
-from envs.ecu import Controller
-from envs.observation import names, obs_size
+from envs.model.ecu import Controller
+from envs.rl.observation import names, obs_size
 
 
 def _policy(n: int, H: int, seed: int = 0, hidden=(32, 32)) -> AxleSharedPolicy:
@@ -133,8 +133,8 @@ def test_distilled_axle_shared_run_loads_from_data_and_transfers(distilled):
     brake a run to its end, and on the coach itself the same levels as the loaded policy."""
     from agents.policy import load_policy
     from baselines import score as sc
-    from envs.conditions import draw_runs
-    from envs.plant import Plant
+    from envs.model.plant import Plant
+    from envs.rl.conditions import draw_runs
 
     pol = load_policy(distilled)
     assert isinstance(pol.policy, AxleSharedPolicy)

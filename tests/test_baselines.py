@@ -14,9 +14,9 @@ import pytest
 from baselines.msg1 import Msg1, Msg1Params
 from baselines.registry import CONTROLLERS, PARAMS, load_params, load_tuned, make
 from baselines.score import block_scores, rollout, score
-from envs.ecu import EcuObs, NoWsp
-from envs.plant import Plant, RunSpec
-from envs.simulate import simulate
+from envs.model.ecu import EcuObs, NoWsp
+from envs.model.plant import Plant, RunSpec
+from envs.model.run import simulate
 
 NAMES = ("none", "msg1", "fuzzy", "oracle")
 RUNS = [RunSpec(v0_kmh=120, condition="dry"), RunSpec(v0_kmh=120, condition="low")]
@@ -122,7 +122,7 @@ def test_tune_evaluator_scores_each_candidate_like_a_single_run():
     """A population in one plant scores each candidate as evaluating it alone does."""
     from baselines.fuzzy import FuzzyParams
     from baselines.tune import Evaluator, decode, encode, evaluate_params
-    from envs.params import ModelConfig
+    from envs.model.params import ModelConfig
     runs = [RunSpec(v0_kmh=60, condition="low"), RunSpec(v0_kmh=50, condition="dry")]
     cfgs = [ModelConfig()] * 2
     ev = Evaluator("fuzzy", runs, cfgs, popsize=2)
@@ -134,8 +134,8 @@ def test_tune_evaluator_scores_each_candidate_like_a_single_run():
 
 
 def test_cli_runs_one_braking_per_controller():
-    """``python -m envs.simulate --controller NAME --json`` works for every baseline."""
-    from envs.simulate import main
+    """``python -m envs.runs.simulate --controller NAME --json`` works for every baseline."""
+    from envs.runs.simulate import main
     for name in NAMES:
         buf = io.StringIO()
         with contextlib.redirect_stdout(buf):
@@ -168,7 +168,7 @@ def test_controller_is_cheap_next_to_the_plant(name):
 def _random_set(kind: str):
     """Eight randomised runs the tuning never saw (seed 7): plain dry rail, or very low adhesion at speed."""
     from baselines.tune import DRY_RANGES, HARD_RANGES
-    from envs.conditions import draw_runs
+    from envs.rl.conditions import draw_runs
     pairs = draw_runs(7, 8, "coach", DRY_RANGES if kind == "dry" else HARD_RANGES)
     return [r for r, _ in pairs], [c for _, c in pairs]
 
@@ -198,7 +198,7 @@ def test_tuned_baseline_never_locks_above_30_on_random_very_low_runs(name):
 def test_score_counts_a_broken_criterion_as_a_violation():
     """A dry run with one held cycle, or a lock above 30 km/h, is a violation; plain braking on dry is not."""
     from baselines.score import W_VIOLATION, score_parts
-    from envs.ecu import Controller
+    from envs.model.ecu import Controller
 
     class HoldOnce(Controller):
         def act(self, obs):

@@ -38,10 +38,10 @@ def test_the_bare_physics_reference_brakes_like_the_kernels_base_model(cond):
         from bare_physics import BarePhysics
     finally:
         sys.path.remove(str(ROOT / "bench"))
-    from envs.params import ModelConfig
-    from envs.plant import RunSpec
-    from envs.rail import condition
-    from envs.simulate import simulate
+    from envs.model.params import ModelConfig
+    from envs.model.plant import RunSpec
+    from envs.model.rail import condition
+    from envs.model.run import simulate
 
     run = RunSpec(v0_kmh=120.0, condition=cond)
     kernel = simulate(run, ModelConfig(effects=frozenset()))[0]

@@ -2,7 +2,7 @@
 
 The end-to-end test runs fresh interpreters on an empty ``NUMBA_CACHE_DIR``
 (so it pays one compile of the single env's kernel); the others check the
-two parts of :mod:`envs.compile_notice` on small functions of their own.
+two parts of :mod:`envs.model.compile_notice` on small functions of their own.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from envs import compile_notice
+from envs.model import compile_notice
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTICE = "numba is compiling"
@@ -62,7 +62,7 @@ def test_fresh_interpreter_announces_the_compile_then_a_second_one_reuses_the_ca
     assert second.stdout == first.stdout  # same numbers from the cached code
 
     # another entry point with the same kernel variant finds it too
-    sim = _run(["-m", "envs.simulate", "--v0", "80", "--condition", "low", "--json"], cache)
+    sim = _run(["-m", "envs.runs.simulate", "--v0", "80", "--condition", "low", "--json"], cache)
     assert sim.returncode == 0, sim.stderr
     assert NOTICE not in sim.stderr, sim.stderr
 
@@ -84,8 +84,8 @@ def test_prepare_announces_only_what_is_not_compiled_and_once(capsys):
 
 
 def test_cache_check_tells_a_cached_kernel_from_a_missing_one(tmp_path):
-    from envs import kernel
-    from envs.plant import Plant, RunSpec
+    from envs.model import kernel
+    from envs.model.plant import Plant, RunSpec
 
     plant = Plant.build([RunSpec(v0_kmh=50, condition="dry")])  # compiles or loads step_cycle_one
     (disp, args), _ = plant.kernel_calls()
@@ -118,23 +118,23 @@ def test_listener_announces_an_unprepared_compile_of_the_projects_code(capsys, m
 
 
 # A jitted function in the copy that reads a constant of another module at compile time, as the kernel reads
-# envs/layout.py and envs/params.py; numba alone would stamp its cache with envs/_probe.py only.
+# envs/model/layout.py and envs/model/params.py; numba alone would stamp its cache with envs/_probe.py only.
 PROBE = '''
 from numba import njit
 
-from . import jit_cache  # noqa: F401
-from .params import KMH
+from envs.model import jit_cache  # noqa: F401
+from envs.model.params import KMH
 
 
 @njit(cache=True)
 def kmh():
     return KMH
 '''
-PROBE_SCRIPT = "from envs._probe import kmh; import envs.kernel as k; print(repr(kmh())); print(type(k.step_cycle_one._cache._impl.locator).__name__)"
+PROBE_SCRIPT = "from envs._probe import kmh; import envs.model.kernel as k; print(repr(kmh())); print(type(k.step_cycle_one._cache._impl.locator).__name__)"
 
 
 def test_editing_a_constant_another_module_reads_recompiles_the_cached_function(tmp_path):
-    """Edit ``KMH`` in a copy of ``envs/params.py``: the cached probe (defined in another file) sees the new value."""
+    """Edit ``KMH`` in a copy of ``envs/model/params.py``: the cached probe (defined in another file) sees the new value."""
     import shutil
 
     pkg = tmp_path / "pkg"
@@ -154,7 +154,7 @@ def test_editing_a_constant_another_module_reads_recompiles_the_cached_function(
     value, locator = probe()
     assert value == 1.0 / 3.6 and locator == "ProjectUserLocator"
     assert any(cache.rglob("_probe*.nbi")), "the probe was not cached"
-    params = pkg / "envs" / "params.py"
+    params = pkg / "envs" / "model" / "params.py"
     src = params.read_text()
     assert src.count("KMH = 1.0 / 3.6") == 1
     params.write_text(src.replace("KMH = 1.0 / 3.6", "KMH = 1.0 / 3.5"))

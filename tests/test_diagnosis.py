@@ -20,7 +20,7 @@ from diagnosis.engine import Job, Model, RunData, shoot
 from diagnosis.evidence import axle_bias, shoot_parts
 from diagnosis.nuisance import contamination
 from diagnosis.synth import generate
-from envs.recorded import read_campaign
+from envs.runs.recorded import read_campaign
 
 SMALL = dict(n_runs=4, wet_share=0.5, wet_v0=(40.0, 50.0), dry_v0=(80.0, 100.0))
 CANDS = ["pad_friction", "sensor"]
@@ -146,9 +146,9 @@ def test_fitted_configuration_is_accepted_by_replay(pad_diag, camps, tmp_path, c
 
     from diagnosis.engine import replay_open
     from diagnosis.report import write_all
-    from envs.metrics import stopping_distance
-    from envs.rail import condition
-    from envs.replay import main as replay_main
+    from envs.model.rail import condition
+    from envs.runs.metrics import stopping_distance
+    from envs.runs.replay import main as replay_main
 
     d, res = pad_diag
     write_all(d, res, tmp_path, [])
@@ -160,7 +160,7 @@ def test_fitted_configuration_is_accepted_by_replay(pad_diag, camps, tmp_path, c
     for data, cont in zip(d.datas, conts):
         row = cfg["runs"][data.run.path.name]
         words = shlex.split(row["replay"])
-        assert words[:3] == ["python", "-m", "envs.replay"] and replay_main(words[3:] + ["--json"]) == 0
+        assert words[:3] == ["python", "-m", "envs.runs.replay"] and replay_main(words[3:] + ["--json"]) == 0
         out = json.loads(capsys.readouterr().out)
         assert out["effects"] == cfg["effects"] and out["condition_assumed"] is False
         rail = condition(data.run.meta.condition) if cont is None else cont

@@ -63,10 +63,10 @@ def test_nuisance_recovers_level_shape_clean_rail_and_restoration(tmp_path):
     from diagnosis import nuisance
     from diagnosis.engine import Model, RunData
     from diagnosis.synth import generate
-    from envs.effects import NOMINAL
-    from envs.plant import RunSpec
-    from envs.rail import Contamination
-    from envs.recorded import read_campaign
+    from envs.model.effects import NOMINAL
+    from envs.model.plant import RunSpec
+    from envs.model.rail import Contamination
+    from envs.runs.recorded import read_campaign
 
     rails = [(0.07, 0.07, 0.22, 1.15, 120.0), (0.035, 0.035, 0.16, 0.85, 120.0), (0.12, 0.06, 0.20, 1.0, 160.0)]
     specs = []
@@ -97,7 +97,7 @@ def test_unnamed_controller_is_diagnosed_on_the_recorded_cmd_with_its_predictabi
     loop, no closed-loop evidence), measures how predictable each run is and still names the effect
     (load transfer, by the per-axle pattern of the axle speeds)."""
     from diagnosis.synth import generate
-    from envs.recorded import read_campaign
+    from envs.runs.recorded import read_campaign
     from tests.test_diagnosis import SMALL
 
     generate(tmp_path, "load_transfer", seed=3, controller_params=RECORDED_MSG1, name_controller=False, **SMALL)
@@ -122,7 +122,7 @@ def test_suite_campaigns_look_like_the_independent_ones(tmp_path):
 
     from diagnosis.cli import benchmark
     from diagnosis.synth import SUITE_TESTS, generate_suite, suite_scenarios
-    from envs.effects import NOMINAL
+    from envs.model.effects import NOMINAL
 
     assert "null" in suite_scenarios() and not set(suite_scenarios()) & NOMINAL
     paths = generate_suite(tmp_path, "null", seed=2, reps=1, suite_tests=("T01", "EN5"))

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from agents.distill import DistillConfig, EcuObserver, Student, agreement, collect, fit, training_runs
-from envs.ecu import Controller
+from envs.model.ecu import Controller
 
 
 class SlideRule(Controller):

@@ -10,14 +10,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from envs import kernel
-from envs.effect_params import PARAMS, draw_effect_params, effect_params, load_effect_params, to_dict
-from envs.effects import EFFECTS, NOMINAL
-from envs.layout import SA_Q
-from envs.params import G_ACC, KMH, ModelConfig, VehicleParams
-from envs.plant import Plant, RunSpec
-from envs.rail import Contamination
-from envs.simulate import run_plant, simulate
+from envs.model import kernel
+from envs.model.effect_params import PARAMS, draw_effect_params, effect_params, load_effect_params, to_dict
+from envs.model.effects import EFFECTS, NOMINAL
+from envs.model.layout import SA_Q
+from envs.model.params import G_ACC, KMH, ModelConfig, VehicleParams
+from envs.model.plant import Plant, RunSpec
+from envs.model.rail import Contamination
+from envs.model.run import run_plant, simulate
 from tests.test_plant import random_levels, traces_equal
 
 VEH = VehicleParams()

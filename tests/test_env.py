@@ -11,9 +11,12 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import envs
-from envs import observation
-from envs.coach_env import CoachEnv
-from envs.conditions import (
+from envs.model.params import KMH
+from envs.model.plant import RunSpec
+from envs.model.rail import condition
+from envs.rl import observation
+from envs.rl.coach_env import CoachEnv
+from envs.rl.conditions import (
     DEFAULT_RANGES,
     FixedConditions,
     RandomConditions,
@@ -22,9 +25,6 @@ from envs.conditions import (
     draw_runs,
     make_conditions,
 )
-from envs.params import KMH
-from envs.plant import RunSpec
-from envs.rail import condition
 
 #: Warnings that check_env may emit and that we accept (docs/env.md, "check_env allow-list"): none so far.
 ALLOWED_WARNINGS: tuple[str, ...] = ()
@@ -50,7 +50,7 @@ def test_gymnasium_check_env(env_id, kwargs):
 def test_sb3_check_env_single_and_continuous():
     from stable_baselines3.common.env_checker import check_env as sb3_check
 
-    from envs.sb3_vec import ContinuousLevels
+    from envs.rl.sb3_vec import ContinuousLevels
 
     _check_no_warnings(sb3_check, CoachEnv(), warn=True)
     _check_no_warnings(sb3_check, ContinuousLevels(CoachEnv()), warn=True)
@@ -256,7 +256,7 @@ def test_draw_run_uses_only_its_generator_and_covers_the_ranges():
 
 
 def test_draws_are_packable_for_both_presets():
-    from envs.plant import Plant
+    from envs.model.plant import Plant
 
     for preset in ("coach", "emu_trailer"):
         rs = draw_runs(0, 200, preset=preset)

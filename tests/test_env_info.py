@@ -8,8 +8,8 @@ import gymnasium as gym
 import numpy as np
 
 import envs  # noqa: F401
-from envs.layout import AX_RT, OA_MU, OA_PSI, OA_SLIDE, OA_WDON, SA_OM, SA_P, SV_STEP, SV_V, SV_X
-from envs.reward import PARTS
+from envs.model.layout import AX_RT, OA_MU, OA_PSI, OA_SLIDE, OA_WDON, SA_OM, SA_P, SV_STEP, SV_V, SV_X
+from envs.rl.reward import PARTS
 
 
 def _reference(core, k=0):

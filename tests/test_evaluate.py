@@ -62,7 +62,7 @@ def test_report_and_figures_written(two_runs):
 
 def test_policy_file_is_evaluated_under_its_stem(tmp_path):
     pol = tmp_path / "always_fill.py"
-    pol.write_text("from envs.ecu import NoWsp\n\n\nclass Policy(NoWsp):\n    name = 'always_fill'\n")
+    pol.write_text("from envs.model.ecu import NoWsp\n\n\nclass Policy(NoWsp):\n    name = 'always_fill'\n")
     out = tmp_path / "out"
     assert main(["--controllers", "", "--policy", str(pol), "--tests", "EN6", "--reps", "1", "--quiet",
                  "--no-figures", "--out", str(out)]) == 0

@@ -56,8 +56,8 @@ from agents.policy import EnvObsController, load_policy  # noqa: E402
 from agents.sil import CPolicy, FmuPolicy, closed_loop, identical  # noqa: E402
 from agents.train import train  # noqa: E402
 from baselines.msg1 import Msg1, Msg1Params  # noqa: E402
-from envs.ecu import Controller, NoWsp  # noqa: E402
-from envs.observation import names  # noqa: E402
+from envs.model.ecu import Controller, NoWsp  # noqa: E402
+from envs.rl.observation import names  # noqa: E402
 from envs.suite.cli import main as evaluate_main  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent

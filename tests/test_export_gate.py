@@ -47,7 +47,7 @@ from agents.gated import GatedPolicy, load_controller  # noqa: E402
 from agents.policy import load_policy  # noqa: E402
 from agents.sil import CPolicy, FmuPolicy, closed_loop, identical  # noqa: E402
 from baselines.msg1 import Msg1, Msg1Params  # noqa: E402
-from envs.ecu import NoWsp  # noqa: E402
+from envs.model.ecu import NoWsp  # noqa: E402
 from tests.test_export import Recording  # noqa: E402  (one copy of the recording controller)
 
 ROOT = Path(__file__).resolve().parent.parent

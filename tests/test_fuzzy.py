@@ -97,7 +97,7 @@ def test_vectorised_mamdani_matches_reference_crisp_output():
 
 def test_controller_directions():
     """Large slide vents (U3), no slide with a target fills (P3), on target and steady holds (H)."""
-    from envs.ecu import EcuObs
+    from envs.model.ecu import EcuObs
     p = fuzzy.FuzzyParams(e_scale=5.0, de_scale=1.0, c_t=5.0, q_t=0.0)
     ctrl = fuzzy.Fuzzy(p)
     ctrl.reset(3, 1)
@@ -185,8 +185,8 @@ def test_activation_stays_passive_under_the_sensor_noise():
 def test_fuzzy_passive_axles_brake_plainly_and_active_ones_regulate():
     """On ``low`` the tuned fuzzy controller activates and vents; before the first slide it commands +3."""
     from baselines.registry import make
-    from envs.plant import RunSpec
-    from envs.simulate import simulate
+    from envs.model.plant import RunSpec
+    from envs.model.run import simulate
 
     tr = simulate(RunSpec(v0_kmh=120, condition="low"), controller=make("fuzzy"))[0]
     first = int(np.flatnonzero((tr.level < 3).any(axis=1))[0])
@@ -195,7 +195,7 @@ def test_fuzzy_passive_axles_brake_plainly_and_active_ones_regulate():
 
 
 def _ecu_obs(t: float, v_ref: float, v_axles, acc=None):
-    from envs.ecu import EcuObs
+    from envs.model.ecu import EcuObs
 
     v = np.asarray(v_axles, float)[None, :]
     na = v.shape[1]
@@ -273,8 +273,8 @@ def test_tuned_fuzzy_keeps_a_true_reference_on_a_very_low_rail():
     from dataclasses import replace
 
     from baselines.registry import load_params
-    from envs.plant import RunSpec
-    from envs.simulate import simulate
+    from envs.model.plant import RunSpec
+    from envs.model.run import simulate
 
     class Recording(fuzzy.Fuzzy):
         privileged = True  # only to log the true speed beside the controller's own reference

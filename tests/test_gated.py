@@ -7,8 +7,8 @@ import pytest
 
 from agents.gated import GatedPolicy, GateParams, load_gate
 from baselines.score import rollout
-from envs.ecu import Controller
-from envs.plant import Plant, RunSpec
+from envs.model.ecu import Controller
+from envs.model.plant import Plant, RunSpec
 
 
 class AlwaysRelease(Controller):

@@ -1,11 +1,11 @@
-"""Run metrics on hand-built traces with answers worked out by hand (envs.metrics)."""
+"""Run metrics on hand-built traces with answers worked out by hand (envs.runs.metrics)."""
 
 import math
 
 import numpy as np
 import pytest
 
-from envs.metrics import (
+from envs.runs.metrics import (
     AS_LABELS,
     as_bands,
     braking_time,

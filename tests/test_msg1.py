@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from baselines.msg1 import PASSIVE, Msg1, Msg1Params
-from envs.ecu import EcuObs
+from envs.model.ecu import EcuObs
 
 KMH = 1.0 / 3.6
 
@@ -120,7 +120,7 @@ def test_reset_some_makes_axles_passive():
 @pytest.mark.parametrize("a_dec", [2.0, 1.0])
 def test_reference_speed_estimator(a_dec):
     """The controller's own estimator follows model.md §10 (defaults reproduce the plant's ``v_ref``)."""
-    from envs.plant import Plant, RunSpec
+    from envs.model.plant import Plant, RunSpec
     plant = Plant.build([RunSpec(v0_kmh=120, condition="low")])
     plant.reset()
     ctrl = Msg1(Msg1Params(a_dec=a_dec))

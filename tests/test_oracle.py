@@ -10,9 +10,9 @@ import pytest
 from baselines.oracle import Oracle, OracleParams, peak_slide, polach_psi
 from baselines.registry import make
 from baselines.score import rollout
-from envs.ecu import EcuObs
-from envs.params import G_ACC, AdhesionParams
-from envs.plant import Plant, RunSpec
+from envs.model.ecu import EcuObs
+from envs.model.params import G_ACC, AdhesionParams
+from envs.model.plant import Plant, RunSpec
 
 AD = AdhesionParams()
 Q = 48_000.0 * G_ACC / 4  # [N] coach axle load
@@ -131,6 +131,20 @@ def test_tuned_oracle_stops_shortest_among_protected_stops(j, cond):
         assert stop < s["none"][0][j]  # locked wheels are longer on low
 
 
+def _drive(runs, ctrl: Oracle, cycles: int, each) -> None:
+    """Brake ``runs`` with ``ctrl`` for up to ``cycles`` ECU cycles, calling ``each(obs, plant)`` after every act."""
+    plant = Plant.build(runs)
+    plant.reset()
+    ctrl.reset(len(runs), 4)
+    for _ in range(cycles):
+        if plant.done.all():
+            break
+        obs = EcuObs.from_plant(plant, privileged=True)
+        lv = ctrl.act(obs)
+        each(obs, plant)
+        plant.step(lv)
+
+
 def test_slide_speed_cap_bounds_the_target_and_is_off_at_zero():
     """With ``v_cap_kmh`` the target's slide speed ``v * target`` never exceeds the cap; 0 leaves the target."""
     from dataclasses import replace
@@ -139,53 +153,43 @@ def test_slide_speed_cap_bounds_the_target_and_is_off_at_zero():
     base = make("oracle").params
     seen = {}
     for cap in (0.0, 12.0):
-        plant = Plant.build(runs)
-        plant.reset()
         ctrl = Oracle(replace(base, v_cap_kmh=cap))
-        ctrl.reset(2, 4)
         targets = []
-        for _ in range(300):
-            if plant.done.all():
-                break
-            obs = EcuObs.from_plant(plant, privileged=True)
-            lv = ctrl.act(obs)
-            targets.append(ctrl.target * np.maximum(obs.v, 1.0)[:, None] * 3.6)  # [km/h]
-            plant.step(lv)
+        def each(obs, _plant, c=ctrl, t=targets):
+            t.append(c.target * np.maximum(obs.v, 1.0)[:, None] * 3.6)  # [km/h]
+
+        _drive(runs, ctrl, 300, each)
         seen[cap] = np.array(targets)
     assert seen[12.0].max() <= 12.0 + 1e-9
     assert seen[0.0].max() > 12.0  # uncapped, the target's slide speed goes above the cap at 160 km/h
 
 
 def test_reference_axle_keeps_the_ecu_reference_nearer_the_vehicle_speed():
-    """``r_ref < 1`` lowers the target of the axle the ECU measures fastest, and only its; the ECU's
-    reference speed then stays nearer the true speed on a low-adhesion stop than with ``r_ref = 1``."""
+    """``r_ref < 1`` lowers only the target of the axle the ECU measures fastest; the reference stays nearer.
+
+    On low-adhesion stops the ECU's reference speed then stays nearer the true speed than with ``r_ref = 1``.
+    """
     from dataclasses import replace
 
     runs = [RunSpec(v0_kmh=160, condition="low"), RunSpec(v0_kmh=120, condition="very_low")]
     base = replace(make("oracle").params, v_cap_kmh=25.0)
     drift, ratio_seen = {}, []
     for r in (1.0, 0.3):
-        plant = Plant.build(runs)
-        plant.reset()
         ctrl, full = Oracle(replace(base, r_ref=r)), Oracle(base)
-        ctrl.reset(2, 4)
         full.reset(2, 4)
         d = []
-        for _ in range(1500):
-            if plant.done.all():
-                break
-            obs = EcuObs.from_plant(plant, privileged=True)
-            lv = ctrl.act(obs)
+
+        def each(obs, plant, ctrl=ctrl, full=full, r=r, d=d):
             full.act(obs)
             if r != 1.0:
-                fastest = np.argmax(obs.v_meas, axis=1)
-                rows = np.arange(2)
+                rows, fastest = np.arange(2), np.argmax(obs.v_meas, axis=1)
                 ratio_seen.append(ctrl.target[rows, fastest] / full.target[rows, fastest])
                 others = np.ones_like(ctrl.target, dtype=bool)
                 others[rows, fastest] = False
                 assert np.array_equal(ctrl.target[others], full.target[others])
             d.append(np.where(plant.done, 0.0, plant.v - plant.v_ref))
-            plant.step(lv)
+
+        _drive(runs, ctrl, 1500, each)
         drift[r] = np.mean(d)
     assert np.allclose(ratio_seen, 0.3)
     assert drift[0.3] < 0.6 * drift[1.0], drift  # [m/s] mean v - v_ref

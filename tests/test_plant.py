@@ -12,10 +12,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from envs.params import ModelConfig, TimeParams, VehicleParams, preset
-from envs.plant import Plant, RunSpec
-from envs.rail import Contamination, condition
-from envs.simulate import run_plant, simulate
+from envs.model.params import ModelConfig, TimeParams, VehicleParams, preset
+from envs.model.plant import Plant, RunSpec
+from envs.model.rail import Contamination, condition
+from envs.model.run import run_plant, simulate
 
 
 def random_levels(seed, p_change=0.3):
@@ -176,10 +176,10 @@ def test_emu_trailer_preset_brakes_plausibly():
 
 
 def test_simulate_cli_prints_the_metrics():
-    out = subprocess.run([sys.executable, "-m", "envs.simulate", "--preset", "coach", "--v0", "120", "--mode", "R",
+    out = subprocess.run([sys.executable, "-m", "envs.runs.simulate", "--preset", "coach", "--v0", "120", "--mode", "R",
                           "--condition", "dry", "--json"], capture_output=True, text=True, check=True)
     res = json.loads(out.stdout)
     assert 440 < res["stopping_distance_m"] < 490
     assert res["lock_time_above_30_s"] == [0.0] * 4 and res["air_rel"] == 1.0
-    bad = subprocess.run([sys.executable, "-m", "envs.simulate", "--condition", "wet"], capture_output=True, text=True)
+    bad = subprocess.run([sys.executable, "-m", "envs.runs.simulate", "--condition", "wet"], capture_output=True, text=True)
     assert bad.returncode == 2 and "wet" in bad.stderr

@@ -62,7 +62,7 @@ def env_reference(run_dir: Path, run, cfg):
     from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
-    from envs.sb3_vec import ContinuousLevels
+    from envs.rl.sb3_vec import ContinuousLevels
 
     rec = json.loads((run_dir / ENV_FILE).read_text())
     env = gym.make(rec["env_id"], **rec["env_kwargs"])
@@ -329,7 +329,7 @@ def test_policy_kwargs_that_only_a_pickle_holds_are_refused(runs, tmp_path):
 
 
 def test_a_run_with_only_vecnormalize_pkl_needs_trust_and_then_acts_the_same(runs, tmp_path):
-    from envs.observation import bounds
+    from envs.rl.observation import bounds
 
     d = tmp_path / "run"
     shutil.copytree(runs["ppo_norm"], d)

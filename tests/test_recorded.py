@@ -1,4 +1,4 @@
-"""Recorded runs: the reader, its checks, campaigns, CSV/Parquet and writing a simulated run (envs.recorded)."""
+"""Recorded runs: the reader, its checks, campaigns, CSV/Parquet and writing a simulated run (envs.runs.recorded)."""
 
 import json
 from dataclasses import replace
@@ -6,9 +6,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from envs.plant import Plant, RunSpec
-from envs.recorded import RecordedRunError, from_trace, meta_for, read_campaign, read_run, save_run, write_run
-from envs.simulate import run_plant
+from envs.model.plant import Plant, RunSpec
+from envs.model.run import run_plant
+from envs.runs.recorded import RecordedRunError, from_trace, meta_for, read_campaign, read_run, save_run, write_run
 
 META = {"vehicle": "coach", "vehicle_overrides": {"m": 47500}, "test": "T06", "kind": "stop",
         "v0_kmh": 120.0, "brake_mode": "R", "gradient_permille": 0.0, "condition": "low",

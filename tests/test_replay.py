@@ -1,4 +1,4 @@
-"""Replay and EN 15595 validation: round trips, a dry run, a model gap, the CLI (envs.replay, envs.validation)."""
+"""Replay and EN 15595 validation: round trips, a dry run, a model gap, the CLI (envs.runs.replay, envs.runs.validation)."""
 
 import json
 import subprocess
@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from envs.effects import parse_effects
-from envs.params import ModelConfig, VehicleParams
-from envs.plant import Plant, RunSpec
-from envs.recorded import RecordedRun, read_run, save_run, write_run
-from envs.replay import cmd_schedule, main, replay
-from envs.simulate import run_plant, simulate
-from envs.validation import as_errors, target_deceleration, theoretical_distance
+from envs.model.effects import parse_effects
+from envs.model.params import ModelConfig, VehicleParams
+from envs.model.plant import Plant, RunSpec
+from envs.model.run import run_plant, simulate
+from envs.runs.recorded import RecordedRun, read_run, save_run, write_run
+from envs.runs.replay import cmd_schedule, main, replay
+from envs.runs.validation import as_errors, target_deceleration, theoretical_distance
 
 REPO = Path(__file__).resolve().parents[1]
 JSON_KEYS = {"distance_real_m", "distance_sim_m", "distance_error_pct", "speed_error_max_kmh", "as_error_pct",
@@ -188,7 +188,7 @@ def test_cli_bad_file_exit_2(tmp_path, low_wsp):
     bad = tmp_path / "bad.csv"
     bad.write_text("\n".join(lines) + "\n")
     bad.with_suffix(".json").write_text(Path(csv).with_suffix(".json").read_text())
-    proc = subprocess.run([sys.executable, "-m", "envs.replay", str(bad), "--json"], cwd=REPO,
+    proc = subprocess.run([sys.executable, "-m", "envs.runs.replay", str(bad), "--json"], cwd=REPO,
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and proc.stdout == ""
     assert "bad.csv" in proc.stderr and "row 5" in proc.stderr and "'v2'" in proc.stderr and "NaN" in proc.stderr

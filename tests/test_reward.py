@@ -7,13 +7,13 @@ import functools
 import numpy as np
 import pytest
 
-from envs.coach_env import CoachEnv
-from envs.conditions import draw_runs
-from envs.ecu import Controller, NoWsp
-from envs.params import KMH
-from envs.plant import RunSpec
-from envs.reward import DEFAULT_WEIGHTS, PARTS, RewardConfig
-from envs.vector_env import run_controller
+from envs.model.ecu import Controller, NoWsp
+from envs.model.params import KMH
+from envs.model.plant import RunSpec
+from envs.rl.coach_env import CoachEnv
+from envs.rl.conditions import draw_runs
+from envs.rl.reward import DEFAULT_WEIGHTS, PARTS, RewardConfig
+from envs.rl.vector_env import run_controller
 
 RANKING_SEED = 0  # the 30 randomised episodes of the ranking (docs/env.md)
 N_EPISODES = 30

@@ -9,7 +9,7 @@ import yaml
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 import envs  # noqa: F401
-from envs.sb3_vec import ContinuousLevels, Sb3VecEnv, continuous_to_index, index_to_continuous
+from envs.rl.sb3_vec import ContinuousLevels, Sb3VecEnv, continuous_to_index, index_to_continuous
 
 SHORT = {"mode": "random", "v0_min_kmh": 30.0, "v0_max_rel": 0.3}
 

@@ -32,7 +32,7 @@ def test_short_soak_stays_finite_with_flat_memory():
 
 def test_soak_reports_the_first_non_finite_value(monkeypatch):
     """The check can fail: a NaN slipped into one reward is found and named, and the soak is not ok."""
-    from envs.vector_env import CoachVectorEnv
+    from envs.rl.vector_env import CoachVectorEnv
 
     real_step = CoachVectorEnv.step
     calls = {"n": 0}
@@ -51,8 +51,8 @@ def test_soak_reports_the_first_non_finite_value(monkeypatch):
 
 
 def test_soak_draws_effects_beyond_the_nominal_model():
-    from envs.conditions import make_conditions
-    from envs.effects import NOMINAL
+    from envs.model.effects import NOMINAL
+    from envs.rl.conditions import make_conditions
 
     cond = make_conditions(soak.soak_conditions())
     rng = np.random.default_rng(0)

@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize_scalar
 
-from envs import kernel
-from envs.layout import SA_EOTH, SA_EOWN
-from envs.params import G_ACC, KMH, ModelConfig, VehicleParams
-from envs.plant import Plant, RunSpec
-from envs.rail import Contamination, condition
+from envs.model import kernel
+from envs.model.layout import SA_EOTH, SA_EOWN
+from envs.model.params import G_ACC, KMH, ModelConfig, VehicleParams
+from envs.model.plant import Plant, RunSpec
+from envs.model.rail import Contamination, condition
 
 VEH = VehicleParams()
 
@@ -243,7 +243,7 @@ def test_no_recovery_means_the_contaminated_friction():
 def test_kernel_profile_matches_the_description():
     cond = Contamination(mu_min=0.08, mu_max=0.2, segments=((10.0, 30.0, 0.03), (20.0, 25.0, 0.5)),
                          noise_std=0.1, noise_corr_m=5.0, seed=3)
-    from envs.layout import pack_vehicle
+    from envs.model.layout import pack_vehicle
     P, AX, SEG, FOU = pack_vehicle(ModelConfig(), 100.0, "R", 0.0, cond)
     xs = np.linspace(-30, 200, 777)
     got = np.array([kernel.mu_profile(x, P, SEG, FOU) for x in xs])
@@ -270,6 +270,6 @@ def test_constant_force_stop_distance_is_v2_over_2a():
 
 
 def test_low_adhesion_locks_unprotected_wheels_and_dry_does_not():
-    from envs.simulate import simulate
+    from envs.model.run import simulate
     dry, low = simulate([RunSpec(v0_kmh=120, condition="dry"), RunSpec(v0_kmh=120, condition=condition("low"))])
     assert (dry.lock_time_30_s == 0).all() and (low.lock_time_30_s > 5).all()

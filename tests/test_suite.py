@@ -78,9 +78,9 @@ def test_repetitions_are_seeded_by_seed_test_and_k():
 def test_the_env_perturbs_a_fixed_run_as_the_suite_perturbs_a_repetition():
     """One rule: the env's perturbed fixed conditions, given the repetition's generator, give the suite's run
     and model (contamination noise, t_rest, and the sensor noise seed where that effect is on)."""
-    from envs.conditions import FixedConditions
-    from envs.effect_params import SensorParams
-    from envs.effects import NOMINAL
+    from envs.model.effect_params import SensorParams
+    from envs.model.effects import NOMINAL
+    from envs.rl.conditions import FixedConditions
     from envs.suite.programme import rep_rng
 
     s = load_suite("coach")
@@ -134,7 +134,7 @@ def test_results_do_not_depend_on_the_rest_of_the_batch(camp):
 
 
 def test_a_controller_with_bad_levels_is_named():
-    from envs.ecu import Controller
+    from envs.model.ecu import Controller
 
     class Floats(Controller):
         def act(self, obs):

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from envs.params import KMH, P_ATM, VehicleParams
-from envs.plant import RunSpec
-from envs.simulate import simulate
+from envs.model.params import KMH, P_ATM, VehicleParams
+from envs.model.plant import RunSpec
+from envs.model.run import simulate
 from envs.suite.metrics import (
     air_from_pressure,
     check_criteria,

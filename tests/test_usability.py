@@ -17,14 +17,14 @@ import numpy as np
 import pytest
 
 import envs  # noqa: F401  (registers the ids)
-from envs.effects import EFFECTS, NOMINAL, effects_spec, model_effects
-from envs.plant import RunSpec
-from envs.rail import Contamination
-from envs.recorded import RecordedRunError, read_campaign, read_run, write_run
-from envs.replay import main as replay_main
-from envs.replay import replay
-from envs.simulate import main as simulate_main
-from envs.simulate import simulate
+from envs.model.effects import EFFECTS, NOMINAL, effects_spec, model_effects
+from envs.model.plant import RunSpec
+from envs.model.rail import Contamination
+from envs.model.run import simulate
+from envs.runs.recorded import RecordedRunError, read_campaign, read_run, write_run
+from envs.runs.replay import main as replay_main
+from envs.runs.replay import replay
+from envs.runs.simulate import main as simulate_main
 
 LOW40 = RunSpec(v0_kmh=40.0, condition="low")
 
@@ -109,7 +109,7 @@ def test_every_entry_point_adds_the_named_effects_to_the_nominal_model(capsys, r
 
 
 def test_fixed_conditions_dict_reads_effects_the_same_way():
-    from envs.conditions import make_conditions
+    from envs.rl.conditions import make_conditions
 
     c = make_conditions({"mode": "fixed", "v0_kmh": 40, "condition": "low", "effects": ["pad_friction"]})
     assert c.effects == NOMINAL | {"pad_friction"}
@@ -228,7 +228,7 @@ def test_bad_effect_params_and_adhesion_files_name_the_file(recorded, tmp_path, 
 
 # --- actions, options, weights ------------------------------------------------------------
 def test_nan_and_fractional_actions_are_refused_by_name():
-    from envs.sb3_vec import ContinuousLevels, Sb3VecEnv
+    from envs.rl.sb3_vec import ContinuousLevels, Sb3VecEnv
 
     env = ContinuousLevels(gym.make("wsp/Coach-v0", conditions="low"))
     env.reset(seed=0)
@@ -254,7 +254,7 @@ def test_nan_and_fractional_actions_are_refused_by_name():
 
 
 def test_unknown_reset_options_are_refused():
-    from envs.vector_env import CoachVectorEnv
+    from envs.rl.vector_env import CoachVectorEnv
 
     env = gym.make("wsp/Coach-v0", conditions="low")
     env.reset(seed=0, options={})
@@ -297,7 +297,7 @@ def test_simulate_records_a_run_that_replays_and_validates(tmp_path, capsys):
     assert rec.meta.extra["simulated_effects"] == out["effects"] and rec.meta.extra["controller"] == "msg1"
     assert rec.cmd is not None and (rec.cmd < 3).any()  # MSG1 acted: the cmd columns matter
     words = shlex.split(out["replay_command"])
-    assert words[:3] == ["python", "-m", "envs.replay"]
+    assert words[:3] == ["python", "-m", "envs.runs.replay"]
     rep = _json_of(capsys, 0, replay_main, words[3:] + ["--json"])
     assert rep["validated"] is True and rep["distance_error_pct"] < 0.01
     assert rep["distance_real_m"] == pytest.approx(out["stopping_distance_m"], abs=0.05)
@@ -336,7 +336,7 @@ def test_diagnosis_replay_commands_carry_the_model_and_adhesion(tmp_path, capsys
 
     rail = Contamination(mu_min=0.06, mu_max=0.15)
     spec = replace(LOW40, condition=rail)
-    from envs.params import ModelConfig
+    from envs.model.params import ModelConfig
 
     cfg = ModelConfig(effects=frozenset({"pad_friction"}))
     tr = simulate(spec, cfg, trace=True)[0]

@@ -10,8 +10,8 @@ import pytest
 from gymnasium.vector import AutoresetMode
 
 import envs  # noqa: F401
-from envs.plant import RunSpec
-from envs.vector_env import CoachVectorEnv
+from envs.model.plant import RunSpec
+from envs.rl.vector_env import CoachVectorEnv
 
 SHORT = {"mode": "random", "v0_min_kmh": 30.0, "v0_max_rel": 0.35}  # short runs: several autoresets per test
 

@@ -17,7 +17,7 @@ tanh), and:
     the next step starts a new run (fills the history);
 ``void wsp_policy_ecu_block(const double *raw, float *obs)``
     the block of the raw ECU signals (``WSP_RAW_SIZE`` = 4 n + 3, SI units),
-    computed in double exactly as ``envs.observation.write_obs`` does, so a
+    computed in double exactly as ``envs.rl.observation.write_obs`` does, so a
     controller fed the raw signals observes bit for bit what the env's
     policy observes;
 ``int wsp_policy_forward(const float *obs_full, float *net_out, int8_t *levels)``

@@ -10,7 +10,7 @@ signals of :func:`agents.export.layout.raw_entries` (``n`` axles):
 - it reads ``v_meas[i]`` (raw entry ``i``), ``acc[i]`` (``n + i``), ``v_ref``
   (``4 n``) and ``t`` (``4 n + 2``), in double.  The slide is
   ``sigma_i = (v_ref - v_meas[i]) / (1 / 3.6)`` km/h and the reference speed
-  ``v_ref / (1 / 3.6)`` km/h, the divisions :class:`envs.ecu.EcuObs`
+  ``v_ref / (1 / 3.6)`` km/h, the divisions :class:`envs.model.ecu.EcuObs`
   (``Plant.sigma_kmh``) and :meth:`agents.gated.GatedPolicy.act` do;
 - it keeps per axle ``active`` (bool) and ``quiet`` (double, s), and per
   vehicle the time of its previous cycle ``t_prev`` and whether it has run
@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.params import KMH  # [m/s per km/h]: the one copy of the unit
+from envs.model.params import KMH  # [m/s per km/h]: the one copy of the unit
 
 from ..gated import GATE_FILE, GateParams, load_gate
 
@@ -95,7 +95,7 @@ def description(gate: GateParams, n_axles: int) -> dict:
 
 def gate_trajectories(n_axles: int, v_scale: float, gate: GateParams | None = None, n: int = 64, cycles: int = 240,
                       seed: int = 0, cycle_s: float = 0.1):
-    """``cycles`` :class:`envs.ecu.EcuObs` of ``n`` vehicles that activate and release a gate.
+    """``cycles`` :class:`envs.model.ecu.EcuObs` of ``n`` vehicles that activate and release a gate.
 
     Slides and decelerations come in bursts of a few cycles, with long quiet
     spans between, so that axles turn active and, after their quiet time,
@@ -107,7 +107,7 @@ def gate_trajectories(n_axles: int, v_scale: float, gate: GateParams | None = No
     there only the same double arithmetic gives the same decision.  Time is
     ``k T_c`` as in the plant; ``sigma_kmh`` is computed as the plant does.
     """
-    from envs.ecu import EcuObs
+    from envs.model.ecu import EcuObs
 
     rng = np.random.default_rng(seed)
     v = rng.uniform(0.3, 0.95, n) * v_scale

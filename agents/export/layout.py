@@ -3,8 +3,8 @@
 Two layouts, both for a vehicle of ``n`` axles (``i`` = axle, leading first):
 
 - the **block** (``6 n + 3`` float32): one cycle of the env's ``ecu``
-  observation, scaled and clipped as :func:`envs.observation.write_obs` writes
-  it (table in :mod:`envs.observation`).  The env's observation is ``H`` such
+  observation, scaled and clipped as :func:`envs.rl.observation.write_obs` writes
+  it (table in :mod:`envs.rl.observation`).  The env's observation is ``H`` such
   blocks, newest first; the ONNX file takes all ``H`` (it holds no state), the
   C code takes one and keeps the history itself;
 - the **raw** signals (``4 n + 3`` float64, SI units): what the ECU measures
@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from envs.observation import ACC_SCALE, SIGMA_SCALE_KMH, T_SCALE, V_EPS, bounds
+from envs.rl.observation import ACC_SCALE, SIGMA_SCALE_KMH, T_SCALE, V_EPS, bounds
 
 # per-axle features of a block: name, what it is, unit of the quantity, scale (None: the preset's V_s)
 _AXLE = (("v_meas", "measured axle speed / V_s", "m/s", None),
@@ -84,7 +84,7 @@ def raw_entries(n_axles: int) -> list[dict]:
 
 
 def raw_of(obs) -> np.ndarray:
-    """The raw signals ``(n, 4 n_axles + 3)`` float64 of an :class:`envs.ecu.EcuObs`, in input order."""
+    """The raw signals ``(n, 4 n_axles + 3)`` float64 of an :class:`envs.model.ecu.EcuObs`, in input order."""
     n = obs.n
     cols = [obs.v_meas, obs.acc, obs.level, obs.phase, np.reshape(obs.v_ref, (n, 1)),
             np.reshape(obs.demand, (n, 1)), np.reshape(obs.t, (n, 1))]

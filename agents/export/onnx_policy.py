@@ -170,7 +170,7 @@ def network_description(src: Source) -> dict:
               for layer in src.layers]
     if not src.shared:
         return {"kind": "mlp", "layers": layers, "input": INPUT + " (normalised)"}
-    from envs.observation import names
+    from envs.rl.observation import names
 
     from .source import POOLS, axle_index, vehicle_index
 
@@ -489,7 +489,7 @@ def gate_reset_state(n: int, n_axles: int) -> dict[str, np.ndarray]:
 def load_onnx_policy(path: str | Path) -> OnnxPolicy:
     """The controller of the exported policy ``path`` (``evaluate.py --policy x.onnx``); ``ValueError`` when unfit."""
     import envs
-    from envs.batch import EpisodeBatch
+    from envs.rl.episodes import EpisodeBatch
 
     p = Path(path)
     blob, meta, _ = read_onnx(p)

@@ -22,7 +22,7 @@ does (no unpickling unless ``trust_pickle``) and reads off:
 The axle-shared network, as the export reads it (``H`` history blocks of
 ``B = 6 n + 3`` entries, ``F = 6 H``, ``G = 3 H``): axle ``i``'s own features are
 the entries ``j B + f n + i`` (block ``j``, feature ``f`` of
-:data:`envs.observation.N_AXLE_FEATURES`), in the order ``6 j + f``; the
+:data:`envs.rl.observation.N_AXLE_FEATURES`), in the order ``6 j + f``; the
 vehicle's are ``j B + 6 n + g``, in the order ``3 j + g``.  Each axle's MLP
 input is ``[own (F), mean (F), max (F), min (F) over the axles, vehicle (G)]``
 (``27 H`` values); its 7 outputs are the axle's logits, axle-major as SB3
@@ -52,7 +52,7 @@ FORMAT = "wsp-policy/1"  # the metadata's format version
 ACTIVATIONS = ("tanh", "relu")
 NETWORKS = ("mlp", "axle_shared")
 POOLS = ("mean", "max", "min")  # the axle-shared input's pooled features over the axles, in order
-N_AXLE_FEATURES, N_VEHICLE_FEATURES = 6, 3  # per block (envs.observation.N_AXLE_FEATURES, N_GLOBAL_FEATURES)
+N_AXLE_FEATURES, N_VEHICLE_FEATURES = 6, 3  # per block (envs.rl.observation.N_AXLE_FEATURES, N_GLOBAL_FEATURES)
 
 
 @dataclass
@@ -301,7 +301,7 @@ def _sha256(path: Path) -> str:
 
 def load_source(policy: str | Path, trust_pickle: bool = False) -> Source:
     """The :class:`Source` of ``policy`` (a run folder, its ``model.zip``, a folder under ``policies/``)."""
-    from envs.batch import EpisodeBatch
+    from envs.rl.episodes import EpisodeBatch
 
     from .gate import read_gate
 
@@ -362,7 +362,7 @@ def load_source(policy: str | Path, trust_pickle: bool = False) -> Source:
 
 def random_observations(src: Source, n: int, seed: int = 0) -> np.ndarray:
     """``n`` observations (float32) drawn uniformly within the env's bounds; levels and phases on their grid."""
-    from envs.observation import bounds
+    from envs.rl.observation import bounds
 
     lo, hi = bounds(src.n_axles, src.history, False)
     rng = np.random.default_rng(seed)

@@ -31,7 +31,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from ..effects import EFFECTS_HELP
+from envs.model.effects import EFFECTS_HELP
 
 DEFAULT_CONTROLLERS = "none,msg1,fuzzy,oracle"
 DEFAULT_OUT = "out/evaluation"
@@ -46,8 +46,8 @@ def prepare_suite() -> list[str]:
     """
     import numpy as np
 
-    from .. import compile_notice
-    from ..plant import Plant, RunSpec
+    from envs.model import compile_notice
+    from envs.model.plant import Plant, RunSpec
 
     plant = Plant.build([RunSpec()] * 2, prepare=False)  # any batch of more than one runs the blocks stepper
     calls = plant.kernel_calls()
@@ -73,7 +73,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--trust-pickle", action="store_true",
                     help="let SB3 unpickle a policy zip and vecnormalize.pkl that cannot be read as data "
                          "(this runs code stored in the files: only for files you trust)")
-    ap.add_argument("--suite", default="coach", help="programme name (envs/data/suite_<name>.yaml) or a YAML path")
+    ap.add_argument("--suite", default="coach", help="programme name (envs/suite/data/suite_<name>.yaml) or a YAML path")
     ap.add_argument("--tests", default=None, help="test ids, comma-separated (default: the whole programme)")
     ap.add_argument("--reps", type=int, default=None, help="repetitions per test (default: the suite's, 10)")
     ap.add_argument("--seed", type=int, default=0, help="campaign seed (default 0)")

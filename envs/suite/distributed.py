@@ -36,7 +36,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..simulate import DEFAULT_MAX_TIME_S
+from envs.model.run import DEFAULT_MAX_TIME_S
+
 from .programme import Suite
 from .runner import Block, Campaign, check_reps, merge_blocks, resolve_controllers, simulate_block
 

@@ -13,8 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..metrics import AS_LABELS
-from ..params import KMH
+from envs.model.params import KMH
+from envs.runs.metrics import AS_LABELS
+
 from .metrics import valve_states
 from .runner import Campaign
 
@@ -79,7 +80,7 @@ def run_figure(camp: Campaign, test_id: str, rep: int, path: str | Path, results
         ax.set_yticks(range(1, nax + 1))
         ax.set_xlabel("t [s]", fontsize=8)
         ax = axes[3, c]
-        from ..metrics import as_bands
+        from envs.runs.metrics import as_bands
 
         asb = as_bands(tr.t, tr.v, tr.wheel_speed) if len(tr.t) > 1 else np.zeros((nax, 6))
         w = 0.8 / nax

@@ -1,9 +1,9 @@
 """Metrics of one suite run and the pass criteria (suite.md §3).
 
-Everything here works on a :class:`envs.simulate.RunTrace` (cycle-rate
+Everything here works on a :class:`envs.model.run.RunTrace` (cycle-rate
 samples plus the kernel's physics-rate totals), so a simulated run, a
 hand-built trace (:func:`make_trace`) and a recorded run go through the same
-code.  The sample conventions are those of :mod:`envs.metrics` (zero-order
+code.  The sample conventions are those of :mod:`envs.runs.metrics` (zero-order
 hold: sample ``j`` stands for ``[t_j, t_{j+1})``).
 
 Where a metric has two sources the physics-rate one wins: lock times above
@@ -45,9 +45,10 @@ from functools import lru_cache
 
 import numpy as np
 
-from .. import metrics as M
-from ..params import G_ACC, KMH, P_ATM, VehicleParams
-from ..simulate import RunTrace
+from envs.model.params import G_ACC, KMH, P_ATM, VehicleParams
+from envs.model.run import RunTrace
+from envs.runs import metrics as M
+
 from .programme import Criteria
 
 SLIDE_SPEED_LIMIT = 30.0 * KMH  # [m/s] slide speed above which tread damage is a risk, Barna §2
@@ -58,13 +59,13 @@ INIT_SLIDE_LIMIT = 0.10  # [-] ECU relative slide that ends the initial-adhesion
 def patterns() -> dict[int, tuple[int, ...]]:
     """Valve pattern of each level (model.md §4), 1 F, 0 H, -1 V per slot: the kernel's own rule.
 
-    Read from :func:`envs.kernel.valve_state` and :func:`envs.kernel.pattern_len`, so the
+    Read from :func:`envs.model.kernel.valve_state` and :func:`envs.model.kernel.pattern_len`, so the
     patterns the metrics replay are the ones the plant runs.
 
     >>> patterns()[1], patterns()[-2]
     ((1, 0, 0), (-1, 0))
     """
-    from ..kernel import pattern_len, valve_state
+    from envs.model.kernel import pattern_len, valve_state
 
     return {L: tuple(int(valve_state(float(L), float(ph))) for ph in range(int(pattern_len(float(L)))))
             for L in range(-3, 4)}
@@ -126,7 +127,7 @@ def make_trace(t, v, wheel_speed, pressure=None, level=None, v_ref=None, v_meas=
     ``wheel_speed`` [m/s] ``(n, n_axles)``; ``pressure`` [Pa] (default 0),
     ``level`` (default +3), ``v_ref`` (default ``v``), ``v_meas`` (default
     ``wheel_speed``), ``x`` [m] (default the trapezoidal integral of ``v``).
-    Lock times come from :func:`envs.metrics.lock_events`, air from
+    Lock times come from :func:`envs.runs.metrics.lock_events`, air from
     :func:`air_from_pressure`, vent slots from :func:`valve_states`, the
     stopping distance and braking time from the first sample below 0.5 km/h.
     """
@@ -273,7 +274,7 @@ def lock_time_above(tr: RunTrace, speed_kmh: float) -> float:
     """[s] lock time, summed over axles, with the vehicle faster than ``speed_kmh``.
 
     At 30 km/h the kernel's physics-rate total; at other speeds the cycle
-    samples (zero-order hold, :func:`envs.metrics.lock_events`).
+    samples (zero-order hold, :func:`envs.runs.metrics.lock_events`).
     """
     if abs(speed_kmh - 30.0) < 1e-9:
         return float(np.sum(tr.lock_time_30_s))

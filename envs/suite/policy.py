@@ -2,7 +2,7 @@
 
 Kinds of ``PATH``:
 
-- a Python file defining a :class:`envs.ecu.Controller` subclass named
+- a Python file defining a :class:`envs.model.ecu.Controller` subclass named
   ``Policy`` (built with no arguments): this runs the file, by intent;
 - an SB3 run folder of ``train.py`` or its ``model.zip``: handed to
   ``agents.policy.load_policy``, which reads the model as data only (weights
@@ -63,7 +63,7 @@ def _agents_fn(module: str, fn_name: str, where: str, what: str):
 
 def load_policy(arg: str | Path, trust_pickle: bool = False):
     """``(name, controller)`` for ``--policy`` ``arg`` (``[NAME=]PATH``, see the module docstring)."""
-    from envs.ecu import Controller
+    from envs.model.ecu import Controller
 
     name, path = split_policy_arg(str(arg))
     p = Path(path)
@@ -93,7 +93,7 @@ def load_policy(arg: str | Path, trust_pickle: bool = False):
             raise ValueError(f"{where}: importing it failed: {type(e).__name__}: {e}") from None
         cls = getattr(mod, "Policy", None)
         if not (isinstance(cls, type) and issubclass(cls, Controller)):
-            raise ValueError(f"{where}: must define a envs.ecu.Controller subclass named 'Policy'")
+            raise ValueError(f"{where}: must define a envs.model.ecu.Controller subclass named 'Policy'")
         try:
             ctrl = cls()
         except Exception as e:

@@ -1,6 +1,6 @@
 """The test programme as data: tests, criteria, repetitions (suite.md §1-2).
 
-A programme is a YAML file shipped in ``envs/data/suite_<name>.yaml``, one per
+A programme is a YAML file shipped in ``envs/suite/data/suite_<name>.yaml``, one per
 vehicle preset (``coach``, ``emu_trailer``); :func:`load_suite` reads one by
 name or path and checks every field.  Repetition ``k`` of a test perturbs the
 run (suite.md §1): smooth noise on ``mu_min`` (relative std 5 %, correlation
@@ -29,14 +29,14 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from ..conditions import perturb_repetition
-from ..effects import NOMINAL, model_effects
-from ..layout import pack_vehicle
-from ..params import ModelConfig, preset
-from ..plant import RunSpec
-from ..rail import CONDITIONS
+from envs.model.effects import NOMINAL, model_effects
+from envs.model.layout import pack_vehicle
+from envs.model.params import ModelConfig, preset
+from envs.model.plant import RunSpec
+from envs.model.rail import CONDITIONS
+from envs.rl.conditions import perturb_repetition
 
-DATA_DIR = Path(__file__).resolve().parent.parent / "data"
+DATA_DIR = Path(__file__).resolve().parent / "data"
 CRITERIA_KEYS = ("silent", "max_distance_m", "max_ratio_to", "no_lock_above_kmh", "never_locked")
 _TEST_KEYS = {"id", "kind", "mode", "v0_kmh", "condition", "gradient_permille", "drag_s", "criteria", "note"}
 _TOP_KEYS = {"suite", "preset", "reps", "repetition", "tests"}
@@ -94,7 +94,7 @@ class SuiteTest:
     kind: str  # "stop" or "drag"
     mode: str  # brake mode "R" or "P"
     v0_kmh: float  # [km/h]
-    condition: str  # name in envs.rail.CONDITIONS
+    condition: str  # name in envs.model.rail.CONDITIONS
     gradient_permille: float  # [per mille] + uphill
     criteria: Criteria
     drag_s: float = 20.0  # [s] duration of a drag test
@@ -180,7 +180,7 @@ class Suite:
 
 
 def suite_effects(spec: str | None, where: str = "--effects") -> frozenset:
-    """The effects of a campaign: :func:`envs.effects.model_effects` (the nominal model plus those named).
+    """The effects of a campaign: :func:`envs.model.effects.model_effects` (the nominal model plus those named).
 
     ``None`` or ``""``: the nominal model; ``"none"``: the base model (no
     effect); ``"a,b,-c"``: the nominal model with ``a`` and ``b`` added and
@@ -200,7 +200,7 @@ def rep_rng(seed: int, test_id: str, k: int) -> np.random.Generator:
 
 
 def available_suites() -> list[str]:
-    """Names of the programmes shipped in ``envs/data`` (``suite_<name>.yaml``)."""
+    """Names of the programmes shipped in ``envs/suite/data`` (``suite_<name>.yaml``)."""
     return sorted(p.stem[len("suite_"):] for p in DATA_DIR.glob("suite_*.yaml"))
 
 
@@ -326,7 +326,7 @@ def load_suite(name_or_path: str | Path) -> Suite:
         path = DATA_DIR / f"suite_{s}.yaml"
         if not path.is_file():
             raise ValueError(f"unknown suite {s!r}; expected one of {available_suites()} or a YAML file path")
-    from ..textfile import TextFileError, read_text
+    from envs.model.textfile import TextFileError, read_text
 
     try:
         data = yaml.safe_load(read_text(path))

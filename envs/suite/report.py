@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..metrics import AS_LABELS
+from envs.runs.metrics import AS_LABELS
+
 from .runner import REF_AIR, REF_CMP, Campaign
 
 #: Per-run keys of the results file, in order (the brief's, then the rest of suite.md §3).

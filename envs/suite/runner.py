@@ -1,6 +1,6 @@
 """The batched suite runner: every test x repetition x controller of a campaign in one plant.
 
-One :class:`envs.plant.Plant` holds a row per (test, controller, repetition);
+One :class:`envs.model.plant.Plant` holds a row per (test, controller, repetition);
 each ECU cycle every controller acts once, batched, on its own rows (an index
 array into the plant), so there is no per-vehicle Python loop and the whole
 campaign is one kernel call per cycle.  Repetition ``k`` of a test has the
@@ -31,10 +31,11 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from ..params import G_ACC
-from ..plant import Plant
-from ..rail import condition
-from ..simulate import DEFAULT_MAX_TIME_S, RunTrace, run_plant
+from envs.model.params import G_ACC
+from envs.model.plant import Plant
+from envs.model.rail import condition
+from envs.model.run import DEFAULT_MAX_TIME_S, RunTrace, run_plant
+
 from .metrics import check_criteria, lock_time_above, run_metrics
 from .programme import Suite
 
@@ -73,7 +74,7 @@ def _expected_s(test) -> float:
 
 
 def _subset(obs, idx: np.ndarray, privileged: bool):
-    """The rows ``idx`` of an :class:`envs.ecu.EcuObs` (privileged fields only when allowed)."""
+    """The rows ``idx`` of an :class:`envs.model.ecu.EcuObs` (privileged fields only when allowed)."""
     kw = {}
     for f in fields(obs):
         val = getattr(obs, f.name)
@@ -116,7 +117,7 @@ def run_campaign(suite: Suite, controllers: Sequence[str] | Mapping[str, object]
                  keep_reps: Sequence[int] = (0,), max_time_s: float = DEFAULT_MAX_TIME_S) -> Campaign:
     """Run ``tests`` (default all) x ``reps`` x ``controllers`` of ``suite`` in one batch.
 
-    ``controllers``: baseline names, or a mapping name -> :class:`envs.ecu.Controller`
+    ``controllers``: baseline names, or a mapping name -> :class:`envs.model.ecu.Controller`
     (or a factory of one); the references of :data:`REFERENCES` are added.
     ``effects`` (default the nominal model) apply to every run.  The traces of
     the repetitions in ``keep_reps`` are kept for the figures.  Each run's
@@ -200,7 +201,7 @@ def simulate_block(suite: Suite, ctrls: Mapping[str, object], ids: Sequence[str]
         bar = tqdm(total=plant.n, unit="run", desc=f"suite {suite.name}", leave=False)
     state = {"done": 0, "cycles": 0}
 
-    from envs.ecu import EcuObs
+    from envs.model.ecu import EcuObs
 
     def source(p: Plant, cycle: int) -> np.ndarray:
         if cycle == 0:

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import yaml
 
-from ..json_safe import json_safe
+from envs.model.json_safe import json_safe
 
 KEYS = ("name", "controllers", "policies", "effects", "seeds", "tests", "reps")
 NOMINAL = "nominal"

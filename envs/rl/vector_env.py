@@ -1,6 +1,6 @@
 """The native vector env of ``wsp/Coach-v0``: N vehicles in one kernel call per step.
 
-One :class:`~envs.batch.EpisodeBatch` of ``N`` rows; every sub-env has its own
+One :class:`~envs.rl.episodes.EpisodeBatch` of ``N`` rows; every sub-env has its own
 generator (seeded ``seed + i`` like Gymnasium's ``SyncVectorEnv``) and draws
 its own runs, so the vector env equals ``N`` single envs step by step.
 Finished sub-envs are reset per row (their parameter rows rewritten in place,
@@ -36,9 +36,9 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from . import MAX_EPISODE_STEPS
-from .batch import EpisodeBatch, to_levels2d
-from .coach_env import check_options, dtype_fault, range_fault
+from envs import MAX_EPISODE_STEPS
+from envs.rl.coach_env import check_options, dtype_fault, range_fault
+from envs.rl.episodes import EpisodeBatch, to_levels2d
 
 #: The keys ``CoachVectorEnv.reset(options=...)`` understands.
 RESET_OPTIONS = ("reset_mask", "runs")
@@ -58,7 +58,7 @@ def _mode(mode) -> AutoresetMode:
 class CoachVectorEnv(VectorEnv):
     """``num_envs`` coach brakings stepped together; same spaces, observations and rewards as :class:`CoachEnv`.
 
-    Arguments are those of :class:`envs.coach_env.CoachEnv` plus ``num_envs``,
+    Arguments are those of :class:`envs.rl.coach_env.CoachEnv` plus ``num_envs``,
     ``max_episode_steps`` and ``autoreset_mode``.  ``info`` is batched like a
     Gymnasium vector env's (every key with its ``_key`` mask).
     """
@@ -90,12 +90,12 @@ class CoachVectorEnv(VectorEnv):
 
     @property
     def plant(self):
-        """The underlying :class:`envs.plant.Plant` (one row per sub-env)."""
+        """The underlying :class:`envs.model.plant.Plant` (one row per sub-env)."""
         return self.core.plant
 
     @property
     def runs(self):
-        """The :class:`envs.plant.RunSpec` of each sub-env's current episode."""
+        """The :class:`envs.model.plant.RunSpec` of each sub-env's current episode."""
         return list(self.core.plant.runs)
 
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):
@@ -213,20 +213,19 @@ def _masked(info: dict, mask: np.ndarray) -> dict:
 
 
 def run_controller(controller, runs, max_steps: int = MAX_EPISODE_STEPS, **env_kwargs) -> dict:
-    """Run a :class:`envs.ecu.Controller` on the given ``(RunSpec, ModelConfig)`` runs, one per sub-env.
+    """Run a :class:`envs.model.ecu.Controller` on the given ``(RunSpec, ModelConfig)`` runs, one per sub-env.
 
     Returns per-run arrays: ``return`` (sum of rewards), one array per reward
     part (``parts[name]``), ``distance_m``, ``steps`` and ``finished``.
 
-    >>> from envs.ecu import NoWsp
-    >>> from envs.conditions import draw_runs
+    >>> from envs.model.ecu import NoWsp
+    >>> from envs.rl.conditions import draw_runs
     >>> out = run_controller(NoWsp(), draw_runs(0, 3))
     >>> out["return"].shape, bool(out["finished"].all())
     ((3,), True)
     """
-    from envs.ecu import EcuObs
-
-    from .reward import PARTS
+    from envs.model.ecu import EcuObs
+    from envs.rl.reward import PARTS
 
     runs = list(runs)
     n = len(runs)

@@ -4,7 +4,7 @@ Pure numba, no gymnasium.  One kernel serves the single env (N = 1), the
 vector env, the suite runner and the replay: :func:`step_cycle` integrates
 ``n_c = T_c / dt`` physics steps per vehicle and writes the ECU's view, the
 privileged values and the per-cycle increments of the run metrics.  Array
-layout and indices: :mod:`envs.layout`.
+layout and indices: :mod:`envs.model.layout`.
 
 Integration (why it is stable down to standstill at dt = 1 ms):
 
@@ -60,8 +60,8 @@ import os
 import numpy as np
 from numba import njit
 
-from . import jit_cache  # noqa: F401  (before any @njit: the cache's stamp covers every source)
-from .layout import (
+from envs.model import jit_cache  # noqa: F401  (before any @njit: the cache's stamp covers every source)
+from envs.model.layout import (
     AX_D,
     AX_Q,
     AX_RT,
@@ -198,8 +198,8 @@ from .layout import (
     TR_V,
     TR_X,
 )
-from .params import G_ACC, P_ATM
-from .rail import MU_FLOOR, N_FOURIER
+from envs.model.params import G_ACC, P_ATM
+from envs.model.rail import MU_FLOOR, N_FOURIER
 
 FX_RECOVERY = FX["adhesion_recovery"]
 FX_HYST = FX["lever_hysteresis"]
@@ -358,7 +358,7 @@ def atan_reduce_ratio(y, x):
 
 @njit(**_JIT)
 def mu_profile(x, Pk, SEGk, FOUk):
-    """``mu_min`` of the contamination description at rail position ``x`` [m] (envs.rail)."""
+    """``mu_min`` of the contamination description at rail position ``x`` [m] (envs.model.rail)."""
     mu = Pk[P_MUDEF]
     for j in range(int(Pk[P_NSEG])):
         if x >= SEGk[j, 0] and x < SEGk[j, 1]:

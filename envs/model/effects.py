@@ -1,9 +1,9 @@
 """The switchable effects of the model (docs/model.md, "Switchable effects"): the fixed vocabulary.
 
 Each effect has one flag slot in the kernel's per-vehicle parameter vector
-(:mod:`envs.layout`), in the order of :data:`EFFECTS`.  An effect is added by
-writing its sub-model next to the flag test in :mod:`envs.kernel`, its
-parameters next to its flag in :mod:`envs.layout`, and its name in
+(:mod:`envs.model.layout`), in the order of :data:`EFFECTS`.  An effect is added by
+writing its sub-model next to the flag test in :mod:`envs.model.kernel`, its
+parameters next to its flag in :mod:`envs.model.layout`, and its name in
 :data:`IMPLEMENTED`.  Nothing else changes.
 """
 

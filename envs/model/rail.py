@@ -5,7 +5,7 @@ coordinate ``x`` [m] from the leading axle's position at brake onset) and the
 clean-rail friction ``mu_max``.  The kernel evaluates the profile from this
 description whenever an axle enters a new rail cell, so no full-length field is
 ever stored: the energy field lives in a short ring buffer per vehicle
-(:data:`envs.layout.RING`).
+(:data:`envs.model.layout.RING`).
 
 Smooth noise is a random-Fourier-feature Gaussian process: ``K`` cosines with
 wavenumbers drawn from ``N(0, 1/L^2)`` and uniform phases give a stationary

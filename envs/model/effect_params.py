@@ -4,10 +4,10 @@ Each effect has a frozen dataclass with defaults (units and sources in the
 comments), and :data:`RANGES` gives the per-episode randomisation ranges the
 env can draw from (domain randomisation).  :func:`load_effect_params` reads a
 YAML or JSON file ``{effect: {field: value}}`` (the ``--effect-params`` of
-``envs.simulate`` and ``envs.replay``); :func:`draw_effect_params` draws a
+``envs.model.run`` and ``envs.runs.replay``); :func:`draw_effect_params` draws a
 set from the ranges with a given generator.
 
-The equations live next to their code in :mod:`envs.kernel`; this module only
+The equations live next to their code in :mod:`envs.model.kernel`; this module only
 holds numbers.
 """
 
@@ -205,7 +205,7 @@ def load_effect_params(path: str | Path | None) -> dict:
     if path is None:
         return {}
     p = Path(path)
-    from .textfile import read_json_or_yaml
+    from envs.model.textfile import read_json_or_yaml
 
     data = read_json_or_yaml(p) or {}  # a ValueError naming the file when it is unreadable, not UTF-8 or not parsed
     if not isinstance(data, dict) or not all(isinstance(v, dict) for v in data.values()):
@@ -250,7 +250,7 @@ def to_dict(params: dict) -> dict:
 
 
 def params_set(cfg) -> dict:
-    """The effect parameters of a :class:`envs.params.ModelConfig` that differ from the defaults.
+    """The effect parameters of a :class:`envs.model.params.ModelConfig` that differ from the defaults.
 
     Plain ``{effect: {field: value}}`` (:func:`to_dict`) of the effects that are
     on: what a JSON output prints as the model's ``effect_params``.

@@ -1,12 +1,12 @@
 """EN 15595 simulator validation: a simulated run against a recorded one (suite.md §4, HIL-bench 2020 §5.1).
 
-:func:`validate` compares two :class:`envs.recorded.RecordedRun` (the
-simulation is turned into one with :func:`envs.recorded.from_trace`, so both
+:func:`validate` compares two :class:`envs.runs.recorded.RecordedRun` (the
+simulation is turned into one with :func:`envs.runs.recorded.from_trace`, so both
 sides go through the very same metric code) and returns a JSON-ready dict.
 The criteria, each computed by a small function here:
 
 - stopping distance, HIL-bench 2020 eq. 9: ``|s_real - s_sim| / s_real * 100 < 5``.
-  ``s`` is :func:`envs.metrics.stopping_distance` (the position at the first
+  ``s`` is :func:`envs.runs.metrics.stopping_distance` (the position at the first
   sample below 0.5 km/h, model.md §8's end of a stop test);
 - speed profile, HIL-bench 2020 eq. 10: ``|v_real - v_sim| < 3 km/h`` at every
   recorded sample from brake onset (``t >= 0``) until the recorded speed first
@@ -50,8 +50,8 @@ import math
 
 import numpy as np
 
-from .metrics import AS_END_SPEED, AS_LABELS, as_bands, crossing_time, stopping_distance
-from .params import G_ACC, KMH, VehicleParams
+from envs.model.params import G_ACC, KMH, VehicleParams
+from envs.runs.metrics import AS_END_SPEED, AS_LABELS, as_bands, crossing_time, stopping_distance
 
 DISTANCE_LIMIT_PCT = 5.0  # [%] HIL-bench 2020 eq. 9
 SPEED_LIMIT_KMH = 3.0  # [km/h] HIL-bench 2020 eq. 10
@@ -176,7 +176,7 @@ def dry_check(sim_distance_m: float, veh: VehicleParams, mode: str, v0_kmh: floa
 
 
 def validate(real, sim, as_floor_pct: float = AS_FLOOR_PCT, dry: bool | None = None) -> dict:
-    """EN 15595 validation metrics of ``sim`` against ``real`` (both :class:`envs.recorded.RecordedRun`).
+    """EN 15595 validation metrics of ``sim`` against ``real`` (both :class:`envs.runs.recorded.RecordedRun`).
 
     ``dry`` forces the dry-rail check on or off; by default it applies when the
     recording's condition is ``dry`` and it is a stop test.  Distances [m],

@@ -12,7 +12,7 @@ with the number of vehicles and a seed.  The same object drives the single
 env, the vector env, the suite runner and the SIL export.
 
 >>> import numpy as np
->>> from envs.plant import Plant, RunSpec
+>>> from envs.model.plant import Plant, RunSpec
 >>> plant = Plant.build([RunSpec(v0_kmh=50, condition="dry")] * 2)
 >>> plant.reset()
 >>> obs = EcuObs.from_plant(plant)
@@ -54,12 +54,12 @@ class EcuObs:
 
     @classmethod
     def from_plant(cls, plant, privileged: bool = False) -> "EcuObs":
-        """The ECU view of a :class:`envs.plant.Plant` (copies, safe to keep)."""
+        """The ECU view of a :class:`envs.model.plant.Plant` (copies, safe to keep)."""
         obs = cls(t=plant.t.copy(), v_ref=plant.v_ref.copy(), v_meas=plant.v_meas.copy(),
                   acc=plant.acc.copy(), sigma_kmh=plant.sigma_kmh, level=plant.level,
                   phase=plant.phase, demand=plant.demand, done=plant.done.copy())
         if privileged:
-            from envs.layout import AX_Q
+            from envs.model.layout import AX_Q
             obs.v = plant.v.copy()
             obs.slide = plant.slide.copy()
             obs.mu = plant.mu.copy()

@@ -27,7 +27,7 @@ or cylinder pressure (below -20 kPa, or above 1.25 times the preset's
 byte-order mark, which spreadsheets write, is accepted).  Every sample's NaN is an
 error, optional columns included: a column with holes should be left out.
 
-:func:`write_run` saves a simulated :class:`envs.simulate.RunTrace` as a
+:func:`write_run` saves a simulated :class:`envs.model.run.RunTrace` as a
 recorded run: the sensor-rate rows (a trace without them, ``trace=False``, is
 refused: it would not validate on replay); ``cmd`` at time ``t`` is the level applied in the ECU cycle that starts
 at or before ``t`` (cycle ``c`` covers ``[c T_c, (c+1) T_c)``), so the cmd at
@@ -49,10 +49,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .params import KMH, VehicleParams, preset
-from .plant import RunSpec
-from .rail import CONDITIONS
-from .textfile import TextFileError, read_text
+from envs.model.params import KMH, VehicleParams, preset
+from envs.model.plant import RunSpec
+from envs.model.rail import CONDITIONS
+from envs.model.textfile import TextFileError, read_text
 
 MIN_RATE_HZ = 10.0  # [Hz] docs/data.md §1
 MAX_GAP_S = 1.0 / MIN_RATE_HZ  # [s] longest allowed sample interval
@@ -439,7 +439,7 @@ def read_campaign(folder: str | Path) -> tuple[list[RecordedRun], list[tuple[str
 
 # --- from a simulation ----------------------------------------------------------------
 def from_trace(trace, meta: RunMeta) -> RecordedRun:
-    """Turn a :class:`envs.simulate.RunTrace` into a :class:`RecordedRun` (sensor rows if traced).
+    """Turn a :class:`envs.model.run.RunTrace` into a :class:`RecordedRun` (sensor rows if traced).
 
     ``cmd`` at time ``t`` is the level of the ECU cycle that starts at or before ``t``.
     """

@@ -1,7 +1,7 @@
 """Model parameters as frozen dataclasses (model.md §1-12).
 
 Units are SI inside the model; each field names its unit and where it comes
-from.  The kernel never sees these classes: :mod:`envs.layout` flattens them
+from.  The kernel never sees these classes: :mod:`envs.model.layout` flattens them
 into per-vehicle float arrays, so per-vehicle randomisation needs no
 recompilation (numba's cache does not see changed module globals).
 """
@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, fields, replace
 
-from .effect_params import RecoveryParams, effect_params  # RecoveryParams: the model config's and an effect's
+from envs.model.effect_params import RecoveryParams, effect_params  # RecoveryParams: the model config's and an effect's
 
 G_ACC = 9.80665  # [m/s^2] standard gravity
 P_ATM = 101_325.0  # [Pa] model.md §11 (normal litres)
@@ -152,7 +152,7 @@ class ModelConfig:
     recovery: RecoveryParams = field(default_factory=RecoveryParams)
     ecu: EcuParams = field(default_factory=EcuParams)
     effects: frozenset = frozenset({"adhesion_recovery", "lever_hysteresis"})
-    effect_params: dict = field(default_factory=dict)  # effect name -> its parameters (envs.effect_params)
+    effect_params: dict = field(default_factory=dict)  # effect name -> its parameters (envs.model.effect_params)
 
     def params_of(self, name: str):
         """The parameters of effect ``name`` (its defaults unless set)."""

@@ -2,8 +2,8 @@
 
 numba stamps a cached function with a hash of the one file that defines it.
 Our jitted functions read module constants of other files at compile time
-(the state layout of ``envs/layout.py``, ``KMH`` and ``P_ATM`` of
-``envs/params.py``, ``MU_FLOOR`` of ``envs/rail.py``): edit one of those and
+(the state layout of ``envs/model/layout.py``, ``KMH`` and ``P_ATM`` of
+``envs/model/params.py``, ``MU_FLOOR`` of ``envs/model/rail.py``): edit one of those and
 numba would go on loading the old machine code, which silently runs the old
 constants.  Importing this module puts two cache locators in front of
 numba's own for functions of the packages in :data:`PACKAGES`; they keep
@@ -11,7 +11,7 @@ numba's places (``NUMBA_CACHE_DIR`` if set, else the package's
 ``__pycache__``) and stamp every entry with :func:`source_stamp`: one hash of
 every ``.py`` file of those packages and of the Python, numba and NumPy
 versions.  Any edit or upgrade therefore recompiles everything once (about
-20 s here, announced by :mod:`envs.compile_notice`); an unchanged tree loads
+20 s here, announced by :mod:`envs.model.compile_notice`); an unchanged tree loads
 from the cache as before.
 
 Every module with ``@njit(cache=True)`` imports this module before its first
@@ -36,7 +36,7 @@ from numba.core import caching
 
 #: the packages whose jitted functions get the project-wide stamp, and whose sources make it
 PACKAGES = ("envs", "baselines")
-_ROOT = Path(__file__).resolve().parent.parent
+_ROOT = Path(__file__).resolve().parents[2]  # the folder that holds envs/ and baselines/
 
 
 def _sources() -> list[Path]:

@@ -1,6 +1,6 @@
 """Replay a recorded run open loop on the model and print the EN 15595 validation metrics.
 
-``python -m envs.replay RUN.csv [--effects a,-b|none,a] [--effect-params FILE] [--adhesion FILE] [--json]``
+``python -m envs.runs.replay RUN.csv [--effects a,-b|none,a] [--effect-params FILE] [--adhesion FILE] [--json]``
 
 The recorded test (sidecar: preset and ``vehicle_overrides``, ``v0_kmh``,
 brake mode, gradient, condition, kind ``stop`` or ``drag``) is simulated with
@@ -9,19 +9,19 @@ command in force at ``t = k T_c``, i.e. that of the last recorded sample with
 ``t <= k T_c + CMD_TOL_S``; before the first sample and without ``cmd``
 columns every axle gets +3 (no WSP); past the recording the last command is
 held.  The simulation is traced at the sensor rate and compared with the
-recording by :func:`envs.validation.validate`.
+recording by :func:`envs.runs.validation.validate`.
 
 Choices:
 
 - ``--effects`` is the nominal model plus the effects named, ``-name``
   removes one, ``none`` is the base model and ``none,a,b`` exactly ``a`` and
-  ``b`` (:func:`envs.effects.model_effects`, the same for every entry point);
+  ``b`` (:func:`envs.model.effects.model_effects`, the same for every entry point);
 - a recording with ``condition: null`` (adhesion not known) is replayed on
   :data:`DEFAULT_CONDITION` (``low``, the suite's wet-rail condition), and the
   output says so (``condition_assumed: true`` and a ``note``), unless
   ``--adhesion FILE`` gives the rail (what ``diagnose.py`` estimated for it);
 - ``--effect-params FILE`` (YAML or JSON ``{effect: {parameter: value}}``,
-  :mod:`envs.effect_params`): parameters of effects that are on;
+  :mod:`envs.model.effect_params`): parameters of effects that are on;
 - exit status 0 whenever the replay ran (``validated`` says whether it
   passed), 2 for a bad file or bad arguments (message on stderr).
 """
@@ -37,14 +37,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .effect_params import checked_effect_params, load_effect_params, params_set
-from .effects import EFFECTS_HELP, model_effects
-from .json_safe import json_safe
-from .params import ModelConfig
-from .plant import Plant
-from .rail import Contamination
-from .recorded import RecordedRun, RecordedRunError, cmd_schedule, from_trace, read_run  # noqa: F401  (cmd_schedule: the replay's level schedule)
-from .simulate import DEFAULT_MAX_TIME_S, run_plant
+from envs.model.effect_params import checked_effect_params, load_effect_params, params_set
+from envs.model.effects import EFFECTS_HELP, model_effects
+from envs.model.json_safe import json_safe
+from envs.model.params import ModelConfig
+from envs.model.plant import Plant
+from envs.model.rail import Contamination
+from envs.model.run import DEFAULT_MAX_TIME_S, run_plant
+from envs.runs.recorded import RecordedRun, RecordedRunError, cmd_schedule, from_trace, read_run  # noqa: F401  (cmd_schedule: the replay's level schedule)
 
 DEFAULT_CONDITION = "low"  # suite.md §1: what an unknown adhesion is replayed on
 RECOVERY_KEYS = ("t_rest", "E_min", "E_lim")  # RecoveryParams fields --effect-params may set
@@ -60,11 +60,11 @@ def config_for(run: RecordedRun, effects=None, effect_params: dict | None = None
 def load_adhesion(path: str | Path) -> Contamination:
     """Read an ``--adhesion`` file: a rail's contamination as JSON or YAML (``mu_min``, ``mu_max``, ``segments``, ...).
 
-    The keys are the fields of :class:`envs.rail.Contamination`; ``diagnose.py``
+    The keys are the fields of :class:`envs.model.rail.Contamination`; ``diagnose.py``
     writes one per run of unknown adhesion (``OUT/replay/NAME.adhesion.json``).
     """
-    from .rail import contamination_from_dict
-    from .textfile import read_json_or_yaml
+    from envs.model.rail import contamination_from_dict
+    from envs.model.textfile import read_json_or_yaml
 
     p = Path(path)
     data = read_json_or_yaml(p)
@@ -100,15 +100,15 @@ def replay(run: RecordedRun, effects=None, effect_params: dict | None = None,
            adhesion_source: str | None = None) -> dict:
     """Replay ``run`` open loop with ``effects`` (``None`` = nominal) and return the validation metrics.
 
-    ``adhesion`` (a :class:`envs.rail.Contamination`, e.g. a diagnosis's estimate
+    ``adhesion`` (a :class:`envs.model.rail.Contamination`, e.g. a diagnosis's estimate
     from ``--adhesion FILE``, named by ``adhesion_source``) replaces the rail of
     the sidecar's condition.  The dict has the keys of
-    :func:`envs.validation.validate` plus ``file``, ``test``, ``vehicle``,
+    :func:`envs.runs.validation.validate` plus ``file``, ``test``, ``vehicle``,
     ``effects``, ``effect_params`` (those set), ``condition``,
     ``condition_assumed``, ``adhesion`` and ``note`` (null unless the condition
     was assumed or given).
     """
-    from .validation import validate
+    from envs.runs.validation import validate
 
     cfg = config_for(run, effects, effect_params)
     sim = simulate_recorded(run, cfg, condition_default, adhesion=adhesion)
@@ -141,7 +141,7 @@ def _fmt(v) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line: replay one recorded run, print its validation metrics (text or ``--json``)."""
-    ap = argparse.ArgumentParser(prog="python -m envs.replay", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m envs.runs.replay", description=__doc__.split("\n\n")[0])
     ap.add_argument("run", help="recorded run: NAME.csv or NAME.parquet with NAME.json beside it")
     ap.add_argument("--effects", default=None, help=EFFECTS_HELP)
     ap.add_argument("--effect-params", default=None, help="YAML/JSON file of effect parameters")

@@ -1,10 +1,10 @@
 """A batch of N braked vehicles over the kernel: build, reset, step, read.
 
-:class:`Plant` owns the flat arrays of :mod:`envs.layout` and translates them
-to named views.  It is the one caller of :mod:`envs.kernel` that everything
+:class:`Plant` owns the flat arrays of :mod:`envs.model.layout` and translates them
+to named views.  It is the one caller of :mod:`envs.model.kernel` that everything
 else (env, vector env, suite, replay, diagnosis) goes through.
 
->>> from envs.plant import Plant, RunSpec
+>>> from envs.model.plant import Plant, RunSpec
 >>> plant = Plant.build([RunSpec(v0_kmh=120, condition="dry")])
 >>> plant.reset()
 >>> plant.step(np.full((1, 4), 3))
@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import compile_notice, kernel
-from .layout import (
+from envs.model import compile_notice, kernel
+from envs.model.layout import (
     AX_RT,
     NOA,
     NOV,
@@ -52,6 +52,7 @@ from .layout import (
     SA_OM,
     SA_P,
     SA_PHASE,
+    SA_VPREV,
     SA_VS,
     SV_DONE,
     SV_PIN,
@@ -59,13 +60,14 @@ from .layout import (
     SV_TSTOP,
     SV_V,
     SV_VREF,
+    SV_VT,
     SV_X,
     SV_XSTOP,
     TR_FIXED,
     pack_vehicle,
 )
-from .params import KMH, ModelConfig
-from .rail import Contamination, condition
+from envs.model.params import KMH, ModelConfig
+from envs.model.rail import Contamination, condition
 
 SERIAL_MAX = 64  # batches up to this size step in the calling thread
 
@@ -144,7 +146,7 @@ class Plant:
               trace: bool = False, prepare: bool = True) -> "Plant":
         """A plant for ``runs[k]`` with ``configs[k]`` (one config may serve all).
 
-        ``prepare``: compile its kernel steppers now (:mod:`envs.compile_notice`).
+        ``prepare``: compile its kernel steppers now (:mod:`envs.model.compile_notice`).
         """
         if configs is None:
             configs = ModelConfig()
@@ -207,6 +209,33 @@ class Plant:
         if bad >= 0:
             k, i = divmod(int(bad), self.n_axles)
             raise ValueError(f"levels[{k}, {i}] = {int(levels[k, i])}: levels must lie in -3..3")
+
+    def restart(self, rows: np.ndarray, v: np.ndarray, wheel_speed: np.ndarray, radius: np.ndarray,
+                pressure: np.ndarray | None = None, move_train: np.ndarray | None = None,
+                stopped_below: float = 0.0) -> None:
+        """Put the running state of ``rows`` at given values mid-run (a multiple-shooting restart).
+
+        ``v`` [m/s] ``(len(rows),)`` the vehicle speed; ``wheel_speed`` [m/s] ``(len(rows), n_axles)`` the
+        circumferential speeds, which become the wheels' ``omega = wheel_speed / radius`` (``radius`` [m]
+        per row, or per row and axle) and the
+        sensors' latest and previous samples; ``pressure`` [Pa] the cylinders' (left as they are where
+        ``None``); ``move_train`` (bool per row) moves the rest of the train (``train_coupling``) with
+        the vehicle, keeping the coupler's extension; rows whose new ``v`` is above ``stopped_below``
+        [m/s] run again.  Everything else (rail, valves, the ECU's reference) is the model's own.
+        """
+        rows = np.asarray(rows)
+        SV, SA = self.SV, self.SA
+        if move_train is not None:
+            vt = SV[rows, SV_VT] + (v - SV[rows, SV_V])
+            SV[rows, SV_VT] = np.where(move_train, np.maximum(vt, 0.0), SV[rows, SV_VT])
+        SV[rows, SV_V] = v
+        r = np.asarray(radius, dtype=float)
+        SA[SA_OM, rows, :] = wheel_speed / (r[:, None] if r.ndim == 1 else r)
+        SA[SA_VS, rows, :] = wheel_speed
+        SA[SA_VPREV, rows, :] = wheel_speed
+        if pressure is not None:
+            SA[SA_P, rows, :] = np.maximum(pressure, 0.0)
+        SV[rows[v > stopped_below], SV_DONE] = 0.0
 
     # --- what the ECU sees (model.md §10) ---------------------------------------
     @property

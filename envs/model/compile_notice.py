@@ -11,10 +11,10 @@ and would otherwise look like a hang.  Two parts:
   compiled in this process nor in the cache, prints **one** line naming them
   with the time to expect, and compiles them at once, so that whatever
   follows (a progress bar, the first ``env.step()``) starts after the compile.
-  :class:`envs.plant.Plant` and :class:`envs.batch.EpisodeBatch` call it when
+  :class:`envs.model.plant.Plant` and :class:`envs.rl.episodes.EpisodeBatch` call it when
   they are built, for the steppers and env functions they will use, so every
-  entry point (``gym.make``, ``evaluate.py``, ``envs.simulate``,
-  ``envs.replay``, ``diagnose.py``, ``train.py``) gets it.
+  entry point (``gym.make``, ``evaluate.py``, ``envs.model.run``,
+  ``envs.runs.replay``, ``diagnose.py``, ``train.py``) gets it.
 - a listener on numba's ``numba:compile`` event prints one line when any
   other compile of the project's own code begins (a function no constructor
   prepares, such as a baseline's, or argument types not foreseen).
@@ -35,13 +35,13 @@ from numba.core import event
 #: done, from an empty cache (``python bench/bench_compile.py``, 2026-12-18; docs/model.md "Compile time"); the
 #: helpers are shared, so the first stepper of a process pays most of the time and a second one little.
 ESTIMATE_S = {
-    "envs.kernel.step_cycle_one": 15.0,
-    "envs.kernel.step_blocks": 15.0,
-    "envs.kernel.reset_vehicles": 1.0,
-    "envs.batch.finish_step": 1.5,
-    "envs.observation.write_obs": 1.0,
-    "envs.batch.to_levels": 0.5,
-    "envs.batch.to_levels2d": 0.5,
+    "envs.model.kernel.step_cycle_one": 15.0,
+    "envs.model.kernel.step_blocks": 15.0,
+    "envs.model.kernel.reset_vehicles": 1.0,
+    "envs.rl.episodes.finish_step": 1.5,
+    "envs.rl.observation.write_obs": 1.0,
+    "envs.rl.episodes.to_levels": 0.5,
+    "envs.rl.episodes.to_levels2d": 0.5,
     "baselines.oracle._peak_slide": 2.5,
 }
 FIRST_HELPERS_S = 11.0  # [s] of a first stepper's estimate that a second stepper in the same process saves

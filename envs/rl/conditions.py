@@ -1,8 +1,8 @@
 """Run conditions of an episode: a fixed test, or one drawn from randomisation ranges.
 
 The env (and anything that needs a set of representative runs, such as a
-baseline's tuning set) draws each episode's :class:`~envs.plant.RunSpec` and
-:class:`~envs.params.ModelConfig` here.  Two modes:
+baseline's tuning set) draws each episode's :class:`~envs.model.plant.RunSpec` and
+:class:`~envs.model.params.ModelConfig` here.  Two modes:
 
 - **fixed**: one run, what a suite test fixes (:class:`FixedConditions`),
   optionally with the suite's repetition perturbation (suite.md §1: smooth
@@ -23,7 +23,7 @@ What a random draw covers (all bounds are fields of :class:`Ranges`):
 - the recovery constants ``t_rest``, ``E_min``, ``E_lim`` around their defaults;
 - optionally (``Ranges.effects``) the other effects of model.md §9, each
   switched on with ``p_effect`` and its parameters drawn over
-  :data:`envs.effect_params.RANGES`;
+  :data:`envs.model.effect_params.RANGES`;
 - the speed at brake onset up to ``V_max + 10 %`` (the suite's ``T04``/``T09``
   run at 176 km/h for a 160 km/h coach), the brake mode ``R``/``P``, the
   gradient within ±50 ‰ (Barna §5.3.1), and now and then a drag test.
@@ -48,13 +48,13 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
-from .effect_params import draw_effect_params
-from .effects import NOMINAL, model_effects, parse_effects
-from .params import ModelConfig, RecoveryParams, preset
-from .plant import RunSpec
-from .rail import MAX_SEGMENTS, Contamination, condition
+from envs.model.effect_params import draw_effect_params
+from envs.model.effects import NOMINAL, model_effects, parse_effects
+from envs.model.params import ModelConfig, RecoveryParams, preset
+from envs.model.plant import RunSpec
+from envs.model.rail import MAX_SEGMENTS, Contamination, condition
 
-V0_LIMIT_KMH = 250.0  # [km/h] highest v0 the kernel layout accepts (envs.layout.pack_vehicle)
+V0_LIMIT_KMH = 250.0  # [km/h] highest v0 the kernel layout accepts (envs.model.layout.pack_vehicle)
 
 
 @dataclass(frozen=True)
@@ -102,7 +102,7 @@ class Ranges:
     # --- domain randomisation of the other effects (model.md §9; off: the nominal model) ---------
     effects: tuple[str, ...] = ()  # effects beyond the nominal ones that an episode may switch on
     p_effect: float = 1.0  # [-] each listed effect is on with this probability; its parameters are
-    #                          drawn over envs.effect_params.RANGES
+    #                          drawn over envs.model.effect_params.RANGES
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first bad range."""
@@ -344,7 +344,7 @@ def make_conditions(spec=None, preset: str = "coach") -> Conditions:
                 extra["effects"] = model_effects(extra["effects"], where="conditions.effects")
             run = RunSpec(**d)
             if isinstance(run.condition, dict):
-                from .rail import contamination_from_dict
+                from envs.model.rail import contamination_from_dict
                 run = replace(run, condition=contamination_from_dict(run.condition))
             run.contamination().validate()
             return FixedConditions(run, preset, **extra)

@@ -1,6 +1,6 @@
 """The SB3 bridge: a ``VecEnv`` over the native vector env, and a continuous view of the action.
 
-:class:`Sb3VecEnv` lets Stable-Baselines3 train on :class:`envs.vector_env.CoachVectorEnv`
+:class:`Sb3VecEnv` lets Stable-Baselines3 train on :class:`envs.rl.vector_env.CoachVectorEnv`
 directly: one kernel call per step for all envs, no ``DummyVecEnv`` and no
 subprocesses.  It runs the vector env in Gymnasium's ``same_step`` autoreset
 mode, which is SB3's convention: a finished env is reset in the step that
@@ -37,8 +37,8 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
-from .coach_env import dtype_fault
-from .vector_env import CoachVectorEnv
+from envs.rl.coach_env import dtype_fault
+from envs.rl.vector_env import CoachVectorEnv
 
 
 def continuous_to_index(u: np.ndarray, name: str = "action") -> np.ndarray:

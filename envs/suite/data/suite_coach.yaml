@@ -2,7 +2,7 @@
 #
 # Loaded by envs.suite.programme.load_suite("coach") with yaml.safe_load.
 # Each test: id, kind (stop | drag), mode (R | P), v0_kmh, condition (a name of
-# envs.rail.CONDITIONS, suite.md §1), gradient_permille (+ uphill), drag_s
+# envs.model.rail.CONDITIONS, suite.md §1), gradient_permille (+ uphill), drag_s
 # (drag tests only), criteria, note.  Criteria (all optional, all must hold in
 # every repetition for the test to pass):
 #   silent: true              no WSP intervention: every commanded level +3, zero vent slots

@@ -53,8 +53,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from . import jit_cache  # noqa: F401  (before any @njit: the cache's stamp covers every source)
-from .layout import (
+from envs.model import jit_cache  # noqa: F401  (before any @njit: the cache's stamp covers every source)
+from envs.model.layout import (
     OA_MU,
     OA_PSI,
     OA_SLIDE,

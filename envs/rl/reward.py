@@ -64,8 +64,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numba import njit
 
-from . import jit_cache  # noqa: F401  (before any @njit: the cache's stamp covers every source)
-from .layout import (
+from envs.model import jit_cache  # noqa: F401  (before any @njit: the cache's stamp covers every source)
+from envs.model.layout import (
     OA_AIR,
     OA_DVMAX,
     OA_ESLIDE,
@@ -75,7 +75,7 @@ from .layout import (
     SA_PHASE,
     SV_V,
 )
-from .params import KMH, P_ATM
+from envs.model.params import KMH, P_ATM
 
 #: Reward parts, in the order of :meth:`RewardConfig.weight_vector` and of the parts arrays.
 PARTS: tuple[str, ...] = ("distance", "slide", "air", "lock", "switch")

@@ -19,9 +19,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .effects import EFFECTS
-from .params import G_ACC, KMH, ModelConfig
-from .rail import MAX_SEGMENTS, N_FOURIER, Contamination
+from envs.model.effects import EFFECTS
+from envs.model.params import G_ACC, KMH, ModelConfig
+from envs.model.rail import MAX_SEGMENTS, N_FOURIER, Contamination
 
 # --- per-vehicle parameters P ------------------------------------------------
 (P_M, P_R, P_J, P_ND, P_RB, P_AK, P_FF, P_ETA, P_IP, P_MUP, P_PMAX, P_TAU_IN, P_TF, P_TV,
@@ -30,7 +30,7 @@ from .rail import MAX_SEGMENTS, N_FOURIER, Contamination
  P_DT, P_NS, P_NV, P_NC) = range(41)
 P_FX0 = 41  # first effect flag; flag of EFFECTS[j] is P[P_FX0 + j]
 FX = {name: P_FX0 + j for j, name in enumerate(EFFECTS)}
-# effect parameters (envs.effect_params), after the flags
+# effect parameters (envs.model.effect_params), after the flags
 _E0 = P_FX0 + len(EFFECTS)
 (P_LT_MC, P_LT_MB, P_LT_MW, P_LT_HGC, P_LT_HGB, P_LT_HB, P_LT_HT, P_LT_I, P_LT_P,  # load_transfer
  P_PF_DV, P_PF_NV, P_PF_DN, P_PF_HOT, P_PF_FLOOR,  # pad_friction (table at P_PF_TAB)

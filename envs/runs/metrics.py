@@ -30,8 +30,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .layout import LOCK_SPEED, LOCK_VEH_SPEED, STOP_SPEED  # the kernel's: one copy of each
-from .params import KMH
+from envs.model.layout import LOCK_SPEED, LOCK_VEH_SPEED, STOP_SPEED  # the kernel's: one copy of each
+from envs.model.params import KMH
 
 #: Slide bands of AS(n) [%]: lower edges; band ``b`` is ``[edge_b, edge_{b+1})``, the last is ``>= 40``.
 AS_EDGES_PCT: tuple[float, ...] = (0.0, 5.0, 10.0, 20.0, 30.0, 40.0)

@@ -1,8 +1,8 @@
 """The Gymnasium environment ``wsp/Coach-v0``: one braking of a coach, one step per ECU cycle.
 
-A thin layer over :class:`envs.batch.EpisodeBatch` (one row), which holds the
+A thin layer over :class:`envs.rl.episodes.EpisodeBatch` (one row), which holds the
 plant, the observation buffer and the reward parts; the physics is the numba
-kernel of :mod:`envs.kernel`.
+kernel of :mod:`envs.model.kernel`.
 """
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from .batch import EpisodeBatch, to_levels
-from .layout import SV_DONE
-from .reward import PARTS
+from envs.model.layout import SV_DONE
+from envs.rl.episodes import EpisodeBatch, to_levels
+from envs.rl.reward import PARTS
 
 #: The keys ``CoachEnv.reset(options=...)`` understands.
 RESET_OPTIONS = ("run", "config")
@@ -100,7 +100,7 @@ class CoachEnv(gym.Env):
 
     ``Box(float32)`` of ``history * (6 n + 3)`` values (``+ 4 n + 1`` with
     ``obs_mode="privileged"``), scaled to about [-1, 1] with finite bounds;
-    the full table with units is in :mod:`envs.observation`:
+    the full table with units is in :mod:`envs.rl.observation`:
 
     | entry (per cycle, newest first) | unit | scaling |
     |---|---|---|
@@ -121,7 +121,7 @@ class CoachEnv(gym.Env):
 
     ## Rewards
 
-    The sum of the named parts of :mod:`envs.reward`, ``-weight * cost`` each
+    The sum of the named parts of :mod:`envs.rl.reward`, ``-weight * cost`` each
     (``info["rewards"]`` holds them): ``distance`` (distance run / ``v0^2/2``),
     ``slide`` (axle-seconds and slip work above the wheel-protection limit
     ``clip(0.25 v, 10, 30) km/h`` of slide speed), ``air`` (air drawn per plain
@@ -135,7 +135,7 @@ class CoachEnv(gym.Env):
     Brake onset: every wheel rolls at ``v0``, cylinders empty, the brake
     demand rising from zero.  ``v0``, mode, gradient and rail are fixed by
     ``conditions`` or drawn from its ranges with the env's ``np_random``
-    (:mod:`envs.conditions`): dry rail and contaminated rails with
+    (:mod:`envs.rl.conditions`): dry rail and contaminated rails with
     ``mu_min`` in 0.02-0.15, patches, sudden changes, smooth noise,
     recovery constants, ``v0`` up to ``1.1 V_max``, mode R/P, gradient within
     ±50 ‰, drag tests.  ``reset(options={"run": RunSpec, "config": ModelConfig})``
@@ -154,10 +154,10 @@ class CoachEnv(gym.Env):
 
     - ``preset``: vehicle preset (``"coach"``, ``"emu_trailer"``).
     - ``conditions``: ``None``/``"random"``, a condition name, a ``RunSpec``,
-      ``Ranges`` or a dict (see :func:`envs.conditions.make_conditions`).
+      ``Ranges`` or a dict (see :func:`envs.rl.conditions.make_conditions`).
     - ``obs_mode``: ``"ecu"`` (default) or ``"privileged"``.
     - ``history``: number of ECU cycles in the observation (newest first).
-    - ``reward``: a dict of weights (keys of :data:`envs.reward.PARTS`) and
+    - ``reward``: a dict of weights (keys of :data:`envs.rl.reward.PARTS`) and
       optionally ``s_lim``, ``dv_floor_kmh``, ``dv_cap_kmh``.
     - ``effects``: the model's effects in the words of model.md §9, a string or a list:
       ``"pad_friction"`` is the nominal model plus it, ``"-lever_hysteresis"`` the nominal
@@ -214,17 +214,17 @@ class CoachEnv(gym.Env):
 
     @property
     def plant(self):
-        """The underlying :class:`envs.plant.Plant` (one row)."""
+        """The underlying :class:`envs.model.plant.Plant` (one row)."""
         return self.core.plant
 
     @property
     def run(self):
-        """The :class:`envs.plant.RunSpec` of the current episode."""
+        """The :class:`envs.model.plant.RunSpec` of the current episode."""
         return self.core.plant.runs[0]
 
     @property
     def model_config(self):
-        """The :class:`envs.params.ModelConfig` of the current episode."""
+        """The :class:`envs.model.params.ModelConfig` of the current episode."""
         return self.core.plant.configs[0]
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -235,7 +235,7 @@ class CoachEnv(gym.Env):
         if options and "config" in options and "run" not in options:
             raise ValueError("reset(options={'config': ...}) needs options['run'] too: the run to simulate with it")
         if options and "run" in options:
-            from .params import ModelConfig
+            from envs.model.params import ModelConfig
 
             cfg = options.get("config") or ModelConfig(vehicle=self.core.vehicle)
             runs = [(options["run"], cfg)]
@@ -272,7 +272,7 @@ class CoachEnv(gym.Env):
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode; make the env with render_mode='rgb_array'")
             return None
-        from .render import draw_run
+        from envs.rl.render import draw_run
 
         return draw_run(self._history or [], title=_title(self.run))
 

@@ -1,8 +1,8 @@
 """The episode core shared by the single env and the native vector env.
 
-:class:`EpisodeBatch` holds one :class:`~envs.plant.Plant` of ``n`` rows and
+:class:`EpisodeBatch` holds one :class:`~envs.model.plant.Plant` of ``n`` rows and
 everything an env adds to it: the per-row run conditions, the observation
-buffer (:mod:`envs.observation`), the reward parts (:mod:`envs.reward`) and
+buffer (:mod:`envs.rl.observation`), the reward parts (:mod:`envs.rl.reward`) and
 the per-row normalisations.  Resetting rows redraws their runs with their own
 generators and rewrites their parameter rows in place; a step is one kernel
 call for all rows plus one numba call for the reward and the
@@ -24,13 +24,12 @@ from dataclasses import replace
 import numpy as np
 from numba import njit
 
-from . import (
+from envs.model import (
     compile_notice,
     jit_cache,  # noqa: F401  (before any @njit: the cache's stamp covers every source)
 )
-from .conditions import make_conditions
-from .effects import model_effects
-from .layout import (
+from envs.model.effects import model_effects
+from envs.model.layout import (
     AX_RT,
     OA_MU,
     OA_PSI,
@@ -46,11 +45,12 @@ from .layout import (
     SV_V,
     SV_X,
 )
-from .observation import bounds, obs_size, write_obs
-from .params import KMH, ModelConfig
-from .params import preset as get_preset
-from .plant import Plant, RunSpec
-from .reward import PARTS, RewardConfig, air_ref, compute_reward, distance_ref
+from envs.model.params import KMH, ModelConfig
+from envs.model.params import preset as get_preset
+from envs.model.plant import Plant, RunSpec
+from envs.rl.conditions import make_conditions
+from envs.rl.observation import bounds, obs_size, write_obs
+from envs.rl.reward import PARTS, RewardConfig, air_ref, compute_reward, distance_ref
 
 OBS_MODES = ("ecu", "privileged")
 
@@ -58,7 +58,7 @@ OBS_MODES = ("ecu", "privileged")
 @njit(cache=True)
 def finish_step(P, SV, SA, OA, OV, prev, rows, fill, dref, aref, w, lim, T_c, parts, reward, history, privileged,
                 v_scale, p_scale, obs):
-    """:func:`envs.reward.compute_reward` and then :func:`envs.observation.write_obs`, in one call.
+    """:func:`envs.rl.reward.compute_reward` and then :func:`envs.rl.observation.write_obs`, in one call.
 
     One call instead of two saves a numba dispatch (about 0.6 us, a tenth of
     a single env's step); the numbers are those of the two functions.
