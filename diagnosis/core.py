@@ -78,6 +78,8 @@ from .evidence import (
     shoot_parts,
 )
 from .nuisance import contamination, known
+from .statistics import boot_ratio
+from .statistics import folds as fold_of
 
 
 @dataclass
@@ -178,52 +180,6 @@ def _model(base: frozenset, cands: Sequence[Candidate], thetas, m_vehicle: float
     return Model(frozenset(base) | {c.effect for c in cands}, params)
 
 
-def _folds(keys: Sequence, k: int, seed: int) -> np.ndarray:
-    """Fold index of each run, grouped by run and stratified by test (leave-one-out when ``n <= k``).
-
-    ``keys[i]`` orders the runs by their test (stated condition, speed); runs in that order are dealt
-    to the folds in turn (random ties, random fold labels), so that the training runs of every fold
-    span the campaign's tests: two runs of the same test land in different folds where they can, and
-    a held-out run is never scored on a model fitted without any run of its kind (extrapolation is
-    not validation).
-    """
-    n = len(keys)
-    k = min(k, n)
-    rng = np.random.default_rng(seed)
-    tie = rng.permutation(n)
-    order = sorted(range(n), key=lambda i: (keys[i], tie[i]))
-    labels = rng.permutation(k)
-    start = int(rng.integers(k))
-    f = np.zeros(n, dtype=int)
-    for pos, i in enumerate(order):
-        f[i] = labels[(start + pos) % k]
-    return f
-
-
-def _boot_ratio(num: np.ndarray, den: np.ndarray, B: int, seed: int, strata=None) -> tuple[float, list]:
-    """``sum(num) / sum(den)`` and its bootstrap 90 % interval over runs.
-
-    ``strata`` (an integer per run): resample the runs within each stratum, keeping its size (a
-    campaign is a designed test programme: its mix of dry and wet runs is not random).
-    """
-    rng = np.random.default_rng(seed)
-    n = len(num)
-    if strata is None:
-        idx = rng.integers(0, n, (B, n))
-    else:
-        strata = np.asarray(strata)
-        idx = np.empty((B, n), dtype=int)
-        for s in np.unique(strata):
-            mem = np.flatnonzero(strata == s)
-            idx[:, mem] = mem[rng.integers(0, len(mem), (B, len(mem)))]
-    dn = den[idx].sum(axis=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        r = np.where(dn > 0, num[idx].sum(axis=1) / dn, np.nan)
-    point = float(num.sum() / den.sum()) if den.sum() > 0 else float("nan")
-    lo, hi = np.nanpercentile(r, [5, 95]) if np.isfinite(r).any() else (np.nan, np.nan)
-    return point, [float(lo), float(hi)]
-
-
 class Diagnosis:
     """A diagnosis of ``runs`` (all of one preset) against ``base_effects`` (see the module doc)."""
 
@@ -249,7 +205,7 @@ class Diagnosis:
 
     def _boot(self, num, den, seed: int) -> tuple[float, list]:
         """:func:`_boot_ratio` over the campaign's runs, stratified by kind of run (``Options.stratify``)."""
-        return _boot_ratio(np.asarray(num, float), np.asarray(den, float), self.opt.n_boot, seed, self.strata)
+        return boot_ratio(np.asarray(num, float), np.asarray(den, float), self.opt.n_boot, seed, self.strata)
 
     # ------------------------------------------------------------------ base
     def _base(self):
@@ -511,7 +467,7 @@ class Diagnosis:
         mb = _model(self.base, cands, split(thetas[jb]), self.m_vehicle)
         phi1, _ = nuisance.fit(D, mb, mu_max=_mumax(cands, split(thetas[jb]), 1)[0], iters=3, horizon=opt.horizon,
                                init=phi0, step0=0.1)
-        folds = _folds(self.test_keys, opt.folds, opt.seed)
+        folds = fold_of(self.test_keys, opt.folds, opt.seed)
         K = int(folds.max()) + 1
         # which folds may choose each point: every fold a data-independent one, fold f one placed from
         # fold f's training runs only (an estimate or a surrogate proposal); a point that several folds

@@ -15,10 +15,12 @@ import pytest
 
 from diagnosis import nuisance
 from diagnosis.cli import diagnose_folder
-from diagnosis.core import Diagnosis, Options, _boot_ratio, _folds
+from diagnosis.core import Diagnosis, Options
 from diagnosis.engine import Job, Model, RunData, shoot
 from diagnosis.evidence import axle_bias, shoot_parts
 from diagnosis.nuisance import contamination
+from diagnosis.statistics import boot_ratio as _boot_ratio
+from diagnosis.statistics import folds as _folds
 from diagnosis.synth import generate
 from envs.runs.recorded import read_campaign
 
