@@ -25,11 +25,11 @@ only ``vecnormalize.pkl``) is refused unless ``trust_pickle=True``
 unpickles ``vecnormalize.pkl``: that runs code stored in the files.
 
 Every ECU cycle the controller turns the suite's :class:`envs.model.ecu.EcuObs`
-into exactly the env's observation: it copies the ECU fields into arrays
-laid out like the plant's and calls the env's own
-:func:`envs.rl.observation.write_obs` (history blocks shifted, newest first, all
-filled with the onset view at a run's first cycle), so the scaling, clipping and
-history are the env's code, not a copy of it.  It then normalises, runs the
+into exactly the env's observation: it passes the ECU fields to
+:func:`envs.rl.observation.write_obs_ecu`, which runs the same block code as the
+env's :func:`envs.rl.observation.write_obs` (history blocks shifted, newest first,
+all filled with the onset view at a run's first cycle), so the scaling, clipping
+and history are the env's code, not a copy of it.  It then normalises, runs the
 policy deterministically and maps the action back to levels: ``MultiDiscrete``
 index ``k + 3`` is level ``k``; SAC's ``Box(-1, 1)`` goes through
 :func:`envs.rl.sb3_vec.continuous_to_index`, the mapping its training wrapper used.
@@ -51,8 +51,7 @@ from pathlib import Path
 import numpy as np
 
 from envs.model.ecu import Controller, EcuObs
-from envs.model.layout import P_DT, P_PMAX, SA_ACC, SA_LEVEL, SA_P, SA_PHASE, SA_VS, SV_PIN, SV_STEP, SV_V, SV_VREF
-from envs.rl.observation import obs_size, write_obs
+from envs.rl.observation import obs_size, write_obs_ecu
 
 ENV_FILE = "env.json"
 LEGACY_FILE = "config.yaml"
@@ -152,15 +151,6 @@ def _from_legacy(path: Path) -> dict:
                          f"cannot be built: {type(e).__name__}: {e}") from None
 
 
-def _plain_arrays(n: int, n_axles: int):
-    """Zeroed ``P, SV, SA, OA`` with room for the entries :func:`envs.rl.observation.write_obs` reads (ECU part)."""
-    P = np.zeros((n, max(P_DT, P_PMAX) + 1))
-    SV = np.zeros((n, max(SV_PIN, SV_STEP, SV_V, SV_VREF) + 1))
-    SA = np.zeros((max(SA_ACC, SA_LEVEL, SA_P, SA_PHASE, SA_VS) + 1, n, n_axles))
-    OA = np.zeros((1, n, n_axles))  # privileged only: never read with privileged=False
-    return P, SV, SA, OA
-
-
 class EnvObsController(Controller):
     """A controller that acts on the env's observation, built each cycle from the suite's :class:`EcuObs`.
 
@@ -185,12 +175,8 @@ class EnvObsController(Controller):
             raise ValueError(f"policy {self.name!r} was trained on {self.n_axles_model} axles "
                              f"({self.record['preset']!r}), the vehicle has {n_axles}")
         super().reset(n, n_axles, seed)
-        self._P, self._SV, self._SA, self._OA = _plain_arrays(n, n_axles)
-        self._P[:, P_PMAX] = 1.0  # demand arrives as p_in / p_max and time as t: scales of 1
-        self._P[:, P_DT] = 1.0
         self._obs = np.zeros((n, obs_size(n_axles, self.history, False)), dtype=np.float32)
         self._fresh = np.ones(n, dtype=np.bool_)
-        self._rows = np.ones(n, dtype=np.bool_)
 
     def reset_some(self, mask: np.ndarray) -> None:
         """Restart the runs of ``mask``: their next observation fills every history block."""
@@ -203,16 +189,10 @@ class EnvObsController(Controller):
         if obs.n != self.n or obs.n_axles != self.n_axles:
             raise ValueError(f"policy {self.name!r}: an observation of {obs.n} x {obs.n_axles} axles after a reset "
                              f"for {self.n} x {self.n_axles}")
-        SV, SA = self._SV, self._SA
-        SV[:, SV_VREF] = obs.v_ref
-        SV[:, SV_PIN] = obs.demand  # / P_PMAX = 1
-        SV[:, SV_STEP] = obs.t  # * P_DT = 1
-        SA[SA_VS] = obs.v_meas
-        SA[SA_ACC] = obs.acc
-        SA[SA_LEVEL] = obs.level
-        SA[SA_PHASE] = obs.phase
-        write_obs(self._P, SV, SA, self._OA, self._rows, self._fresh, self.history, False, self.v_scale, 1.0,
-                  self._obs)
+        f = np.ascontiguousarray
+        write_obs_ecu(f(obs.v_ref, float), f(obs.v_meas, float), f(obs.acc, float), f(obs.level, float),
+                      f(obs.phase, float), f(obs.demand, float), f(obs.t, float), self._fresh, self.history,
+                      self.v_scale, self._obs)
         self._fresh[:] = False
         return self._obs.copy()  # the buffer itself holds the history
 

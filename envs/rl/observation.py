@@ -135,6 +135,38 @@ def _clip(x, lo, hi):
     return min(max(x, lo), hi)
 
 
+@njit(cache=True, forceinline=True)
+def _ecu_blocks(o, fill, history, nax, vref, vs, acc, level, phase, demand, t, v_scale):
+    """One vehicle's ECU blocks in ``o``: shift the history (or, at ``fill``, copy the new block into every slot).
+
+    ``vs``, ``acc``, ``level``, ``phase``: the axles' values; ``demand`` = p_in / p_max; ``t`` [s].  The
+    one copy of the ECU part of the observation: :func:`write_obs` (the env, from the plant's state) and
+    :func:`write_obs_ecu` (a policy, from the ECU's view) both come here.
+    """
+    B = 6 * nax + 3
+    if not fill:
+        for j in range((history - 1) * B - 1, -1, -1):  # shift, newest block first
+            o[j + B] = o[j]
+    inv_ref = 1.0 / max(vref, 0.5)
+    for i in range(nax):
+        vi = vs[i]
+        sig = vref - vi
+        o[i] = _clip(vi / v_scale, -0.1, 1.5)
+        o[nax + i] = _clip(acc[i] / 10.0, -5.0, 5.0)
+        o[2 * nax + i] = _clip(sig * inv_ref, -1.0, 1.0)
+        o[3 * nax + i] = _clip(sig * (3.6 / 30.0), -6.0, 6.0)
+        o[4 * nax + i] = level[i] / 3.0
+        o[5 * nax + i] = phase[i] / 2.0
+    g = 6 * nax
+    o[g] = _clip(vref / v_scale, -0.1, 1.5)
+    o[g + 1] = _clip(demand, 0.0, 1.0)
+    o[g + 2] = _clip(t / 100.0, 0.0, 10.0)
+    if fill:
+        for j in range(1, history):
+            for q in range(B):
+                o[j * B + q] = o[q]
+
+
 @njit(cache=True)
 def write_obs(P, SV, SA, OA, rows, fill, history, privileged, v_scale, p_scale, out):
     """Write the observation of every vehicle ``k`` with ``rows[k]`` into ``out[k]``.
@@ -148,28 +180,8 @@ def write_obs(P, SV, SA, OA, rows, fill, history, privileged, v_scale, p_scale, 
         if not rows[k]:
             continue
         o = out[k]
-        if not fill[k]:
-            for j in range((history - 1) * B - 1, -1, -1):  # shift, newest block first
-                o[j + B] = o[j]
-        vref = SV[k, SV_VREF]
-        inv_ref = 1.0 / max(vref, 0.5)
-        for i in range(nax):
-            vi = SA[SA_VS, k, i]
-            sig = vref - vi
-            o[i] = _clip(vi / v_scale, -0.1, 1.5)
-            o[nax + i] = _clip(SA[SA_ACC, k, i] / 10.0, -5.0, 5.0)
-            o[2 * nax + i] = _clip(sig * inv_ref, -1.0, 1.0)
-            o[3 * nax + i] = _clip(sig * (3.6 / 30.0), -6.0, 6.0)
-            o[4 * nax + i] = SA[SA_LEVEL, k, i] / 3.0
-            o[5 * nax + i] = SA[SA_PHASE, k, i] / 2.0
-        g = 6 * nax
-        o[g] = _clip(vref / v_scale, -0.1, 1.5)
-        o[g + 1] = _clip(SV[k, SV_PIN] / P[k, P_PMAX], 0.0, 1.0)
-        o[g + 2] = _clip(SV[k, SV_STEP] * P[k, P_DT] / 100.0, 0.0, 10.0)
-        if fill[k]:
-            for j in range(1, history):
-                for q in range(B):
-                    o[j * B + q] = o[q]
+        _ecu_blocks(o, fill[k], history, nax, SV[k, SV_VREF], SA[SA_VS, k], SA[SA_ACC, k], SA[SA_LEVEL, k],
+                    SA[SA_PHASE, k], SV[k, SV_PIN] / P[k, P_PMAX], SV[k, SV_STEP] * P[k, P_DT], v_scale)
         if privileged:
             b = history * B
             v = SV[k, SV_V]
@@ -179,3 +191,18 @@ def write_obs(P, SV, SA, OA, rows, fill, history, privileged, v_scale, p_scale, 
                 o[b + 1 + nax + i] = _clip(OA[OA_PSI, k, i] / 0.4, -2.5, 2.5)
                 o[b + 1 + 2 * nax + i] = _clip(OA[OA_MU, k, i] / 0.4, 0.0, 2.5)
                 o[b + 1 + 3 * nax + i] = _clip(SA[SA_P, k, i] / p_scale, 0.0, 1.5)
+
+
+@njit(cache=True)
+def write_obs_ecu(v_ref, v_meas, acc, level, phase, demand, t, fill, history, v_scale, out):
+    """The ``ecu`` observation of every vehicle from what its ECU sees (:class:`envs.model.ecu.EcuObs`).
+
+    ``v_ref`` [m/s] ``(n,)``, ``v_meas`` [m/s] ``(n, n_axles)``, ``acc`` [m/s^2], ``level``, ``phase``,
+    ``demand`` = p_in / p_max ``(n,)``, ``t`` [s] ``(n,)``; ``fill`` as in :func:`write_obs`.  The same
+    numbers as :func:`write_obs` on the plant that shows this view (a policy outside the env, the
+    loader of :mod:`agents.policy`, builds its input here).
+    """
+    n, nax = v_meas.shape
+    for k in range(n):
+        _ecu_blocks(out[k], fill[k], history, nax, v_ref[k], v_meas[k], acc[k], level[k], phase[k], demand[k], t[k],
+                    v_scale)
