@@ -210,6 +210,10 @@ class Plant:
             k, i = divmod(int(bad), self.n_axles)
             raise ValueError(f"levels[{k}, {i}] = {int(levels[k, i])}: levels must lie in -3..3")
 
+    def mark_done(self, mask: np.ndarray) -> None:
+        """End the runs of ``mask`` where they are (a time limit cut them): the kernel no longer steps them."""
+        self.SV[mask, SV_DONE] = 1.0
+
     def restart(self, rows: np.ndarray, v: np.ndarray, wheel_speed: np.ndarray, radius: np.ndarray,
                 pressure: np.ndarray | None = None, move_train: np.ndarray | None = None,
                 stopped_below: float = 0.0) -> None:

@@ -36,11 +36,8 @@ from envs.model.layout import (
     OA_SLIDE,
     OA_WDON,
     P_PMAX,
-    SA_LEVEL,
     SA_OM,
     SA_P,
-    SA_PHASE,
-    SV_DONE,
     SV_STEP,
     SV_V,
     SV_X,
@@ -184,8 +181,8 @@ class EpisodeBatch:
         m = np.asarray(mask, dtype=np.bool_)
         p = self.plant
         p.reset(m)
-        self.prev[0, m] = p.SA[SA_LEVEL, m]
-        self.prev[1, m] = p.SA[SA_PHASE, m]
+        self.prev[0, m] = p.level[m]  # the reward's memory of the last level and phase
+        self.prev[1, m] = p.phase[m]
         self.parts[m] = 0.0
         self.reward[m] = 0.0
         write_obs(p.P, p.SV, p.SA, p.OA, m, m, self.history, self.privileged, self.v_scale, self.p_scale,
@@ -207,11 +204,11 @@ class EpisodeBatch:
     @property
     def done(self) -> np.ndarray:
         """Rows whose run is over (standstill, or a drag test's time)."""
-        return self.plant.SV[:, SV_DONE] > 0
+        return self.plant.done
 
     def mark_done(self, mask: np.ndarray) -> None:
         """Stop the rows of ``mask`` (cut by a time limit) so that the kernel no longer steps them."""
-        self.plant.SV[mask, SV_DONE] = 1.0
+        self.plant.mark_done(mask)
 
     # --- info -------------------------------------------------------------------------
     def info_row(self, k: int, privileged: bool = True) -> dict:
