@@ -112,7 +112,6 @@ def shoot(jobs: Sequence[Job], horizon: int = 10, stride: int = 5) -> list[dict]
                 rp[k, :d.n_cycles + 1] = d.reset_p
             err = j.cfg.params_of("sensor").radius_error if "sensor" in j.cfg.effects else 0.0
             r_s[k] = j.cfg.vehicle.r * (1.0 + err)
-        has_p = ~np.isnan(rp[:, 0, 0])
         tc = np.array(["train_coupling" in j.cfg.effects for j in bj])
         keep = np.arange(stride - 1, pc, stride)
         rows = np.zeros((N, C, len(keep), plant.TR.shape[2]))
@@ -123,11 +122,9 @@ def shoot(jobs: Sequence[Job], horizon: int = 10, stride: int = 5) -> list[dict]
                 if ks.size:
                     # the rest of the train (train_coupling) moves with the restarted vehicle: the
                     # coupler keeps the model's own extension and relative speed
-                    plant.restart(ks, rv[ks, c], rw[ks, c], r_s[ks], move_train=tc[ks], stopped_below=0.6 * KMH)
-                    kp = ks[has_p[ks]]
-                    if kp.size:  # the recorded pressures where the runs have them
-                        plant.restart(kp, rv[kp, c], rw[kp, c], r_s[kp], pressure=rp[kp, c],
-                                      stopped_below=0.6 * KMH)
+                    # (the recorded pressures where the runs have them: NaN rows keep the model's)
+                    plant.restart(ks, rv[ks, c], rw[ks, c], r_s[ks], pressure=rp[ks, c], move_train=tc[ks],
+                                  stopped_below=0.6 * KMH)
             plant.step(lv[:, c])
             rows[:, c] = plant.TR[:, keep, :]
         for k, j in enumerate(bj):

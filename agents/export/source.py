@@ -394,8 +394,9 @@ def compare(levels: np.ndarray, ref_levels: np.ndarray, net_out: np.ndarray, ref
     d = np.abs(y - y_ref)
     return {"observations": int(len(ref)), "decisions": int(ref.size), "mismatches": int(bad.sum()),
             "unexplained": int((bad & (m > near)).sum()), "max_abs_out": float(np.max(d)),
-            "max_rel_out": float(np.max(d / np.maximum(1.0, np.abs(y_ref).reshape(len(y_ref), -1).max(axis=1))
-                                        .reshape((-1,) + (1,) * (y_ref.ndim - 1)))), "min_margin": float(m.min())}
+            "max_rel_out": float(np.max(d / np.maximum(1.0, np.abs(y_ref).max(axis=tuple(range(1, y_ref.ndim)),
+                                                                               keepdims=True)))),
+            "min_margin": float(m.min())}
 
 
 def project_version() -> str:

@@ -221,11 +221,11 @@ class Plant:
 
         ``v`` [m/s] ``(len(rows),)`` the vehicle speed; ``wheel_speed`` [m/s] ``(len(rows), n_axles)`` the
         circumferential speeds, which become the wheels' ``omega = wheel_speed / radius`` (``radius`` [m]
-        per row, or per row and axle) and the
-        sensors' latest and previous samples; ``pressure`` [Pa] the cylinders' (left as they are where
-        ``None``); ``move_train`` (bool per row) moves the rest of the train (``train_coupling``) with
-        the vehicle, keeping the coupler's extension; rows whose new ``v`` is above ``stopped_below``
-        [m/s] run again.  Everything else (rail, valves, the ECU's reference) is the model's own.
+        per row, or per row and axle) and the sensors' latest and previous samples; ``pressure`` [Pa]
+        the cylinders' (left as they are where ``None`` or NaN); ``move_train`` (bool per row) moves the
+        rest of the train (``train_coupling``) with the vehicle, keeping the coupler's extension; rows
+        whose new ``v`` is above ``stopped_below`` [m/s] run again.  Everything else (rail, valves, the
+        ECU's reference) is the model's own.
         """
         rows = np.asarray(rows)
         SV, SA = self.SV, self.SA
@@ -238,7 +238,8 @@ class Plant:
         SA[SA_VS, rows, :] = wheel_speed
         SA[SA_VPREV, rows, :] = wheel_speed
         if pressure is not None:
-            SA[SA_P, rows, :] = np.maximum(pressure, 0.0)
+            keep = np.isnan(pressure)
+            SA[SA_P, rows, :] = np.where(keep, SA[SA_P, rows, :], np.maximum(np.where(keep, 0.0, pressure), 0.0))
         SV[rows[v > stopped_below], SV_DONE] = 0.0
 
     # --- what the ECU sees (model.md §10) ---------------------------------------

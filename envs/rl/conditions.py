@@ -233,9 +233,10 @@ class FixedConditions:
     """Fixed-condition mode: every episode runs ``run`` (what the suite uses).
 
     With ``perturb`` each episode applies the suite's repetition perturbation
-    (suite.md §1), drawn from the env's generator: smooth noise of relative std
-    ``noise_std`` and correlation ``noise_corr_m`` on ``mu_min`` and ``t_rest``
-    scaled within ``1 +- t_rest_rel``.
+    (suite.md §1, :func:`perturb_repetition`), drawn from the env's generator:
+    smooth noise of relative std ``noise_std`` and correlation ``noise_corr_m``
+    on ``mu_min``, ``t_rest`` scaled within ``1 +- t_rest_rel``, and the
+    ``sensor`` effect's noise reseeded where that effect is on.
     """
 
     run: RunSpec = field(default_factory=RunSpec)

@@ -39,7 +39,6 @@ AS_LABELS: tuple[str, ...] = ("0-5", "5-10", "10-20", "20-30", "30-40", ">=40")
 AS_END_SPEED = 15.0 * KMH  # [m/s] AS(n) window ends at 15 km/h, HIL-bench 2020 eq. 12
 GM_END_SPEED = 60.0 * KMH  # [m/s] GM window ends at 60 km/h, HIL-WSP rig eq. 6
 GM_SLIDE_PCT = 10.0  # [%] GM counts the time above this slide
-LOCK_SPLIT_SPEED = LOCK_VEH_SPEED  # [m/s] lock events are split at this vehicle speed (the kernel's)
 SLIDE_V_FLOOR = 0.1  # [m/s] floor of the vehicle speed in the slide's denominator
 
 
@@ -169,7 +168,7 @@ class LockEvent:
 
 
 def lock_events(t: np.ndarray, v: np.ndarray, v_axles: np.ndarray, lock_speed: float = LOCK_SPEED,
-                split_speed: float = LOCK_SPLIT_SPEED) -> list[LockEvent]:
+                split_speed: float = LOCK_VEH_SPEED) -> list[LockEvent]:
     """Lock events of every axle, each split at ``split_speed`` [m/s] (suite.md §3).
 
     An axle is locked while its speed [m/s] is below ``lock_speed`` (2 km/h).
