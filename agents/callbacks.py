@@ -139,12 +139,14 @@ class SuiteEval(BaseCallback):
 
     def evaluate(self) -> dict:
         """Run the evaluation now; write its line, the TensorBoard scalars and the best policy."""
+        from envs.suite.cli import resolve_controllers
         from envs.suite.programme import load_suite
         from envs.suite.runner import run_campaign
 
         t0 = time.perf_counter()
-        camp = run_campaign(load_suite("coach"), {"policy": self.controller()}, tests=self.tests, reps=self.reps,
-                            seed=self.seed, keep_reps=())
+        ctrls, roles = resolve_controllers({"policy": self.controller()})
+        camp = run_campaign(load_suite("coach"), ctrls, roles, tests=self.tests, reps=self.reps, seed=self.seed,
+                            keep_reps=())
         fig = paired_figure(camp.runs["policy"], camp.runs["msg1"])
         fig.update({"timesteps": int(self.num_timesteps), "wall_s": round(time.perf_counter() - t0, 2)})
         for k in ("ratio", "failed_share", "figure"):

@@ -181,10 +181,12 @@ class FmuPolicy(Controller):
 def closed_loop(controllers: Mapping[str, Controller], tests: Sequence[str] = ("T06", "EN6"), reps: int = 3,
                 seed: int = 0, suite: str = "coach"):
     """The suite campaign of ``controllers`` on ``tests`` x ``reps`` with every repetition's trace kept."""
+    from envs.suite.cli import resolve_controllers
     from envs.suite.programme import load_suite
     from envs.suite.runner import run_campaign
 
-    return run_campaign(load_suite(suite), dict(controllers), tests=list(tests), reps=reps, seed=seed,
+    ctrls, roles = resolve_controllers(dict(controllers))
+    return run_campaign(load_suite(suite), ctrls, roles, tests=list(tests), reps=reps, seed=seed,
                         keep_reps=range(reps))
 
 

@@ -22,7 +22,7 @@ import time
 
 import numba
 
-from envs.suite.cli import choose_threads
+from envs.suite.cli import choose_threads, resolve_controllers
 from envs.suite.figures import write_figures
 from envs.suite.programme import load_suite
 from envs.suite.report import build_results
@@ -43,10 +43,11 @@ def main() -> None:
     numba.set_num_threads(threads)
     suite = load_suite(a.suite)
     t0 = time.perf_counter()
-    run_campaign(suite, [a.controller], tests=[suite.ids[0]], reps=1)  # JIT warm-up of kernel and controllers
+    ctrls, roles = resolve_controllers([a.controller])
+    run_campaign(suite, ctrls, roles, tests=[suite.ids[0]], reps=1)  # JIT warm-up of kernel and controllers
     warm = time.perf_counter() - t0
     t0 = time.perf_counter()
-    camp = run_campaign(suite, [a.controller], reps=a.reps)
+    camp = run_campaign(suite, ctrls, roles, reps=a.reps)
     wall = time.perf_counter() - t0
     t = camp.timing
     print(f"suite {suite.name}: {len(camp.tests)} tests x {camp.reps} reps x {len(camp.controllers)} controllers "

@@ -196,7 +196,7 @@ def _bench_ray(tasks: list, address: str | None, log=print) -> list[dict]:
 
 def benchmark(out, n_runs: int = 8, scenarios: Sequence[str] | None = None, seed: int = 0, jobs: int = 1,
               log=print, kind: str = "classic", ray_address: str | None = None, options=None,
-              candidates: Sequence[str] | None = None) -> dict:
+              candidates: Sequence[str] | None = None, forms: str = "first", wsp: str = "msg1") -> dict:
     """The withheld-effect benchmark: generate sealed scenarios, diagnose each, then score (module doc).
 
     ``kind``: ``classic`` (campaigns of :func:`diagnosis.synth.generate` against the base model,
@@ -205,17 +205,28 @@ def benchmark(out, n_runs: int = 8, scenarios: Sequence[str] | None = None, seed
     whole repetitions of the six tests).  ``ray_address`` (not None; ``""``: the default cluster)
     diagnoses the scenarios as Ray tasks instead (:func:`_bench_ray`); ``options`` and ``candidates``
     are passed to every scenario's diagnosis (default: :class:`diagnosis.core.Options` of ``seed``,
-    every effect outside the base).
+    every effect outside the base).  ``forms``: the family of truths (:data:`diagnosis.synth.FORMS`),
+    ``wsp``: the controller that records the suite campaigns (a registry name, never named to the
+    diagnosis).
     """
     from envs.model.effects import NOMINAL
 
     from .report import write_json
-    from .synth import SCENARIOS, SUITE_TESTS, generate, generate_suite, suite_scenarios
+    from .synth import FORMS, SUITE_TESTS, generate, generate_suite, suite_scenarios
 
     if kind not in ("classic", "suite"):
         raise ValueError(f"--bench-kind {kind!r}: expected classic or suite")
+    if forms not in FORMS:
+        raise ValueError(f"--bench-forms {forms!r}: expected one of {list(FORMS)}")
+    if kind == "classic" and (forms != "first" or wsp != "msg1"):
+        raise ValueError("--bench-forms and --bench-wsp apply to --bench-kind suite only")
+    from baselines.registry import canonical, choices
+
+    wsp = canonical(wsp)
+    if wsp not in choices():
+        raise ValueError(f"--bench-wsp {wsp!r}: expected one of {choices()}")
     out = Path(out)
-    pool = SCENARIOS if kind == "classic" else suite_scenarios()
+    pool = FORMS[forms] if kind == "classic" else suite_scenarios(forms)
     names = list(scenarios) if scenarios else list(pool)
     for nm in names:
         if nm not in pool:
@@ -231,12 +242,12 @@ def benchmark(out, n_runs: int = 8, scenarios: Sequence[str] | None = None, seed
     tasks = []
     for k, j in enumerate(order):
         sid = f"S{k:02d}"
-        truth = SCENARIOS[names[j]]
+        truth = pool[names[j]]
         folder = out / "campaigns" / sid
         if kind == "classic":
             generate(folder, truth, n_runs=n_runs, seed=seed * 100 + k)
         else:
-            generate_suite(folder, truth, seed=seed * 100 + k, reps=reps)
+            generate_suite(folder, truth, seed=seed * 100 + k, reps=reps, controller=wsp)
         (sealed / f"{sid}.json").write_text(json.dumps({"scenario": truth.name, "label": truth.label,
                                                          "note": truth.note}))
         tasks.append((sid, str(folder), str(out / "diagnoses" / sid), seed, base, options, candidates))
@@ -281,7 +292,8 @@ def benchmark(out, n_runs: int = 8, scenarios: Sequence[str] | None = None, seed
             out_v.append({"status": v.get("status"), "effect": v.get("effect")})
         per.append({**r, "scenario": lab["scenario"], "label": lab["label"], "predicted": pred})
     summary = {
-        "scenarios": len(rows), "runs_per_scenario": n_runs, "seed": seed, "kind": kind,
+        "scenarios": len(rows), "runs_per_scenario": n_runs, "seed": seed, "kind": kind, "forms": forms,
+        "wsp": wsp,
         "base_effects": sorted(base),
         "top1_accuracy": round(n_ok / n_eff, 4) if n_eff else None, "effect_scenarios": n_eff,
         "correct": n_ok, "null_verdict": null_v, "outside_verdict": out_v,
@@ -298,7 +310,8 @@ def benchmark(out, n_runs: int = 8, scenarios: Sequence[str] | None = None, seed
 def _bench_md(path: Path, s: dict, cols) -> None:
     L = ["# Withheld-effect benchmark", "",
          f"{s['scenarios']} {s.get('kind', 'classic')} scenarios of {s['runs_per_scenario']} runs (seed {s['seed']}, "
-         f"base effects {s.get('base_effects') or 'none'}), wall {s['wall_s']} s.", "",
+         f"base effects {s.get('base_effects') or 'none'}, truths {s.get('forms', 'first')}, recorded by "
+         f"{s.get('wsp', 'msg1')}), wall {s['wall_s']} s.", "",
          f"- top-1 accuracy on the effect scenarios: {s['top1_accuracy']} ({s['correct']}/{s['effect_scenarios']})",
          f"- null scenario verdict: {s['null_verdict']}",
          f"- outside-vocabulary verdict: {s['outside_verdict']}",
@@ -339,11 +352,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="classic: the project's campaigns against the base model, controller named; suite: "
                          "campaigns like the independent ones (the suite's tests, WSP unnamed, rails unknown, "
                          "the truth on another step) against the nominal model")
+    ap.add_argument("--bench-forms", default="first", choices=("first", "second"),
+                    help="suite benchmark: the family of truths (second: every effect in another form and value, "
+                         "docs/diagnosis.md)")
+    ap.add_argument("--bench-wsp", default="msg1", help="suite benchmark: the WSP that records the campaigns, "
+                    "never named to the diagnosis (a controller name, e.g. msg1, fuzzy)")
     a = ap.parse_args(argv)
     try:
         if a.benchmark:
             s = benchmark(a.out, a.bench_runs, a.scenarios.split(",") if a.scenarios else None, a.seed, a.jobs,
-                          kind=a.bench_kind, ray_address=a.ray)
+                          kind=a.bench_kind, ray_address=a.ray, forms=a.bench_forms,
+                          wsp=a.bench_wsp)
             print(json.dumps({k: s[k] for k in ("top1_accuracy", "null_verdict", "outside_verdict",
                                                  "median_heldout_gap_closed_identified", "wall_s")}))
             return 0

@@ -105,6 +105,59 @@ SCENARIOS: dict[str, Truth] = {
 }
 
 
+def _pad_truth_second() -> PadFrictionParams:
+    # a piecewise-linear law on a 20 km/h grid: a steep rise below 80 km/h, flat to 120 km/h, a
+    # fall above; no force dependence, no hot pads (neither the library's shape nor the first truth's)
+    sf = (1.35, 1.26, 1.17, 1.08, 1.0, 1.0, 1.0, 0.92)
+    return PadFrictionParams(dv_kmh=20.0, speed_factor=sf, dN=20_000.0, force_factor=(1.0, 1.0, 1.0, 1.0),
+                             hot_per_MJ=0.0, hot_floor=1.0)
+
+
+def _coupling_truth_second() -> TrainCouplingParams:
+    m, M = 48_000.0, 400_000.0
+    m_eff = m * M / (m + M)
+    k = (2 * math.pi * 1.1) ** 2 * m_eff  # 1.1 Hz
+    return TrainCouplingParams(rest_mass=M, k=k, c=2 * 0.08 * math.sqrt(k * m_eff), rest_decel=1.05,
+                               adhesion_use=0.9)
+
+
+#: A second family of truths (``--bench-forms second``): each effect in another form and value
+#: than both the candidate library and :data:`SCENARIOS`, and an outside effect that leaves the
+#: pressures alone.  Made to check that the method was not shaped to the first family's forms:
+#: its verdict rules were decided on the first family, this one only reports.
+SCENARIOS_SECOND: dict[str, Truth] = {
+    "pad_friction": Truth("pad_friction", "pad_friction", frozenset({"pad_friction"}),
+                          {"pad_friction": _pad_truth_second()},
+                          note="piecewise-linear speed law on a 20 km/h grid (+35 % at standstill, -8 % at "
+                               "140 km/h), no force dependence, no hot pads"),
+    "pneumatic_lag": Truth("pneumatic_lag", "pneumatic_lag", frozenset({"pneumatic_lag"}),
+                           {"pneumatic_lag": PneumaticLagParams(dead_time_s=0.050, b_crit=0.30, relay_tau_s=0.08)},
+                           vehicle_changes={"T_F": 0.34},
+                           note="50 ms dead time, b 0.30, 0.08 s relay, and a 15 % faster fill law"),
+    "load_transfer": Truth("load_transfer", "load_transfer", frozenset({"load_transfer"}),
+                           {"load_transfer": LoadTransferParams(m_b=2_800.0, m_w=1_500.0, h_gc=1.60, h_gb=0.70,
+                                                                h_b=1.00)},
+                           note="a low carbody centre of gravity, a high pivot, light bogies, heavy wheelsets"),
+    "sensor": Truth("sensor", "sensor", frozenset({"sensor"}),
+                    {"sensor": SensorParams(teeth=60.0, edge_timing=1.0, noise_kmh=0.2, radius_error=-0.008,
+                                            seed=11.0)},
+                    note="60 teeth, 0.2 km/h noise, the ECU's radius 0.8 % short"),
+    "wheel_diameter": Truth("wheel_diameter", "wheel_diameter", frozenset({"wheel_diameter"}),
+                            {"wheel_diameter": WheelDiameterParams(diameters_mm=(918.0, 878.0, 904.0, 866.0))},
+                            note="diameters that differ within each bogie (918/878, 904/866 mm)"),
+    "train_coupling": Truth("train_coupling", "train_coupling", frozenset({"train_coupling"}),
+                            {"train_coupling": _coupling_truth_second()},
+                            note="400 t rest of train, 1.1 Hz, 8 % damping, rest brakes at 1.05 m/s^2"),
+    "null": Truth("null", None, note="the base model itself"),
+    "outside": Truth("outside", None, vehicle_changes={"mu_p": 0.35 * 1.08},
+                     note="outside the vocabulary: the pads' friction level 8 % high at every speed (the "
+                          "pressures unchanged)"),
+}
+
+#: ``--bench-forms`` -> its truths
+FORMS = {"first": SCENARIOS, "second": SCENARIOS_SECOND}
+
+
 WET_V0 = (60.0, 80.0, 100.0)  # [km/h] wet runs of a campaign
 DRY_V0 = (100.0, 120.0, 140.0, 160.0)  # [km/h] dry runs
 
@@ -164,22 +217,24 @@ def suite_specs(seed: int, reps: int = 2, tests=tuple(SUITE_TESTS), vary: bool =
 SUITE_DT = 5e-4  # [s] the suite benchmark's truth integrates with another step than the model's 1 ms
 
 
-def suite_scenarios() -> dict:
-    """The scenarios of the suite benchmark: every scenario whose withheld effect is not in the
-    nominal model (the base it is diagnosed against), with the null and outside ones."""
+def suite_scenarios(forms: str = "first") -> dict:
+    """The scenarios of the suite benchmark: every scenario of the family ``forms`` (:data:`FORMS`)
+    whose withheld effect is not in the nominal model (the base it is diagnosed against), with the
+    null and outside ones."""
     from envs.model.effects import NOMINAL
 
-    return {k: v for k, v in SCENARIOS.items() if v.label not in NOMINAL}
+    return {k: v for k, v in FORMS[forms].items() if v.label not in NOMINAL}
 
 
 def generate_suite(folder: str | Path, truth: Truth | str, seed: int = 0, reps: int = 1,
-                   suite_tests=tuple(SUITE_TESTS), **kw) -> list[Path]:
+                   suite_tests=tuple(SUITE_TESTS), controller: str = "msg1", **kw) -> list[Path]:
     """A campaign like the independent ones (docs/diagnosis.md, "The suite benchmark").
 
     The suite's tests T01, T06, T07, P06, EN5, EN13 (:data:`SUITE_TESTS`, or ``suite_tests``), ``reps``
     runs of each;
     the truth is the nominal model plus the scenario's effect, integrated with :data:`SUITE_DT`;
-    the WSP (``msg1``, its tuned constants) is not named in the sidecars; the wet runs' rails are
+    the WSP (``controller``, a registry name: ``msg1`` by default, with its tuned constants) is not
+    named in the sidecars; the wet runs' rails are
     unknown (condition and clean rail varied, :func:`suite_specs`) with the suite's repetition
     noise and ``t_rest`` within +-20 %.
     """
@@ -187,7 +242,7 @@ def generate_suite(folder: str | Path, truth: Truth | str, seed: int = 0, reps: 
 
     specs, tests, trf = suite_specs(seed, reps, suite_tests)
     return generate(folder, truth, seed=seed, base_effects=NOMINAL, specs=specs, tests=tests, t_rest_factors=trf,
-                    name_controller=False, dt=SUITE_DT, **kw)
+                    name_controller=False, dt=SUITE_DT, controller=controller, **kw)
 
 
 def truth_config(truth: Truth, base_effects, vehicle: str = "coach") -> ModelConfig:

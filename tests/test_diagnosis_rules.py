@@ -132,3 +132,33 @@ def test_suite_campaigns_look_like_the_independent_ones(tmp_path):
     assert sides[1]["v0_kmh"] == SUITE_TESTS["EN5"][0]
     with pytest.raises(ValueError, match="not a suite scenario"):
         benchmark(tmp_path / "b", scenarios=["lever_hysteresis"], kind="suite")
+
+
+def test_second_family_of_truths_and_another_wsp(tmp_path):
+    """``--bench-forms second``: every effect in another form than the first family; ``--bench-wsp``
+    records with another controller, never named; bad names are refused before anything runs."""
+    import json
+
+    import pytest
+
+    from diagnosis.cli import benchmark, main
+    from diagnosis.synth import SCENARIOS, generate_suite, suite_scenarios
+    from envs.runs.recorded import read_run
+
+    first, second = suite_scenarios("first"), suite_scenarios("second")
+    assert set(first) == set(second)
+    for name, t in second.items():
+        assert t.label == first[name].label
+        if name != "null":  # another form or value in every withheld effect and the outside one
+            assert (t.params, t.vehicle_changes) != (SCENARIOS[name].params, SCENARIOS[name].vehicle_changes), name
+    runs = {}
+    for wsp in ("msg1", "fuzzy"):
+        paths = generate_suite(tmp_path / wsp, second["null"], seed=3, reps=1, suite_tests=("T06",), controller=wsp)
+        assert "controller" not in json.loads(paths[0].with_suffix(".json").read_text())
+        runs[wsp] = read_run(paths[0])
+    assert not np.array_equal(runs["msg1"].cmd, runs["fuzzy"].cmd)  # another WSP recorded the commands
+    with pytest.raises(ValueError, match="--bench-wsp 'abs'"):
+        benchmark(tmp_path / "b", kind="suite", wsp="abs")
+    with pytest.raises(ValueError, match="apply to --bench-kind suite only"):
+        benchmark(tmp_path / "b", kind="classic", forms="second")
+    assert main(["--benchmark", "--bench-kind", "suite", "--bench-wsp", "abs", "--out", str(tmp_path / "c")]) == 2

@@ -28,7 +28,7 @@ import yaml
 import envs  # noqa: F401
 from agents.policy import ENV_FILE, VECNORM_FILE, VECNORM_JSON, load_policy, read_env_record
 from agents.train import train
-from envs.suite.cli import main
+from envs.suite.cli import main, resolve_controllers
 from envs.suite.programme import load_suite
 from envs.suite.runner import run_campaign
 
@@ -107,7 +107,7 @@ def test_policy_in_the_suite_is_the_policy_in_the_env(runs, key):
     ctrl = load_policy(runs[key] / "model.zip")
     assert ctrl.name == "model" and (ctrl.vecnormalize is not None) == HP[key]["normalize"]
     seen = recording(ctrl)
-    camp = run_campaign(suite, {"pol": ctrl}, tests=["EN6"], reps=reps, seed=seed, keep_reps=range(reps))
+    camp = run_campaign(suite, *resolve_controllers({"pol": ctrl}), tests=["EN6"], reps=reps, seed=seed, keep_reps=range(reps))
     cfg0 = suite.config(None)
     ends = set()
     for k in range(reps):  # the policy's rows are repetition 0 and 1 of EN6, in that order

@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from envs.suite.cli import main as evaluate_main
+from envs.suite.cli import resolve_controllers
 
 ROOT = Path(__file__).resolve().parent.parent
 try:
@@ -72,10 +73,10 @@ def test_ray_policy_files_travel_by_object_store(cluster, tmp_path):
     assert {"model.zip", "env.json", "gate.json", "vecnormalize.json"} <= set(files.files)
     shutil.rmtree(pol)  # the workers cannot read it from disk
     suite = load_suite("coach")
-    dist = run_campaign_ray(suite, {"p": files}, tests=["EN6"], reps=2, seed=1, keep_reps=())
+    dist = run_campaign_ray(suite, *resolve_controllers({"p": files}), tests=["EN6"], reps=2, seed=1, keep_reps=())
     from envs.suite.distributed import build_controller
 
-    local = run_campaign(suite, {"p": build_controller("p", files)}, tests=["EN6"], reps=2, seed=1, keep_reps=())
+    local = run_campaign(suite, *resolve_controllers({"p": build_controller("p", files)}), tests=["EN6"], reps=2, seed=1, keep_reps=())
     assert strip_timing(build_results(dist)) == strip_timing(build_results(local))
     assert dist.controllers == ["p", "none", "oracle", "msg1"]
 

@@ -17,13 +17,14 @@ TESTS = ("T04", "EN5")  # a fast dry stop (silence) and the very-low stop (locks
 @pytest.mark.parametrize("folder", SHIPPED, ids=[p.name for p in SHIPPED])
 def test_shipped_policy_reproduces_its_committed_report(folder):
     """The same campaign on two tests gives the committed stopping distances, vent slots and air exactly."""
+    from envs.suite.cli import resolve_controllers
     from envs.suite.policy import load_policy
     from envs.suite.programme import load_suite
     from envs.suite.runner import run_campaign
 
     ref = json.loads((folder / "suite.json").read_text())
     name, ctrl = load_policy(str(folder))
-    camp = run_campaign(load_suite("coach"), {name: ctrl}, tests=list(TESTS), reps=ref["reps"], seed=ref["seed"],
+    camp = run_campaign(load_suite("coach"), *resolve_controllers({name: ctrl}), tests=list(TESTS), reps=ref["reps"], seed=ref["seed"],
                         keep_reps=())
     for t in TESTS:
         runs = camp.runs[name][t]

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from envs.suite.cli import resolve_controllers
 from envs.suite.programme import available_suites, load_suite, suite_from_dict
 from envs.suite.runner import run_campaign
 
@@ -13,7 +14,7 @@ COACH_IDS = ["T01", "T02", "T04", "T06", "T07", "T09", "T12", "T18", "EN5", "EN6
 @pytest.fixture(scope="module")
 def camp():
     """A small campaign: dry, low and drag tests, two repetitions, MSG1 and the references."""
-    return run_campaign(load_suite("coach"), ["none", "msg1"], tests=["T01", "T06", "T12"], reps=2, seed=5)
+    return run_campaign(load_suite("coach"), *resolve_controllers(["none", "msg1"]), tests=["T01", "T06", "T12"], reps=2, seed=5)
 
 
 def test_coach_programme_is_the_spec_table():
@@ -127,7 +128,7 @@ def test_oracle_eta_is_one_by_construction(camp):
 
 
 def test_results_do_not_depend_on_the_rest_of_the_batch(camp):
-    small = run_campaign(load_suite("coach"), ["msg1"], tests=["T06"], reps=1, seed=5)
+    small = run_campaign(load_suite("coach"), *resolve_controllers(["msg1"]), tests=["T06"], reps=1, seed=5)
     a, b = small.runs["msg1"]["T06"][0], camp.runs["msg1"]["T06"][0]
     assert a == b
     assert np.array_equal(small.traces[("msg1", "T06", 0)].v, camp.traces[("msg1", "T06", 0)].v)
@@ -141,13 +142,13 @@ def test_a_controller_with_bad_levels_is_named():
             return np.full((obs.n, obs.n_axles), 2.5)
 
     with pytest.raises(ValueError, match="controller 'floats' returned levels of dtype float64"):
-        run_campaign(load_suite("coach"), {"floats": Floats()}, tests=["EN6"], reps=1)
+        run_campaign(load_suite("coach"), *resolve_controllers({"floats": Floats()}), tests=["EN6"], reps=1)
 
 
 def test_ratio_limit_is_the_no_wsp_dry_reference():
     from envs.suite.report import build_results
 
-    camp = run_campaign(load_suite("coach"), ["msg1"], tests=["T07"], reps=1)
+    camp = run_campaign(load_suite("coach"), *resolve_controllers(["msg1"]), tests=["T07"], reps=1)
     assert camp.tests == ["T02", "T07"] and camp.added == ["T02"]
     res = build_results(camp)
     s_dry = camp.runs["none"]["T02"][0]["stopping_distance_m"]
@@ -157,3 +158,19 @@ def test_ratio_limit_is_the_no_wsp_dry_reference():
         r = camp.runs[n]["T07"][0]
         assert r["criteria"]["max_ratio_to"] == (r["stopping_distance_m"] <= 1.5 * s_dry)
     assert res["controllers"]["msg1"]["summary"]["tests_run"] == 1  # T02 ran only as the reference
+
+
+def test_runner_takes_controllers_not_names():
+    """Only the command line turns names into controllers; the runner refuses names and a campaign
+    without its references, each with a line that says where names are resolved."""
+    from baselines.msg1 import Msg1
+
+    suite = load_suite("coach")
+    with pytest.raises(ValueError, match="resolve_controllers"):
+        run_campaign(suite, ["msg1"], tests=["EN6"], reps=1)
+    with pytest.raises(ValueError, match=r"the references \['none', 'oracle'\] are missing"):
+        run_campaign(suite, {"msg1": Msg1}, tests=["EN6"], reps=1)
+    ctrls, roles = resolve_controllers(["msg1"])
+    assert roles == {"msg1": "requested", "none": "reference", "oracle": "reference"}
+    with pytest.raises(ValueError, match="unknown controller 'abs'"):
+        resolve_controllers(["abs"])

@@ -28,7 +28,7 @@ import os
 import shlex
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from envs.model.effects import EFFECTS_HELP
@@ -180,6 +180,36 @@ def choose_threads(spec: str) -> int:
     return n
 
 
+def resolve_controllers(names: Sequence[str] | Mapping[str, object]) -> tuple[dict, dict]:
+    """Controllers by name, the missing references added (:data:`envs.suite.runner.REFERENCES`); and their roles.
+
+    ``names``: baseline names (:data:`baselines.registry.CONTROLLERS`, aliases accepted) or a
+    mapping name -> controller or factory (``None``: the baseline of that name).  The only place
+    where the suite turns names into controllers; :func:`envs.suite.runner.run_campaign` takes the
+    result.  Unknown names raise ``ValueError``.
+
+    >>> ctrls, roles = resolve_controllers(["fuzzy_pi"])
+    >>> list(ctrls), roles["fuzzy"], roles["msg1"]
+    (['fuzzy', 'none', 'oracle', 'msg1'], 'requested', 'reference')
+    """
+    from baselines.registry import CONTROLLERS, canonical, choices
+
+    from .runner import REFERENCES
+
+    given = dict(names) if isinstance(names, Mapping) else {canonical(n): None for n in names}
+    out, roles = {}, {}
+    for n, c in given.items():
+        if c is None:
+            if n not in CONTROLLERS:
+                raise ValueError(f"unknown controller {n!r}; expected some of {choices()}")
+            c = CONTROLLERS[n]
+        out[n], roles[n] = c, "requested"
+    for n in REFERENCES:
+        if n not in out:
+            out[n], roles[n] = CONTROLLERS[n], "reference"
+    return out, roles
+
+
 def _prepare(a) -> dict:
     """Check every argument and load what they name; raises ValueError before any simulation."""
     from baselines.registry import CONTROLLERS, canonical, choices
@@ -215,6 +245,7 @@ def _prepare(a) -> dict:
         policy_paths[name] = split_policy_arg(p)[1]
     if not ctrls:
         raise ValueError("nothing to evaluate: give --controllers or --policy")
+    ctrls, roles = resolve_controllers(ctrls)
     if a.reps is not None and a.reps < 1:
         raise ValueError(f"--reps {a.reps}: expected a positive number")
     effects = suite_effects(a.effects)
@@ -226,8 +257,8 @@ def _prepare(a) -> dict:
         raise ValueError(f"--out {a.out!r}: cannot be created ({e.strerror or e})") from None
     if not os.access(out, os.W_OK):
         raise ValueError(f"--out {a.out!r}: not writable")
-    return {"suite": suite, "tests": tests, "controllers": ctrls, "effects": effects, "threads": threads, "out": out,
-            "policy_paths": policy_paths}
+    return {"suite": suite, "tests": tests, "controllers": ctrls, "roles": roles, "effects": effects,
+            "threads": threads, "out": out, "policy_paths": policy_paths}
 
 
 def _print_table(results: dict) -> None:
@@ -251,13 +282,14 @@ class _NoCluster(Exception):
 
 
 def _run_on_ray(a, prep: dict, keep: tuple):
-    """The campaign as Ray tasks (:mod:`envs.suite.distributed`): baselines by name, policies as their files' bytes."""
+    """The campaign as Ray tasks (:mod:`envs.suite.distributed`): baselines as their factories, policies as their
+    files' bytes."""
     from .distributed import RayPlan, connect, policy_files, run_campaign_ray
 
     specs: dict = {}
-    for n in prep["controllers"]:
+    for n, c in prep["controllers"].items():
         path = prep["policy_paths"].get(n)
-        specs[n] = n if path is None else policy_files(path, trust_pickle=a.trust_pickle)
+        specs[n] = c if path is None else policy_files(path, trust_pickle=a.trust_pickle)
     t0 = time.perf_counter()
     try:
         started = connect(a.ray or None)
@@ -265,7 +297,7 @@ def _run_on_ray(a, prep: dict, keep: tuple):
         raise _NoCluster(str(e)) from None
     connect_s = time.perf_counter() - t0
     try:
-        camp = run_campaign_ray(prep["suite"], specs, tests=prep["tests"], reps=a.reps, seed=a.seed,
+        camp = run_campaign_ray(prep["suite"], specs, prep["roles"], tests=prep["tests"], reps=a.reps, seed=a.seed,
                                 effects=prep["effects"], progress=not a.quiet, keep_reps=keep,
                                 plan=RayPlan(block_reps=a.block_reps))
         camp.timing["ray"]["connect_s"] = round(connect_s, 3)
@@ -311,7 +343,8 @@ def _evaluate(a, argv: list[str], prep: dict) -> int:
         numba.set_num_threads(prep["threads"])
         prepare_suite()  # a cold cache compiles here, announced, before the progress bar
         t0 = time.perf_counter()
-        camp = run_campaign(prep["suite"], prep["controllers"], tests=prep["tests"], reps=a.reps, seed=a.seed,
+        camp = run_campaign(prep["suite"], prep["controllers"], prep["roles"], tests=prep["tests"], reps=a.reps,
+                            seed=a.seed,
                             effects=prep["effects"], progress=not a.quiet, keep_reps=keep)
     try:
         load = round(os.getloadavg()[0], 2)

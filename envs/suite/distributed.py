@@ -39,7 +39,7 @@ from pathlib import Path
 from envs.model.run import DEFAULT_MAX_TIME_S
 
 from .programme import Suite
-from .runner import Block, Campaign, check_reps, merge_blocks, resolve_controllers, simulate_block
+from .runner import Block, Campaign, check_controllers, check_reps, make_controller, merge_blocks, simulate_block
 
 #: what a missing extra says (evaluate.py and train.py print it and exit with status 2)
 RAY_MISSING = "--ray needs the optional extra 'ray', which is not installed: pip install -e '.[ray]'"
@@ -156,17 +156,13 @@ def _materialise(pf: PolicyFiles) -> Path:
 
 
 def build_controller(name: str, spec):
-    """A controller from its spec: a baseline's name (str), or :class:`PolicyFiles` (loaded here)."""
+    """A controller from its spec: :class:`PolicyFiles` (loaded here), else the controller or factory itself."""
     if isinstance(spec, PolicyFiles):
         from .policy import load_policy
 
         _, ctrl = load_policy(f"{name}={_materialise(spec)}", trust_pickle=spec.trust_pickle)
         return ctrl
-    from baselines.registry import CONTROLLERS
-
-    if spec not in CONTROLLERS:
-        raise ValueError(f"unknown controller {spec!r}")
-    return CONTROLLERS[spec]
+    return make_controller(spec)
 
 
 # --- the tasks -------------------------------------------------------------------------------
@@ -213,14 +209,16 @@ class RayPlan:
     extra: dict = field(default_factory=dict)  # more options of the remote function
 
 
-def run_campaign_ray(suite: Suite, controllers: Mapping[str, object], tests: Sequence[str] | None = None,
-                     reps: int | None = None, seed: int = 0, effects: frozenset | None = None,
-                     progress: bool = False, keep_reps: Sequence[int] = (0,),
+def run_campaign_ray(suite: Suite, controllers: Mapping[str, object], roles: Mapping[str, str] | None = None,
+                     tests: Sequence[str] | None = None, reps: int | None = None, seed: int = 0,
+                     effects: frozenset | None = None, progress: bool = False, keep_reps: Sequence[int] = (0,),
                      max_time_s: float = DEFAULT_MAX_TIME_S, plan: RayPlan | None = None) -> Campaign:
     """:func:`envs.suite.runner.run_campaign` as Ray tasks on the connected cluster (:func:`connect` first).
 
-    ``controllers``: name -> a baseline's name or :class:`PolicyFiles` (the
-    references are added as baselines).  The campaign equals the local one
+    ``controllers``: name -> a controller, its factory (shipped pickled through the object store:
+    a class or function by reference, an instance with its constants) or :class:`PolicyFiles`
+    (a policy's files as bytes); the references included, as for the local runner
+    (:func:`envs.suite.cli.resolve_controllers`).  The campaign equals the local one
     except for its ``timing``, which holds the driver's wall and CPU time,
     the tasks' summed simulation time and each task's wall and CPU time
     (``task_s``, ``task_cpu_s``).
@@ -231,20 +229,10 @@ def run_campaign_ray(suite: Suite, controllers: Mapping[str, object], tests: Seq
     cpu_start = time.process_time()
     reps = check_reps(suite, reps)
     ids, added = suite.select(list(tests) if tests is not None else None)
-    given = {}
-    for n, spec in controllers.items():
-        if not isinstance(spec, (str, PolicyFiles)):
-            raise ValueError(f"controller {n!r}: on Ray a controller is a baseline's name or PolicyFiles, "
-                             f"not {type(spec).__name__}")
-        given[n] = spec
-    ctrls, roles = resolve_controllers(given)  # the references added, by name
-    specs = {n: given.get(n, n) for n in ctrls}
-    for n, s in specs.items():
-        if isinstance(s, str):
-            build_controller(n, s)  # an unknown baseline fails here, before any task
-    names = list(ctrls)
+    roles = check_controllers(controllers, roles)
+    names = list(controllers)
     suite_ref = ray.put(suite)
-    spec_refs = {n: ray.put(s) if isinstance(s, PolicyFiles) else s for n, s in specs.items()}
+    spec_refs = {n: ray.put(s) for n, s in controllers.items()}
     remote = ray.remote(num_cpus=plan.num_cpus, max_retries=plan.max_retries, **plan.extra)(run_task)
     tasks = plan_tasks(ids, names, reps, plan.block_reps)
     # the longest runs first, so that the last tasks to start are short ones

@@ -8,16 +8,22 @@ same run and model for every controller (:meth:`Suite.repetition`), so the
 comparisons are paired.  Rows are ordered by the expected length of their
 run, so that the kernel's blocks of vehicles finish together.
 
-Three reference controllers are always simulated, added when not asked for
-(role ``"reference"``): ``none`` (the air reference: relative air =
+Three reference controllers are always simulated (role ``"reference"``
+when not asked for): ``none`` (the air reference: relative air =
 air / air of ``none`` in the same test and repetition; and the dry
 reference distance of ``max_ratio_to``: the mean over the repetitions of
 ``none``'s distance in the referenced test), ``oracle`` (the
 adhesion utilisation ``eta = s_oracle / s``, suite.md §3) and ``msg1`` (the
 baseline of the paired differences in the report).
 
+The runner takes controller objects (or factories) and never looks a name
+up: baselines sit above this package.  Names become controllers, with the
+references added, in the command line's :func:`envs.suite.cli.resolve_controllers`:
+
+>>> from envs.suite.cli import resolve_controllers
 >>> from envs.suite.programme import load_suite
->>> camp = run_campaign(load_suite("coach"), ["none"], tests=["EN6"], reps=1)
+>>> ctrls, roles = resolve_controllers(["none"])
+>>> camp = run_campaign(load_suite("coach"), ctrls, roles, tests=["EN6"], reps=1)
 >>> sorted(camp.controllers), camp.runs["none"]["EN6"][0]["air_rel"]
 (['msg1', 'none', 'oracle'], 1.0)
 """
@@ -85,40 +91,41 @@ def _subset(obs, idx: np.ndarray, privileged: bool):
     return type(obs)(**kw)
 
 
-def _make(ctrl):
+def make_controller(ctrl):
     """An instance from a controller, a controller class or a factory."""
     return ctrl() if isinstance(ctrl, type) or not hasattr(ctrl, "act") else ctrl
 
 
-def resolve_controllers(names: Sequence[str] | Mapping[str, object]) -> tuple[dict, dict]:
-    """Controllers by name (factories or instances) plus the missing references; and their roles.
+def check_controllers(controllers: Mapping[str, object], roles: Mapping[str, str] | None = None) -> dict[str, str]:
+    """The roles of a campaign's controllers (default ``"requested"``); ``ValueError`` if it lacks a reference.
 
-    ``names`` is a list of baseline names (:data:`baselines.registry.CONTROLLERS`)
-    or a mapping name -> controller or factory.  Unknown names raise ``ValueError``.
+    ``controllers`` maps a name to a :class:`envs.model.ecu.Controller`, its class or a factory;
+    it must hold the :data:`REFERENCES` (:func:`envs.suite.cli.resolve_controllers` adds them).
     """
-    from baselines.registry import CONTROLLERS
-
-    given = dict(names) if isinstance(names, Mapping) else {n: None for n in names}
-    out, roles = {}, {}
-    for n, c in given.items():
-        if c is None:
-            if n not in CONTROLLERS:
-                raise ValueError(f"unknown controller {n!r}; expected some of {sorted(CONTROLLERS)}")
-            c = CONTROLLERS[n]
-        out[n], roles[n] = c, "requested"
-    for n in REFERENCES:
-        if n not in out:
-            out[n], roles[n] = CONTROLLERS[n], "reference"
-    return out, roles
+    if not isinstance(controllers, Mapping) or any(isinstance(c, str) for c in controllers.values()):
+        raise ValueError("controllers: expected a mapping name -> controller (or factory); names are turned "
+                         "into controllers by envs.suite.cli.resolve_controllers")
+    missing = [n for n in REFERENCES if n not in controllers]
+    if missing:
+        raise ValueError(f"controllers: the references {missing} are missing (every campaign runs "
+                         f"{list(REFERENCES)}; envs.suite.cli.resolve_controllers adds them)")
+    roles = dict(roles or {})
+    unknown = sorted(set(roles) - set(controllers))
+    if unknown:
+        raise ValueError(f"roles: {unknown} are not among the controllers")
+    return {n: roles.get(n, "requested") for n in controllers}
 
 
-def run_campaign(suite: Suite, controllers: Sequence[str] | Mapping[str, object], tests: Sequence[str] | None = None,
-                 reps: int | None = None, seed: int = 0, effects: frozenset | None = None, progress: bool = False,
-                 keep_reps: Sequence[int] = (0,), max_time_s: float = DEFAULT_MAX_TIME_S) -> Campaign:
+def run_campaign(suite: Suite, controllers: Mapping[str, object], roles: Mapping[str, str] | None = None,
+                 tests: Sequence[str] | None = None, reps: int | None = None, seed: int = 0,
+                 effects: frozenset | None = None, progress: bool = False, keep_reps: Sequence[int] = (0,),
+                 max_time_s: float = DEFAULT_MAX_TIME_S) -> Campaign:
     """Run ``tests`` (default all) x ``reps`` x ``controllers`` of ``suite`` in one batch.
 
-    ``controllers``: baseline names, or a mapping name -> :class:`envs.model.ecu.Controller`
-    (or a factory of one); the references of :data:`REFERENCES` are added.
+    ``controllers``: a mapping name -> :class:`envs.model.ecu.Controller` (or a factory of
+    one) that holds the references of :data:`REFERENCES`; ``roles``: name ->
+    ``"requested"`` or ``"reference"`` (default requested), both as
+    :func:`envs.suite.cli.resolve_controllers` returns them.
     ``effects`` (default the nominal model) apply to every run.  The traces of
     the repetitions in ``keep_reps`` are kept for the figures.  Each run's
     metrics (:func:`envs.suite.metrics.run_metrics`) gain ``seed`` (the
@@ -133,7 +140,8 @@ def run_campaign(suite: Suite, controllers: Sequence[str] | Mapping[str, object]
     cpu_start = time.process_time()
     reps = check_reps(suite, reps)
     ids, added = suite.select(list(tests) if tests is not None else None)
-    ctrls, roles = resolve_controllers(controllers)
+    roles = check_controllers(controllers, roles)
+    ctrls = dict(controllers)
     block = simulate_block(suite, ctrls, ids, range(reps), seed=seed, effects=effects, progress=progress,
                            keep_reps=keep_reps, max_time_s=max_time_s)
     camp = merge_blocks(suite, ids, added, reps, seed, effects, list(ctrls), roles, [block])
@@ -183,7 +191,7 @@ def simulate_block(suite: Suite, ctrls: Mapping[str, object], ids: Sequence[str]
     """
     names = list(ctrls)
     ks = [int(k) for k in ks]
-    objs = {n: _make(c) for n, c in ctrls.items()}
+    objs = {n: make_controller(c) for n, c in ctrls.items()}
     cfg0 = suite.config(effects)
     # --- rows: (test, controller, repetition), long runs together -----------------------------
     ids = list(ids)
