@@ -57,8 +57,10 @@ def history_of(obs_dim: int, n_axles: int) -> int:
     """History blocks of an ``ecu`` observation of ``obs_dim`` entries; ``ValueError`` if it is not one."""
     b = block_size(n_axles)
     if obs_dim % b or obs_dim == 0:
-        raise ValueError(f"an observation of {obs_dim} entries is not whole ECU blocks of {b} "
-                         f"({n_axles} axles; privileged observations are not supported by the axle-shared policy)")
+        raise ValueError(
+            f"an observation of {obs_dim} entries is not whole ECU blocks of {b} "
+            f"({n_axles} axles; privileged observations are not supported by the axle-shared policy)"
+        )
     return obs_dim // b
 
 
@@ -66,16 +68,16 @@ def split(x: torch.Tensor, n: int, H: int) -> tuple[torch.Tensor, torch.Tensor]:
     """``(per_axle (B, n, 6 H), vehicle (B, 3 H))`` of observations ``x`` ``(B, H (6 n + 3))``."""
     B = x.shape[0]
     blocks = x.reshape(B, H, block_size(n))
-    per = blocks[:, :, :N_AXLE_FEATURES * n].reshape(B, H, N_AXLE_FEATURES, n).permute(0, 3, 1, 2)
-    return per.reshape(B, n, H * N_AXLE_FEATURES), blocks[:, :, N_AXLE_FEATURES * n:].reshape(B, H * N_GLOBAL_FEATURES)
+    per = blocks[:, :, : N_AXLE_FEATURES * n].reshape(B, H, N_AXLE_FEATURES, n).permute(0, 3, 1, 2)
+    return per.reshape(B, n, H * N_AXLE_FEATURES), blocks[:, :, N_AXLE_FEATURES * n :].reshape(B, H * N_GLOBAL_FEATURES)
 
 
 def permute_axles(x: torch.Tensor, perm, n: int, H: int) -> torch.Tensor:
     """The observations ``x`` with the axles reordered (axle ``i`` of the result is axle ``perm[i]``)."""
     B = x.shape[0]
     blocks = x.reshape(B, H, block_size(n)).clone()
-    per = blocks[:, :, :N_AXLE_FEATURES * n].reshape(B, H, N_AXLE_FEATURES, n)
-    blocks[:, :, :N_AXLE_FEATURES * n] = per[..., list(perm)].reshape(B, H, N_AXLE_FEATURES * n)
+    per = blocks[:, :, : N_AXLE_FEATURES * n].reshape(B, H, N_AXLE_FEATURES, n)
+    blocks[:, :, : N_AXLE_FEATURES * n] = per[..., list(perm)].reshape(B, H, N_AXLE_FEATURES * n)
     return blocks.reshape(B, -1)
 
 
@@ -97,8 +99,9 @@ class AxleSharedExtractor(nn.Module):
         """Logits ``(B, 7 n)``, axle-major (SB3's MultiDiscrete order)."""
         per, veh = split(x, self.n, self.H)
         pooled = torch.cat([per.mean(1), per.max(1).values, per.min(1).values], dim=-1)
-        inp = torch.cat([per, pooled[:, None, :].expand(-1, self.n, -1),
-                         veh[:, None, :].expand(-1, self.n, -1)], dim=-1)
+        inp = torch.cat(
+            [per, pooled[:, None, :].expand(-1, self.n, -1), veh[:, None, :].expand(-1, self.n, -1)], dim=-1
+        )
         return self.policy_net(inp).reshape(x.shape[0], 7 * self.n)
 
     def forward_critic(self, x: torch.Tensor) -> torch.Tensor:
@@ -108,6 +111,7 @@ class AxleSharedExtractor(nn.Module):
         return self.value_net(torch.cat([e.mean(1), e.max(1).values, veh], dim=-1))
 
     def forward(self, x: torch.Tensor):
+        """The actor's and the critic's latent features."""
         return self.forward_actor(x), self.forward_critic(x)
 
 

@@ -74,12 +74,14 @@ class Checkpoints(BaseCallback):
     def save(self) -> Path:
         """Write a checkpoint now and return its folder."""
         root = self.run_dir / "checkpoints"
-        folder = save_policy(root / f"step_{self.num_timesteps}", self.model, self.training_env,
-                             files_from=self.run_dir)  # a policy folder of its own (evaluate.py --policy)
-        (root / "latest.json").write_text(json.dumps({"timesteps": int(self.num_timesteps),
-                                                      "folder": folder.name}) + "\n")
+        folder = save_policy(
+            root / f"step_{self.num_timesteps}", self.model, self.training_env, files_from=self.run_dir
+        )  # a policy folder of its own (evaluate.py --policy)
+        (root / "latest.json").write_text(
+            json.dumps({"timesteps": int(self.num_timesteps), "folder": folder.name}) + "\n"
+        )
         old = sorted((p for p in root.glob("step_*") if p.is_dir()), key=lambda p: int(p.name.split("_")[1]))
-        for p in old[:-self.keep]:
+        for p in old[: -self.keep]:
             shutil.rmtree(p, ignore_errors=True)
         return folder
 
@@ -145,8 +147,9 @@ class SuiteEval(BaseCallback):
 
         t0 = time.perf_counter()
         ctrls, roles = resolve_controllers({"policy": self.controller()})
-        camp = run_campaign(load_suite("coach"), ctrls, roles, tests=self.tests, reps=self.reps, seed=self.seed,
-                            keep_reps=())
+        camp = run_campaign(
+            load_suite("coach"), ctrls, roles, tests=self.tests, reps=self.reps, seed=self.seed, keep_reps=()
+        )
         fig = paired_figure(camp.runs["policy"], camp.runs["msg1"])
         fig.update({"timesteps": int(self.num_timesteps), "wall_s": round(time.perf_counter() - t0, 2)})
         for k in ("ratio", "failed_share", "figure"):
@@ -194,8 +197,14 @@ class Progress(BaseCallback):
     def _on_training_start(self) -> None:
         from tqdm import tqdm
 
-        self.bar = tqdm(total=self.total, initial=int(self.num_timesteps), unit="step", unit_scale=True,
-                        desc="train", dynamic_ncols=True)
+        self.bar = tqdm(
+            total=self.total,
+            initial=int(self.num_timesteps),
+            unit="step",
+            unit_scale=True,
+            desc="train",
+            dynamic_ncols=True,
+        )
         self._seen = int(self.num_timesteps)
 
     def _on_step(self) -> bool:
@@ -203,8 +212,9 @@ class Progress(BaseCallback):
         self._seen = int(self.num_timesteps)
         last = self.evaluator.last if self.evaluator is not None else None
         if last is not None:
-            self.bar.set_postfix_str(f"suite ratio {last['ratio']:.3f}, failed {last['failed_share']:.0%}",
-                                     refresh=False)
+            self.bar.set_postfix_str(
+                f"suite ratio {last['ratio']:.3f}, failed {last['failed_share']:.0%}", refresh=False
+            )
         return True
 
     def _on_training_end(self) -> None:

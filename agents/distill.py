@@ -73,11 +73,18 @@ class DistillConfig:
 
     def beta(self, k: int) -> float:
         """Share of teacher-driven vehicles in round ``k``."""
-        return 1.0 if k == 0 else float(self.beta0 ** k)
+        return 1.0 if k == 0 else float(self.beta0**k)
 
 
-def training_runs(seed: int, n: int, hard_share: float = 0.25, preset: str = "coach", dry_share: float = 0.0,
-                  effects: Sequence[str] = (), p_effect: float = 0.5):
+def training_runs(
+    seed: int,
+    n: int,
+    hard_share: float = 0.25,
+    preset: str = "coach",
+    dry_share: float = 0.0,
+    effects: Sequence[str] = (),
+    p_effect: float = 0.5,
+):
     """``n`` runs and configs: the env's own randomisation plus shares of very low adhesion and of dry rail.
 
     The very-low runs come from :data:`baselines.tune.HARD_RANGES` (the
@@ -96,10 +103,14 @@ def training_runs(seed: int, n: int, hard_share: float = 0.25, preset: str = "co
     n_hard = int(round(hard_share * n))
     n_dry = int(round(dry_share * n))
     # with no effects the draws are the plain ranges' (draw_run only draws effects that are listed)
-    base, hard, dry = (replace(r, effects=tuple(effects), p_effect=p_effect)
-                       for r in (DEFAULT_RANGES, HARD_RANGES, DRY_RANGES))
-    pairs = (draw_runs(seed, n - n_hard - n_dry, preset, base) + draw_runs(seed + 500_000, n_hard, preset, hard)
-             + draw_runs(seed + 700_000, n_dry, preset, dry))
+    base, hard, dry = (
+        replace(r, effects=tuple(effects), p_effect=p_effect) for r in (DEFAULT_RANGES, HARD_RANGES, DRY_RANGES)
+    )
+    pairs = (
+        draw_runs(seed, n - n_hard - n_dry, preset, base)
+        + draw_runs(seed + 500_000, n_hard, preset, hard)
+        + draw_runs(seed + 700_000, n_dry, preset, dry)
+    )
     return [r for r, _ in pairs], [c for _, c in pairs]
 
 
@@ -125,8 +136,10 @@ class EcuObserver:
 
 
 #: the student's network: SB3 policy name and policy_kwargs from the hidden widths
-POLICIES = {"mlp": lambda h: ("MlpPolicy", {"net_arch": list(h)}),
-            "axle_shared": lambda h: ("AxleSharedPolicy", {"hidden": list(h)})}
+POLICIES = {
+    "mlp": lambda h: ("MlpPolicy", {"net_arch": list(h)}),
+    "axle_shared": lambda h: ("AxleSharedPolicy", {"hidden": list(h)}),
+}
 
 
 def actor_logits(policy, x):
@@ -163,8 +176,16 @@ class Student:
         return self.logits(o).argmax(dim=-1).numpy().astype(np.int64) - 3
 
 
-def collect(runs, configs, teacher: Controller, observer: EcuObserver, student: Student | None = None,
-            beta: float = 1.0, rng: np.random.Generator | None = None, max_time_s: float = 200.0):
+def collect(
+    runs,
+    configs,
+    teacher: Controller,
+    observer: EcuObserver,
+    student: Student | None = None,
+    beta: float = 1.0,
+    rng: np.random.Generator | None = None,
+    max_time_s: float = 200.0,
+):
     """Brake ``runs``; return ``(obs, teacher_levels, stats)`` of every cycle of every running vehicle.
 
     Vehicles in a share ``beta`` (drawn with ``rng``) are driven by the
@@ -198,13 +219,24 @@ def collect(runs, configs, teacher: Controller, observer: EcuObserver, student: 
         xs.append(o[active])
         ys.append(y[active])
         plant.step(lv)
-    stats = {"cycles": int(sum(len(x) for x in xs)), "student_agreement": agree / seen if seen else None,
-             "finished": float(plant.done.mean())}
+    stats = {
+        "cycles": int(sum(len(x) for x in xs)),
+        "student_agreement": agree / seen if seen else None,
+        "finished": float(plant.done.mean()),
+    }
     return np.concatenate(xs), np.concatenate(ys), stats
 
 
-def fit(policy, student: Student, obs: np.ndarray, levels: np.ndarray, epochs: int, batch_size: int,
-        optimizer, rng: np.random.Generator) -> float:
+def fit(
+    policy,
+    student: Student,
+    obs: np.ndarray,
+    levels: np.ndarray,
+    epochs: int,
+    batch_size: int,
+    optimizer,
+    rng: np.random.Generator,
+) -> float:
     """Train ``policy``'s actor on (obs, levels) by cross-entropy; return the last epoch's mean loss."""
     import torch
 
@@ -216,7 +248,7 @@ def fit(policy, student: Student, obs: np.ndarray, levels: np.ndarray, epochs: i
         perm = torch.as_tensor(rng.permutation(n))
         total = 0.0
         for i in range(0, n, batch_size):
-            idx = perm[i:i + batch_size]
+            idx = perm[i : i + batch_size]
             logits = actor_logits(policy, x_all[idx])
             loss = torch.nn.functional.cross_entropy(logits.reshape(-1, 7), y_all[idx].reshape(-1))
             optimizer.zero_grad()
@@ -232,9 +264,16 @@ def agreement(student: Student, obs: np.ndarray, levels: np.ndarray) -> float:
     return float((student.levels(obs) == levels).mean())
 
 
-def distill(cfg: DistillConfig = DistillConfig(), seed: int = 1, out: str | Path = "runs", teacher: str = "oracle",
-            argv: Sequence[str] | None = None, log=print, init: str | Path | None = None,
-            teacher_set: dict | None = None) -> Path:
+def distill(
+    cfg: DistillConfig = DistillConfig(),
+    seed: int = 1,
+    out: str | Path = "runs",
+    teacher: str = "oracle",
+    argv: Sequence[str] | None = None,
+    log=print,
+    init: str | Path | None = None,
+    teacher_set: dict | None = None,
+) -> Path:
     """Run the recipe of the module docstring; write and return the run folder.
 
     ``init``: a distilled run to go on from: its student (weights and frozen
@@ -288,27 +327,47 @@ def distill(cfg: DistillConfig = DistillConfig(), seed: int = 1, out: str | Path
         if student is None:  # frozen normalisation from the teacher's own states
             student = Student(policy, x.mean(axis=0).astype(np.float64), x.var(axis=0).astype(np.float64))
         loss = fit(policy, student, np.concatenate(X), np.concatenate(Y), cfg.epochs, cfg.batch_size, opt, rng)
-        rec = {"round": k, "beta": cfg.beta(k), "pairs": int(sum(len(a) for a in X)), "loss": round(loss, 5),
-               "holdout_agreement": round(agreement(student, h_obs, h_lv), 5),
-               "on_policy_agreement": None if st["student_agreement"] is None else round(st["student_agreement"], 5),
-               "wall_s": round(time.time() - t0, 1)}
+        rec = {
+            "round": k,
+            "beta": cfg.beta(k),
+            "pairs": int(sum(len(a) for a in X)),
+            "loss": round(loss, 5),
+            "holdout_agreement": round(agreement(student, h_obs, h_lv), 5),
+            "on_policy_agreement": None if st["student_agreement"] is None else round(st["student_agreement"], 5),
+            "wall_s": round(time.time() - t0, 1),
+        }
         rounds.append(rec)
         log(f"[distill] round {k}: {rec}")
     venv.obs_rms.mean = student.mean.copy()
     venv.obs_rms.var = student.var.copy()
     venv.obs_rms.count = float(len(X[0]))
     hp = {"policy": pol_name, "n_envs": 8, "normalize": True, "env_kwargs": env_kwargs, "policy_kwargs": pol_kwargs}
-    args = {"recipe": "distill", "teacher": teacher, "seed": seed, "out": str(out),
-            "init": None if init is None else str(init), "teacher_set": teacher_set, **asdict(cfg)}
+    args = {
+        "recipe": "distill",
+        "teacher": teacher,
+        "seed": seed,
+        "out": str(out),
+        "init": None if init is None else str(init),
+        "teacher_set": teacher_set,
+        **asdict(cfg),
+    }
     run_dir = start_run(out, ENV_ID, "ppo", seed, hp, venv, args, argv, tag="distill")
     save_policy(run_dir, model, venv)
     import yaml
 
     params = getattr(teach, "params", None)
-    (run_dir / "distill.yaml").write_text(yaml.safe_dump({"teacher": teacher, "config": asdict(cfg),
-                                                          "teacher_params": params.to_dict() if params else None,
-                                                          "rounds": rounds, "wall_s": round(time.time() - t0, 1)},
-                                                         sort_keys=False))
+    (run_dir / "distill.yaml").write_text(
+        yaml.safe_dump(
+            {
+                "teacher": teacher,
+                "config": asdict(cfg),
+                "teacher_params": params.to_dict() if params else None,
+                "rounds": rounds,
+                "wall_s": round(time.time() - t0, 1),
+            },
+            sort_keys=False,
+        )
+    )
     venv.close()
     return run_dir
 
@@ -351,11 +410,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--learning-rate", type=float, default=d.learning_rate)
     ap.add_argument("--init-from", default=None, metavar="RUN", help="go on from a distilled run (DAgger rounds)")
     ap.add_argument("--policy", choices=sorted(POLICIES), default=d.policy, help="the student's network")
-    ap.add_argument("--effects", default="", help="model effects randomised in the training runs, comma-separated "
-                    "(each on with probability --p-effect); default none: the nominal model")
+    ap.add_argument(
+        "--effects",
+        default="",
+        help="model effects randomised in the training runs, comma-separated "
+        "(each on with probability --p-effect); default none: the nominal model",
+    )
     ap.add_argument("--p-effect", type=float, default=d.p_effect)
-    ap.add_argument("--teacher-set", default="", metavar="NAME=VALUE,...",
-                    help="teacher constants to change, e.g. v_cap_kmh=20 (the oracle's slide-speed cap)")
+    ap.add_argument(
+        "--teacher-set",
+        default="",
+        metavar="NAME=VALUE,...",
+        help="teacher constants to change, e.g. v_cap_kmh=20 (the oracle's slide-speed cap)",
+    )
     ap.add_argument("--out", default="runs")
     a = ap.parse_args(argv)
     from envs.model.effects import parse_effects
@@ -365,9 +432,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    cfg = DistillConfig(rounds=a.rounds, runs_per_round=a.runs_per_round, epochs=a.epochs, history=a.history,
-                        dry_share=a.dry_share, learning_rate=a.learning_rate, policy=a.policy, effects=effects,
-                        p_effect=a.p_effect)
+    cfg = DistillConfig(
+        rounds=a.rounds,
+        runs_per_round=a.runs_per_round,
+        epochs=a.epochs,
+        history=a.history,
+        dry_share=a.dry_share,
+        learning_rate=a.learning_rate,
+        policy=a.policy,
+        effects=effects,
+        p_effect=a.p_effect,
+    )
     try:
         tset = {k.strip(): float(v) for k, v in (x.split("=", 1) for x in a.teacher_set.split(",") if x.strip())}
     except ValueError:

@@ -80,8 +80,12 @@ class GatedPolicy(Controller):
         return np.where(on, lv, 3).astype(np.int64)
 
 
-SPACE = [("c_on", 0.5, 10.0, True), ("q_on", 0.005, 0.15, True), ("a_on", -8.0, -1.6, False),
-         ("t_release", 0.2, 8.0, True)]
+SPACE = [
+    ("c_on", 0.5, 10.0, True),
+    ("q_on", 0.005, 0.15, True),
+    ("a_on", -8.0, -1.6, False),
+    ("t_release", 0.2, 8.0, True),
+]
 
 
 def _decode(z: np.ndarray) -> dict:
@@ -136,8 +140,16 @@ def tune_gate(policy_path: str | Path, generations: int = 6, seed: int = 1, log=
     params = GateParams(**{k: float(f"{float(v[0]):.6g}") for k, v in _decode(best[1]).items()})
     h_ref = sc.rollout(Plant.build(h_runs, h_cfgs), NoWsp())
     hold = sc.score(sc.rollout(Plant.build(h_runs, h_cfgs), GatedPolicy(inner, params)), h_ref)
-    return {"params": params.to_dict(), "tuning_score": best[2], "initial_score": init, "holdout_score": hold,
-            "generations": generations, "popsize": pop, "cma_seed": seed, "wall_s": round(time.time() - t0, 1)}
+    return {
+        "params": params.to_dict(),
+        "tuning_score": best[2],
+        "initial_score": init,
+        "holdout_score": hold,
+        "generations": generations,
+        "popsize": pop,
+        "cma_seed": seed,
+        "wall_s": round(time.time() - t0, 1),
+    }
 
 
 def load_gate(folder: str | Path) -> GateParams | None:

@@ -59,8 +59,16 @@ VECNORM_FILE = "vecnormalize.pkl"  # SB3's pickle: read only with trust_pickle
 VECNORM_JSON = "vecnormalize.json"  # the same statistics as data (vecnormalize_record)
 MODEL_FILE = "model.zip"
 ALGOS = ("ppo", "sac")
-_FIELDS = {"env_id": str, "preset": str, "obs_mode": str, "history": int, "n_axles": int, "algo": str,
-           "continuous": bool, "normalize": bool}
+_FIELDS = {
+    "env_id": str,
+    "preset": str,
+    "obs_mode": str,
+    "history": int,
+    "n_axles": int,
+    "algo": str,
+    "continuous": bool,
+    "normalize": bool,
+}
 
 
 def env_record(env_id: str, algo: str, env_kwargs: dict | None, normalize: bool) -> dict:
@@ -75,9 +83,17 @@ def env_record(env_id: str, algo: str, env_kwargs: dict | None, normalize: bool)
     env = gym.make(env_id, **(env_kwargs or {}))
     try:
         core = env.unwrapped.core
-        rec = {"env_id": env_id, "preset": core.preset, "obs_mode": core.obs_mode, "history": int(core.history),
-               "n_axles": int(core.n_axles), "algo": algo, "continuous": algo == "sac", "normalize": bool(normalize),
-               "obs_size": int(env.observation_space.shape[0])}
+        rec = {
+            "env_id": env_id,
+            "preset": core.preset,
+            "obs_mode": core.obs_mode,
+            "history": int(core.history),
+            "n_axles": int(core.n_axles),
+            "algo": algo,
+            "continuous": algo == "sac",
+            "normalize": bool(normalize),
+            "obs_size": int(env.observation_space.shape[0]),
+        }
     finally:
         env.close()
     rec["env_kwargs"] = json.loads(json.dumps(env_kwargs or {}, default=str))
@@ -105,8 +121,10 @@ def read_env_record(model_path: str | Path) -> tuple[dict, Path]:
         path = folder / LEGACY_FILE
         rec = _from_legacy(path)
     else:
-        raise ValueError(f"{path}: missing; a model needs the env it was trained on beside it "
-                         f"(train.py writes {ENV_FILE} into the run folder next to model.zip)")
+        raise ValueError(
+            f"{path}: missing; a model needs the env it was trained on beside it "
+            f"(train.py writes {ENV_FILE} into the run folder next to model.zip)"
+        )
     for key, typ in _FIELDS.items():
         if key not in rec:
             raise ValueError(f"{path}: field {key!r} is missing")
@@ -116,11 +134,15 @@ def read_env_record(model_path: str | Path) -> tuple[dict, Path]:
     if rec["algo"] not in ALGOS:
         raise ValueError(f"{path}: field 'algo' = {rec['algo']!r}: expected one of {list(ALGOS)}")
     if rec["continuous"] != (rec["algo"] == "sac"):
-        raise ValueError(f"{path}: field 'continuous' = {rec['continuous']}: {rec['algo']} is trained "
-                         f"{'on the continuous wrapper' if rec['algo'] == 'sac' else 'on MultiDiscrete levels'}")
+        raise ValueError(
+            f"{path}: field 'continuous' = {rec['continuous']}: {rec['algo']} is trained "
+            f"{'on the continuous wrapper' if rec['algo'] == 'sac' else 'on MultiDiscrete levels'}"
+        )
     if rec["obs_mode"] == "privileged":
-        raise ValueError(f"{path}: field 'obs_mode' = 'privileged': the model observes true speeds, slides, "
-                         "adhesion and pressures, which no ECU has; only obs_mode 'ecu' models can be evaluated")
+        raise ValueError(
+            f"{path}: field 'obs_mode' = 'privileged': the model observes true speeds, slides, "
+            "adhesion and pressures, which no ECU has; only obs_mode 'ecu' models can be evaluated"
+        )
     if rec["obs_mode"] != "ecu":
         raise ValueError(f"{path}: field 'obs_mode' = {rec['obs_mode']!r}: expected 'ecu'")
     if not 1 <= rec["history"] <= 64:
@@ -147,8 +169,10 @@ def _from_legacy(path: Path) -> dict:
     try:
         return env_record(cfg["env_id"], cfg["algo"], kwargs, bool(cfg.get("normalize")))
     except Exception as e:
-        raise ValueError(f"{path}: the env of 'env_id' {cfg['env_id']!r} with 'env_kwargs' {kwargs!r} "
-                         f"cannot be built: {type(e).__name__}: {e}") from None
+        raise ValueError(
+            f"{path}: the env of 'env_id' {cfg['env_id']!r} with 'env_kwargs' {kwargs!r} "
+            f"cannot be built: {type(e).__name__}: {e}"
+        ) from None
 
 
 class EnvObsController(Controller):
@@ -172,8 +196,10 @@ class EnvObsController(Controller):
     def reset(self, n: int, n_axles: int, seed: int | None = None) -> None:
         """Start ``n`` runs: the next observation of each fills every history block."""
         if n_axles != self.n_axles_model:
-            raise ValueError(f"policy {self.name!r} was trained on {self.n_axles_model} axles "
-                             f"({self.record['preset']!r}), the vehicle has {n_axles}")
+            raise ValueError(
+                f"policy {self.name!r} was trained on {self.n_axles_model} axles "
+                f"({self.record['preset']!r}), the vehicle has {n_axles}"
+            )
         super().reset(n, n_axles, seed)
         self._obs = np.zeros((n, obs_size(n_axles, self.history, False)), dtype=np.float32)
         self._fresh = np.ones(n, dtype=np.bool_)
@@ -187,12 +213,24 @@ class EnvObsController(Controller):
         if self._obs is None:
             self.reset(obs.n, obs.n_axles)
         if obs.n != self.n or obs.n_axles != self.n_axles:
-            raise ValueError(f"policy {self.name!r}: an observation of {obs.n} x {obs.n_axles} axles after a reset "
-                             f"for {self.n} x {self.n_axles}")
+            raise ValueError(
+                f"policy {self.name!r}: an observation of {obs.n} x {obs.n_axles} axles after a reset "
+                f"for {self.n} x {self.n_axles}"
+            )
         f = np.ascontiguousarray
-        write_obs_ecu(f(obs.v_ref, float), f(obs.v_meas, float), f(obs.acc, float), f(obs.level, float),
-                      f(obs.phase, float), f(obs.demand, float), f(obs.t, float), self._fresh, self.history,
-                      self.v_scale, self._obs)
+        write_obs_ecu(
+            f(obs.v_ref, float),
+            f(obs.v_meas, float),
+            f(obs.acc, float),
+            f(obs.level, float),
+            f(obs.phase, float),
+            f(obs.demand, float),
+            f(obs.t, float),
+            self._fresh,
+            self.history,
+            self.v_scale,
+            self._obs,
+        )
         self._fresh[:] = False
         return self._obs.copy()  # the buffer itself holds the history
 
@@ -248,8 +286,9 @@ class ObsNormalizer:
 
     def normalize_obs(self, obs: np.ndarray) -> np.ndarray:
         """The normalised observation (float32)."""
-        return np.clip((obs - self.mean) / np.sqrt(self.var + self.epsilon), -self.clip_obs,
-                       self.clip_obs).astype(np.float32)
+        return np.clip((obs - self.mean) / np.sqrt(self.var + self.epsilon), -self.clip_obs, self.clip_obs).astype(
+            np.float32
+        )
 
     @classmethod
     def of(cls, vecnormalize) -> "ObsNormalizer":
@@ -269,8 +308,15 @@ def vecnormalize_record(vecnormalize) -> dict:
     n = ObsNormalizer.of(vecnormalize)
     if not getattr(vecnormalize, "norm_obs", True):
         raise ValueError("VecNormalize with norm_obs=False: no observation statistics to write")
-    return {"norm_obs": True, "shape": list(n.mean.shape), "mean": n.mean.tolist(), "var": n.var.tolist(),
-            "count": n.count, "clip_obs": n.clip_obs, "epsilon": n.epsilon}
+    return {
+        "norm_obs": True,
+        "shape": list(n.mean.shape),
+        "mean": n.mean.tolist(),
+        "var": n.var.tolist(),
+        "count": n.count,
+        "clip_obs": n.clip_obs,
+        "epsilon": n.epsilon,
+    }
 
 
 def write_vecnormalize_json(vecnormalize, path: str | Path) -> Path:
@@ -291,8 +337,9 @@ def read_vecnormalize_json(path: str | Path, shape: tuple) -> ObsNormalizer:
         if not (isinstance(val, list) and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in val)):
             raise ValueError(f"{path}: field {key!r} is missing or not a list of numbers")
         if (len(val),) != tuple(shape):
-            raise ValueError(f"{path}: observation statistics of shape ({len(val)},) (field {key!r}), "
-                             f"expected {tuple(shape)}")
+            raise ValueError(
+                f"{path}: observation statistics of shape ({len(val)},) (field {key!r}), expected {tuple(shape)}"
+            )
         if not all(math.isfinite(x) for x in val):
             raise ValueError(f"{path}: field {key!r} holds a value that is not finite")
     if any(x < 0 for x in rec["var"]):
@@ -310,8 +357,9 @@ def model_path(path: str | Path) -> Path:
     if p.is_dir():
         z = p / MODEL_FILE
         if not z.is_file():
-            raise ValueError(f"{z}: missing; a policy folder holds {MODEL_FILE} and {ENV_FILE} "
-                             "(the run folder train.py writes)")
+            raise ValueError(
+                f"{z}: missing; a policy folder holds {MODEL_FILE} and {ENV_FILE} (the run folder train.py writes)"
+            )
         return z
     return p
 
@@ -322,22 +370,34 @@ def spaces_of(rec: dict, core) -> tuple:
 
     n = rec["n_axles"]
     osp = spaces.Box(core.obs_low, core.obs_high, dtype=np.float32)
-    asp = (spaces.Box(-1.0, 1.0, (n,), dtype=np.float32) if rec["continuous"]
-           else spaces.MultiDiscrete(np.full(n, 7, dtype=np.int64)))
+    asp = (
+        spaces.Box(-1.0, 1.0, (n,), dtype=np.float32)
+        if rec["continuous"]
+        else spaces.MultiDiscrete(np.full(n, 7, dtype=np.int64))
+    )
     return osp, asp
 
 
 # policy_kwargs a data-only load rebuilds (anything else, e.g. another activation or feature extractor, is refused)
-_PLAIN_KWARGS = {"ppo": {"net_arch", "ortho_init", "log_std_init", "share_features_extractor", "use_sde",
-                         "normalize_images"},
-                 "sac": {"net_arch", "log_std_init", "n_critics", "share_features_extractor", "use_sde",
-                         "clip_mean", "normalize_images"}}
-_POLICY_CLASS = {"ppo": ("stable_baselines3.common.policies", "ActorCriticPolicy"),
-                 "sac": ("stable_baselines3.sac.policies", "SACPolicy")}
+_PLAIN_KWARGS = {
+    "ppo": {"net_arch", "ortho_init", "log_std_init", "share_features_extractor", "use_sde", "normalize_images"},
+    "sac": {
+        "net_arch",
+        "log_std_init",
+        "n_critics",
+        "share_features_extractor",
+        "use_sde",
+        "clip_mean",
+        "normalize_images",
+    },
+}
+_POLICY_CLASS = {
+    "ppo": ("stable_baselines3.common.policies", "ActorCriticPolicy"),
+    "sac": ("stable_baselines3.sac.policies", "SACPolicy"),
+}
 # the project's own PPO policy class, rebuilt from data like SB3's (agents/axle_shared.py)
 _AXLE_SHARED = ("agents.axle_shared", "AxleSharedPolicy")
-_TRUST = ("pass --trust-pickle (trust_pickle=True) only for a file you trust: "
-          "unpickling runs code stored in it")
+_TRUST = "pass --trust-pickle (trust_pickle=True) only for a file you trust: unpickling runs code stored in it"
 
 
 def _readable(entry, field: str):
@@ -363,13 +423,17 @@ def _policy_from_data(p: Path, rec: dict, rec_path: Path, osp, asp):
     got = (_readable(pc, "__module__"), m.group(1) if m else None)
     shared = algo == "ppo" and got == _AXLE_SHARED
     if got != (mod, cls_name) and not shared:
-        raise ValueError(f"{p}: cannot be loaded as an {kind} model: its policy class is "
-                         f"{got[0]}.{got[1]}, but {rec_path.name} ('algo' {algo!r}) expects {mod}.{cls_name}"
-                         + (" or the project's axle-shared policy" if algo == "ppo" else ""))
+        raise ValueError(
+            f"{p}: cannot be loaded as an {kind} model: its policy class is "
+            f"{got[0]}.{got[1]}, but {rec_path.name} ('algo' {algo!r}) expects {mod}.{cls_name}"
+            + (" or the project's axle-shared policy" if algo == "ppo" else "")
+        )
     kwargs = data.get("policy_kwargs") or {}
     if not isinstance(kwargs, dict) or ":serialized:" in kwargs:
-        raise NeedsPickle(f"{p}: its 'policy_kwargs' are a pickle (an activation or extractor class JSON cannot "
-                          "hold), so the policy cannot be rebuilt from data")
+        raise NeedsPickle(
+            f"{p}: its 'policy_kwargs' are a pickle (an activation or extractor class JSON cannot "
+            "hold), so the policy cannot be rebuilt from data"
+        )
     extra = sorted(set(kwargs) - _PLAIN_KWARGS[algo] - ({"hidden"} if shared else set()))
     if extra:
         raise NeedsPickle(f"{p}: its 'policy_kwargs' set {extra}, which a data-only load does not rebuild")
@@ -379,9 +443,11 @@ def _policy_from_data(p: Path, rec: dict, rec_path: Path, osp, asp):
     shape = space.get("_shape") if isinstance(space, dict) else None
     want = osp.shape
     if isinstance(shape, list) and tuple(shape) != want:
-        raise ValueError(f"{p}: the model observes Box of shape {tuple(shape)}, but {rec_path.name} "
-                         f"('n_axles' {rec['n_axles']}, 'history' {rec['history']}, 'obs_mode' "
-                         f"{rec['obs_mode']!r}) gives Box of shape {want}")
+        raise ValueError(
+            f"{p}: the model observes Box of shape {tuple(shape)}, but {rec_path.name} "
+            f"('n_axles' {rec['n_axles']}, 'history' {rec['history']}, 'obs_mode' "
+            f"{rec['obs_mode']!r}) gives Box of shape {want}"
+        )
     for key, ref in (("low", osp.low), ("high", osp.high)):
         text = _readable(data.get("observation_space"), key)
         if text is None or "..." in text:  # numpy summarises long arrays: nothing to compare
@@ -391,8 +457,10 @@ def _policy_from_data(p: Path, rec: dict, rec_path: Path, osp, asp):
         except ValueError:
             continue
         if val.shape == ref.shape and not np.array_equal(val, ref):
-            raise ValueError(f"{p}: the model's observation bounds differ from the env's of {rec_path.name}: "
-                             "it was trained on another observation layout")
+            raise ValueError(
+                f"{p}: the model's observation bounds differ from the env's of {rec_path.name}: "
+                "it was trained on another observation layout"
+            )
     if shared:
         from .axle_shared import AxleSharedPolicy as Cls
     elif algo == "ppo":
@@ -402,15 +470,18 @@ def _policy_from_data(p: Path, rec: dict, rec_path: Path, osp, asp):
     try:
         policy = Cls(osp, asp, lambda _: 0.0, **kwargs)
     except Exception as e:
-        raise ValueError(f"{p}: its 'policy_kwargs' {kwargs} do not build an {Cls.__name__}: "
-                         f"{type(e).__name__}: {e}") from None
+        raise ValueError(
+            f"{p}: its 'policy_kwargs' {kwargs} do not build an {Cls.__name__}: {type(e).__name__}: {e}"
+        ) from None
     try:
         policy.load_state_dict(state, strict=True)
     except RuntimeError as e:
         lines = [x.strip() for x in str(e).splitlines() if x.strip()]
-        raise ValueError(f"{p}: the weights of 'policy.pth' do not fit an {Cls.__name__} of {rec_path.name}'s "
-                         f"spaces (observation {want}, action {asp}) with 'policy_kwargs' {kwargs}: "
-                         f"{' '.join(lines[1:3])[:300]}") from None
+        raise ValueError(
+            f"{p}: the weights of 'policy.pth' do not fit an {Cls.__name__} of {rec_path.name}'s "
+            f"spaces (observation {want}, action {asp}) with 'policy_kwargs' {kwargs}: "
+            f"{' '.join(lines[1:3])[:300]}"
+        ) from None
     policy.set_training_mode(False)
     for t in policy.parameters():
         t.requires_grad_(False)
@@ -426,16 +497,22 @@ def _model_from_pickle(p: Path, rec: dict, rec_path: Path, core):
     try:
         model = cls.load(str(p), device="cpu")
     except Exception as e:
-        raise ValueError(f"{p}: cannot be loaded as an SB3 {cls.__name__} model "
-                         f"('algo' {rec['algo']!r} in {rec_path.name}): {type(e).__name__}: {e}") from None
+        raise ValueError(
+            f"{p}: cannot be loaded as an SB3 {cls.__name__} model "
+            f"('algo' {rec['algo']!r} in {rec_path.name}): {type(e).__name__}: {e}"
+        ) from None
     osp, asp = model.observation_space, model.action_space
     want = (core.obs.shape[1],)
     if not isinstance(osp, spaces.Box) or osp.shape != want:
-        raise ValueError(f"{p}: the model observes {osp}, but {rec_path.name} ('n_axles' {rec['n_axles']}, "
-                         f"'history' {rec['history']}, 'obs_mode' {rec['obs_mode']!r}) gives Box of shape {want}")
+        raise ValueError(
+            f"{p}: the model observes {osp}, but {rec_path.name} ('n_axles' {rec['n_axles']}, "
+            f"'history' {rec['history']}, 'obs_mode' {rec['obs_mode']!r}) gives Box of shape {want}"
+        )
     if not (np.array_equal(osp.low, core.obs_low) and np.array_equal(osp.high, core.obs_high)):
-        raise ValueError(f"{p}: the model's observation bounds differ from the env's of {rec_path.name}: "
-                         "it was trained on another observation layout")
+        raise ValueError(
+            f"{p}: the model's observation bounds differ from the env's of {rec_path.name}: "
+            "it was trained on another observation layout"
+        )
     n = rec["n_axles"]
     if rec["continuous"]:
         ok = isinstance(asp, spaces.Box) and asp.shape == (n,) and np.all(asp.low == -1) and np.all(asp.high == 1)
@@ -466,11 +543,14 @@ def load_policy(path: str | Path, torch_threads: int | None = 1, trust_pickle: b
     try:
         core = EpisodeBatch(1, preset=rec["preset"], obs_mode=rec["obs_mode"], history=rec["history"])
     except Exception as e:
-        raise ValueError(f"{rec_path}: the env of 'preset' {rec['preset']!r}, 'history' {rec['history']} "
-                         f"cannot be built: {type(e).__name__}: {e}") from None
+        raise ValueError(
+            f"{rec_path}: the env of 'preset' {rec['preset']!r}, 'history' {rec['history']} "
+            f"cannot be built: {type(e).__name__}: {e}"
+        ) from None
     if core.n_axles != rec["n_axles"]:
-        raise ValueError(f"{rec_path}: field 'n_axles' = {rec['n_axles']}, but preset {rec['preset']!r} "
-                         f"has {core.n_axles} axles")
+        raise ValueError(
+            f"{rec_path}: field 'n_axles' = {rec['n_axles']}, but preset {rec['preset']!r} has {core.n_axles} axles"
+        )
     import torch
 
     if torch_threads is not None:
@@ -498,11 +578,15 @@ def _load_normalizer(folder: Path, rec_path: Path, shape: tuple, trust_pickle: b
     if js.is_file():
         return read_vecnormalize_json(js, shape)
     if not pk.is_file():
-        raise ValueError(f"{js}: missing, but {rec_path.name} has 'normalize' true "
-                         "(the model was trained on normalised observations)")
+        raise ValueError(
+            f"{js}: missing, but {rec_path.name} has 'normalize' true "
+            "(the model was trained on normalised observations)"
+        )
     if not trust_pickle:
-        raise NeedsPickle(f"{js}: missing; the run folder has only {VECNORM_FILE}, a pickle, which is refused: "
-                          f"{_TRUST} (an older train.py wrote only the pickle)")
+        raise NeedsPickle(
+            f"{js}: missing; the run folder has only {VECNORM_FILE}, a pickle, which is refused: "
+            f"{_TRUST} (an older train.py wrote only the pickle)"
+        )
     return ObsNormalizer.of(_load_vecnormalize(pk, rec_path, shape))
 
 
@@ -519,8 +603,9 @@ def _load_vecnormalize(path: Path, rec_path: Path, shape: tuple):
         raise ValueError(f"{path}: holds a {type(vn).__name__}, expected SB3's VecNormalize")
     mean = getattr(getattr(vn, "obs_rms", None), "mean", None)
     if not vn.norm_obs or np.shape(mean) != shape:
-        raise ValueError(f"{path}: observation statistics of shape {np.shape(mean)} (norm_obs {vn.norm_obs}), "
-                         f"expected {shape}")
+        raise ValueError(
+            f"{path}: observation statistics of shape {np.shape(mean)} (norm_obs {vn.norm_obs}), expected {shape}"
+        )
     vn.training = False
     vn.norm_reward = False
     return vn
@@ -535,13 +620,32 @@ def git_commit(root: str | Path | None = None) -> str:
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
         if head.returncode != 0:
             return "unknown"
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                               capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
         return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
 
 
-__all__ = ["ENV_FILE", "EnvObsController", "MODEL_FILE", "ObsNormalizer", "SB3Policy", "VECNORM_FILE",
-           "VECNORM_JSON", "env_record", "git_commit", "load_policy", "model_path",
-           "read_env_record", "read_vecnormalize_json", "vecnormalize_record", "write_vecnormalize_json"]
+__all__ = [
+    "ENV_FILE",
+    "EnvObsController",
+    "MODEL_FILE",
+    "ObsNormalizer",
+    "SB3Policy",
+    "VECNORM_FILE",
+    "VECNORM_JSON",
+    "env_record",
+    "git_commit",
+    "load_policy",
+    "model_path",
+    "read_env_record",
+    "read_vecnormalize_json",
+    "vecnormalize_record",
+    "write_vecnormalize_json",
+]

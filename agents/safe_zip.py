@@ -38,26 +38,41 @@ from pathlib import Path
 
 # (module, name) pairs a data pickle of SB3 2.x may refer to; a module ending in "." admits its sub-modules' classes.
 ALLOWED_GLOBALS = {
-    ("numpy", "dtype"), ("numpy", "ndarray"),
-    ("numpy._core.numeric", "_frombuffer"), ("numpy.core.numeric", "_frombuffer"),
-    ("numpy._core.multiarray", "_reconstruct"), ("numpy.core.multiarray", "_reconstruct"),
-    ("numpy._core.multiarray", "scalar"), ("numpy.core.multiarray", "scalar"),
-    ("numpy.random._pickle", "__generator_ctor"), ("numpy.random._pickle", "__bit_generator_ctor"),
+    ("numpy", "dtype"),
+    ("numpy", "ndarray"),
+    ("numpy._core.numeric", "_frombuffer"),
+    ("numpy.core.numeric", "_frombuffer"),
+    ("numpy._core.multiarray", "_reconstruct"),
+    ("numpy.core.multiarray", "_reconstruct"),
+    ("numpy._core.multiarray", "scalar"),
+    ("numpy.core.multiarray", "scalar"),
+    ("numpy.random._pickle", "__generator_ctor"),
+    ("numpy.random._pickle", "__bit_generator_ctor"),
     ("numpy.random._pickle", "__randomstate_ctor"),
-    ("numpy.random._pcg64", "PCG64"), ("numpy.random._mt19937", "MT19937"), ("numpy.random._philox", "Philox"),
-    ("numpy.random._sfc64", "SFC64"), ("numpy.random.bit_generator", "SeedSequence"),
+    ("numpy.random._pcg64", "PCG64"),
+    ("numpy.random._mt19937", "MT19937"),
+    ("numpy.random._philox", "Philox"),
+    ("numpy.random._sfc64", "SFC64"),
+    ("numpy.random.bit_generator", "SeedSequence"),
     ("numpy.random.bit_generator", "__pyx_unpickle_SeedSequence"),
-    ("collections", "deque"), ("collections", "OrderedDict"),
-    ("stable_baselines3.common.utils", "FloatSchedule"), ("stable_baselines3.common.utils", "ConstantSchedule"),
+    ("collections", "deque"),
+    ("collections", "OrderedDict"),
+    ("stable_baselines3.common.utils", "FloatSchedule"),
+    ("stable_baselines3.common.utils", "ConstantSchedule"),
     ("stable_baselines3.common.utils", "LinearSchedule"),
     ("stable_baselines3.common.type_aliases", "TrainFreq"),
     ("stable_baselines3.common.type_aliases", "TrainFrequencyUnit"),
     ("agents.axle_shared", "AxleSharedPolicy"),  # the project's own policy class (agents/axle_shared.py)
 }
 ALLOWED_MODULES = {  # classes (public names) of these modules
-    "gymnasium.spaces.box", "gymnasium.spaces.discrete", "gymnasium.spaces.multi_discrete",
-    "gymnasium.spaces.multi_binary", "stable_baselines3.common.policies", "stable_baselines3.sac.policies",
-    "stable_baselines3.ppo.policies", "stable_baselines3.common.buffers",
+    "gymnasium.spaces.box",
+    "gymnasium.spaces.discrete",
+    "gymnasium.spaces.multi_discrete",
+    "gymnasium.spaces.multi_binary",
+    "stable_baselines3.common.policies",
+    "stable_baselines3.sac.policies",
+    "stable_baselines3.ppo.policies",
+    "stable_baselines3.common.buffers",
 }
 _STRING_OPS = {"SHORT_BINUNICODE", "BINUNICODE", "BINUNICODE8", "UNICODE", "SHORT_BINSTRING", "BINSTRING", "STRING"}
 _MEMO_GET = {"GET", "BINGET", "LONG_BINGET"}
@@ -123,8 +138,10 @@ def check_data(path: Path, data: dict) -> None:
             raise NeedsPickle(f"{path}: entry {key!r} of its 'data' is not a readable pickle ({e})") from None
         bad = [f"{m}.{a}" for m, a in refs if not _allowed(m, a)]
         if bad:
-            raise NeedsPickle(f"{path}: entry {key!r} of its 'data' is a pickle that calls {bad[0]}, which is "
-                              "not model data (a policy file may hold only arrays, spaces and SB3's own classes)")
+            raise NeedsPickle(
+                f"{path}: entry {key!r} of its 'data' is a pickle that calls {bad[0]}, which is "
+                "not model data (a policy file may hold only arrays, spaces and SB3's own classes)"
+            )
 
 
 def read_zip(path: str | Path, what: str = "SB3") -> tuple[dict, dict, list[str]]:
@@ -161,12 +178,16 @@ def read_zip(path: str | Path, what: str = "SB3") -> tuple[dict, dict, list[str]
             obj = torch.load(io.BytesIO(blob), map_location="cpu", weights_only=True)
         except Exception as e:  # torch's restricted unpickler refuses globals it does not know
             first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-            raise NeedsPickle(f"{p}: member {m!r} holds more than tensors; torch.load(weights_only=True) "
-                              f"refused it ({first[:200]})") from None
+            raise NeedsPickle(
+                f"{p}: member {m!r} holds more than tensors; torch.load(weights_only=True) refused it ({first[:200]})"
+            ) from None
         if m == "policy.pth":
             state = obj
-    if not (isinstance(state, dict) and state and all(isinstance(k, str) and isinstance(v, torch.Tensor)
-                                                      for k, v in state.items())):
+    if not (
+        isinstance(state, dict)
+        and state
+        and all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items())
+    ):
         raise ValueError(f"{p}: member 'policy.pth' is not a state_dict (a mapping of names to tensors)")
     return data, state, members
 

@@ -55,8 +55,9 @@ class CPolicy(Controller):
                 raise ValueError(f"{p}: has no {fn}: not a library of the C export")
         dims = (ctypes.c_int32 * 7)()
         self.lib.wsp_policy_dims(dims)
-        self.n_axles_model, self.history, self.block, self.raw_size, self.obs_size, self.out_size, self.state_bytes = \
-            (int(x) for x in dims)
+        self.n_axles_model, self.history, self.block, self.raw_size, self.obs_size, self.out_size, self.state_bytes = (
+            int(x) for x in dims
+        )
         self.lib.wsp_policy_step_raw_r.restype = ctypes.c_int
         self.lib.wsp_policy_step_raw_r.argtypes = [ctypes.c_void_p, _F64P, _I8P]
         self.lib.wsp_policy_init.argtypes = [ctypes.c_void_p]
@@ -92,8 +93,7 @@ class CPolicy(Controller):
         raw = raw_of(obs)
         step = self.lib.wsp_policy_step_raw_r
         for k in range(self.n):
-            step(self._base + k * self.state_bytes, raw[k].ctypes.data_as(_F64P),
-                 self._levels[k].ctypes.data_as(_I8P))
+            step(self._base + k * self.state_bytes, raw[k].ctypes.data_as(_F64P), self._levels[k].ctypes.data_as(_I8P))
         return self._levels.astype(np.int64)
 
 
@@ -115,8 +115,10 @@ class FmuPolicy(Controller):
         self.path, self.name = p, name
         self.unzipdir = extract(str(p))
         by_name = {v.name: v for v in self.md.modelVariables}
-        self.outputs = sorted((v for v in self.md.modelVariables if v.causality == "output"),
-                              key=lambda v: int(v.name.split("[")[1].rstrip("]")))
+        self.outputs = sorted(
+            (v for v in self.md.modelVariables if v.causality == "output"),
+            key=lambda v: int(v.name.split("[")[1].rstrip("]")),
+        )
         self.n_axles_model = len(self.outputs)
         want = [e["name"] for e in raw_entries(self.n_axles_model)]
         missing = [w for w in want if w not in by_name or by_name[w].causality != "input"]
@@ -130,8 +132,12 @@ class FmuPolicy(Controller):
     def _new(self, k: int):
         from fmpy.fmi2 import FMU2Slave
 
-        s = FMU2Slave(guid=self.md.guid, unzipDirectory=self.unzipdir,
-                      modelIdentifier=self.md.coSimulation.modelIdentifier, instanceName=f"wsp{k}")
+        s = FMU2Slave(
+            guid=self.md.guid,
+            unzipDirectory=self.unzipdir,
+            modelIdentifier=self.md.coSimulation.modelIdentifier,
+            instanceName=f"wsp{k}",
+        )
         s.instantiate()
         s.setupExperiment(startTime=0.0)
         s.enterInitializationMode()
@@ -178,16 +184,20 @@ class FmuPolicy(Controller):
         return out
 
 
-def closed_loop(controllers: Mapping[str, Controller], tests: Sequence[str] = ("T06", "EN6"), reps: int = 3,
-                seed: int = 0, suite: str = "coach"):
+def closed_loop(
+    controllers: Mapping[str, Controller],
+    tests: Sequence[str] = ("T06", "EN6"),
+    reps: int = 3,
+    seed: int = 0,
+    suite: str = "coach",
+):
     """The suite campaign of ``controllers`` on ``tests`` x ``reps`` with every repetition's trace kept."""
     from envs.suite.cli import resolve_controllers
     from envs.suite.programme import load_suite
     from envs.suite.runner import run_campaign
 
     ctrls, roles = resolve_controllers(dict(controllers))
-    return run_campaign(load_suite(suite), ctrls, roles, tests=list(tests), reps=reps, seed=seed,
-                        keep_reps=range(reps))
+    return run_campaign(load_suite(suite), ctrls, roles, tests=list(tests), reps=reps, seed=seed, keep_reps=range(reps))
 
 
 def identical(camp, ref: str, other: str) -> list[str]:
@@ -202,16 +212,20 @@ def identical(camp, ref: str, other: str) -> list[str]:
                 first = int(diff[0]) if diff.size else n
                 out.append(f"{i} rep {k}: levels differ from cycle {first} ({len(a.level)} vs {len(b.level)} cycles)")
             if a.stopping_distance_m != b.stopping_distance_m:
-                out.append(f"{i} rep {k}: stopping distance {b.stopping_distance_m!r} m, "
-                           f"{ref} {a.stopping_distance_m!r} m")
+                out.append(
+                    f"{i} rep {k}: stopping distance {b.stopping_distance_m!r} m, {ref} {a.stopping_distance_m!r} m"
+                )
     return out
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line of ``python -m agents.sil``."""
     ap = argparse.ArgumentParser(prog="python -m agents.sil", description=__doc__.split("\n\n")[0])
-    ap.add_argument("policy", help="the torch policy: a run folder, its model.zip or a folder under policies/ "
-                                   "(inside its activation gate where the folder has gate.json)")
+    ap.add_argument(
+        "policy",
+        help="the torch policy: a run folder, its model.zip or a folder under policies/ "
+        "(inside its activation gate where the folder has gate.json)",
+    )
     ap.add_argument("--onnx", help="the ONNX export")
     ap.add_argument("--c", dest="c_lib", help="the C export's shared library (libwsp_policy.so)")
     ap.add_argument("--fmu", help="the FMU export")
@@ -242,8 +256,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             continue
         diffs = identical(camp, "torch", name)
         bad += len(diffs)
-        print(f"{name:>6}: " + ("identical to torch (levels every cycle, stopping distances bit for bit)"
-                                if not diffs else "; ".join(diffs)))
+        print(
+            f"{name:>6}: "
+            + (
+                "identical to torch (levels every cycle, stopping distances bit for bit)"
+                if not diffs
+                else "; ".join(diffs)
+            )
+        )
     for i in camp.tests:
         for k in range(camp.reps):
             dist = (f"{n} {camp.traces[(n, i, k)].stopping_distance_m:.6f} m" for n in ctrls)

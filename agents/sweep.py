@@ -50,8 +50,23 @@ import yaml
 
 from .train import ALGOS, HYPERPARAMS, _merge, load_hyperparams
 
-KEYS = {"env", "algo", "timesteps", "n_envs", "eval_every", "checkpoint_every", "final_check", "hyperparams",
-        "seeds", "grid", "sets", "asha", "cpus_per_trial", "name", "eval"}
+KEYS = {
+    "env",
+    "algo",
+    "timesteps",
+    "n_envs",
+    "eval_every",
+    "checkpoint_every",
+    "final_check",
+    "hyperparams",
+    "seeds",
+    "grid",
+    "sets",
+    "asha",
+    "cpus_per_trial",
+    "name",
+    "eval",
+}
 _SAFE = re.compile(r"[^A-Za-z0-9_.=+-]+")
 
 
@@ -135,11 +150,21 @@ def load_sweep(path: str | Path) -> dict:
             hp["n_envs"] = int(spec["n_envs"])
         for seed in seeds:
             trials.append({"name": f"{name}_s{seed}", "set": name, "seed": int(seed), "overrides": over, "hp": hp})
-    return {"name": str(spec.get("name") or p.stem), "env": env_id, "algo": algo, "timesteps": total,
-            "eval_every": eval_every, "checkpoint_every": int(spec.get("checkpoint_every") or eval_every),
-            "final_check": bool(spec.get("final_check", True)), "eval_tests": ev.get("tests"),
-            "eval_reps": None if ev.get("reps") is None else int(ev["reps"]), "seeds": seeds, "asha": asha,
-            "cpus_per_trial": float(spec.get("cpus_per_trial", 1)), "trials": trials}
+    return {
+        "name": str(spec.get("name") or p.stem),
+        "env": env_id,
+        "algo": algo,
+        "timesteps": total,
+        "eval_every": eval_every,
+        "checkpoint_every": int(spec.get("checkpoint_every") or eval_every),
+        "final_check": bool(spec.get("final_check", True)),
+        "eval_tests": ev.get("tests"),
+        "eval_reps": None if ev.get("reps") is None else int(ev["reps"]),
+        "seeds": seeds,
+        "asha": asha,
+        "cpus_per_trial": float(spec.get("cpus_per_trial", 1)),
+        "trials": trials,
+    }
 
 
 def run_trial(config: dict) -> None:
@@ -167,14 +192,27 @@ def run_trial(config: dict) -> None:
 
     def report(fig: dict) -> None:
         if fig["timesteps"] >= total:  # the last one waits until the run folder is complete: Tune ends the
-            held["fig"] = fig          # trial at max_t, in the report itself
+            held["fig"] = fig  # trial at max_t, in the report itself
             return
         tune.report(row_of(fig, _newest_run(out, s, t["seed"])))
 
-    run_dir = train(s["env"], s["algo"], s["timesteps"], None, t["seed"], out, hp_file, argv=config["argv"],
-                    eval_every=s["eval_every"], checkpoint_every=s["checkpoint_every"], progress=False,
-                    final_check=s["final_check"], on_eval=report, eval_tests=s["eval_tests"],
-                    eval_reps=s["eval_reps"])
+    run_dir = train(
+        s["env"],
+        s["algo"],
+        s["timesteps"],
+        None,
+        t["seed"],
+        out,
+        hp_file,
+        argv=config["argv"],
+        eval_every=s["eval_every"],
+        checkpoint_every=s["checkpoint_every"],
+        progress=False,
+        final_check=s["final_check"],
+        on_eval=report,
+        eval_tests=s["eval_tests"],
+        eval_reps=s["eval_reps"],
+    )
     fig = held.get("fig")
     if fig is None:  # no evaluation at the last step: the closing check, else the best one
         done = yaml.safe_load((run_dir / "train.yaml").read_text())
@@ -196,19 +234,33 @@ def run_sweep(sweep: dict, out: str | Path, argv: list[str] | None = None, progr
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     total, every = sweep["timesteps"], sweep["eval_every"]
-    sched = ASHAScheduler(time_attr="timesteps", metric="figure", mode="min", max_t=total,
-                          grace_period=max(1, int(sweep["asha"]["grace_period"]) * every),
-                          reduction_factor=float(sweep["asha"]["reduction_factor"]))
+    sched = ASHAScheduler(
+        time_attr="timesteps",
+        metric="figure",
+        mode="min",
+        max_t=total,
+        grace_period=max(1, int(sweep["asha"]["grace_period"]) * every),
+        reduction_factor=float(sweep["asha"]["reduction_factor"]),
+    )
     slim = {k: v for k, v in sweep.items() if k != "trials"}
     trainable = tune.with_resources(run_trial, {"cpu": sweep["cpus_per_trial"]})
     tuner = tune.Tuner(
         trainable,
-        param_space={"trial": tune.grid_search(sweep["trials"]), "sweep": slim, "out": str(out),
-                     "argv": list(argv or [])},
-        tune_config=tune.TuneConfig(scheduler=sched, num_samples=1, trial_name_creator=_trial_name,
-                                    trial_dirname_creator=_trial_name),
-        run_config=tune.RunConfig(name=sweep["name"], storage_path=str(out / "tune"), verbose=1 if progress else 0,
-                                  failure_config=tune.FailureConfig(max_failures=1)),
+        param_space={
+            "trial": tune.grid_search(sweep["trials"]),
+            "sweep": slim,
+            "out": str(out),
+            "argv": list(argv or []),
+        },
+        tune_config=tune.TuneConfig(
+            scheduler=sched, num_samples=1, trial_name_creator=_trial_name, trial_dirname_creator=_trial_name
+        ),
+        run_config=tune.RunConfig(
+            name=sweep["name"],
+            storage_path=str(out / "tune"),
+            verbose=1 if progress else 0,
+            failure_config=tune.FailureConfig(max_failures=1),
+        ),
     )
     grid = tuner.fit()
     rows = []
@@ -226,12 +278,25 @@ def run_sweep(sweep: dict, out: str | Path, argv: list[str] | None = None, progr
             status = f"stopped by ASHA at {steps:,}"
         else:
             status = "done"
-        rows.append({"trial": t["name"], "set": t["set"], "seed": t["seed"], "overrides": t["overrides"],
-                     "status": status, "evaluations": len(figs), "best_figure": best.get("figure"),
-                     "best_ratio": best.get("ratio"), "best_failed_share": best.get("failed_share"),
-                     "last_figure": figs[-1] if figs else None, "timesteps": steps, "run_dir": run_dir})
-    rows.sort(key=lambda r: (r["best_figure"] is None, r["best_figure"] if r["best_figure"] is not None else 0.0,
-                             r["trial"]))
+        rows.append(
+            {
+                "trial": t["name"],
+                "set": t["set"],
+                "seed": t["seed"],
+                "overrides": t["overrides"],
+                "status": status,
+                "evaluations": len(figs),
+                "best_figure": best.get("figure"),
+                "best_ratio": best.get("ratio"),
+                "best_failed_share": best.get("failed_share"),
+                "last_figure": figs[-1] if figs else None,
+                "timesteps": steps,
+                "run_dir": run_dir,
+            }
+        )
+    rows.sort(
+        key=lambda r: (r["best_figure"] is None, r["best_figure"] if r["best_figure"] is not None else 0.0, r["trial"])
+    )
     for j, r in enumerate(rows, 1):
         r["rank"] = j
     summary = {"sweep": slim, "wall_s": round(time.perf_counter() - t0, 2), "trials": rows}
@@ -261,19 +326,25 @@ def _f(x, nd: int = 3) -> str:
 def summary_table(summary: dict) -> str:
     """The ranking as a Markdown table (lower figure first)."""
     s = summary["sweep"]
-    lines = [f"# Sweep `{s['name']}`: {s['env']} {s['algo']}, {s['timesteps']:,} env-steps per trial, "
-             f"evaluation every {s['eval_every']:,}"
-             + (f" on {', '.join(s['eval_tests'])}" if s.get("eval_tests") else "")
-             + (f", {s['eval_reps']} repetitions" if s.get("eval_reps") else ""), "",
-             "Figure: mean paired stopping-distance ratio to MSG1 plus the share of runs failing a criterion "
-             "(agents.callbacks.SuiteEval; lower is better); best over the run's evaluations.", "",
-             "| rank | trial | seed | best figure | ratio | failed | last figure | evaluations | status | run folder |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"# Sweep `{s['name']}`: {s['env']} {s['algo']}, {s['timesteps']:,} env-steps per trial, "
+        f"evaluation every {s['eval_every']:,}"
+        + (f" on {', '.join(s['eval_tests'])}" if s.get("eval_tests") else "")
+        + (f", {s['eval_reps']} repetitions" if s.get("eval_reps") else ""),
+        "",
+        "Figure: mean paired stopping-distance ratio to MSG1 plus the share of runs failing a criterion "
+        "(agents.callbacks.SuiteEval; lower is better); best over the run's evaluations.",
+        "",
+        "| rank | trial | seed | best figure | ratio | failed | last figure | evaluations | status | run folder |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in summary["trials"]:
         fs = r["best_failed_share"]
-        lines.append(f"| {r['rank']} | `{r['set']}` | {r['seed']} | {_f(r['best_figure'])} | {_f(r['best_ratio'])} | "
-                     f"{'–' if fs is None else f'{fs:.0%}'} | {_f(r['last_figure'])} | {r['evaluations']} | "
-                     f"{r['status']} | {r['run_dir'] or '–'} |")
+        lines.append(
+            f"| {r['rank']} | `{r['set']}` | {r['seed']} | {_f(r['best_figure'])} | {_f(r['best_ratio'])} | "
+            f"{'–' if fs is None else f'{fs:.0%}'} | {_f(r['last_figure'])} | {r['evaluations']} | "
+            f"{r['status']} | {r['run_dir'] or '–'} |"
+        )
     lines += ["", f"wall time {summary['wall_s']:.1f} s"]
     return "\n".join(lines)
 

@@ -50,8 +50,18 @@ import yaml
 
 HYPERPARAMS = Path(__file__).with_name("hyperparams.yaml")
 ALGOS = ("ppo", "sac")
-_OWN_KEYS = ("policy", "n_envs", "n_timesteps", "normalize", "env_kwargs", "prior_level", "prior_logit",
-              "prior_log_std", "target_entropy_per_axle", "dither")
+_OWN_KEYS = (
+    "policy",
+    "n_envs",
+    "n_timesteps",
+    "normalize",
+    "env_kwargs",
+    "prior_level",
+    "prior_logit",
+    "prior_log_std",
+    "target_entropy_per_axle",
+    "dither",
+)
 
 
 def _merge(base: dict, over: dict) -> dict:
@@ -73,8 +83,9 @@ def load_hyperparams(env_id: str, algo: str, path: str | Path | None = None) -> 
     return _merge(base, own)
 
 
-def make_vec_env(env_id: str, algo: str, n_envs: int, seed: int, env_kwargs: dict, normalize: bool,
-                 dither: bool = False):
+def make_vec_env(
+    env_id: str, algo: str, n_envs: int, seed: int, env_kwargs: dict, normalize: bool, dither: bool = False
+):
     """The SB3 vector env: the native vector env behind the adapter, with VecMonitor and optional VecNormalize.
 
     ``dither`` (SAC): continuous actions are rounded to levels stochastically (:class:`envs.rl.sb3_vec.Sb3VecEnv`).
@@ -83,8 +94,9 @@ def make_vec_env(env_id: str, algo: str, n_envs: int, seed: int, env_kwargs: dic
 
     from envs.rl.sb3_vec import Sb3VecEnv
 
-    venv = Sb3VecEnv(num_envs=n_envs, env_id=env_id, continuous=(algo == "sac"), dither=dither and algo == "sac",
-                     **env_kwargs)
+    venv = Sb3VecEnv(
+        num_envs=n_envs, env_id=env_id, continuous=(algo == "sac"), dither=dither and algo == "sac", **env_kwargs
+    )
     venv.seed(seed)
     venv = VecMonitor(venv)
     if normalize:
@@ -135,8 +147,17 @@ def set_action_prior(model, level: int, logit: float = 3.0, log_std: float | Non
                 model.actor.log_std.bias.fill_(float(log_std))
 
 
-def start_run(out: str | Path, env_id: str, algo: str, seed: int, hp: dict, venv, args: dict,
-              argv: Sequence[str] | None = None, tag: str | None = None) -> Path:
+def start_run(
+    out: str | Path,
+    env_id: str,
+    algo: str,
+    seed: int,
+    hp: dict,
+    venv,
+    args: dict,
+    argv: Sequence[str] | None = None,
+    tag: str | None = None,
+) -> Path:
     """Create the run folder and write what describes it: ``config.yaml``, ``env.json``, ``args.yaml``, ``cmd.txt``."""
     from .policy import ENV_FILE, env_record, git_commit
 
@@ -208,8 +229,10 @@ def init_from(model, venv, source: str | Path, env_id: str, algo: str) -> Path:
     if rec["env_id"] != env_id or rec["algo"] != algo:
         raise ValueError(f"{rec_path}: trained on {rec['env_id']} with {rec['algo']}, not {env_id} with {algo}")
     if (int(rec.get("obs_size", -1)),) != venv.observation_space.shape:
-        raise ValueError(f"{rec_path}: 'obs_size' {rec.get('obs_size')} differs from the env's "
-                         f"{venv.observation_space.shape[0]} (other history or axle count)")
+        raise ValueError(
+            f"{rec_path}: 'obs_size' {rec.get('obs_size')} differs from the env's "
+            f"{venv.observation_space.shape[0]} (other history or axle count)"
+        )
     try:
         model.set_parameters({"policy": _policy_weights(zp)["policy"]}, exact_match=False, device="cpu")
     except (RuntimeError, KeyError) as e:
@@ -219,12 +242,28 @@ def init_from(model, venv, source: str | Path, env_id: str, algo: str) -> Path:
     return zp
 
 
-def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None = None, n_envs: int | None = None,
-          seed: int = 0, out: str | Path = "runs", hyperparams: str | Path | None = None, verbose: int = 0,
-          argv: Sequence[str] | None = None, torch_threads: int = 1, eval_every: int | None = None,
-          checkpoint_every: int | None = None, progress: bool = False, init: str | Path | None = None,
-          critic_warmup: int = 0, resume: str | Path | None = None, final_check: bool = True,
-          on_eval=None, eval_tests: Sequence[str] | None = None, eval_reps: int | None = None) -> Path:
+def train(
+    env_id: str = "wsp/Coach-v0",
+    algo: str = "ppo",
+    timesteps: int | None = None,
+    n_envs: int | None = None,
+    seed: int = 0,
+    out: str | Path = "runs",
+    hyperparams: str | Path | None = None,
+    verbose: int = 0,
+    argv: Sequence[str] | None = None,
+    torch_threads: int = 1,
+    eval_every: int | None = None,
+    checkpoint_every: int | None = None,
+    progress: bool = False,
+    init: str | Path | None = None,
+    critic_warmup: int = 0,
+    resume: str | Path | None = None,
+    final_check: bool = True,
+    on_eval=None,
+    eval_tests: Sequence[str] | None = None,
+    eval_reps: int | None = None,
+) -> Path:
     """Train and write the run folder; return its path (see the module docstring).
 
     ``final_check=False`` skips the closing low-adhesion check (for tests that
@@ -272,21 +311,45 @@ def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None
     checkpoint_every = int(checkpoint_every if checkpoint_every is not None else max(total // 10, 1))
     torch.set_num_threads(max(1, int(torch_threads)))  # small MLPs: more threads only contend with the kernel
     # a resumed run draws new episodes: its env seed moves on with the steps already done
-    venv = make_vec_env(env_id, algo, hp["n_envs"], seed + done, hp.get("env_kwargs") or {},
-                        bool(hp.get("normalize")), bool(hp.get("dither")))
+    venv = make_vec_env(
+        env_id,
+        algo,
+        hp["n_envs"],
+        seed + done,
+        hp.get("env_kwargs") or {},
+        bool(hp.get("normalize")),
+        bool(hp.get("dither")),
+    )
     if resume is None:
-        args = {"env_id": env_id, "algo": algo, "timesteps": total, "n_envs": hp["n_envs"], "seed": seed,
-                "out": str(out), "hyperparams": str(hyperparams or HYPERPARAMS), "torch_threads": int(torch_threads),
-                "eval_every": eval_every, "checkpoint_every": checkpoint_every,
-                "init_from": None if init is None else str(init), "critic_warmup": int(critic_warmup)}
+        args = {
+            "env_id": env_id,
+            "algo": algo,
+            "timesteps": total,
+            "n_envs": hp["n_envs"],
+            "seed": seed,
+            "out": str(out),
+            "hyperparams": str(hyperparams or HYPERPARAMS),
+            "torch_threads": int(torch_threads),
+            "eval_every": eval_every,
+            "checkpoint_every": checkpoint_every,
+            "init_from": None if init is None else str(init),
+            "critic_warmup": int(critic_warmup),
+        }
         if eval_tests is not None:
             args["eval_tests"] = list(eval_tests)
         if eval_reps is not None:
             args["eval_reps"] = int(eval_reps)
         run_dir = start_run(out, env_id, algo, seed, hp, venv, args, argv)
     cls = {"ppo": PPO, "sac": SAC}[algo]
-    model = cls(policy_class(hp.get("policy", "MlpPolicy")), venv, seed=seed + done, verbose=verbose, device="cpu",
-                tensorboard_log=_tensorboard_dir(run_dir), **_algo_kwargs(algo, hp, int(venv.action_space.shape[0])))
+    model = cls(
+        policy_class(hp.get("policy", "MlpPolicy")),
+        venv,
+        seed=seed + done,
+        verbose=verbose,
+        device="cpu",
+        tensorboard_log=_tensorboard_dir(run_dir),
+        **_algo_kwargs(algo, hp, int(venv.action_space.shape[0])),
+    )
     if resume is not None:
         model.set_parameters(str(ckpt / "model.zip"), exact_match=True, device="cpu")  # weights and optimiser
         if hp.get("normalize"):
@@ -301,8 +364,11 @@ def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None
         # move its inputs under it (even while its actor is frozen) and untie an axle-shared one's
         venv.training = False
     if algo == "sac" and total <= int(hp.get("learning_starts", 100)):
-        print(f"warning: --timesteps {total} <= learning_starts {hp.get('learning_starts', 100)}: SAC will not "
-              "update its policy in this run (the saved model is the untrained one)", file=sys.stderr)
+        print(
+            f"warning: --timesteps {total} <= learning_starts {hp.get('learning_starts', 100)}: SAC will not "
+            "update its policy in this run (the saved model is the untrained one)",
+            file=sys.stderr,
+        )
     ev_kw = {k: v for k, v in (("tests", args.get("eval_tests")), ("reps", args.get("eval_reps"))) if v is not None}
     evaluator = SuiteEval(run_dir, eval_every, **ev_kw)
     cbs = [Checkpoints(run_dir, checkpoint_every), evaluator]
@@ -314,8 +380,12 @@ def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None
     if progress:
         cbs.append(Progress(total, evaluator))
     t0 = time.perf_counter()
-    model.learn(total_timesteps=max(total - done, 0), callback=CallbackList(cbs), reset_num_timesteps=resume is None,
-                tb_log_name="tb")
+    model.learn(
+        total_timesteps=max(total - done, 0),
+        callback=CallbackList(cbs),
+        reset_num_timesteps=resume is None,
+        tb_log_name="tb",
+    )
     wall = time.perf_counter() - t0
     if algo == "ppo":
         FreezeActor.set(model, False)
@@ -323,10 +393,19 @@ def train(env_id: str = "wsp/Coach-v0", algo: str = "ppo", timesteps: int | None
     final = evaluator.evaluate() if final_check else None  # the final policy through the check; it may become the best
     prev = yaml.safe_load((run_dir / "train.yaml").read_text()) if (run_dir / "train.yaml").is_file() else {}
     wall_total = float(prev.get("wall_s", 0.0)) + wall if resume is not None else wall
-    (run_dir / "train.yaml").write_text(yaml.safe_dump({
-        "wall_s": round(wall_total, 2), "timesteps": int(model.num_timesteps),
-        "fps": round((model.num_timesteps - done) / max(wall, 1e-9), 1), "resumed_at": done if resume else None,
-        "final_check": final, "best_figure": evaluator.best}, sort_keys=False))
+    (run_dir / "train.yaml").write_text(
+        yaml.safe_dump(
+            {
+                "wall_s": round(wall_total, 2),
+                "timesteps": int(model.num_timesteps),
+                "fps": round((model.num_timesteps - done) / max(wall, 1e-9), 1),
+                "resumed_at": done if resume else None,
+                "final_check": final,
+                "best_figure": evaluator.best,
+            },
+            sort_keys=False,
+        )
+    )
     if final is not None:
         _report_check(final, evaluator.tests, evaluator.reps)
     venv.close()
@@ -355,9 +434,15 @@ def _report_check(fig: dict, tests=None, reps: int | None = None) -> None:
     from .callbacks import EVAL_REPS, EVAL_TESTS
 
     tests, reps = tests or EVAL_TESTS, reps or EVAL_REPS
-    print(f"low-adhesion check ({', '.join(tests)}, {reps} repetitions): stopping distance "
-          f"{fig['ratio']:.3f} x MSG1's, {fig['failed_share']:.0%} of runs fail a criterion, "
-          f"{fig['vent_slots']} vent slots", file=sys.stderr)
+    print(
+        f"low-adhesion check ({', '.join(tests)}, {reps} repetitions): stopping distance "
+        f"{fig['ratio']:.3f} x MSG1's, {fig['failed_share']:.0%} of runs fail a criterion, "
+        f"{fig['vent_slots']} vent slots",
+        file=sys.stderr,
+    )
     if fig["vent_slots"] == 0:
-        print("warning: the policy never vents on low adhesion: it brakes like no WSP (train longer, or start "
-              "from a distilled policy: python -m agents.distill, then --init-from)", file=sys.stderr)
+        print(
+            "warning: the policy never vents on low adhesion: it brakes like no WSP (train longer, or start "
+            "from a distilled policy: python -m agents.distill, then --init-from)",
+            file=sys.stderr,
+        )

@@ -28,8 +28,10 @@ def transfer(folder: str | Path, preset: str, torch_threads: int | None = 1):
 
     src = load_policy(folder, torch_threads)
     if not isinstance(src.policy, AxleSharedPolicy):
-        raise ValueError(f"{model_path(folder)}: not an axle-shared policy ({type(src.policy).__name__}); "
-                         "only those run on another axle count")
+        raise ValueError(
+            f"{model_path(folder)}: not an axle-shared policy ({type(src.policy).__name__}); "
+            "only those run on another axle count"
+        )
     H = src.policy.history
     rec = dict(src.record, preset=preset)
     core = EpisodeBatch(1, preset=preset, obs_mode="ecu", history=H)
@@ -47,8 +49,14 @@ def transfer(folder: str | Path, preset: str, torch_threads: int | None = 1):
     return out if gate is None else GatedPolicy(out, gate, name=out.name)
 
 
-def transfer_table(folder: str | Path, presets=("coach", "coach_2ax", "coach_6ax"), seed: int = 20_241,
-                   n: int = 48, n_hard: int = 16, n_dry: int = 8) -> list[dict]:
+def transfer_table(
+    folder: str | Path,
+    presets=("coach", "coach_2ax", "coach_6ax"),
+    seed: int = 20_241,
+    n: int = 48,
+    n_hard: int = 16,
+    n_dry: int = 8,
+) -> list[dict]:
     """How far the policy of ``folder`` holds on other axle counts, next to MSG1 and the oracle.
 
     Per preset, on the same randomised runs (the baselines' held-out set
@@ -67,17 +75,26 @@ def transfer_table(folder: str | Path, presets=("coach", "coach_2ax", "coach_6ax
     for preset in presets:
         runs, cfgs = tuning_set(seed, n, preset=preset, n_hard=n_hard, n_dry=n_dry)
         ref = sc.rollout(Plant.build(runs, cfgs), NoWsp())
-        tots = {name: sc.rollout(Plant.build(runs, cfgs), ctrl) for name, ctrl in
-                (("msg1", make("msg1")), ("oracle", make("oracle")), ("policy", transfer(folder, preset)))}
+        tots = {
+            name: sc.rollout(Plant.build(runs, cfgs), ctrl)
+            for name, ctrl in (("msg1", make("msg1")), ("oracle", make("oracle")), ("policy", transfer(folder, preset)))
+        }
         low = ~ref.dry_run & ~ref.drag
         for name, tot in tots.items():
             ok = low & tot.finished & tots["msg1"].finished
-            rows.append({"preset": preset, "n_axles": int(tot.lock30_s.shape[1]), "controller": name,
-                         "ratio_msg1": float(np.mean(tot.stop_m[ok] / tots["msg1"].stop_m[ok])),
-                         "score": float(sc.score(tot, ref)["score"]),
-                         "lock30_axle_s": float(tot.lock30_s.sum()),
-                         "dry_not_silent": int(((tot.wsp_cycles.sum(axis=1) > 0) & tot.dry_run).sum()),
-                         "dry_runs": int(tot.dry_run.sum()), "runs": len(runs)})
+            rows.append(
+                {
+                    "preset": preset,
+                    "n_axles": int(tot.lock30_s.shape[1]),
+                    "controller": name,
+                    "ratio_msg1": float(np.mean(tot.stop_m[ok] / tots["msg1"].stop_m[ok])),
+                    "score": float(sc.score(tot, ref)["score"]),
+                    "lock30_axle_s": float(tot.lock30_s.sum()),
+                    "dry_not_silent": int(((tot.wsp_cycles.sum(axis=1) > 0) & tot.dry_run).sum()),
+                    "dry_runs": int(tot.dry_run.sum()),
+                    "runs": len(runs),
+                }
+            )
     return rows
 
 
@@ -92,17 +109,22 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=20_241, help="seed of the randomised set (default: the held-out one)")
     a = ap.parse_args(argv)
     from agents.transfer import transfer_table as table  # the module's own classes, not __main__'s copies
+
     try:
         rows = table(a.folder, tuple(p for p in a.presets.split(",") if p), a.seed)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print("| vehicle | axles | controller | s / s_MSG1 (contaminated stops) | score | lock > 30 km/h [axle-s] "
-          "| dry runs not silent |")
+    print(
+        "| vehicle | axles | controller | s / s_MSG1 (contaminated stops) | score | lock > 30 km/h [axle-s] "
+        "| dry runs not silent |"
+    )
     print("|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['preset']} | {r['n_axles']} | {r['controller']} | {r['ratio_msg1']:.3f} | {r['score']:.3f} | "
-              f"{r['lock30_axle_s']:.1f} | {r['dry_not_silent']}/{r['dry_runs']} |")
+        print(
+            f"| {r['preset']} | {r['n_axles']} | {r['controller']} | {r['ratio_msg1']:.3f} | {r['score']:.3f} | "
+            f"{r['lock30_axle_s']:.1f} | {r['dry_not_silent']}/{r['dry_runs']} |"
+        )
     return 0
 
 

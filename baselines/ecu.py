@@ -113,8 +113,9 @@ class SlideActivation:
     def reset(self, n: int, n_axles: int) -> None:
         """Start ``n`` new runs: every axle passive."""
         self.n = n
-        self._c, self._q, self._a, self._t_rel = (column(x, n) for x in (self.c_on, self.q_on, self.a_on,
-                                                                          self.t_release))
+        self._c, self._q, self._a, self._t_rel = (
+            column(x, n) for x in (self.c_on, self.q_on, self.a_on, self.t_release)
+        )
         self.active = np.zeros((n, n_axles), dtype=bool)
         self.quiet = np.zeros((n, n_axles))
         self._t = np.zeros(n)
@@ -131,8 +132,9 @@ class SlideActivation:
         """[km/h] the activating slide at reference speed ``v_ref_kmh`` ``(n,)``, shape ``(n, 1)``."""
         return np.maximum(self._c, self._q * np.asarray(v_ref_kmh, dtype=float).reshape(self.n, 1))
 
-    def update(self, sigma_kmh: np.ndarray, acc: np.ndarray, v_ref_kmh: np.ndarray,
-               t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def update(
+        self, sigma_kmh: np.ndarray, acc: np.ndarray, v_ref_kmh: np.ndarray, t: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Advance to time ``t`` [s] ``(n,)``; return ``(active, newly_active)``, each ``(n, n_axles)``.
 
         The quiet time grows by the time since the previous call (none at a

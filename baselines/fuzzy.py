@@ -113,7 +113,7 @@ def _surface() -> np.ndarray:
     x, y = np.meshgrid(g, g, indexing="ij")
     out = np.empty((GRID, GRID))
     for r in range(0, GRID, 20):  # rows in chunks keep the (.., N_OUT) array small
-        out[r:r + 20] = mamdani(x[r:r + 20], y[r:r + 20])
+        out[r : r + 20] = mamdani(x[r : r + 20], y[r : r + 20])
     lv = np.clip(np.rint(out), -3, 3).astype(np.int64)
     lv.setflags(write=False)
     return lv

@@ -56,13 +56,16 @@ from .ecu import KMH, RefSpeed, column
 
 #: Seed 002 table 1: level by slide row (0..3) and phase column (0..4).
 #: H = 0, P1..P3 = +1..+3, U1..U3 = -1..-3.
-TABLE = np.array([
-    # a1->a3  a3->a4  a4->a4  a4->a2  a2->a1
-    [0, 0, 3, 0, 2],     # sigma < dsigma1
-    [-1, 0, 2, 0, 1],    # dsigma1 < sigma < dsigma2
-    [-2, 0, 1, 0, 0],    # dsigma2 < sigma < dsigma3
-    [-3, -3, -3, -3, -3],  # dsigma3 < sigma
-], dtype=np.int64)
+TABLE = np.array(
+    [
+        # a1->a3  a3->a4  a4->a4  a4->a2  a2->a1
+        [0, 0, 3, 0, 2],  # sigma < dsigma1
+        [-1, 0, 2, 0, 1],  # dsigma1 < sigma < dsigma2
+        [-2, 0, 1, 0, 0],  # dsigma2 < sigma < dsigma3
+        [-3, -3, -3, -3, -3],  # dsigma3 < sigma
+    ],
+    dtype=np.int64,
+)
 
 PHASE_NAMES = ("a1->a3", "a3->a4", "a4->a4", "a4->a2", "a2->a1")
 PASSIVE = -1  # phase value reported for a passive axle
@@ -98,8 +101,7 @@ def thresholds(p: Msg1Params, v_ref_kmh: np.ndarray, n: int | None = None) -> tu
     """``dsigma_1..3`` [km/h] at ``v_ref_kmh`` (shape ``(n,)``), each ``(n, 1)``."""
     n = len(v_ref_kmh) if n is None else n
     v = np.asarray(v_ref_kmh, dtype=float).reshape(n, 1)
-    return tuple(np.maximum(column(c, n), column(q, n) * v)
-                 for c, q in ((p.c1, p.q1), (p.c2, p.q2), (p.c3, p.q3)))
+    return tuple(np.maximum(column(c, n), column(q, n) * v) for c, q in ((p.c1, p.q1), (p.c2, p.q2), (p.c3, p.q3)))
 
 
 def slide_row(sigma: np.ndarray, d1: np.ndarray, d2: np.ndarray, d3: np.ndarray) -> np.ndarray:
@@ -110,13 +112,17 @@ def slide_row(sigma: np.ndarray, d1: np.ndarray, d2: np.ndarray, d3: np.ndarray)
 def next_phase(phase: np.ndarray, a: np.ndarray, a1, a2, a3, a4) -> np.ndarray:
     """Apply the phase transitions of the state machine once (see the module docstring)."""
     return np.select(
-        [(phase == 0) & (a > a3),
-         (phase == 1) & (a >= a4),
-         (phase == 1) & (a < a2),
-         (phase == 2) & (a < a4),
-         (phase == 3) & (a < a2),
-         (phase == 4) & (a < a1)],
-        [1, 2, 4, 3, 4, 0], default=phase)
+        [
+            (phase == 0) & (a > a3),
+            (phase == 1) & (a >= a4),
+            (phase == 1) & (a < a2),
+            (phase == 2) & (a < a4),
+            (phase == 3) & (a < a2),
+            (phase == 4) & (a < a1),
+        ],
+        [1, 2, 4, 3, 4, 0],
+        default=phase,
+    )
 
 
 class Msg1(Controller):

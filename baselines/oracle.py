@@ -118,8 +118,14 @@ def _peak_slide(v, mu, Q, prev, c_eps, v_eps, A, iters):
     return out.reshape(v.shape), psi.reshape(v.shape)
 
 
-def peak_slide(v: np.ndarray, mu: np.ndarray, Q: np.ndarray, adhesion: AdhesionParams | None = None,
-               iters: int = 30, prev: np.ndarray | None = None) -> np.ndarray:
+def peak_slide(
+    v: np.ndarray,
+    mu: np.ndarray,
+    Q: np.ndarray,
+    adhesion: AdhesionParams | None = None,
+    iters: int = 30,
+    prev: np.ndarray | None = None,
+) -> np.ndarray:
     """Optimal relative slide ``s_B`` (peak of the Polach curve) at speed ``v`` [m/s], ``mu``, load ``Q`` [N].
 
     Arrays broadcast together.  A golden-section search in ``log s`` over
@@ -134,8 +140,14 @@ def peak_slide(v: np.ndarray, mu: np.ndarray, Q: np.ndarray, adhesion: AdhesionP
     return _peak_slide(v, mu, Q, pv, ad.c_eps, ad.v_eps, ad.A, iters)[0]
 
 
-def peak(v: np.ndarray, mu: np.ndarray, Q: np.ndarray, adhesion: AdhesionParams | None = None,
-         iters: int = 30, prev: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def peak(
+    v: np.ndarray,
+    mu: np.ndarray,
+    Q: np.ndarray,
+    adhesion: AdhesionParams | None = None,
+    iters: int = 30,
+    prev: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Return ``(s_B, psi_B)``: the optimal slide as :func:`peak_slide` and the adhesion coefficient there."""
     ad = adhesion or AdhesionParams()
     v, mu, Q = (np.ascontiguousarray(a, dtype=float) for a in np.broadcast_arrays(v, mu, Q))
@@ -171,8 +183,12 @@ class Oracle(Controller):
     name = "oracle"
     privileged = True
 
-    def __init__(self, params: OracleParams | None = None, adhesion: AdhesionParams | None = None,
-                 recovery: RecoveryParams | None = None):
+    def __init__(
+        self,
+        params: OracleParams | None = None,
+        adhesion: AdhesionParams | None = None,
+        recovery: RecoveryParams | None = None,
+    ):
         self.params = params or OracleParams()
         self.adhesion = adhesion or AdhesionParams()
         self.recovery = recovery or RecoveryParams()
@@ -199,8 +215,13 @@ class Oracle(Controller):
         k, kp, kd, c_E = self._k
         # before the first physics step the plant reports mu = 0: any positive mu does (slide is 0, err = -1)
         mu = np.maximum(obs.mu, MU_FLOOR)
-        self.s_B, psi_B = peak(np.broadcast_to(obs.v[:, None], mu.shape), mu, obs.load, self.adhesion,
-                               prev=np.where(self.fresh[:, None], 0.0, self.s_B))
+        self.s_B, psi_B = peak(
+            np.broadcast_to(obs.v[:, None], mu.shape),
+            mu,
+            obs.load,
+            self.adhesion,
+            prev=np.where(self.fresh[:, None], 0.0, self.s_B),
+        )
         rc = self.recovery
         s_clean = c_E * rc.E_min / (rc.t_rest * np.maximum(psi_B, 1e-6) * obs.load)  # e = psi Q s, E_own = e t_rest
         self.target = np.minimum(np.maximum(k * self.s_B, s_clean), S_TARGET_MAX)

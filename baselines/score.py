@@ -123,10 +123,21 @@ def rollout(plant, controller: Controller, max_time_s: float = MAX_TIME_S, seed:
         gm_hi += Tc * (fast[:, None] & (plant.slide > GM_SLIDE))
     done = plant.done.copy()
     drag = np.array([r.kind == "drag" for r in plant.runs])
-    return Totals(stop_m=np.where(done, plant.stop_distance, plant.x), time_s=np.where(done, plant.stop_time, plant.t),
-                  finished=done, drag=drag, lock_s=lock, lock30_s=lock30, slide_hi_s=hi, gm_hi_s=gm_hi,
-                  gm_t_s=gm_t, air_nl=air, vent_slots=nvent, wsp_cycles=nwsp,
-                  dry_run=np.array([is_dry_run(r) for r in plant.runs]))
+    return Totals(
+        stop_m=np.where(done, plant.stop_distance, plant.x),
+        time_s=np.where(done, plant.stop_time, plant.t),
+        finished=done,
+        drag=drag,
+        lock_s=lock,
+        lock30_s=lock30,
+        slide_hi_s=hi,
+        gm_hi_s=gm_hi,
+        gm_t_s=gm_t,
+        air_nl=air,
+        vent_slots=nvent,
+        wsp_cycles=nwsp,
+        dry_run=np.array([is_dry_run(r) for r in plant.runs]),
+    )
 
 
 def is_dry_run(run) -> bool:
@@ -146,21 +157,27 @@ def score_parts(tot: Totals, ref: Totals) -> dict[str, np.ndarray]:
     unfinished = stop & ~tot.finished
     loud = tot.dry_run & ((tot.vent_slots.sum(axis=1) > 0) | (tot.wsp_cycles.sum(axis=1) > 0))
     broken = loud | (lock > 0.0) | unfinished
-    return {"distance": dist, "lock": lock, "slide": slide,
-            "air": tot.air_nl / np.maximum(ref.air_nl, 1e-9),
-            "unfinished": np.where(stop, unfinished.astype(float), np.nan),
-            "violation": broken.astype(float)}
+    return {
+        "distance": dist,
+        "lock": lock,
+        "slide": slide,
+        "air": tot.air_nl / np.maximum(ref.air_nl, 1e-9),
+        "unfinished": np.where(stop, unfinished.astype(float), np.nan),
+        "violation": broken.astype(float),
+    }
 
 
 def score(tot: Totals, ref: Totals) -> dict[str, float]:
     """Return the tuning score ``J`` (key ``"score"``, lower is better) and its weighted terms."""
     p = score_parts(tot, ref)
-    terms = {"distance": float(np.nanmean(p["distance"])),
-             "lock": W_LOCK * float(p["lock"].mean()),
-             "slide": W_SLIDE * float(p["slide"].mean()),
-             "air": W_AIR * float(p["air"].mean()),
-             "unfinished": W_UNFINISHED * float(np.nanmean(p["unfinished"])),
-             "violation": W_VIOLATION * float(p["violation"].mean())}
+    terms = {
+        "distance": float(np.nanmean(p["distance"])),
+        "lock": W_LOCK * float(p["lock"].mean()),
+        "slide": W_SLIDE * float(p["slide"].mean()),
+        "air": W_AIR * float(p["air"].mean()),
+        "unfinished": W_UNFINISHED * float(np.nanmean(p["unfinished"])),
+        "violation": W_VIOLATION * float(p["violation"].mean()),
+    }
     return {"score": sum(terms.values()), **terms}
 
 

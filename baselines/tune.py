@@ -71,8 +71,17 @@ PRESET = "coach"
 
 
 #: Very low adhesion at speed, with patches and sudden changes (the EN5-like stops; ours).
-HARD_RANGES = replace(DEFAULT_RANGES, p_dry=0.0, mu_min=(0.02, 0.05), mu_max=(0.15, 0.22), v0_min_kmh=90.0, p_drag=0.0,
-                      p_patch=0.5, p_step=0.4, p_mode_P=0.2)
+HARD_RANGES = replace(
+    DEFAULT_RANGES,
+    p_dry=0.0,
+    mu_min=(0.02, 0.05),
+    mu_max=(0.15, 0.22),
+    v0_min_kmh=90.0,
+    p_drag=0.0,
+    p_patch=0.5,
+    p_step=0.4,
+    p_mode_P=0.2,
+)
 #: Dry rail without patches: a WSP must stay silent on every one (ours).
 DRY_RANGES = replace(DEFAULT_RANGES, p_dry=1.0, p_dry_patch=0.0, v0_min_kmh=60.0, p_drag=0.0)
 
@@ -81,18 +90,34 @@ DRY_RANGES = replace(DEFAULT_RANGES, p_dry=1.0, p_dry_patch=0.0, v0_min_kmh=60.0
 A_DEC_MIN = 1.8  # [m/s^2] lowest a_dec searched
 # (variable, lo, hi, log) per controller; see decode() for the derived constants.
 SPACES: dict[str, list[tuple[str, float, float, bool]]] = {
-    "msg1": [("c1", 0.5, 8.0, True), ("q1", 0.005, 0.15, True),
-             ("rc2", 1.1, 5.0, True), ("rq2", 1.1, 5.0, True),
-             ("rc3", 1.1, 5.0, True), ("rq3", 1.1, 5.0, True),
-             ("a1", -8.0, -0.3, False), ("a2", -2.0, 1.0, False),
-             ("da3", 0.05, 3.0, True), ("da4", 0.1, 6.0, True),
-             ("t_quiet", 0.2, 8.0, True), ("a_dec", A_DEC_MIN, 3.0, False)],
-    "fuzzy": [("e_scale", 0.05, 40.0, True), ("de_scale", 0.05, 10.0, True),
-              ("c_t", 0.3, 20.0, True), ("q_t", 0.001, 0.4, True), ("a_dec", A_DEC_MIN, 3.0, False),
-              ("c_on", 0.5, 10.0, True), ("q_on", 0.005, 0.15, True), ("a_on", -8.0, -1.6, False),
-              ("t_release", 0.2, 8.0, True), ("a_lost", 0.2, 2.0, True), ("r_ref", 0.0, 1.0, False)],
-    "oracle": [("k", 1.0, 30.0, True), ("kp", 3.0, 60.0, True), ("kd", 0.1, 60.0, True),
-               ("c_E", 0.0, 6.0, False)],
+    "msg1": [
+        ("c1", 0.5, 8.0, True),
+        ("q1", 0.005, 0.15, True),
+        ("rc2", 1.1, 5.0, True),
+        ("rq2", 1.1, 5.0, True),
+        ("rc3", 1.1, 5.0, True),
+        ("rq3", 1.1, 5.0, True),
+        ("a1", -8.0, -0.3, False),
+        ("a2", -2.0, 1.0, False),
+        ("da3", 0.05, 3.0, True),
+        ("da4", 0.1, 6.0, True),
+        ("t_quiet", 0.2, 8.0, True),
+        ("a_dec", A_DEC_MIN, 3.0, False),
+    ],
+    "fuzzy": [
+        ("e_scale", 0.05, 40.0, True),
+        ("de_scale", 0.05, 10.0, True),
+        ("c_t", 0.3, 20.0, True),
+        ("q_t", 0.001, 0.4, True),
+        ("a_dec", A_DEC_MIN, 3.0, False),
+        ("c_on", 0.5, 10.0, True),
+        ("q_on", 0.005, 0.15, True),
+        ("a_on", -8.0, -1.6, False),
+        ("t_release", 0.2, 8.0, True),
+        ("a_lost", 0.2, 2.0, True),
+        ("r_ref", 0.0, 1.0, False),
+    ],
+    "oracle": [("k", 1.0, 30.0, True), ("kp", 3.0, 60.0, True), ("kd", 0.1, 60.0, True), ("c_E", 0.0, 6.0, False)],
 }
 CLASSES = {"msg1": (Msg1, Msg1Params), "fuzzy": (Fuzzy, FuzzyParams), "oracle": (Oracle, OracleParams)}
 GENERATIONS = {"msg1": 24, "fuzzy": 20, "oracle": 12}  # CMA generations of a full run
@@ -118,9 +143,20 @@ def decode(name: str, z: np.ndarray) -> dict[str, np.ndarray]:
     if name == "msg1":
         c2, q2 = var["c1"] * var["rc2"], var["q1"] * var["rq2"]
         a3 = var["a2"] + var["da3"]
-        return {"c1": var["c1"], "q1": var["q1"], "c2": c2, "q2": q2, "c3": c2 * var["rc3"],
-                "q3": q2 * var["rq3"], "a1": np.minimum(var["a1"], var["a2"] - 0.05), "a2": var["a2"],
-                "a3": a3, "a4": a3 + var["da4"], "t_quiet": var["t_quiet"], "a_dec": var["a_dec"]}
+        return {
+            "c1": var["c1"],
+            "q1": var["q1"],
+            "c2": c2,
+            "q2": q2,
+            "c3": c2 * var["rc3"],
+            "q3": q2 * var["rq3"],
+            "a1": np.minimum(var["a1"], var["a2"] - 0.05),
+            "a2": var["a2"],
+            "a3": a3,
+            "a4": a3 + var["da4"],
+            "t_quiet": var["t_quiet"],
+            "a_dec": var["a_dec"],
+        }
     return var
 
 
@@ -128,9 +164,20 @@ def encode(name: str, p) -> np.ndarray:
     """Return the unit search vector of a parameter dataclass (inverse of :func:`decode`, clipped to the box)."""
     d = {f.name: float(getattr(p, f.name)) for f in fields(p)}
     if name == "msg1":
-        d = {"c1": d["c1"], "q1": d["q1"], "rc2": d["c2"] / d["c1"], "rq2": d["q2"] / d["q1"],
-             "rc3": d["c3"] / d["c2"], "rq3": d["q3"] / d["q2"], "a1": d["a1"], "a2": d["a2"],
-             "da3": d["a3"] - d["a2"], "da4": d["a4"] - d["a3"], "t_quiet": d["t_quiet"], "a_dec": d["a_dec"]}
+        d = {
+            "c1": d["c1"],
+            "q1": d["q1"],
+            "rc2": d["c2"] / d["c1"],
+            "rq2": d["q2"] / d["q1"],
+            "rc3": d["c3"] / d["c2"],
+            "rq3": d["q3"] / d["q2"],
+            "a1": d["a1"],
+            "a2": d["a2"],
+            "da3": d["a3"] - d["a2"],
+            "da4": d["a4"] - d["a3"],
+            "t_quiet": d["t_quiet"],
+            "a_dec": d["a_dec"],
+        }
     z = []
     for v, lo, hi, lg in SPACES[name]:
         z.append(_to_unit(min(max(d[v], lo), hi), lo, hi, lg))
@@ -144,23 +191,32 @@ def params_of(name: str, values: dict, repeat: int = 1):
     return cls(**kw)
 
 
-def tuning_set(seed: int = TUNE_SEED, n: int = N_TUNE, preset: str = PRESET, n_hard: int = N_HARD,
-               n_dry: int = N_DRY):
+def tuning_set(seed: int = TUNE_SEED, n: int = N_TUNE, preset: str = PRESET, n_hard: int = N_HARD, n_dry: int = N_DRY):
     """Return the runs and model configs of a tuning (or held-out) set, from the env's randomisation.
 
     ``n`` runs of the env's own draw, then ``n_hard`` from :data:`HARD_RANGES`
     and ``n_dry`` from :data:`DRY_RANGES` (see the module docstring).
     """
-    pairs = (draw_runs(seed, n, preset=preset) + draw_runs(seed + HARD_SEED_OFFSET, n_hard, preset, HARD_RANGES)
-             + draw_runs(seed + DRY_SEED_OFFSET, n_dry, preset, DRY_RANGES))
+    pairs = (
+        draw_runs(seed, n, preset=preset)
+        + draw_runs(seed + HARD_SEED_OFFSET, n_hard, preset, HARD_RANGES)
+        + draw_runs(seed + DRY_SEED_OFFSET, n_dry, preset, DRY_RANGES)
+    )
     return [r for r, _ in pairs], [c for _, c in pairs]
 
 
 def set_record(seed: int, n: int, n_hard: int, n_dry: int) -> dict:
     """What ``tuned.json`` records of a tuning or held-out set (enough to draw it again)."""
-    return {"source": "baselines.tune.tuning_set (envs.rl.conditions.draw_runs)", "preset": PRESET, "seed": seed,
-            "n": n, "n_hard": n_hard, "hard_seed": seed + HARD_SEED_OFFSET, "n_dry": n_dry,
-            "dry_seed": seed + DRY_SEED_OFFSET}
+    return {
+        "source": "baselines.tune.tuning_set (envs.rl.conditions.draw_runs)",
+        "preset": PRESET,
+        "seed": seed,
+        "n": n,
+        "n_hard": n_hard,
+        "hard_seed": seed + HARD_SEED_OFFSET,
+        "n_dry": n_dry,
+        "dry_seed": seed + DRY_SEED_OFFSET,
+    }
 
 
 class Evaluator:
@@ -178,8 +234,10 @@ class Evaluator:
         m = len(next(iter(values.values())))
         if m > self.popsize:
             raise ValueError(f"{m} candidates for a plant of {self.popsize}")
-        vals = {k: np.concatenate([np.asarray(v, float), np.repeat(np.asarray(v, float)[-1:], self.popsize - m)])
-                for k, v in values.items()}
+        vals = {
+            k: np.concatenate([np.asarray(v, float), np.repeat(np.asarray(v, float)[-1:], self.popsize - m)])
+            for k, v in values.items()
+        }
         ctrl = CLASSES[self.name][0](params_of(self.name, vals, self.n))
         tot = sc.rollout(self.plant, ctrl)
         return sc.block_scores(tot, self.ref, self.popsize)[:m]
@@ -200,8 +258,9 @@ def tune_one(name: str, runs, configs, generations: int, seed: int = 1, log=prin
     d = len(SPACES[name])
     popsize = 4 + int(3 * math.log(d))
     x0 = encode(name, start if start is not None else CLASSES[name][1]())
-    es = cma.CMAEvolutionStrategy(x0, 0.25, {"bounds": [0.0, 1.0], "popsize": popsize, "seed": seed,
-                                             "verbose": -9, "maxiter": generations})
+    es = cma.CMAEvolutionStrategy(
+        x0, 0.25, {"bounds": [0.0, 1.0], "popsize": popsize, "seed": seed, "verbose": -9, "maxiter": generations}
+    )
     ev = Evaluator(name, runs, configs, popsize)
     t0 = time.time()
     init = ev.scores(decode(name, x0[None, :]))[0]
@@ -216,19 +275,28 @@ def tune_one(name: str, runs, configs, generations: int, seed: int = 1, log=prin
         j = int(np.argmin([r["score"] for r in res]))
         if res[j]["score"] < best[0]:
             best = (res[j]["score"], np.array(xs[j]), res[j])
-        log(f"[{name}] gen {g + 1:2d}/{generations}: best {best[0]:.4f} gen-best {res[j]['score']:.4f} "
-            f"({_fmt(best[2])}) {time.time() - t0:.0f} s")
+        log(
+            f"[{name}] gen {g + 1:2d}/{generations}: best {best[0]:.4f} gen-best {res[j]['score']:.4f} "
+            f"({_fmt(best[2])}) {time.time() - t0:.0f} s"
+        )
     vals = {k: float(v[0]) for k, v in decode(name, best[1][None, :]).items()}
-    return {"params": _rounded(vals), "tuning_score": best[2], "initial_score": init,
-            "generations": generations, "popsize": popsize, "evaluations": n_eval,
-            "wall_s": round(time.time() - t0, 1)}
+    return {
+        "params": _rounded(vals),
+        "tuning_score": best[2],
+        "initial_score": init,
+        "generations": generations,
+        "popsize": popsize,
+        "evaluations": n_eval,
+        "wall_s": round(time.time() - t0, 1),
+    }
 
 
 def _inside(name: str, p) -> bool:
     """Whether parameters ``p`` lie inside the search box of :data:`SPACES` (encode/decode round trip)."""
     back = decode(name, encode(name, p)[None, :])
-    return all(abs(float(v[0]) - float(getattr(p, k))) <= 1e-9 * max(1.0, abs(float(getattr(p, k))))
-               for k, v in back.items())
+    return all(
+        abs(float(v[0]) - float(getattr(p, k))) <= 1e-9 * max(1.0, abs(float(getattr(p, k)))) for k, v in back.items()
+    )
 
 
 def _rounded(d: dict) -> dict:
@@ -245,17 +313,24 @@ REPORT_TESTS = (("T06", 120.0, "low"), ("T07", 160.0, "low"), ("EN5", 120.0, "ve
 def report(names=("none", "msg1", "fuzzy", "oracle"), tests=REPORT_TESTS, path=None) -> list[dict]:
     """Suite-style numbers of the tuned baselines (mode R, nominal model): distance, lock, GM, relative air."""
     from .registry import make
+
     runs = [RunSpec(v0_kmh=v0, mode="R", condition=c) for _, v0, c in tests]
     ref = sc.rollout(Plant.build(runs), NoWsp())
     rows = []
     for name in names:
         tot = sc.rollout(Plant.build(runs), make(name, path))
         for j, (tid, _, _) in enumerate(tests):
-            rows.append({"test": tid, "controller": name, "stop_m": round(float(tot.stop_m[j]), 1),
-                         "lock30_s": round(float(tot.lock30_s[j].sum()), 2),
-                         "gm_pct": round(float(tot.gm_pct[j]), 1),
-                         "air_rel": round(float(tot.air_nl[j] / ref.air_nl[j]), 2),
-                         "vent_slots": int(tot.vent_slots[j].sum())})
+            rows.append(
+                {
+                    "test": tid,
+                    "controller": name,
+                    "stop_m": round(float(tot.stop_m[j]), 1),
+                    "lock30_s": round(float(tot.lock30_s[j].sum()), 2),
+                    "gm_pct": round(float(tot.gm_pct[j]), 1),
+                    "air_rel": round(float(tot.air_nl[j] / ref.air_nl[j]), 2),
+                    "vent_slots": int(tot.vent_slots[j].sum()),
+                }
+            )
     return rows
 
 
@@ -269,11 +344,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1, help="CMA seed")
     ap.add_argument("--generations", type=int, default=None, help="CMA generations (default: GENERATIONS)")
     ap.add_argument("--from-tuned", action="store_true", help="start from the constants already in the output file")
-    ap.add_argument("--start-from", default=None, metavar="TUNED_JSON",
-                    help="start each search from the constants recorded in this file (a fresh record, unlike "
-                         "--from-tuned: its scores are not carried over)")
-    ap.add_argument("--start-set", default="", metavar="K=V,...",
-                    help="override some start constants (after --start-from), e.g. q_t=0.05,a_lost=0.5")
+    ap.add_argument(
+        "--start-from",
+        default=None,
+        metavar="TUNED_JSON",
+        help="start each search from the constants recorded in this file (a fresh record, unlike "
+        "--from-tuned: its scores are not carried over)",
+    )
+    ap.add_argument(
+        "--start-set",
+        default="",
+        metavar="K=V,...",
+        help="override some start constants (after --start-from), e.g. q_t=0.05,a_lost=0.5",
+    )
     a = ap.parse_args(argv)
     try:
         overrides = {k.strip(): float(v) for k, v in (kv.split("=", 1) for kv in a.start_set.split(",") if kv.strip())}
@@ -284,8 +367,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         rows = report()
         print(f"{'test':5} {'controller':10} {'stop_m':>8} {'lock30_s':>9} {'GM_%':>6} {'air_rel':>8} {'vents':>6}")
         for r in rows:
-            print(f"{r['test']:5} {r['controller']:10} {r['stop_m']:8.1f} {r['lock30_s']:9.2f} {r['gm_pct']:6.1f} "
-                  f"{r['air_rel']:8.2f} {r['vent_slots']:6d}")
+            print(
+                f"{r['test']:5} {r['controller']:10} {r['stop_m']:8.1f} {r['lock30_s']:9.2f} {r['gm_pct']:6.1f} "
+                f"{r['air_rel']:8.2f} {r['vent_slots']:6d}"
+            )
         return 0
     names = [s for s in a.only.split(",") if s]
     bad = sorted(set(names) - set(SPACES))
@@ -300,10 +385,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     data.setdefault("controllers", {})
     data["tuning_set"] = set_record(TUNE_SEED, n_tune, n_hard, n_dry)
     data["holdout_set"] = set_record(HOLDOUT_SEED, n_hold, n_hard, n_dry)
-    data["score"] = {"definition": "baselines.score.score", "W_LOCK": sc.W_LOCK, "W_SLIDE": sc.W_SLIDE,
-                     "W_AIR": sc.W_AIR, "W_UNFINISHED": sc.W_UNFINISHED, "W_VIOLATION": sc.W_VIOLATION,
-                     "SLIDE_LIMIT_KMH": sc.SLIDE_LIMIT_KMH,
-                     "MAX_TIME_S": sc.MAX_TIME_S}
+    data["score"] = {
+        "definition": "baselines.score.score",
+        "W_LOCK": sc.W_LOCK,
+        "W_SLIDE": sc.W_SLIDE,
+        "W_AIR": sc.W_AIR,
+        "W_UNFINISHED": sc.W_UNFINISHED,
+        "W_VIOLATION": sc.W_VIOLATION,
+        "SLIDE_LIMIT_KMH": sc.SLIDE_LIMIT_KMH,
+        "MAX_TIME_S": sc.MAX_TIME_S,
+    }
     cmd = "python -m baselines.tune " + " ".join(argv if argv is not None else sys.argv[1:])
     if "command" in data:
         data.setdefault("commands", []).insert(0, data.pop("command"))
@@ -318,14 +409,19 @@ def main(argv: Sequence[str] | None = None) -> int:
             base = start if start is not None else CLASSES[name][1]()
             known = {f.name for f in fields(base)}
             if set(overrides) - known:
-                print(f"error: --start-set {sorted(set(overrides) - known)}: not constants of {name} "
-                      f"(expected some of {sorted(known)})", file=sys.stderr)
+                print(
+                    f"error: --start-set {sorted(set(overrides) - known)}: not constants of {name} "
+                    f"(expected some of {sorted(known)})",
+                    file=sys.stderr,
+                )
                 return 2
             start = replace(base, **overrides)
         entry = tune_one(name, runs, cfgs, gens, seed=a.seed, start=start)
         if (a.start_from or overrides) and not prev:
-            entry["start"] = {"from": " ".join(x for x in (a.start_from or "", a.start_set and f"with {a.start_set}")
-                                              if x), "params": start.to_dict()}
+            entry["start"] = {
+                "from": " ".join(x for x in (a.start_from or "", a.start_set and f"with {a.start_set}") if x),
+                "params": start.to_dict(),
+            }
         if prev:  # the search went on from an earlier one: keep the better, and the first initial score
             if prev["tuning_score"]["score"] < entry["tuning_score"]["score"] and _inside(name, start):
                 entry.update({k: prev[k] for k in ("params", "tuning_score")})

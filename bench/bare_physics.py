@@ -71,8 +71,9 @@ from envs.model.plant import Plant, RunSpec
 BLOCK = 64  # vehicles per block
 NAX = 4  # axles per vehicle (the coach)
 LS = BLOCK * NAX  # stride of a lane field
-(B_P, B_OM, B_V, B_IVV, B_DV, B_F, B_Q, B_R, B_JDT, B_R2, B_KB, B_AF, B_AK, B_FF, B_NAPP, B_CEPS, B_A,
- B_PIN) = (f * LS for f in range(18))
+(B_P, B_OM, B_V, B_IVV, B_DV, B_F, B_Q, B_R, B_JDT, B_R2, B_KB, B_AF, B_AK, B_FF, B_NAPP, B_CEPS, B_A, B_PIN) = (
+    f * LS for f in range(18)
+)
 NB = 18
 # per-vehicle state and constants S[k, ...]
 S_X, S_V, S_PIN, S_DV, S_T = range(5)

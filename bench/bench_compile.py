@@ -34,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # A fixed reference for the machine's compile speed: Polach's law with libm and a small integration loop
 # (about the size of one of the kernel's passes), defined here so that no change to the package moves it.
-REFERENCE = r'''
+REFERENCE = r"""
 import math, time
 from numba import njit
 
@@ -57,9 +57,11 @@ def reference_compile_s():
     t0 = time.perf_counter()
     ref(0.1, 30.0, 0.1, 8e4, 10)
     return time.perf_counter() - t0
-'''
+"""
 
-SINGLE_ENV = REFERENCE + r'''
+SINGLE_ENV = (
+    REFERENCE
+    + r"""
 import json, os, sys
 import numpy as np
 ref = reference_compile_s()
@@ -71,9 +73,12 @@ env.reset(seed=0)
 env.step(np.full(4, 6))
 print(json.dumps({"ref_s": ref, "first_step_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,
                   "load": os.getloadavg()[0]}))
-'''
+"""
+)
 
-STEPPERS = REFERENCE + r'''
+STEPPERS = (
+    REFERENCE
+    + r"""
 import json, os
 import numpy as np
 ref = reference_compile_s()
@@ -97,7 +102,8 @@ out["stages"].append({"name": "env functions", "wall_s": time.perf_counter() - t
                       "llvm_s": float("nan")})
 out["load1"] = os.getloadavg()[0]
 print(json.dumps(out))
-'''
+"""
+)
 
 
 def _py(code: str, cache: str) -> dict:
@@ -122,24 +128,32 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as cache:
         cold = _py(SINGLE_ENV, cache)
         warm = _py(SINGLE_ENV, cache)
-    print(f"single env, empty cache: import envs -> first env.step() {cold['first_step_s']:.1f} s wall, "
-          f"{cold['cpu_s']:.1f} s CPU (target <= 15 s) = {cold['first_step_s'] / cold['ref_s']:.0f}x the reference "
-          f"compile of the same interpreter ({cold['ref_s']:.2f} s); load {cold['load']:.2f}")
+    print(
+        f"single env, empty cache: import envs -> first env.step() {cold['first_step_s']:.1f} s wall, "
+        f"{cold['cpu_s']:.1f} s CPU (target <= 15 s) = {cold['first_step_s'] / cold['ref_s']:.0f}x the reference "
+        f"compile of the same interpreter ({cold['ref_s']:.2f} s); load {cold['load']:.2f}"
+    )
     print(f"single env, second interpreter (cache reused): {warm['first_step_s']:.2f} s; load {warm['load']:.2f}")
     with tempfile.TemporaryDirectory() as cache:
         st = _py(STEPPERS, cache)
-    print(f"kernel from an empty cache, one interpreter, in this order (reference compile {st['ref_s']:.2f} s; "
-          f"load {st['load0']:.2f} -> {st['load1']:.2f}):")
+    print(
+        f"kernel from an empty cache, one interpreter, in this order (reference compile {st['ref_s']:.2f} s; "
+        f"load {st['load0']:.2f} -> {st['load1']:.2f}):"
+    )
     for s in st["stages"]:
-        print(f"  {s['name']:<22} {s['wall_s']:6.1f} s wall, {s['cpu_s']:6.1f} s CPU, of it LLVM {s['llvm_s']:5.1f} s "
-              f"({s['wall_s'] / st['ref_s']:5.1f}x the reference)")
+        print(
+            f"  {s['name']:<22} {s['wall_s']:6.1f} s wall, {s['cpu_s']:6.1f} s CPU, of it LLVM {s['llvm_s']:5.1f} s "
+            f"({s['wall_s'] / st['ref_s']:5.1f}x the reference)"
+        )
     if a.evaluate:
         with tempfile.TemporaryDirectory() as cache, tempfile.TemporaryDirectory() as out:
             args = ["evaluate.py", "--no-figures", "--quiet", "--out", out]
             t_cold = _cmd(args, cache)
             t_warm = _cmd(args, cache)
-        print(f"python evaluate.py --no-figures: empty cache {t_cold:.1f} s, cache reused {t_warm:.1f} s: compile "
-              f"share {t_cold - t_warm:.1f} s (target <= 30 s); load {os.getloadavg()[0]:.2f}")
+        print(
+            f"python evaluate.py --no-figures: empty cache {t_cold:.1f} s, cache reused {t_warm:.1f} s: compile "
+            f"share {t_cold - t_warm:.1f} s (target <= 30 s); load {os.getloadavg()[0]:.2f}"
+        )
     return 0
 
 

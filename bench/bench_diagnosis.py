@@ -41,12 +41,34 @@ def main() -> None:
         t0 = time.perf_counter()
         res = diagnose_folder(camp, out / "timing_diagnosis", (), None, seed=a.seed, log=lambda m: None)
         el = time.perf_counter() - t0
-        print(json.dumps({"timing_12_runs_8_candidates_s": round(el, 1), "load_before": load0,
-                          "load_after": os.getloadavg(), "cpus": os.cpu_count(),
-                          "verdict": res["verdict"]}))
+        print(
+            json.dumps(
+                {
+                    "timing_12_runs_8_candidates_s": round(el, 1),
+                    "load_before": load0,
+                    "load_after": os.getloadavg(),
+                    "cpus": os.cpu_count(),
+                    "verdict": res["verdict"],
+                }
+            )
+        )
     s = benchmark(out, a.bench_runs, a.scenarios.split(",") if a.scenarios else None, a.seed, a.jobs)
-    print(json.dumps({k: s[k] for k in ("top1_accuracy", "correct", "effect_scenarios", "null_verdict",
-                                         "outside_verdict", "median_heldout_gap_closed_identified", "wall_s")}))
+    print(
+        json.dumps(
+            {
+                k: s[k]
+                for k in (
+                    "top1_accuracy",
+                    "correct",
+                    "effect_scenarios",
+                    "null_verdict",
+                    "outside_verdict",
+                    "median_heldout_gap_closed_identified",
+                    "wall_s",
+                )
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -55,8 +55,11 @@ def single_env(n_steps: int, reps: int) -> dict:
     for name in ("wsp/Coach-v0", "CartPole-v1"):
         env = gym.make(name)
         rng = np.random.default_rng(0)
-        acts = [env.action_space.sample() for _ in range(256)] if name == "CartPole-v1" else \
-            list(rng.integers(3, 7, size=(256, 4)))
+        acts = (
+            [env.action_space.sample() for _ in range(256)]
+            if name == "CartPole-v1"
+            else list(rng.integers(3, 7, size=(256, 4)))
+        )
         env.reset(seed=0)
         env.step(acts[0])
 
@@ -113,13 +116,17 @@ def vector_env(n: int, n_steps: int, reps: int) -> dict:
 
     def bare():
         for _ in range(n_steps):
-            c.plant._step(p.P, p.AX, p.SEG, p.FOU, p.SV, p.SA, p.RE, p.RT, p.RC, p.RM, c.levels, p.OV, p.OA, p.TR,
-                          p.trace)
+            c.plant._step(
+                p.P, p.AX, p.SEG, p.FOU, p.SV, p.SA, p.RE, p.RT, p.RC, p.RM, c.levels, p.OV, p.OA, p.TR, p.trace
+            )
 
     vec.reset(seed=0)
     t_k = _best(bare, reps)
-    return {"vector env": n * n_steps / t_env, "bare kernel": n * n_steps / t_k,
-            "bare physics": bare_physics.rate(n, n_steps)}
+    return {
+        "vector env": n * n_steps / t_env,
+        "bare kernel": n * n_steps / t_k,
+        "bare physics": bare_physics.rate(n, n_steps),
+    }
 
 
 def _stand_in(episode: int = 300):
@@ -192,24 +199,32 @@ def main(argv=None) -> int:
     steps, reps = (200, 2) if a.quick else (3000, 5)
     s = single_env(steps, reps)
     coach, cart = s["wsp/Coach-v0"], s["CartPole-v1"]
-    print(f"single env step: wsp/Coach-v0 {coach:.1f} us, CartPole-v1 {cart:.1f} us, ratio {coach / cart:.1f}x; "
-          f"bare kernel, 1 vehicle: {s['kernel (1 vehicle)']:.1f} us; "
-          f"bare physics, 1 vehicle: {s['bare physics (1 vehicle)']:.1f} us")
+    print(
+        f"single env step: wsp/Coach-v0 {coach:.1f} us, CartPole-v1 {cart:.1f} us, ratio {coach / cart:.1f}x; "
+        f"bare kernel, 1 vehicle: {s['kernel (1 vehicle)']:.1f} us; "
+        f"bare physics, 1 vehicle: {s['bare physics (1 vehicle)']:.1f} us"
+    )
     k1 = s["kernel (1 vehicle)"]
-    print(f"single env's own overhead over the kernel step: unwrapped {s['unwrapped'] - k1:.1f} us "
-          f"(target <= 3 us; step {s['unwrapped']:.1f} us), with privileged_info=False "
-          f"{s['unwrapped, privileged_info=False'] - k1:.1f} us; Gymnasium's wrappers add {coach - s['unwrapped']:.1f} us")
+    print(
+        f"single env's own overhead over the kernel step: unwrapped {s['unwrapped'] - k1:.1f} us "
+        f"(target <= 3 us; step {s['unwrapped']:.1f} us), with privileged_info=False "
+        f"{s['unwrapped, privileged_info=False'] - k1:.1f} us; Gymnasium's wrappers add {coach - s['unwrapped']:.1f} us"
+    )
     n = 64 if a.quick else a.n
     v = vector_env(n, 3 if a.quick else 15, reps)
-    print(f"native vector env, N = {n}: {v['vector env'] / 1e6:.3f} M env-steps/s with observations and rewards "
-          f"= {v['vector env'] / v['bare kernel']:.0%} of the bare kernel's {v['bare kernel'] / 1e6:.3f} M/s "
-          f"(target >= 95 %); bare physics {v['bare physics'] / 1e6:.3f} M/s")
+    print(
+        f"native vector env, N = {n}: {v['vector env'] / 1e6:.3f} M env-steps/s with observations and rewards "
+        f"= {v['vector env'] / v['bare kernel']:.0%} of the bare kernel's {v['bare kernel'] / 1e6:.3f} M/s "
+        f"(target >= 95 %); bare physics {v['bare physics'] / 1e6:.3f} M/s"
+    )
     if not a.skip_ppo:
         f = ppo_share(2048 if a.quick else 3 * 2048)
         share = 1.0 - f["coach"] / f["stand-in"]
-        print(f"SB3 PPO, default hyperparameters, one env: wsp/Coach-v0 {f['coach']:.0f} fps, constant-time stand-in "
-              f"with the same spaces {f['stand-in']:.0f} fps: the env's share of PPO's wall time {share:.0%} "
-              f"(target <= 20 %)")
+        print(
+            f"SB3 PPO, default hyperparameters, one env: wsp/Coach-v0 {f['coach']:.0f} fps, constant-time stand-in "
+            f"with the same spaces {f['stand-in']:.0f} fps: the env's share of PPO's wall time {share:.0%} "
+            f"(target <= 20 %)"
+        )
     return 0
 
 

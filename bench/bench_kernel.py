@@ -76,8 +76,10 @@ def main() -> None:
         r, ref = 0.0, 0.0
         for _ in range(2):  # alternately, so that both see the same machine
             r, ref = max(r, kernel_rate(N, a.cycles)), max(ref, bare_physics.rate(N, a.cycles))
-        print(f"kernel N={N:5d}: {r / 1e6:7.3f} M env-steps/s  ({1e6 / r:8.3f} us per env-step, "
-              f"{r * cp / 1e6:6.1f}x CartPole steps/s); bare physics {ref / 1e6:.3f} M/s, kernel = {r / ref:.0%} of it")
+        print(
+            f"kernel N={N:5d}: {r / 1e6:7.3f} M env-steps/s  ({1e6 / r:8.3f} us per env-step, "
+            f"{r * cp / 1e6:6.1f}x CartPole steps/s); bare physics {ref / 1e6:.3f} M/s, kernel = {r / ref:.0%} of it"
+        )
         if N == 64:
             print(f"  N = 64, one thread: the base model takes {ref / r:.2f}x the bare physics' time (target <= 2x)")
     for N in sorted({64, max(int(s) for s in a.sizes.split(","))}):
@@ -85,8 +87,10 @@ def main() -> None:
         for _ in range(2):  # alternately, as above
             base, full = max(base, kernel_rate(N, a.cycles)), max(full, kernel_rate(N, a.cycles, EFFECTS))
         threads = "one thread" if N <= SERIAL_MAX else f"{numba.get_num_threads()} threads"
-        print(f"all effects of model.md §9 on, N={N} ({threads}): {full / 1e6:.3f} M env-steps/s = {full / base:.0%} of "
-              f"the base model's {base / 1e6:.3f} M/s (target >= 70 %)")
+        print(
+            f"all effects of model.md §9 on, N={N} ({threads}): {full / 1e6:.3f} M env-steps/s = {full / base:.0%} of "
+            f"the base model's {base / 1e6:.3f} M/s (target >= 70 %)"
+        )
 
 
 if __name__ == "__main__":

@@ -50,21 +50,29 @@ def main() -> None:
     camp = run_campaign(suite, ctrls, roles, reps=a.reps)
     wall = time.perf_counter() - t0
     t = camp.timing
-    print(f"suite {suite.name}: {len(camp.tests)} tests x {camp.reps} reps x {len(camp.controllers)} controllers "
-          f"({', '.join(camp.controllers)}) = {t['runs']} runs in one plant; warm-up {warm:.1f} s")
-    print(f"campaign: {wall:.2f} s wall, {t['cpu_s']:.2f} s CPU of this process "
-          f"(simulation {t['simulate_s']:.2f} s wall, metrics {t['metrics_s']:.2f} s), "
-          f"{t['env_steps']:,} env-steps = {t['env_steps'] / wall:,.0f} env-steps/s; "
-          f"kernel stepped {t['vehicle_cycles_stepped']:,} vehicle-cycles ({t['cycles']} cycles)")
+    print(
+        f"suite {suite.name}: {len(camp.tests)} tests x {camp.reps} reps x {len(camp.controllers)} controllers "
+        f"({', '.join(camp.controllers)}) = {t['runs']} runs in one plant; warm-up {warm:.1f} s"
+    )
+    print(
+        f"campaign: {wall:.2f} s wall, {t['cpu_s']:.2f} s CPU of this process "
+        f"(simulation {t['simulate_s']:.2f} s wall, metrics {t['metrics_s']:.2f} s), "
+        f"{t['env_steps']:,} env-steps = {t['env_steps'] / wall:,.0f} env-steps/s; "
+        f"kernel stepped {t['vehicle_cycles_stepped']:,} vehicle-cycles ({t['cycles']} cycles)"
+    )
     if not a.no_figures:
         res = build_results(camp)
         with tempfile.TemporaryDirectory() as d:
             t1, c1 = time.perf_counter(), time.process_time()
             figs = write_figures(camp, res, d)
-            print(f"figures: {len(figs)} PNG in {time.perf_counter() - t1:.2f} s wall, "
-                  f"{time.process_time() - c1:.2f} s CPU")
-    print(f"numba threads {threads}; load average (1 min) {load0:.2f} before, {os.getloadavg()[0]:.2f} after, "
-          f"{os.cpu_count()} CPUs")
+            print(
+                f"figures: {len(figs)} PNG in {time.perf_counter() - t1:.2f} s wall, "
+                f"{time.process_time() - c1:.2f} s CPU"
+            )
+    print(
+        f"numba threads {threads}; load average (1 min) {load0:.2f} before, {os.getloadavg()[0]:.2f} after, "
+        f"{os.cpu_count()} CPUs"
+    )
 
 
 if __name__ == "__main__":

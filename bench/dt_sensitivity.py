@@ -32,8 +32,9 @@ DV0 = (1e-6, 1e-3)  # [km/h] raises of v0
 def distances(runs: list[RunSpec], dt: float, controller: str | None) -> np.ndarray:
     """Stopping distances [m] of ``runs`` at physics step ``dt``."""
     ctl = registry.make(controller) if controller else None
-    return np.array([t.stopping_distance_m for t in simulate(runs, ModelConfig(time=TimeParams(dt=dt)),
-                                                              controller=ctl)])
+    return np.array(
+        [t.stopping_distance_m for t in simulate(runs, ModelConfig(time=TimeParams(dt=dt)), controller=ctl)]
+    )
 
 
 def main(argv=None) -> int:

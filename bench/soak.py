@@ -76,8 +76,7 @@ def soak_conditions() -> dict:
     return {"mode": "random", "effects": [e for e in EFFECTS if e not in NOMINAL], "p_effect": 0.5}
 
 
-def soak(steps: int, num_envs: int = 1024, seed: int = 0, reset_every: int = 5000,
-         samples: int = 50, log=None) -> dict:
+def soak(steps: int, num_envs: int = 1024, seed: int = 0, reset_every: int = 5000, samples: int = 50, log=None) -> dict:
     """Run the soak for about ``steps`` env-steps; return its figures (see the module doc)."""
     from envs.rl.vector_env import CoachVectorEnv
 
@@ -109,19 +108,29 @@ def soak(steps: int, num_envs: int = 1024, seed: int = 0, reset_every: int = 500
         elif k > warm and (k - warm) % sample_every == 0:
             rss.append(rss_bytes())
             if log:
-                log(f"{k * num_envs:>12,} env-steps, {rss[-1] / 2**20:8.1f} MiB resident, "
-                    f"{k * num_envs / (time.perf_counter() - t0) / 1e6:.3f} M env-steps/s")
+                log(
+                    f"{k * num_envs:>12,} env-steps, {rss[-1] / 2**20:8.1f} MiB resident, "
+                    f"{k * num_envs / (time.perf_counter() - t0) / 1e6:.3f} M env-steps/s"
+                )
     wall = time.perf_counter() - t0
     if rss_warm is None:
         rss_warm = rss_bytes()
     rss_end = rss[-1] if rss else rss_bytes()
     growth = max([0.0] + [(r - rss_warm) / rss_warm * 100.0 for r in rss])
     return {
-        "env_steps": k * num_envs, "num_envs": num_envs, "vector_steps": k, "episodes_ended_or_reset": episodes,
-        "seed": seed, "wall_s": round(wall, 2), "env_steps_per_s": round(k * num_envs / wall),
-        "non_finite": fault, "rss_after_warmup_mib": round(rss_warm / 2**20, 2),
-        "rss_end_mib": round(rss_end / 2**20, 2), "rss_growth_max_pct": round(growth, 3),
-        "rss_samples": len(rss), "ok": fault is None and growth < GROWTH_LIMIT_PCT,
+        "env_steps": k * num_envs,
+        "num_envs": num_envs,
+        "vector_steps": k,
+        "episodes_ended_or_reset": episodes,
+        "seed": seed,
+        "wall_s": round(wall, 2),
+        "env_steps_per_s": round(k * num_envs / wall),
+        "non_finite": fault,
+        "rss_after_warmup_mib": round(rss_warm / 2**20, 2),
+        "rss_end_mib": round(rss_end / 2**20, 2),
+        "rss_growth_max_pct": round(growth, 3),
+        "rss_samples": len(rss),
+        "ok": fault is None and growth < GROWTH_LIMIT_PCT,
     }
 
 
@@ -141,11 +150,13 @@ def main(argv=None) -> int:
     if a.json:
         print(json.dumps(res))
     else:
-        print(f"soak: {res['env_steps']:,} env-steps in {res['wall_s']} s ({res['env_steps_per_s']:,}/s), "
-              f"{res['episodes_ended_or_reset']:,} episodes ended or reset; non-finite: {res['non_finite']}; "
-              f"resident {res['rss_after_warmup_mib']} -> {res['rss_end_mib']} MiB after warm-up "
-              f"(largest growth {res['rss_growth_max_pct']} %, limit {GROWTH_LIMIT_PCT} %): "
-              f"{'OK' if res['ok'] else 'FAILED'}")
+        print(
+            f"soak: {res['env_steps']:,} env-steps in {res['wall_s']} s ({res['env_steps_per_s']:,}/s), "
+            f"{res['episodes_ended_or_reset']:,} episodes ended or reset; non-finite: {res['non_finite']}; "
+            f"resident {res['rss_after_warmup_mib']} -> {res['rss_end_mib']} MiB after warm-up "
+            f"(largest growth {res['rss_growth_max_pct']} %, limit {GROWTH_LIMIT_PCT} %): "
+            f"{'OK' if res['ok'] else 'FAILED'}"
+        )
     return 0 if res["ok"] else 1
 
 

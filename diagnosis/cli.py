@@ -43,8 +43,17 @@ def preset_key(run) -> str:
     return f"{run.meta.vehicle}-{h}"
 
 
-def diagnose_folder(runs_dir, out, base_effects=(), candidates=None, seed: int = 0, options=None,
-                    log=print, command: str = "", fit_map=None) -> dict:
+def diagnose_folder(
+    runs_dir,
+    out,
+    base_effects=(),
+    candidates=None,
+    seed: int = 0,
+    options=None,
+    log=print,
+    command: str = "",
+    fit_map=None,
+) -> dict:
     """Diagnose the campaign in ``runs_dir`` and write the outputs into ``out``; returns the top-level JSON.
 
     ``fit_map``: where the candidate fits run (:meth:`diagnosis.core.Diagnosis.run`; :func:`ray_fit_map`).
@@ -73,14 +82,23 @@ def diagnose_folder(runs_dir, out, base_effects=(), candidates=None, seed: int =
         d = Diagnosis(rs, base_effects, candidates, opt)
         res = d.run(fit_map)
         res = write_all(d, res, sub, refused, command)
-        results[key] = {"folder": str(sub), "runs": len(rs), "verdict": res["verdict"],
-                        "time_s": round(time.perf_counter() - t0, 1)}
-        log(f"{key}: {res['verdict']['status']} {res['verdict'].get('effect') or ''} "
-            f"({time.perf_counter() - t0:.0f} s) -> {sub}")
+        results[key] = {
+            "folder": str(sub),
+            "runs": len(rs),
+            "verdict": res["verdict"],
+            "time_s": round(time.perf_counter() - t0, 1),
+        }
+        log(
+            f"{key}: {res['verdict']['status']} {res['verdict'].get('effect') or ''} "
+            f"({time.perf_counter() - t0:.0f} s) -> {sub}"
+        )
     if len(groups) != 1 or "folder" not in next(iter(results.values())):
         # several presets, or none diagnosed: the list of what was read and refused is still written
-        top = {"mixed_presets": len(groups) > 1, "presets": results,
-               "refused": [{"file": f, "error": e} for f, e in refused]}
+        top = {
+            "mixed_presets": len(groups) > 1,
+            "presets": results,
+            "refused": [{"file": f, "error": e} for f, e in refused],
+        }
         write_json(out / "diagnosis.json", top)
         return top
     return json.loads((out / "diagnosis.json").read_text())
@@ -94,9 +112,15 @@ def _bench_one(args) -> dict:
     res = diagnose_folder(folder, out, base, candidates, seed=seed, options=options, log=lambda m: None)
     v = res.get("verdict", {})
     top = res.get("ranking", [{}])[0] if res.get("ranking") else {}
-    return {"id": sid, "verdict": v, "top1": top.get("effect"), "top1_closed": top.get("heldout_gap_closed"),
-            "gap_before": res.get("gap_before"), "gap_after": res.get("gap_after"),
-            "time_s": round(time.perf_counter() - t0, 1)}
+    return {
+        "id": sid,
+        "verdict": v,
+        "top1": top.get("effect"),
+        "top1_closed": top.get("heldout_gap_closed"),
+        "gap_before": res.get("gap_before"),
+        "gap_after": res.get("gap_after"),
+        "time_s": round(time.perf_counter() - t0, 1),
+    }
 
 
 def _folder_files(folder: Path) -> dict[str, bytes]:
@@ -114,8 +138,9 @@ def _write_files(folder: Path, files: dict[str, bytes]) -> None:
 _TEXT_SUFFIXES = (".json", ".md", ".txt", ".csv", ".yaml")
 
 
-def _bench_one_shipped(sid: str, files: dict[str, bytes], seed: int, base, options, candidates,
-                       folders: tuple[str, str]) -> tuple[dict, dict[str, bytes]]:
+def _bench_one_shipped(
+    sid: str, files: dict[str, bytes], seed: int, base, options, candidates, folders: tuple[str, str]
+) -> tuple[dict, dict[str, bytes]]:
     """One benchmark scenario on a Ray worker: the campaign comes as bytes, the diagnosis goes back as bytes.
 
     No disk is shared with the driver: the campaign is written into a
@@ -132,8 +157,9 @@ def _bench_one_shipped(sid: str, files: dict[str, bytes], seed: int, base, optio
         back = {}
         for name, data in _folder_files(out).items():
             if name.endswith(_TEXT_SUFFIXES):
-                data = data.replace(str(out).encode(), folders[1].encode()).replace(str(camp).encode(),
-                                                                                    folders[0].encode())
+                data = data.replace(str(out).encode(), folders[1].encode()).replace(
+                    str(camp).encode(), folders[0].encode()
+                )
             back[name] = data
     return row, back
 
@@ -180,8 +206,10 @@ def _bench_ray(tasks: list, address: str | None, log=print) -> list[dict]:
     started = connect(address or None)
     try:
         remote = ray.remote(num_cpus=1, max_retries=DEFAULT_MAX_RETRIES)(_bench_one_shipped)
-        refs = [remote.remote(sid, _folder_files(Path(folder)), seed, base, options, candidates, (folder, out))
-                for sid, folder, out, seed, base, options, candidates in tasks]
+        refs = [
+            remote.remote(sid, _folder_files(Path(folder)), seed, base, options, candidates, (folder, out))
+            for sid, folder, out, seed, base, options, candidates in tasks
+        ]
         rows = []
         for (sid, folder, out, *_), ref in zip(tasks, refs):
             row, files = ray.get(ref)
@@ -194,9 +222,20 @@ def _bench_ray(tasks: list, address: str | None, log=print) -> list[dict]:
             ray.shutdown()
 
 
-def benchmark(out, n_runs: int = 8, scenarios: Sequence[str] | None = None, seed: int = 0, jobs: int = 1,
-              log=print, kind: str = "classic", ray_address: str | None = None, options=None,
-              candidates: Sequence[str] | None = None, forms: str = "first", wsp: str = "msg1") -> dict:
+def benchmark(
+    out,
+    n_runs: int = 8,
+    scenarios: Sequence[str] | None = None,
+    seed: int = 0,
+    jobs: int = 1,
+    log=print,
+    kind: str = "classic",
+    ray_address: str | None = None,
+    options=None,
+    candidates: Sequence[str] | None = None,
+    forms: str = "first",
+    wsp: str = "msg1",
+) -> dict:
     """The withheld-effect benchmark: generate sealed scenarios, diagnose each, then score (module doc).
 
     ``kind``: ``classic`` (campaigns of :func:`diagnosis.synth.generate` against the base model,
@@ -248,8 +287,9 @@ def benchmark(out, n_runs: int = 8, scenarios: Sequence[str] | None = None, seed
             generate(folder, truth, n_runs=n_runs, seed=seed * 100 + k)
         else:
             generate_suite(folder, truth, seed=seed * 100 + k, reps=reps, controller=wsp)
-        (sealed / f"{sid}.json").write_text(json.dumps({"scenario": truth.name, "label": truth.label,
-                                                         "note": truth.note}))
+        (sealed / f"{sid}.json").write_text(
+            json.dumps({"scenario": truth.name, "label": truth.label, "note": truth.note})
+        )
         tasks.append((sid, str(folder), str(out / "diagnoses" / sid), seed, base, options, candidates))
     log(f"generated {len(tasks)} sealed scenarios of {n_runs} runs in {out / 'campaigns'}")
     t0 = time.perf_counter()
@@ -266,8 +306,10 @@ def benchmark(out, n_runs: int = 8, scenarios: Sequence[str] | None = None, seed
         rows = []
         for t in tasks:
             rows.append(_bench_one(t))
-            log(f"  {t[0]}: {rows[-1]['verdict'].get('status')} {rows[-1]['verdict'].get('effect') or ''} "
-                f"({rows[-1]['time_s']} s)")
+            log(
+                f"  {t[0]}: {rows[-1]['verdict'].get('status')} {rows[-1]['verdict'].get('effect') or ''} "
+                f"({rows[-1]['time_s']} s)"
+            )
     # scoring: unseal
     labels = {sid: json.loads((sealed / f"{sid}.json").read_text()) for sid, *_ in tasks}
     cols = list(EFFECTS) + ["no_significant_gap", "unexplained"]
@@ -292,14 +334,24 @@ def benchmark(out, n_runs: int = 8, scenarios: Sequence[str] | None = None, seed
             out_v.append({"status": v.get("status"), "effect": v.get("effect")})
         per.append({**r, "scenario": lab["scenario"], "label": lab["label"], "predicted": pred})
     summary = {
-        "scenarios": len(rows), "runs_per_scenario": n_runs, "seed": seed, "kind": kind, "forms": forms,
+        "scenarios": len(rows),
+        "runs_per_scenario": n_runs,
+        "seed": seed,
+        "kind": kind,
+        "forms": forms,
         "wsp": wsp,
         "base_effects": sorted(base),
-        "top1_accuracy": round(n_ok / n_eff, 4) if n_eff else None, "effect_scenarios": n_eff,
-        "correct": n_ok, "null_verdict": null_v, "outside_verdict": out_v,
+        "top1_accuracy": round(n_ok / n_eff, 4) if n_eff else None,
+        "effect_scenarios": n_eff,
+        "correct": n_ok,
+        "null_verdict": null_v,
+        "outside_verdict": out_v,
         "median_heldout_gap_closed_identified": round(float(np.median(closed)), 4) if closed else None,
-        "confusion": conf, "per_scenario": sorted(per, key=lambda r: r["scenario"]),
-        "wall_s": round(time.perf_counter() - t0, 1), "jobs": jobs, "ray": ray_address is not None,
+        "confusion": conf,
+        "per_scenario": sorted(per, key=lambda r: r["scenario"]),
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "jobs": jobs,
+        "ray": ray_address is not None,
         "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
     }
     write_json(out / "benchmark.json", summary)
@@ -308,22 +360,34 @@ def benchmark(out, n_runs: int = 8, scenarios: Sequence[str] | None = None, seed
 
 
 def _bench_md(path: Path, s: dict, cols) -> None:
-    L = ["# Withheld-effect benchmark", "",
-         f"{s['scenarios']} {s.get('kind', 'classic')} scenarios of {s['runs_per_scenario']} runs (seed {s['seed']}, "
-         f"base effects {s.get('base_effects') or 'none'}, truths {s.get('forms', 'first')}, recorded by "
-         f"{s.get('wsp', 'msg1')}), wall {s['wall_s']} s.", "",
-         f"- top-1 accuracy on the effect scenarios: {s['top1_accuracy']} ({s['correct']}/{s['effect_scenarios']})",
-         f"- null scenario verdict: {s['null_verdict']}",
-         f"- outside-vocabulary verdict: {s['outside_verdict']}",
-         f"- median held-out gap closed where identified: {s['median_heldout_gap_closed_identified']}", "",
-         "| scenario | verdict | effect | best-ranked | its held-out gap closed | time [s] |",
-         "|---|---|---|---|---|---|"]
+    L = [
+        "# Withheld-effect benchmark",
+        "",
+        f"{s['scenarios']} {s.get('kind', 'classic')} scenarios of {s['runs_per_scenario']} runs (seed {s['seed']}, "
+        f"base effects {s.get('base_effects') or 'none'}, truths {s.get('forms', 'first')}, recorded by "
+        f"{s.get('wsp', 'msg1')}), wall {s['wall_s']} s.",
+        "",
+        f"- top-1 accuracy on the effect scenarios: {s['top1_accuracy']} ({s['correct']}/{s['effect_scenarios']})",
+        f"- null scenario verdict: {s['null_verdict']}",
+        f"- outside-vocabulary verdict: {s['outside_verdict']}",
+        f"- median held-out gap closed where identified: {s['median_heldout_gap_closed_identified']}",
+        "",
+        "| scenario | verdict | effect | best-ranked | its held-out gap closed | time [s] |",
+        "|---|---|---|---|---|---|",
+    ]
     for r in s["per_scenario"]:
         v = r["verdict"]
-        L.append(f"| {r['scenario']} | {v.get('status')} | {v.get('effect') or '-'} | {r['top1']} | "
-                 f"{r['top1_closed']} | {r['time_s']} |")
-    L += ["", "Confusion matrix (rows: truth, columns: verdict):", "",
-          "| truth | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+        L.append(
+            f"| {r['scenario']} | {v.get('status')} | {v.get('effect') or '-'} | {r['top1']} | "
+            f"{r['top1_closed']} | {r['time_s']} |"
+        )
+    L += [
+        "",
+        "Confusion matrix (rows: truth, columns: verdict):",
+        "",
+        "| truth | " + " | ".join(cols) + " |",
+        "|---" * (len(cols) + 1) + "|",
+    ]
     for t, row in s["confusion"].items():
         if sum(row.values()):
             L.append(f"| {t} | " + " | ".join(str(row.get(c, 0)) for c in cols) + " |")
@@ -334,9 +398,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Command line (module doc)."""
     ap = argparse.ArgumentParser(prog="python diagnose.py", description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", help="campaign folder (docs/data.md §1)")
-    ap.add_argument("--base-effects", default="none",
-                    help="the model the gap is measured from, in --effects' words: 'none' (default) is the base "
-                         "model, 'none,a,b' exactly a and b, 'a,b' the nominal model plus a and b")
+    ap.add_argument(
+        "--base-effects",
+        default="none",
+        help="the model the gap is measured from, in --effects' words: 'none' (default) is the base "
+        "model, 'none,a,b' exactly a and b, 'a,b' the nominal model plus a and b",
+    )
     ap.add_argument("--candidates", default=None, help="effects to try (default: every effect not in the base)")
     ap.add_argument("--out", required=True, help="output folder")
     ap.add_argument("--seed", type=int, default=0)
@@ -344,33 +411,70 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--bench-runs", type=int, default=8, help="runs per benchmark scenario")
     ap.add_argument("--scenarios", default=None, help="benchmark scenarios (default: all)")
     ap.add_argument("--jobs", type=int, default=1, help="benchmark scenarios diagnosed in parallel")
-    ap.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
-                    help="run on the Ray cluster at ADDRESS (default: RAY_ADDRESS, a running local cluster, else a "
-                         "new local one): with --benchmark the scenarios, with --runs the candidate fits, as Ray "
-                         "tasks; needs pip install -e '.[ray]'")
-    ap.add_argument("--bench-kind", default="classic", choices=("classic", "suite"),
-                    help="classic: the project's campaigns against the base model, controller named; suite: "
-                         "campaigns like the independent ones (the suite's tests, WSP unnamed, rails unknown, "
-                         "the truth on another step) against the nominal model")
-    ap.add_argument("--bench-forms", default="first", choices=("first", "second"),
-                    help="suite benchmark: the family of truths (second: every effect in another form and value, "
-                         "docs/diagnosis.md)")
-    ap.add_argument("--bench-wsp", default="msg1", help="suite benchmark: the WSP that records the campaigns, "
-                    "never named to the diagnosis (a controller name, e.g. msg1, fuzzy)")
+    ap.add_argument(
+        "--ray",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="ADDRESS",
+        help="run on the Ray cluster at ADDRESS (default: RAY_ADDRESS, a running local cluster, else a "
+        "new local one): with --benchmark the scenarios, with --runs the candidate fits, as Ray "
+        "tasks; needs pip install -e '.[ray]'",
+    )
+    ap.add_argument(
+        "--bench-kind",
+        default="classic",
+        choices=("classic", "suite"),
+        help="classic: the project's campaigns against the base model, controller named; suite: "
+        "campaigns like the independent ones (the suite's tests, WSP unnamed, rails unknown, "
+        "the truth on another step) against the nominal model",
+    )
+    ap.add_argument(
+        "--bench-forms",
+        default="first",
+        choices=("first", "second"),
+        help="suite benchmark: the family of truths (second: every effect in another form and value, "
+        "docs/diagnosis.md)",
+    )
+    ap.add_argument(
+        "--bench-wsp",
+        default="msg1",
+        help="suite benchmark: the WSP that records the campaigns, "
+        "never named to the diagnosis (a controller name, e.g. msg1, fuzzy)",
+    )
     a = ap.parse_args(argv)
     try:
         if a.benchmark:
-            s = benchmark(a.out, a.bench_runs, a.scenarios.split(",") if a.scenarios else None, a.seed, a.jobs,
-                          kind=a.bench_kind, ray_address=a.ray, forms=a.bench_forms,
-                          wsp=a.bench_wsp)
-            print(json.dumps({k: s[k] for k in ("top1_accuracy", "null_verdict", "outside_verdict",
-                                                 "median_heldout_gap_closed_identified", "wall_s")}))
+            s = benchmark(
+                a.out,
+                a.bench_runs,
+                a.scenarios.split(",") if a.scenarios else None,
+                a.seed,
+                a.jobs,
+                kind=a.bench_kind,
+                ray_address=a.ray,
+                forms=a.bench_forms,
+                wsp=a.bench_wsp,
+            )
+            print(
+                json.dumps(
+                    {
+                        k: s[k]
+                        for k in (
+                            "top1_accuracy",
+                            "null_verdict",
+                            "outside_verdict",
+                            "median_heldout_gap_closed_identified",
+                            "wall_s",
+                        )
+                    }
+                )
+            )
             return 0
         if not a.runs:
             ap.error("--runs DIR is required (or --benchmark)")
         base = model_effects(a.base_effects, "--base-effects")
-        cands = None if a.candidates is None else sorted(parse_effects(a.candidates, "--candidates"),
-                                                         key=EFFECTS.index)
+        cands = None if a.candidates is None else sorted(parse_effects(a.candidates, "--candidates"), key=EFFECTS.index)
         if cands is not None and set(cands) & base:
             raise ValueError(f"--candidates {sorted(set(cands) & base)} already in --base-effects")
         cmd = "python diagnose.py " + " ".join(sys.argv[1:] if argv is None else argv)
@@ -389,18 +493,24 @@ def nothing_diagnosed(runs_dir, res: dict) -> str:
     """Why a campaign gave no diagnosis, in words that say what was looked for and what was found."""
     folder = Path(runs_dir)
     data = sorted(p.name for p in folder.iterdir() if p.is_file() and p.suffix in DATA_SUFFIXES)
-    looked = (f"looked in {folder} for recorded runs, NAME.csv or NAME.parquet each with its NAME.json sidecar "
-              "(docs/data.md)")
+    looked = (
+        f"looked in {folder} for recorded runs, NAME.csv or NAME.parquet each with its NAME.json sidecar (docs/data.md)"
+    )
     if not data:
         others = sorted(p.name for p in folder.iterdir())
-        found = "the folder is empty" if not others else \
-            f"found only {len(others)} other file(s) or folder(s), e.g. {others[:3]}"
+        found = (
+            "the folder is empty"
+            if not others
+            else f"found only {len(others)} other file(s) or folder(s), e.g. {others[:3]}"
+        )
         return f"{looked}; {found}"
     refused = res.get("refused", [])
     if len(refused) == len(data):
         return f"{looked}; all {len(data)} data file(s) were refused (reasons above and in diagnosis.json)"
-    return (f"{looked}; {len(data) - len(refused)} run(s) read, but no preset has the {MIN_RUNS} runs "
-            "held-out scoring needs (see diagnosis.json)")
+    return (
+        f"{looked}; {len(data) - len(refused)} run(s) read, but no preset has the {MIN_RUNS} runs "
+        "held-out scoring needs (see diagnosis.json)"
+    )
 
 
 if __name__ == "__main__":

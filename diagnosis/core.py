@@ -107,8 +107,7 @@ class Options:
 
 MERGE_TOL = 0.005  # [unit box] points of a fit closer than this (max norm) are one point
 
-GROUP_NAMES = {"v": "vehicle-speed", "w": "axle-speed", "p": "pressure", "a": "axle-pattern",
-               "whole": "whole-run"}
+GROUP_NAMES = {"v": "vehicle-speed", "w": "axle-speed", "p": "pressure", "a": "axle-pattern", "whole": "whole-run"}
 
 
 def _log(opt: Options, msg: str) -> None:
@@ -217,8 +216,9 @@ class Diagnosis:
         if opt.predictability:
             self._predictability(base)
             # the nuisance again on the weighted evidence (warm start, small steps)
-            self.phi_base, self.S_base = nuisance.fit(D, base, init=self.phi_base, iters=2, step0=0.06,
-                                                      horizon=opt.horizon)
+            self.phi_base, self.S_base = nuisance.fit(
+                D, base, init=self.phi_base, iters=2, step0=0.06, horizon=opt.horizon
+            )
         mm = [None] * self.n
         en_o, en_c, so, sc = _whole(D, [base] * self.n, self.phi_base, mm, self.ctrls, keep=True)
         self.base_eval = Evaluation(self.S_base, self.phi_base, en_o, en_c, so, sc)
@@ -228,8 +228,11 @@ class Diagnosis:
         for i, d in enumerate(D):
             cont = contamination(d, self.phi_base[i])
             cfg0 = nuisance.config(d, base, self.phi_base[i])
-            for cfg, c in ((nuisance.config(d, base, self.phi_base[i], dt=5e-4), cont), (cfg0, _scaled(cont, 1.01)),
-                           (cfg0, _scaled(cont, 0.99))):
+            for cfg, c in (
+                (nuisance.config(d, base, self.phi_base[i], dt=5e-4), cont),
+                (cfg0, _scaled(cont, 1.01)),
+                (cfg0, _scaled(cont, 0.99)),
+            ):
                 jobs.append(Job(d, cfg, c))
                 owner.append(i)
         self._replicate_sims()
@@ -242,8 +245,10 @@ class Diagnosis:
         probes_c += [(j, s) for j, s in zip(self._rep_owner, self._rep_sims) if self.ctrls[j]]
         self.spread_open, self.cond_open = np.zeros(self.n), np.zeros(self.n)
         self.spread_closed, self.cond_closed = np.zeros(self.n), np.zeros(self.n)
-        for probes, ref, spread, cond in ((probes_o, so, self.spread_open, self.cond_open),
-                                          (probes_c, sc, self.spread_closed, self.cond_closed)):
+        for probes, ref, spread, cond in (
+            (probes_o, so, self.spread_open, self.cond_open),
+            (probes_c, sc, self.spread_closed, self.cond_closed),
+        ):
             for j, s in probes:
                 m = en_summary(ref[j], s)  # the probe against the unperturbed run, as if it were recorded
                 spread[j] = max(spread[j], m["distance_error_pct"])
@@ -345,8 +350,10 @@ class Diagnosis:
         # the adhesion profile laid over the original run's distance, or the replicate's own where its
         # nuisance was estimated on it
         geo = RD if opt.perturb_replicates else [D[i] for i in owner]
-        jobs = [Job(rd, nuisance.config(g, base, phis[k]), contamination(g, phis[k]))
-                for k, (rd, g) in enumerate(zip(RD, geo))]
+        jobs = [
+            Job(rd, nuisance.config(g, base, phis[k]), contamination(g, phis[k]))
+            for k, (rd, g) in enumerate(zip(RD, geo))
+        ]
         preds = shoot(jobs, horizon=opt.horizon)
         from .evidence import shoot_loss
 
@@ -396,9 +403,13 @@ class Diagnosis:
             share = max(gap, 0.0) / tot if tot > 0 else 0.0
             clo = 1.0 - float(np.sum(parts[g] - self.parts_floor[g])) / gap if gap > 0 else float("nan")
             rel, ci = self._boot(self.parts_base[g] - self.parts_floor[g], self.floor, opt.seed + 31 + k)
-            out[g] = {"share": round(share, 4), "closed": round(clo, 4) if np.isfinite(clo) else None,
-                      "gap_rel_floor": round(rel, 4), "ci90": [round(x, 4) for x in ci],
-                      "significant": bool(np.isfinite(ci[0]) and ci[0] >= opt.gap_rel_min)}
+            out[g] = {
+                "share": round(share, 4),
+                "closed": round(clo, 4) if np.isfinite(clo) else None,
+                "gap_rel_floor": round(rel, 4),
+                "ci90": [round(x, 4) for x in ci],
+                "significant": bool(np.isfinite(ci[0]) and ci[0] >= opt.gap_rel_min),
+            }
         return out
 
     def open_groups(self, groups: dict) -> list:
@@ -406,8 +417,11 @@ class Diagnosis:
         ``Options.group_share`` of the gap or is significant on its own must be closed at least
         ``Options.group_closed_min``."""
         opt = self.opt
-        return [g for g, v in groups.items() if (v["share"] >= opt.group_share or v["significant"])
-                and (v["closed"] or 0.0) < opt.group_closed_min]
+        return [
+            g
+            for g, v in groups.items()
+            if (v["share"] >= opt.group_share or v["significant"]) and (v["closed"] or 0.0) < opt.group_closed_min
+        ]
 
     # ------------------------------------------------------------- candidates
     def _archive(self, cands, thetas, phis, whole: bool = True):
@@ -436,14 +450,21 @@ class Diagnosis:
         for k, ((j, i), v, p) in enumerate(zip(own, L, newphi)):
             S[j, i] = v
             nphi[j, i] = p
-            G[j, i] = v if not whole else (v + self.w_open[i] * en_terms(en_o[k])
-                                           + (self.w_closed[i] * en_terms(en_c[k]) if en_c[k] is not None else 0.0))
+            G[j, i] = (
+                v
+                if not whole
+                else (
+                    v
+                    + self.w_open[i] * en_terms(en_o[k])
+                    + (self.w_closed[i] * en_terms(en_c[k]) if en_c[k] is not None else 0.0)
+                )
+            )
         return G, S, nphi
 
     def _split_thetas(self, cands, theta):
         out, k = [], 0
         for c in cands:
-            out.append(np.asarray(theta[k:k + c.dim], float))
+            out.append(np.asarray(theta[k : k + c.dim], float))
             k += c.dim
         return out
 
@@ -460,13 +481,21 @@ class Diagnosis:
         split = lambda th: self._split_thetas(cands, th)  # noqa: E731
         # 1. nuisance at the default point, 2. the design, 3. nuisance at the best point, 4. the design again
         m0 = _model(self.base, cands, split(thetas[0]), self.m_vehicle)
-        phi0, _ = nuisance.fit(D, m0, mu_max=_mumax(cands, split(thetas[0]), 1)[0], iters=3, horizon=opt.horizon,
-                               init=self.phi_base, step0=0.15)
+        phi0, _ = nuisance.fit(
+            D,
+            m0,
+            mu_max=_mumax(cands, split(thetas[0]), 1)[0],
+            iters=3,
+            horizon=opt.horizon,
+            init=self.phi_base,
+            step0=0.15,
+        )
         L1, _, _ = self._archive(cands, [split(t) for t in thetas], phi0, whole=False)
         jb = int(np.argmin(L1.sum(axis=1)))
         mb = _model(self.base, cands, split(thetas[jb]), self.m_vehicle)
-        phi1, _ = nuisance.fit(D, mb, mu_max=_mumax(cands, split(thetas[jb]), 1)[0], iters=3, horizon=opt.horizon,
-                               init=phi0, step0=0.1)
+        phi1, _ = nuisance.fit(
+            D, mb, mu_max=_mumax(cands, split(thetas[jb]), 1)[0], iters=3, horizon=opt.horizon, init=phi0, step0=0.1
+        )
         folds = fold_of(self.test_keys, opt.folds, opt.seed)
         K = int(folds.max()) + 1
         # which folds may choose each point: every fold a data-independent one, fold f one placed from
@@ -494,8 +523,9 @@ class Diagnosis:
 
         if thetas0 is None and len(cands) == 1:  # data-driven starting points (candidates.estimate)
             ests = [(estimate(cands[0], [D[i] for i in np.flatnonzero(folds != f)]), f) for f in range(K)]
-            new, masks = place([e for e, _ in ests if e is not None], [f for e, f in ests if e is not None],
-                               thetas, allowed)
+            new, masks = place(
+                [e for e, _ in ests if e is not None], [f for e, f in ests if e is not None], thetas, allowed
+            )
             if new:
                 thetas = np.concatenate([thetas, np.array(new)])
                 allowed = np.concatenate([allowed, np.array(masks)])
@@ -540,9 +570,18 @@ class Diagnosis:
         G_held = ev.G(self.w_open, self.w_closed)
         parts = self._parts(preds, G_held - S_held)
         j_all = int(np.argmin(L.sum(axis=1)))
-        res = {"cands": cands, "theta_all": thetas[j_all], "phi_all": PH[j_all], "eval": ev,
-               "G": G_held, "parts": parts, "archive": (thetas, L), "folds": folds,
-               "fold_params": fold_params, "time_s": time.perf_counter() - t0}
+        res = {
+            "cands": cands,
+            "theta_all": thetas[j_all],
+            "phi_all": PH[j_all],
+            "eval": ev,
+            "G": G_held,
+            "parts": parts,
+            "archive": (thetas, L),
+            "folds": folds,
+            "fold_params": fold_params,
+            "time_s": time.perf_counter() - t0,
+        }
         _log(opt, f"  {'+'.join(c.effect for c in cands)}: {res['time_s']:.1f} s")
         return res
 
@@ -558,8 +597,9 @@ class Diagnosis:
         lo, hi = np.array(lo), np.array(hi)
         U = (thetas - lo) / (hi - lo)
         try:
-            rbf = RBFInterpolator(U, loss, kernel="thin_plate_spline", smoothing=1e-3 * float(np.var(loss) + 1e-12),
-                                  degree=1)
+            rbf = RBFInterpolator(
+                U, loss, kernel="thin_plate_spline", smoothing=1e-3 * float(np.var(loss) + 1e-12), degree=1
+            )
             r = minimize(lambda u: float(rbf(u[None, :])[0]), U[j], method="L-BFGS-B", bounds=[(0, 1)] * len(lo))
             u = np.clip(r.x, 0, 1)
         except Exception:  # noqa: BLE001 - a degenerate design: keep the design point
@@ -601,9 +641,10 @@ class Diagnosis:
             g, gci = self._boot(self.G_base - self.fits[e]["G"], self.floor, opt.seed + 5)
             self.gain[e] = (g, gci)
         best_gain = max((self.gain[e][1][0] for e in ranked), default=-np.inf)
-        significant = bool((np.isfinite(excess_ci[0]) and excess_ci[0] >= opt.gap_rel_min)
-                           or best_gain >= opt.gap_rel_min)
-        if (opt.pairs and significant and len(ranked) >= 2 and closure[ranked[0]][0] < opt.identify_min):
+        significant = bool(
+            (np.isfinite(excess_ci[0]) and excess_ci[0] >= opt.gap_rel_min) or best_gain >= opt.gap_rel_min
+        )
+        if opt.pairs and significant and len(ranked) >= 2 and closure[ranked[0]][0] < opt.identify_min:
             pair = self._pair(ranked[0], ranked[1])
             ratio, ci = self._boot(pair["G"] - self.floor, self.G_base - self.floor, opt.seed + 77)
             pair["closure"] = (1.0 - ratio, [1.0 - ci[1], 1.0 - ci[0]])
@@ -643,17 +684,27 @@ class Diagnosis:
         def wm(key):
             return float(np.sum(w * np.array([r[key] for r in rows])) / w.sum())
 
-        return {"distance_error_pct": round(wm("distance_error_pct"), 3),
-                "speed_error_max_kmh": round(wm("speed_error_max_kmh"), 3),
-                "as_error_pct": round(wm("as_error_pct"), 3),
-                "validated_fraction": round(float(np.mean([r["validated"] for r in rows])), 3)}
+        return {
+            "distance_error_pct": round(wm("distance_error_pct"), 3),
+            "speed_error_max_kmh": round(wm("speed_error_max_kmh"), 3),
+            "as_error_pct": round(wm("as_error_pct"), 3),
+            "validated_fraction": round(float(np.mean([r["validated"] for r in rows])), 3),
+        }
 
     def where(self, top: int = 12) -> list:
         """The cells ranked by their share of the base model's residual excess."""
         tot = sum(self.cells.values())
         items = sorted(self.cells.items(), key=lambda kv: -kv[1])[:top]
-        return [{"signal": k[0], "axle": k[1], "speed_band": k[2], "phase": k[3],
-                 "share": round(v / tot, 4) if tot > 0 else 0.0} for k, v in items]
+        return [
+            {
+                "signal": k[0],
+                "axle": k[1],
+                "speed_band": k[2],
+                "phase": k[3],
+                "share": round(v / tot, 4) if tot > 0 else 0.0,
+            }
+            for k, v in items
+        ]
 
     def chosen(self):
         """The fit the verdict names (best single effect or the pair), or None."""
@@ -687,28 +738,39 @@ class Diagnosis:
         """The verdict of a gap at its floor that no candidate identifies (:meth:`base_significant`)."""
         e0 = self.ranked[0] if self.ranked else None
         best = f"; best {e0} closes {self.closure[e0][0]:.2f} of it" if e0 else ""
-        return {"status": "no_significant_gap", "effect": None,
-                "reason": f"base-model gap {self.excess:.3f} of the noise floor (90 % CI "
-                          f"{self.excess_ci[0]:.3f}..{self.excess_ci[1]:.3f}) reaches the floor itself "
-                          f"({self.opt.unexplained_min}) and no candidate identifies it{best}"}
+        return {
+            "status": "no_significant_gap",
+            "effect": None,
+            "reason": f"base-model gap {self.excess:.3f} of the noise floor (90 % CI "
+            f"{self.excess_ci[0]:.3f}..{self.excess_ci[1]:.3f}) reaches the floor itself "
+            f"({self.opt.unexplained_min}) and no candidate identifies it{best}",
+        }
 
     def verdict(self) -> dict:
         """``{"status", "effect", ...}`` (module doc)."""
         opt = self.opt
         best = self.chosen()
         if not self.significant:
-            return {"status": "no_significant_gap", "effect": None,
-                    "reason": f"base-model gap {self.excess:.3f} of the noise floor (90 % CI "
-                              f"{self.excess_ci[0]:.3f}..{self.excess_ci[1]:.3f}) and no candidate's held-out "
-                              f"gain reaches {opt.gap_rel_min} of it"}
+            return {
+                "status": "no_significant_gap",
+                "effect": None,
+                "reason": f"base-model gap {self.excess:.3f} of the noise floor (90 % CI "
+                f"{self.excess_ci[0]:.3f}..{self.excess_ci[1]:.3f}) and no candidate's held-out "
+                f"gain reaches {opt.gap_rel_min} of it",
+            }
         if best is not None:
             names = [c.effect for c in best["cands"]]
             clo, ci = best.get("closure") or self.closure[names[0]]
             groups = self.group_closure(best["parts"])
             left = self.open_groups(groups)
             if clo >= opt.identify_min and ci[0] > 0 and not left:
-                out = {"status": "identified", "effect": names[0], "heldout_gap_closed": round(clo, 4),
-                       "ci90": [round(x, 4) for x in ci], "by_evidence": groups}
+                out = {
+                    "status": "identified",
+                    "effect": names[0],
+                    "heldout_gap_closed": round(clo, 4),
+                    "ci90": [round(x, 4) for x in ci],
+                    "by_evidence": groups,
+                }
                 if len(names) > 1:
                     out["effects"] = names
                 return out
@@ -716,11 +778,17 @@ class Diagnosis:
                 return self._within_floor()
             if clo >= opt.identify_min and ci[0] > 0:
                 w = self.where(3)
-                return {"status": "unexplained", "effect": None, "partial": names,
-                        "reason": f"{'+'.join(names)} closes {clo:.2f} of the held-out gap but leaves the "
-                                  f"{', '.join(GROUP_NAMES[g] for g in left)} gap open", "by_evidence": groups,
-                        "where": ", ".join(f"{c['signal']} {c['phase']} {c['speed_band']} km/h ({c['share']:.0%})"
-                                           for c in w)}
+                return {
+                    "status": "unexplained",
+                    "effect": None,
+                    "partial": names,
+                    "reason": f"{'+'.join(names)} closes {clo:.2f} of the held-out gap but leaves the "
+                    f"{', '.join(GROUP_NAMES[g] for g in left)} gap open",
+                    "by_evidence": groups,
+                    "where": ", ".join(
+                        f"{c['signal']} {c['phase']} {c['speed_band']} km/h ({c['share']:.0%})" for c in w
+                    ),
+                }
         if not self.base_significant():
             return self._within_floor()
         w = self.where(3)
@@ -729,11 +797,14 @@ class Diagnosis:
         if e0 is None:
             reason = "no candidates"
         elif best is not None and clo >= opt.identify_min:
-            reason = (f"{'+'.join(names)} closes {clo:.2f} of the held-out gap but its 90 % interval "
-                      f"{ci[0]:.2f}..{ci[1]:.2f} does not exclude zero")
+            reason = (
+                f"{'+'.join(names)} closes {clo:.2f} of the held-out gap but its 90 % interval "
+                f"{ci[0]:.2f}..{ci[1]:.2f} does not exclude zero"
+            )
         else:
-            reason = (f"no candidate closes {opt.identify_min:.0%} of the held-out gap "
-                      f"(best {e0}: {self.closure[e0][0]:.2f})")
+            reason = (
+                f"no candidate closes {opt.identify_min:.0%} of the held-out gap (best {e0}: {self.closure[e0][0]:.2f})"
+            )
         return {"status": "unexplained", "effect": None, "reason": reason, "where": desc}
 
     def result(self) -> dict:
@@ -743,12 +814,17 @@ class Diagnosis:
             f = self.fits[e]
             c = f["cands"][0]
             clo, ci = self.closure[e]
-            ranking.append({"effect": e, "heldout_gap_closed": round(float(clo), 4),
-                            "ci90": [round(float(x), 4) for x in ci],
-                            "params": {k: float(v) for k, v in zip(c.names, f["theta_all"])},
-                            "fold_params": f["fold_params"], "heldout_validated_fraction":
-                                self._gap_metrics(f["eval"])["validated_fraction"],
-                            "fit_time_s": round(f["time_s"], 2)})
+            ranking.append(
+                {
+                    "effect": e,
+                    "heldout_gap_closed": round(float(clo), 4),
+                    "ci90": [round(float(x), 4) for x in ci],
+                    "params": {k: float(v) for k, v in zip(c.names, f["theta_all"])},
+                    "fold_params": f["fold_params"],
+                    "heldout_validated_fraction": self._gap_metrics(f["eval"])["validated_fraction"],
+                    "fit_time_s": round(f["time_s"], 2),
+                }
+            )
         v = self.verdict()
         best = self.chosen()
         if v["status"] == "identified":
@@ -757,40 +833,65 @@ class Diagnosis:
             after = self._gap_metrics(self.base_eval)
         runs = []
         for i, d in enumerate(self.datas):
-            runs.append({"file": str(d.run.path) if d.run.path else d.run.name, "test": d.run.meta.test,
-                         "v0_kmh": d.run.meta.v0_kmh, "condition": d.run.meta.condition,
-                         "controller": self.ctrls[i],
-                         "nuisance": None if known(d) else self.nuisance_of(i),
-                         "conditioning": {"open_loop_spread_pct": round(float(self.spread_open[i]), 4),
-                                          "closed_loop_spread_pct": round(float(self.spread_closed[i]), 4)
-                                          if self.ctrls[i] else None,
-                                          "open_loop_spread_loss": round(float(self.cond_open[i]), 4),
-                                          "closed_loop_spread_loss": round(float(self.cond_closed[i]), 4)
-                                          if self.ctrls[i] else None,
-                                          "w_open": round(float(self.w_open[i]), 4),
-                                          "w_closed": round(float(self.w_closed[i]), 4)},
-                         "axle_bias": {ph: [round(float(x), 3) for x in c] for ph, (c, _se, _sh) in
-                                       axle_bias(d, self.base_preds[i]).items()},
-                         "shooting_loss": round(float(self.S_base[i]), 4),
-                         "gap": round(float(self.G_base[i]), 4), "floor": round(float(self.floor[i]), 4),
-                         "en_open": self.base_eval.en_open[i], "en_closed": self.base_eval.en_closed[i]})
+            runs.append(
+                {
+                    "file": str(d.run.path) if d.run.path else d.run.name,
+                    "test": d.run.meta.test,
+                    "v0_kmh": d.run.meta.v0_kmh,
+                    "condition": d.run.meta.condition,
+                    "controller": self.ctrls[i],
+                    "nuisance": None if known(d) else self.nuisance_of(i),
+                    "conditioning": {
+                        "open_loop_spread_pct": round(float(self.spread_open[i]), 4),
+                        "closed_loop_spread_pct": round(float(self.spread_closed[i]), 4) if self.ctrls[i] else None,
+                        "open_loop_spread_loss": round(float(self.cond_open[i]), 4),
+                        "closed_loop_spread_loss": round(float(self.cond_closed[i]), 4) if self.ctrls[i] else None,
+                        "w_open": round(float(self.w_open[i]), 4),
+                        "w_closed": round(float(self.w_closed[i]), 4),
+                    },
+                    "axle_bias": {
+                        ph: [round(float(x), 3) for x in c]
+                        for ph, (c, _se, _sh) in axle_bias(d, self.base_preds[i]).items()
+                    },
+                    "shooting_loss": round(float(self.S_base[i]), 4),
+                    "gap": round(float(self.G_base[i]), 4),
+                    "floor": round(float(self.floor[i]), 4),
+                    "en_open": self.base_eval.en_open[i],
+                    "en_closed": self.base_eval.en_closed[i],
+                }
+            )
         out = {
-            "runs": self.n, "base_effects": sorted(self.base),
+            "runs": self.n,
+            "base_effects": sorted(self.base),
             "candidates": [c.effect for c in self.cands],
-            "gap_before": self._gap_metrics(self.base_eval), "where": self.where(),
-            "ranking": ranking, "verdict": v, "gap_after": after,
-            "gap_relative_to_noise": {"value": round(float(self.excess), 4),
-                                      "ci90": [round(float(x), 4) for x in self.excess_ci]},
+            "gap_before": self._gap_metrics(self.base_eval),
+            "where": self.where(),
+            "ranking": ranking,
+            "verdict": v,
+            "gap_after": after,
+            "gap_relative_to_noise": {
+                "value": round(float(self.excess), 4),
+                "ci90": [round(float(x), 4) for x in self.excess_ci],
+            },
             "heldout_gain_relative_to_noise": {
                 e: {"value": round(float(g), 4), "ci90": [round(float(x), 4) for x in ci]}
-                for e, (g, ci) in self.gain.items()},
-            "pair": None if self.pair is None else {
+                for e, (g, ci) in self.gain.items()
+            },
+            "pair": None
+            if self.pair is None
+            else {
                 "effects": [c.effect for c in self.pair["cands"]],
                 "heldout_gap_closed": round(float(self.pair["closure"][0]), 4),
-                "ci90": [round(float(x), 4) for x in self.pair["closure"][1]]},
-            "evidence": {"shooting_horizon_s": self.opt.horizon * 0.1, "folds": int(min(self.opt.folds, self.n)),
-                         "bootstrap": self.opt.n_boot, "floor_replicates": self.opt.replicates},
-            "per_run": runs, "timing_s": {k: round(v, 2) for k, v in self.timing.items()},
+                "ci90": [round(float(x), 4) for x in self.pair["closure"][1]],
+            },
+            "evidence": {
+                "shooting_horizon_s": self.opt.horizon * 0.1,
+                "folds": int(min(self.opt.folds, self.n)),
+                "bootstrap": self.opt.n_boot,
+                "floor_replicates": self.opt.replicates,
+            },
+            "per_run": runs,
+            "timing_s": {k: round(v, 2) for k, v in self.timing.items()},
         }
         return out
 

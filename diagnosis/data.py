@@ -52,8 +52,11 @@ class RunData:
         self.t = T_s * np.arange(1, n + 1)
         self.v = np.interp(self.t, run.t, run.v_ms)  # [m/s]
         self.w = np.stack([np.interp(self.t, run.t, run.v_axles_ms[:, i]) for i in range(run.n_axles)], axis=1)
-        self.p = None if run.p_pa is None else np.stack(
-            [np.interp(self.t, run.t, run.p_pa[:, i]) for i in range(run.n_axles)], axis=1)
+        self.p = (
+            None
+            if run.p_pa is None
+            else np.stack([np.interp(self.t, run.t, run.p_pa[:, i]) for i in range(run.n_axles)], axis=1)
+        )
         # restart values at the end of each cycle c (grid index (c + 1) * per_cycle - 1): lightly smoothed
         v_s, w_s = _smooth(self.v, 11), _smooth(self.w, 3)
         p_s = None if self.p is None else _smooth(self.p, 3)
@@ -96,7 +99,7 @@ def labels(d: RunData) -> tuple[np.ndarray, np.ndarray]:
         phase[j0:j1] = PHASES.index("first_slide")
         phase[:app_end] = PHASES.index("application")
     else:
-        phase[:int(np.searchsorted(t, APPLY_MAX_S))] = PHASES.index("application")
+        phase[: int(np.searchsorted(t, APPLY_MAX_S))] = PHASES.index("application")
     phase[(v <= LOW_SPEED_KMH * KMH) & (phase != PHASES.index("application"))] = PHASES.index("low_speed")
     vk = v / KMH
     band = np.zeros(n, dtype=int)

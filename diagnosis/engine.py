@@ -104,12 +104,12 @@ def shoot(jobs: Sequence[Job], horizon: int = 10, stride: int = 5) -> list[dict]
         r_s = np.zeros((N, nax))
         for k, j in enumerate(bj):
             d = j.data
-            lv[k, :d.n_cycles] = d.sched
-            lv[k, d.n_cycles:] = d.sched[-1]
-            rv[k, :d.n_cycles + 1] = d.reset_v
-            rw[k, :d.n_cycles + 1] = d.reset_w
+            lv[k, : d.n_cycles] = d.sched
+            lv[k, d.n_cycles :] = d.sched[-1]
+            rv[k, : d.n_cycles + 1] = d.reset_v
+            rw[k, : d.n_cycles + 1] = d.reset_w
             if d.reset_p is not None:
-                rp[k, :d.n_cycles + 1] = d.reset_p
+                rp[k, : d.n_cycles + 1] = d.reset_p
             err = j.cfg.params_of("sensor").radius_error if "sensor" in j.cfg.effects else 0.0
             r_s[k] = j.cfg.vehicle.r * (1.0 + err)
         tc = np.array(["train_coupling" in j.cfg.effects for j in bj])
@@ -123,8 +123,15 @@ def shoot(jobs: Sequence[Job], horizon: int = 10, stride: int = 5) -> list[dict]
                     # the rest of the train (train_coupling) moves with the restarted vehicle: the
                     # coupler keeps the model's own extension and relative speed
                     # (the recorded pressures where the runs have them: NaN rows keep the model's)
-                    plant.restart(ks, rv[ks, c], rw[ks, c], r_s[ks], pressure=rp[ks, c], move_train=tc[ks],
-                                  stopped_below=0.6 * KMH)
+                    plant.restart(
+                        ks,
+                        rv[ks, c],
+                        rw[ks, c],
+                        r_s[ks],
+                        pressure=rp[ks, c],
+                        move_train=tc[ks],
+                        stopped_below=0.6 * KMH,
+                    )
             plant.step(lv[:, c])
             rows[:, c] = plant.TR[:, keep, :]
         for k, j in enumerate(bj):
@@ -132,8 +139,12 @@ def shoot(jobs: Sequence[Job], horizon: int = 10, stride: int = 5) -> list[dict]
             flat = rows[k].reshape(C * len(keep), -1)
             gidx = (np.arange(C)[:, None] * pc + keep[None, :]).ravel()
             m = gidx < d.n_eval
-            out[bidx[k]] = {"idx": gidx[m], "v": flat[m, 0], "w": flat[m, 2:2 + nax],
-                            "p": flat[m, 2 + nax:2 + 2 * nax]}
+            out[bidx[k]] = {
+                "idx": gidx[m],
+                "v": flat[m, 0],
+                "w": flat[m, 2 : 2 + nax],
+                "p": flat[m, 2 + nax : 2 + 2 * nax],
+            }
     return out
 
 

@@ -77,8 +77,7 @@ def residuals(d: RunData, pred: dict, weighted: bool = True) -> dict:
         s = sd[key][np.minimum(i, len(sd[key]) - 1)]
         return np.sqrt(t0 * t0 + s * s)
 
-    out = {"v": (pred["v"] - d.v[i]) / KMH / tol("v", TOL_V_KMH),
-           "w": (pred["w"] - d.w[i]) / KMH / tol("w", TOL_W_KMH)}
+    out = {"v": (pred["v"] - d.v[i]) / KMH / tol("v", TOL_V_KMH), "w": (pred["w"] - d.w[i]) / KMH / tol("w", TOL_W_KMH)}
     if d.p is not None:
         out["p"] = (pred["p"] - d.p[i]) / 1e3 / tol("p", TOL_P_KPA)
     return out
@@ -107,8 +106,11 @@ def predictability(d: RunData, ref: dict, probes: list) -> dict:
         if key == "p" and d.p is None:
             continue
         var = np.mean([((pr[key] - ref[key]) / unit) ** 2 for pr in probes], axis=0)
-        var = np.stack([_running_mean(c, win) for c in np.atleast_2d(var.T)], axis=-1) if var.ndim > 1 \
+        var = (
+            np.stack([_running_mean(c, win) for c in np.atleast_2d(var.T)], axis=-1)
+            if var.ndim > 1
             else _running_mean(var, win)
+        )
         grid = np.arange(n)
         if var.ndim == 1:
             out[key] = np.sqrt(np.interp(grid, i, var))
@@ -208,10 +210,12 @@ def axle_bias_loss(bias: dict) -> float:
 
 def noise_levels(d: RunData) -> dict:
     """Measurement-noise std of the recorded signals [m/s, Pa] from robust second differences."""
+
     def sd(x):
         x = np.asarray(x)
         dd = x[2:] - 2 * x[1:-1] + x[:-2]
         return float(np.median(np.abs(dd), axis=0).mean() / 0.6745 / np.sqrt(6.0)) if dd.size else 0.0
+
     # at the sensor grid of the model, resampled; use the raw recording where possible
     r = d.run
     out = {"v": sd(r.v_ms), "w": sd(r.v_axles_ms)}
@@ -264,16 +268,23 @@ def en_summary(real, sim) -> dict:
         dry_ok = distance_error_pct(s_th, m["distance_sim_m"]) < DRY_LIMIT_PCT
         m["validated"] = bool(m["validated"] and dry_ok)
     as_err = [e for e in m["as_error_checked_pct"] if e is not None]
-    return {"distance_error_pct": float(m["distance_error_pct"]),
-            "speed_error_max_kmh": float(m["speed_error_max_kmh"]),
-            "as_error_pct": float(np.mean(as_err)) if as_err else 0.0, "validated": bool(m["validated"]),
-            "distance_sim_m": float(m["distance_sim_m"]), "distance_real_m": float(m["distance_real_m"])}
+    return {
+        "distance_error_pct": float(m["distance_error_pct"]),
+        "speed_error_max_kmh": float(m["speed_error_max_kmh"]),
+        "as_error_pct": float(np.mean(as_err)) if as_err else 0.0,
+        "validated": bool(m["validated"]),
+        "distance_sim_m": float(m["distance_sim_m"]),
+        "distance_real_m": float(m["distance_real_m"]),
+    }
 
 
 def en_terms(s: dict) -> float:
     """Whole-run loss of one EN summary: robust over the EN limits (5 %, 3 km/h, 20 %; AS at half weight)."""
-    return float(np.log1p((s["distance_error_pct"] / 5.0) ** 2) + np.log1p((s["speed_error_max_kmh"] / 3.0) ** 2)
-                 + 0.5 * np.log1p((s["as_error_pct"] / 20.0) ** 2))
+    return float(
+        np.log1p((s["distance_error_pct"] / 5.0) ** 2)
+        + np.log1p((s["speed_error_max_kmh"] / 3.0) ** 2)
+        + 0.5 * np.log1p((s["as_error_pct"] / 20.0) ** 2)
+    )
 
 
 #: the whole-run loss (:func:`en_terms`) of a distance error of :data:`COND_TOL_PCT` alone

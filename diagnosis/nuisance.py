@@ -79,7 +79,7 @@ def as_phi(phi) -> np.ndarray:
     if p.size >= NPHI:
         return p[:NPHI].copy()
     out = default_phi(1)[0]
-    out[:p.size] = p
+    out[: p.size] = p
     return out
 
 
@@ -154,8 +154,15 @@ def _step(phi: np.ndarray, move: np.ndarray, step: float) -> np.ndarray:
     return out
 
 
-def fit(datas: Sequence[RunData], model: Model, mu_max: float | None = None, iters: int | None = None,
-        horizon: int = 10, init: np.ndarray | None = None, step0: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+def fit(
+    datas: Sequence[RunData],
+    model: Model,
+    mu_max: float | None = None,
+    iters: int | None = None,
+    horizon: int = 10,
+    init: np.ndarray | None = None,
+    step0: float | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Nuisance ``(n, NPHI)`` per run for ``model`` and the loss there; known conditions are left as they are.
 
     Without ``init`` the level is first scanned over :data:`LEVELS` or, where the clean rail is
@@ -182,8 +189,11 @@ def fit(datas: Sequence[RunData], model: Model, mu_max: float | None = None, ite
     idx = [i for i in range(n) if not known(datas[i])]
     if idx:
         if init is None:  # coarse scan of the level (and the clean rail)
-            grid = [(lv, lv, max(mm, lv) if full else np.nan, 1.0) for lv in (LEVELS_FINE if full else LEVELS)
-                    for mm in (MU_MAX_SCAN if full else (np.nan,))]
+            grid = [
+                (lv, lv, max(mm, lv) if full else np.nan, 1.0)
+                for lv in (LEVELS_FINE if full else LEVELS)
+                for mm in (MU_MAX_SCAN if full else (np.nan,))
+            ]
             grid = list(dict.fromkeys(grid))  # a clean rail below the level is the level: once
             sub = [(i, np.array(g)) for i in idx for g in grid]
         else:
@@ -213,8 +223,13 @@ def fit(datas: Sequence[RunData], model: Model, mu_max: float | None = None, ite
     return phi, loss
 
 
-def profile_losses(datas: Sequence[RunData], models: Sequence[Model], phis: np.ndarray,
-                   mu_max: Sequence[float | None] | None = None, horizon: int = 10) -> tuple[np.ndarray, np.ndarray]:
+def profile_losses(
+    datas: Sequence[RunData],
+    models: Sequence[Model],
+    phis: np.ndarray,
+    mu_max: Sequence[float | None] | None = None,
+    horizon: int = 10,
+) -> tuple[np.ndarray, np.ndarray]:
     """Shooting loss of each (run, model) pair with its level re-optimised; returns (losses, new phis).
 
     ``datas[k]`` is simulated with ``models[k]`` from nuisance ``phis[k]``; for a run of unknown

@@ -52,8 +52,15 @@ def _heatmap(diag, path: Path) -> None:
         for i in range(M.shape[0]):
             for j in range(M.shape[1]):
                 if M[i, j] >= 0.01:
-                    a.text(j, i, f"{M[i, j]:.2f}", ha="center", va="center", fontsize=7,
-                           color="white" if M[i, j] > 0.5 * M.max() else "black")
+                    a.text(
+                        j,
+                        i,
+                        f"{M[i, j]:.2f}",
+                        ha="center",
+                        va="center",
+                        fontsize=7,
+                        color="white" if M[i, j] > 0.5 * M.max() else "black",
+                    )
         fig.colorbar(im, ax=a, fraction=0.04)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
@@ -85,8 +92,7 @@ def _profiles(diag, path: Path) -> None:
             if sims and sims[i] is not None:
                 s = sims[i]
                 ax.plot(s.t, s.v_ms / KMH, color=col, lw=1.0, label=f"{lab} v ({kind})")
-        ax.set_title(f"{run.name}: {run.meta.v0_kmh:g} km/h, condition {run.meta.condition or 'unknown'}",
-                     fontsize=9)
+        ax.set_title(f"{run.name}: {run.meta.v0_kmh:g} km/h, condition {run.meta.condition or 'unknown'}", fontsize=9)
         ax.set_ylabel("km/h")
         ax.legend(fontsize=7, loc="upper right")
     axes[-1, 0].set_xlabel("t [s]")
@@ -126,8 +132,11 @@ def _fmt(x, nd=3):
 def write_report(diag, res: dict, out: Path, refused: list, command: str = "") -> None:
     """Write ``report.md`` and its figures into ``out``."""
     figs = {}
-    for name, fn in (("heatmap", lambda p: _heatmap(diag, p)), ("profiles", lambda p: _profiles(diag, p)),
-                     ("ranking", lambda p: _ranking(res, p))):
+    for name, fn in (
+        ("heatmap", lambda p: _heatmap(diag, p)),
+        ("profiles", lambda p: _profiles(diag, p)),
+        ("ranking", lambda p: _ranking(res, p)),
+    ):
         p = out / f"{name}.png"
         try:
             fn(p)
@@ -144,67 +153,105 @@ def write_report(diag, res: dict, out: Path, refused: list, command: str = "") -
     for k in ("reason", "where"):
         if v.get(k):
             L.append(f"- {k}: {v[k]}")
-    L += ["", f"{res['runs']} runs, base effects: {', '.join(res['base_effects']) or 'none (the base model)'}; "
-          f"candidates: {', '.join(res['candidates'])}.", ""]
+    L += [
+        "",
+        f"{res['runs']} runs, base effects: {', '.join(res['base_effects']) or 'none (the base model)'}; "
+        f"candidates: {', '.join(res['candidates'])}.",
+        "",
+    ]
     g = res["gap_relative_to_noise"]
-    L += [f"Base-model gap over its noise floor: {g['value']:.3f} (90 % CI {_fmt(g['ci90'][0])}..{_fmt(g['ci90'][1])})"
-          " — the ratio of the summed per-run gap above the floor to the summed floor.", ""]
-    L += ["## Gap before and after (EN 15595 metrics, held-out runs)", "",
-          "| metric | before | after |", "|---|---|---|"]
+    L += [
+        f"Base-model gap over its noise floor: {g['value']:.3f} (90 % CI {_fmt(g['ci90'][0])}..{_fmt(g['ci90'][1])})"
+        " — the ratio of the summed per-run gap above the floor to the summed floor.",
+        "",
+    ]
+    L += [
+        "## Gap before and after (EN 15595 metrics, held-out runs)",
+        "",
+        "| metric | before | after |",
+        "|---|---|---|",
+    ]
     for k in ("distance_error_pct", "speed_error_max_kmh", "as_error_pct", "validated_fraction"):
         L.append(f"| {k} | {_fmt(res['gap_before'][k])} | {_fmt(res['gap_after'][k])} |")
-    L += ["", "Whole-run metrics: closed loop with the recorded controller where it is known, else the open-loop "
-          "replay of the recorded cmd; means weighted by each run's conditioning.", ""]
+    L += [
+        "",
+        "Whole-run metrics: closed loop with the recorded controller where it is known, else the open-loop "
+        "replay of the recorded cmd; means weighted by each run's conditioning.",
+        "",
+    ]
     L += ["## Where the gap lies", "", "| signal | axle | speed band [km/h] | phase | share |", "|---|---|---|---|---|"]
     for c in res["where"]:
         L.append(f"| {c['signal']} | {_fmt(c['axle'])} | {c['speed_band']} | {c['phase']} | {c['share']:.3f} |")
     if figs.get("heatmap"):
         L += ["", f"![residual heatmap]({figs['heatmap']})"]
-    L += ["", "## Which effect", "", "| effect | held-out gap closed | 90 % CI | fitted parameters |",
-          "|---|---|---|---|"]
+    L += [
+        "",
+        "## Which effect",
+        "",
+        "| effect | held-out gap closed | 90 % CI | fitted parameters |",
+        "|---|---|---|---|",
+    ]
     for r in res["ranking"]:
         ps = ", ".join(f"{k}={val:.4g}" for k, val in r["params"].items()) or "(none)"
         L.append(f"| {r['effect']} | {r['heldout_gap_closed']:.3f} | {r['ci90'][0]:.3f}..{r['ci90'][1]:.3f} | {ps} |")
     if res.get("pair"):
         p = res["pair"]
-        L += ["", f"Pair {' + '.join(p['effects'])}: {p['heldout_gap_closed']:.3f} "
-              f"({p['ci90'][0]:.3f}..{p['ci90'][1]:.3f})."]
+        L += [
+            "",
+            f"Pair {' + '.join(p['effects'])}: {p['heldout_gap_closed']:.3f} ({p['ci90'][0]:.3f}..{p['ci90'][1]:.3f}).",
+        ]
     best = diag.chosen() if getattr(diag, "ranked", None) else None
     if best is not None:
         from .core import GROUP_NAMES
 
         name = "+".join(c.effect for c in best["cands"])
-        L += ["", f"Evidence groups (a group holding {diag.opt.group_share:.0%} of the gap, or significant on "
-              f"its own, must be closed at least {diag.opt.group_closed_min:.0%}):", "",
-              f"| group | share of the gap | own gap / floor (90 % CI) | significant | closed by {name} |",
-              "|---|---|---|---|---|"]
+        L += [
+            "",
+            f"Evidence groups (a group holding {diag.opt.group_share:.0%} of the gap, or significant on "
+            f"its own, must be closed at least {diag.opt.group_closed_min:.0%}):",
+            "",
+            f"| group | share of the gap | own gap / floor (90 % CI) | significant | closed by {name} |",
+            "|---|---|---|---|---|",
+        ]
         for g, v in diag.group_closure(best["parts"]).items():
-            L.append(f"| {GROUP_NAMES[g]} | {v['share']:.3f} | {v['gap_rel_floor']:.3f} ({_fmt(v['ci90'][0])}.."
-                     f"{_fmt(v['ci90'][1])}) | {'yes' if v['significant'] else 'no'} | {_fmt(v['closed'])} |")
+            L.append(
+                f"| {GROUP_NAMES[g]} | {v['share']:.3f} | {v['gap_rel_floor']:.3f} ({_fmt(v['ci90'][0])}.."
+                f"{_fmt(v['ci90'][1])}) | {'yes' if v['significant'] else 'no'} | {_fmt(v['closed'])} |"
+            )
     if figs.get("ranking"):
         L += ["", f"![ranking]({figs['ranking']})"]
     if figs.get("profiles"):
         L += ["", "## Speed profiles before and after", "", f"![speed profiles]({figs['profiles']})"]
-    L += ["", "## Runs: nuisance and conditioning", "",
-          "| run | v0 | condition | mu_a | mu_b | mu_max | t_rest factor | open-loop spread % / loss "
-          "| closed-loop spread % / loss | w_open | w_closed | gap | floor | axle pattern (modulation) [km/h] |",
-          "|---" * 14 + "|"]
+    L += [
+        "",
+        "## Runs: nuisance and conditioning",
+        "",
+        "| run | v0 | condition | mu_a | mu_b | mu_max | t_rest factor | open-loop spread % / loss "
+        "| closed-loop spread % / loss | w_open | w_closed | gap | floor | axle pattern (modulation) [km/h] |",
+        "|---" * 14 + "|",
+    ]
     for r in res["per_run"]:
         nu = r["nuisance"] or {}
         c = r["conditioning"]
-        L.append(f"| {Path(r['file']).name} | {r['v0_kmh']:g} | {r['condition'] or 'unknown'} | {_fmt(nu.get('mu_a'))} "
-                 f"| {_fmt(nu.get('mu_b'))} | {_fmt(nu.get('mu_max'))} | {_fmt(nu.get('t_rest_factor'))} "
-                 f"| {_fmt(c['open_loop_spread_pct'])} / {_fmt(c.get('open_loop_spread_loss'))} "
-                 f"| {_fmt(c['closed_loop_spread_pct'])} / {_fmt(c.get('closed_loop_spread_loss'))} "
-                 f"| {_fmt(c['w_open'])} | {_fmt(c['w_closed'])} | {_fmt(r['gap'])} | {_fmt(r['floor'])} "
-                 f"| {_fmt(r.get('axle_bias', {}).get('modulation'))} |")
+        L.append(
+            f"| {Path(r['file']).name} | {r['v0_kmh']:g} | {r['condition'] or 'unknown'} | {_fmt(nu.get('mu_a'))} "
+            f"| {_fmt(nu.get('mu_b'))} | {_fmt(nu.get('mu_max'))} | {_fmt(nu.get('t_rest_factor'))} "
+            f"| {_fmt(c['open_loop_spread_pct'])} / {_fmt(c.get('open_loop_spread_loss'))} "
+            f"| {_fmt(c['closed_loop_spread_pct'])} / {_fmt(c.get('closed_loop_spread_loss'))} "
+            f"| {_fmt(c['w_open'])} | {_fmt(c['w_closed'])} | {_fmt(r['gap'])} | {_fmt(r['floor'])} "
+            f"| {_fmt(r.get('axle_bias', {}).get('modulation'))} |"
+        )
     if refused:
         L += ["", "## Refused files", ""] + [f"- `{f}`: {e}" for f, e in refused]
-    L += ["", "## Fitted configuration", "",
-          "`fitted_effect_params.json` and `fitted_config.json`, whose `runs` give each run's replay command "
-          "(`python -m envs.runs.replay RUN.csv --effects none,... --effect-params ... --adhesion ...`: the fitted "
-          "model and, for a run of unknown condition, the adhesion its fit estimated). Method: docs/diagnosis.md.",
-          ""]
+    L += [
+        "",
+        "## Fitted configuration",
+        "",
+        "`fitted_effect_params.json` and `fitted_config.json`, whose `runs` give each run's replay command "
+        "(`python -m envs.runs.replay RUN.csv --effects none,... --effect-params ... --adhesion ...`: the fitted "
+        "model and, for a run of unknown condition, the adhesion its fit estimated). Method: docs/diagnosis.md.",
+        "",
+    ]
     (out / "report.md").write_text("\n".join(L))
 
 
@@ -212,8 +259,10 @@ def replay_command(run: str | Path, effects, params_file: Path, adhesion_file: P
     """The ``python -m envs.runs.replay`` command of a run on the fitted model (the effects given as the full set)."""
     import shlex
 
-    cmd = (f"python -m envs.runs.replay {shlex.quote(str(run))} --effects {effects_spec(effects)} "
-           f"--effect-params {shlex.quote(str(params_file))}")
+    cmd = (
+        f"python -m envs.runs.replay {shlex.quote(str(run))} --effects {effects_spec(effects)} "
+        f"--effect-params {shlex.quote(str(params_file))}"
+    )
     if adhesion_file is not None:
         cmd += f" --adhesion {shlex.quote(str(adhesion_file))}"
     return cmd
@@ -242,9 +291,11 @@ def _replay_runs(diag, out: Path, effects) -> dict:
             params_file = out / "replay" / f"{path.stem}.effect_params.json"
             params_file.parent.mkdir(parents=True, exist_ok=True)
             write_json(params_file, to_dict(own))
-        rows[path.name] = {"adhesion_file": None if adh is None else str(adh),
-                           "condition": d.run.meta.condition,
-                           "replay": replay_command(path, effects, params_file, adh)}
+        rows[path.name] = {
+            "adhesion_file": None if adh is None else str(adh),
+            "condition": d.run.meta.condition,
+            "replay": replay_command(path, effects, params_file, adh),
+        }
     return rows
 
 
@@ -259,9 +310,15 @@ def write_all(diag, res: dict, out: Path, refused: list, command: str = "") -> d
     write_json(out / "diagnosis.json", res)
     write_json(out / "fitted_effect_params.json", to_dict(params))
     nuis = {Path(r["file"]).name: r["nuisance"] for r in res["per_run"]}
-    write_json(out / "fitted_config.json", {
-        "effects": eff, "effect_params": to_dict(params), "nuisance": nuis,
-        "replay": replay_command("RUN.csv", eff, out / "fitted_effect_params.json"),
-        "runs": _replay_runs(diag, out, eff)})
+    write_json(
+        out / "fitted_config.json",
+        {
+            "effects": eff,
+            "effect_params": to_dict(params),
+            "nuisance": nuis,
+            "replay": replay_command("RUN.csv", eff, out / "fitted_effect_params.json"),
+            "runs": _replay_runs(diag, out, eff),
+        },
+    )
     write_report(diag, res, out, refused, command)
     return res

@@ -60,8 +60,14 @@ def _pad_truth() -> PadFrictionParams:
     # another family than the library's shape: an exponential fall with speed, on a 25 km/h grid,
     # a steeper force dependence on an 18 kN grid and hotter pads
     v = 25.0 * np.arange(8)
-    return PadFrictionParams(dv_kmh=25.0, speed_factor=tuple(float(x) for x in 0.98 + 0.35 * np.exp(-v / 40.0)),
-                             dN=18_000.0, force_factor=(1.12, 1.05, 1.0, 0.96), hot_per_MJ=0.015, hot_floor=0.7)
+    return PadFrictionParams(
+        dv_kmh=25.0,
+        speed_factor=tuple(float(x) for x in 0.98 + 0.35 * np.exp(-v / 40.0)),
+        dN=18_000.0,
+        force_factor=(1.12, 1.05, 1.0, 0.96),
+        hot_per_MJ=0.015,
+        hot_floor=0.7,
+    )
 
 
 def _coupling_truth() -> TrainCouplingParams:
@@ -73,35 +79,70 @@ def _coupling_truth() -> TrainCouplingParams:
 
 #: Scenario name -> truth.  Values are within physical ranges but off the candidates' defaults and forms.
 SCENARIOS: dict[str, Truth] = {
-    "pad_friction": Truth("pad_friction", "pad_friction", frozenset({"pad_friction"}), {"pad_friction": _pad_truth()},
-                          note="exponential speed law on a 25 km/h grid, 18 kN force grid, hot pads"),
-    "pneumatic_lag": Truth("pneumatic_lag", "pneumatic_lag", frozenset({"pneumatic_lag"}),
-                           {"pneumatic_lag": PneumaticLagParams(dead_time_s=0.035, b_crit=0.36, relay_tau_s=0.22)},
-                           vehicle_changes={"T_V": 0.36},
-                           note="35 ms dead time, b 0.36, 0.22 s relay, and a 20 % slower vent law"),
-    "load_transfer": Truth("load_transfer", "load_transfer", frozenset({"load_transfer"}),
-                           {"load_transfer": LoadTransferParams(m_b=3_800.0, m_w=1_250.0, h_gc=2.05, h_gb=0.45,
-                                                                h_b=0.95)},
-                           note="high carbody centre of gravity, heavier bogies"),
-    "lever_hysteresis": Truth("lever_hysteresis", "lever_hysteresis", frozenset({"lever_hysteresis"}),
-                              vehicle_changes={"eta": 0.92, "i_p": 2.69 * 0.95 / 0.92},
-                              note="a wider band (eta 0.92) with the apply ray unchanged"),
-    "sensor": Truth("sensor", "sensor", frozenset({"sensor"}),
-                    {"sensor": SensorParams(teeth=72.0, edge_timing=1.0, noise_kmh=0.12, radius_error=-0.012,
-                                            seed=7.0)},
-                    note="72 teeth, 0.12 km/h noise, the ECU's wheel radius 1.2 % short"),
-    "wheel_diameter": Truth("wheel_diameter", "wheel_diameter", frozenset({"wheel_diameter"}),
-                            {"wheel_diameter": WheelDiameterParams(diameters_mm=(912.0, 896.0, 871.0, 858.0))},
-                            note="four different diameters (the candidate fits one per bogie)"),
-    "train_coupling": Truth("train_coupling", "train_coupling", frozenset({"train_coupling"}),
-                            {"train_coupling": _coupling_truth()},
-                            note="250 t rest of train, 2.0 Hz, 18 % damping, rest brakes at 1.0 m/s^2"),
-    "adhesion_recovery": Truth("adhesion_recovery", "adhesion_recovery", frozenset({"adhesion_recovery"}),
-                               {"adhesion_recovery": RecoveryParams(t_rest=2.3, E_min=500.0, E_lim=5_200.0)},
-                               note="faster cleaning: E_min 0.5 kJ/m, E_lim 5.2 kJ/m, t_rest 2.3 s"),
+    "pad_friction": Truth(
+        "pad_friction",
+        "pad_friction",
+        frozenset({"pad_friction"}),
+        {"pad_friction": _pad_truth()},
+        note="exponential speed law on a 25 km/h grid, 18 kN force grid, hot pads",
+    ),
+    "pneumatic_lag": Truth(
+        "pneumatic_lag",
+        "pneumatic_lag",
+        frozenset({"pneumatic_lag"}),
+        {"pneumatic_lag": PneumaticLagParams(dead_time_s=0.035, b_crit=0.36, relay_tau_s=0.22)},
+        vehicle_changes={"T_V": 0.36},
+        note="35 ms dead time, b 0.36, 0.22 s relay, and a 20 % slower vent law",
+    ),
+    "load_transfer": Truth(
+        "load_transfer",
+        "load_transfer",
+        frozenset({"load_transfer"}),
+        {"load_transfer": LoadTransferParams(m_b=3_800.0, m_w=1_250.0, h_gc=2.05, h_gb=0.45, h_b=0.95)},
+        note="high carbody centre of gravity, heavier bogies",
+    ),
+    "lever_hysteresis": Truth(
+        "lever_hysteresis",
+        "lever_hysteresis",
+        frozenset({"lever_hysteresis"}),
+        vehicle_changes={"eta": 0.92, "i_p": 2.69 * 0.95 / 0.92},
+        note="a wider band (eta 0.92) with the apply ray unchanged",
+    ),
+    "sensor": Truth(
+        "sensor",
+        "sensor",
+        frozenset({"sensor"}),
+        {"sensor": SensorParams(teeth=72.0, edge_timing=1.0, noise_kmh=0.12, radius_error=-0.012, seed=7.0)},
+        note="72 teeth, 0.12 km/h noise, the ECU's wheel radius 1.2 % short",
+    ),
+    "wheel_diameter": Truth(
+        "wheel_diameter",
+        "wheel_diameter",
+        frozenset({"wheel_diameter"}),
+        {"wheel_diameter": WheelDiameterParams(diameters_mm=(912.0, 896.0, 871.0, 858.0))},
+        note="four different diameters (the candidate fits one per bogie)",
+    ),
+    "train_coupling": Truth(
+        "train_coupling",
+        "train_coupling",
+        frozenset({"train_coupling"}),
+        {"train_coupling": _coupling_truth()},
+        note="250 t rest of train, 2.0 Hz, 18 % damping, rest brakes at 1.0 m/s^2",
+    ),
+    "adhesion_recovery": Truth(
+        "adhesion_recovery",
+        "adhesion_recovery",
+        frozenset({"adhesion_recovery"}),
+        {"adhesion_recovery": RecoveryParams(t_rest=2.3, E_min=500.0, E_lim=5_200.0)},
+        note="faster cleaning: E_min 0.5 kJ/m, E_lim 5.2 kJ/m, t_rest 2.3 s",
+    ),
     "null": Truth("null", None, note="the base model itself"),
-    "outside": Truth("outside", None, vehicle_changes={"p_max_R": 385e3 * 0.9, "p_max_P": 280e3 * 0.9},
-                     note="outside the vocabulary: the brake demand is 10 % low (p_max scaled)"),
+    "outside": Truth(
+        "outside",
+        None,
+        vehicle_changes={"p_max_R": 385e3 * 0.9, "p_max_P": 280e3 * 0.9},
+        note="outside the vocabulary: the brake demand is 10 % low (p_max scaled)",
+    ),
 }
 
 
@@ -109,16 +150,16 @@ def _pad_truth_second() -> PadFrictionParams:
     # a piecewise-linear law on a 20 km/h grid: a steep rise below 80 km/h, flat to 120 km/h, a
     # fall above; no force dependence, no hot pads (neither the library's shape nor the first truth's)
     sf = (1.35, 1.26, 1.17, 1.08, 1.0, 1.0, 1.0, 0.92)
-    return PadFrictionParams(dv_kmh=20.0, speed_factor=sf, dN=20_000.0, force_factor=(1.0, 1.0, 1.0, 1.0),
-                             hot_per_MJ=0.0, hot_floor=1.0)
+    return PadFrictionParams(
+        dv_kmh=20.0, speed_factor=sf, dN=20_000.0, force_factor=(1.0, 1.0, 1.0, 1.0), hot_per_MJ=0.0, hot_floor=1.0
+    )
 
 
 def _coupling_truth_second() -> TrainCouplingParams:
     m, M = 48_000.0, 400_000.0
     m_eff = m * M / (m + M)
     k = (2 * math.pi * 1.1) ** 2 * m_eff  # 1.1 Hz
-    return TrainCouplingParams(rest_mass=M, k=k, c=2 * 0.08 * math.sqrt(k * m_eff), rest_decel=1.05,
-                               adhesion_use=0.9)
+    return TrainCouplingParams(rest_mass=M, k=k, c=2 * 0.08 * math.sqrt(k * m_eff), rest_decel=1.05, adhesion_use=0.9)
 
 
 #: A second family of truths (``--bench-forms second``): each effect in another form and value
@@ -126,32 +167,57 @@ def _coupling_truth_second() -> TrainCouplingParams:
 #: pressures alone.  Made to check that the method was not shaped to the first family's forms:
 #: its verdict rules were decided on the first family, this one only reports.
 SCENARIOS_SECOND: dict[str, Truth] = {
-    "pad_friction": Truth("pad_friction", "pad_friction", frozenset({"pad_friction"}),
-                          {"pad_friction": _pad_truth_second()},
-                          note="piecewise-linear speed law on a 20 km/h grid (+35 % at standstill, -8 % at "
-                               "140 km/h), no force dependence, no hot pads"),
-    "pneumatic_lag": Truth("pneumatic_lag", "pneumatic_lag", frozenset({"pneumatic_lag"}),
-                           {"pneumatic_lag": PneumaticLagParams(dead_time_s=0.050, b_crit=0.30, relay_tau_s=0.08)},
-                           vehicle_changes={"T_F": 0.34},
-                           note="50 ms dead time, b 0.30, 0.08 s relay, and a 15 % faster fill law"),
-    "load_transfer": Truth("load_transfer", "load_transfer", frozenset({"load_transfer"}),
-                           {"load_transfer": LoadTransferParams(m_b=2_800.0, m_w=1_500.0, h_gc=1.60, h_gb=0.70,
-                                                                h_b=1.00)},
-                           note="a low carbody centre of gravity, a high pivot, light bogies, heavy wheelsets"),
-    "sensor": Truth("sensor", "sensor", frozenset({"sensor"}),
-                    {"sensor": SensorParams(teeth=60.0, edge_timing=1.0, noise_kmh=0.2, radius_error=-0.008,
-                                            seed=11.0)},
-                    note="60 teeth, 0.2 km/h noise, the ECU's radius 0.8 % short"),
-    "wheel_diameter": Truth("wheel_diameter", "wheel_diameter", frozenset({"wheel_diameter"}),
-                            {"wheel_diameter": WheelDiameterParams(diameters_mm=(918.0, 878.0, 904.0, 866.0))},
-                            note="diameters that differ within each bogie (918/878, 904/866 mm)"),
-    "train_coupling": Truth("train_coupling", "train_coupling", frozenset({"train_coupling"}),
-                            {"train_coupling": _coupling_truth_second()},
-                            note="400 t rest of train, 1.1 Hz, 8 % damping, rest brakes at 1.05 m/s^2"),
+    "pad_friction": Truth(
+        "pad_friction",
+        "pad_friction",
+        frozenset({"pad_friction"}),
+        {"pad_friction": _pad_truth_second()},
+        note="piecewise-linear speed law on a 20 km/h grid (+35 % at standstill, -8 % at "
+        "140 km/h), no force dependence, no hot pads",
+    ),
+    "pneumatic_lag": Truth(
+        "pneumatic_lag",
+        "pneumatic_lag",
+        frozenset({"pneumatic_lag"}),
+        {"pneumatic_lag": PneumaticLagParams(dead_time_s=0.050, b_crit=0.30, relay_tau_s=0.08)},
+        vehicle_changes={"T_F": 0.34},
+        note="50 ms dead time, b 0.30, 0.08 s relay, and a 15 % faster fill law",
+    ),
+    "load_transfer": Truth(
+        "load_transfer",
+        "load_transfer",
+        frozenset({"load_transfer"}),
+        {"load_transfer": LoadTransferParams(m_b=2_800.0, m_w=1_500.0, h_gc=1.60, h_gb=0.70, h_b=1.00)},
+        note="a low carbody centre of gravity, a high pivot, light bogies, heavy wheelsets",
+    ),
+    "sensor": Truth(
+        "sensor",
+        "sensor",
+        frozenset({"sensor"}),
+        {"sensor": SensorParams(teeth=60.0, edge_timing=1.0, noise_kmh=0.2, radius_error=-0.008, seed=11.0)},
+        note="60 teeth, 0.2 km/h noise, the ECU's radius 0.8 % short",
+    ),
+    "wheel_diameter": Truth(
+        "wheel_diameter",
+        "wheel_diameter",
+        frozenset({"wheel_diameter"}),
+        {"wheel_diameter": WheelDiameterParams(diameters_mm=(918.0, 878.0, 904.0, 866.0))},
+        note="diameters that differ within each bogie (918/878, 904/866 mm)",
+    ),
+    "train_coupling": Truth(
+        "train_coupling",
+        "train_coupling",
+        frozenset({"train_coupling"}),
+        {"train_coupling": _coupling_truth_second()},
+        note="400 t rest of train, 1.1 Hz, 8 % damping, rest brakes at 1.05 m/s^2",
+    ),
     "null": Truth("null", None, note="the base model itself"),
-    "outside": Truth("outside", None, vehicle_changes={"mu_p": 0.35 * 1.08},
-                     note="outside the vocabulary: the pads' friction level 8 % high at every speed (the "
-                          "pressures unchanged)"),
+    "outside": Truth(
+        "outside",
+        None,
+        vehicle_changes={"mu_p": 0.35 * 1.08},
+        note="outside the vocabulary: the pads' friction level 8 % high at every speed (the pressures unchanged)",
+    ),
 }
 
 #: ``--bench-forms`` -> its truths
@@ -162,8 +228,9 @@ WET_V0 = (60.0, 80.0, 100.0)  # [km/h] wet runs of a campaign
 DRY_V0 = (100.0, 120.0, 140.0, 160.0)  # [km/h] dry runs
 
 
-def campaign_specs(n_runs: int, seed: int, wet_share: float = 0.67, wet_v0=WET_V0,
-                   dry_v0=DRY_V0) -> list[tuple[RunSpec, str | None]]:
+def campaign_specs(
+    n_runs: int, seed: int, wet_share: float = 0.67, wet_v0=WET_V0, dry_v0=DRY_V0
+) -> list[tuple[RunSpec, str | None]]:
     """Runs of a synthetic campaign: (the truth's RunSpec, the condition the sidecar states)."""
     rng = np.random.default_rng(np.random.SeedSequence([0xD1A6, seed]))
     n_wet = int(round(n_runs * wet_share))
@@ -172,8 +239,13 @@ def campaign_specs(n_runs: int, seed: int, wet_share: float = 0.67, wet_v0=WET_V
         if i < n_wet:
             v0 = float(rng.choice(wet_v0))
             mu = float(rng.uniform(0.05, 0.11))
-            cont = Contamination(mu_min=mu, mu_max=float(rng.uniform(0.15, 0.25)), noise_std=0.05,
-                                 noise_corr_m=10.0, seed=int(rng.integers(1 << 30)))
+            cont = Contamination(
+                mu_min=mu,
+                mu_max=float(rng.uniform(0.15, 0.25)),
+                noise_std=0.05,
+                noise_corr_m=10.0,
+                seed=int(rng.integers(1 << 30)),
+            )
             out.append((RunSpec(v0_kmh=v0, condition=cont), None))
         else:
             v0 = float(rng.choice(dry_v0))
@@ -184,9 +256,14 @@ def campaign_specs(n_runs: int, seed: int, wet_share: float = 0.67, wet_v0=WET_V
 
 #: The suite's coach tests of the independent campaigns (docs/suite.md §2): id -> (v0 [km/h], mode,
 #: gradient [per mille], condition).  Dry runs state their condition; the others are recorded unknown.
-SUITE_TESTS = {"T01": (120.0, "R", 0.0, "dry"), "T06": (120.0, "R", 0.0, "low"), "T07": (160.0, "R", 0.0, "low"),
-               "P06": (120.0, "P", 0.0, "low"), "EN5": (120.0, "R", 0.0, "very_low"),
-               "EN13": (120.0, "R", 20.0, "low")}
+SUITE_TESTS = {
+    "T01": (120.0, "R", 0.0, "dry"),
+    "T06": (120.0, "R", 0.0, "low"),
+    "T07": (160.0, "R", 0.0, "low"),
+    "P06": (120.0, "P", 0.0, "low"),
+    "EN5": (120.0, "R", 0.0, "very_low"),
+    "EN13": (120.0, "R", 20.0, "low"),
+}
 
 
 def suite_specs(seed: int, reps: int = 2, tests=tuple(SUITE_TESTS), vary: bool = True):
@@ -204,11 +281,13 @@ def suite_specs(seed: int, reps: int = 2, tests=tuple(SUITE_TESTS), vary: bool =
             v0, mode, grad, cond = SUITE_TESTS[t]
             c = condition(cond)
             if vary and cond != "dry":
-                c = replace(c, mu_min=c.mu_min * float(rng.uniform(0.8, 1.25)),
-                            mu_max=c.mu_max * float(rng.uniform(0.85, 1.2)))
+                c = replace(
+                    c, mu_min=c.mu_min * float(rng.uniform(0.8, 1.25)), mu_max=c.mu_max * float(rng.uniform(0.85, 1.2))
+                )
             c = c.with_noise(0.05, 10.0, int(rng.integers(1 << 30)))
-            specs.append((RunSpec(v0_kmh=v0, mode=mode, gradient_permille=grad, condition=c),
-                          "dry" if cond == "dry" else None))
+            specs.append(
+                (RunSpec(v0_kmh=v0, mode=mode, gradient_permille=grad, condition=c), "dry" if cond == "dry" else None)
+            )
             names.append(t)
             trf.append(float(rng.uniform(0.8, 1.2)))
     return specs, names, trf
@@ -226,8 +305,15 @@ def suite_scenarios(forms: str = "first") -> dict:
     return {k: v for k, v in FORMS[forms].items() if v.label not in NOMINAL}
 
 
-def generate_suite(folder: str | Path, truth: Truth | str, seed: int = 0, reps: int = 1,
-                   suite_tests=tuple(SUITE_TESTS), controller: str = "msg1", **kw) -> list[Path]:
+def generate_suite(
+    folder: str | Path,
+    truth: Truth | str,
+    seed: int = 0,
+    reps: int = 1,
+    suite_tests=tuple(SUITE_TESTS),
+    controller: str = "msg1",
+    **kw,
+) -> list[Path]:
     """A campaign like the independent ones (docs/diagnosis.md, "The suite benchmark").
 
     The suite's tests T01, T06, T07, P06, EN5, EN13 (:data:`SUITE_TESTS`, or ``suite_tests``), ``reps``
@@ -241,8 +327,19 @@ def generate_suite(folder: str | Path, truth: Truth | str, seed: int = 0, reps: 
     from envs.model.effects import NOMINAL
 
     specs, tests, trf = suite_specs(seed, reps, suite_tests)
-    return generate(folder, truth, seed=seed, base_effects=NOMINAL, specs=specs, tests=tests, t_rest_factors=trf,
-                    name_controller=False, dt=SUITE_DT, controller=controller, **kw)
+    return generate(
+        folder,
+        truth,
+        seed=seed,
+        base_effects=NOMINAL,
+        specs=specs,
+        tests=tests,
+        t_rest_factors=trf,
+        name_controller=False,
+        dt=SUITE_DT,
+        controller=controller,
+        **kw,
+    )
 
 
 def truth_config(truth: Truth, base_effects, vehicle: str = "coach") -> ModelConfig:
@@ -262,10 +359,23 @@ def _measure(rec: RecordedRun, rng: np.random.Generator) -> RecordedRun:
     return replace(rec, v_ms=v, v_axles_ms=w, p_pa=p)
 
 
-def generate(folder: str | Path, truth: Truth | str, n_runs: int = 12, seed: int = 0, base_effects=(),
-             controller: str = "msg1", pressures: bool = True, prefix: str = "run",
-             controller_params: dict | None = None, specs=None, name_controller: bool = True,
-             dt: float | None = None, t_rest_factors=None, tests=None, **spec_kw) -> list[Path]:
+def generate(
+    folder: str | Path,
+    truth: Truth | str,
+    n_runs: int = 12,
+    seed: int = 0,
+    base_effects=(),
+    controller: str = "msg1",
+    pressures: bool = True,
+    prefix: str = "run",
+    controller_params: dict | None = None,
+    specs=None,
+    name_controller: bool = True,
+    dt: float | None = None,
+    t_rest_factors=None,
+    tests=None,
+    **spec_kw,
+) -> list[Path]:
     """Simulate a campaign with ``truth`` and write it to ``folder`` (CSV + sidecars); the file paths.
 
     ``controller_params``: the controller's constants (default: the tuned ones), written to the
@@ -289,8 +399,9 @@ def generate(folder: str | Path, truth: Truth | str, n_runs: int = 12, seed: int
         cfg = replace(cfg, time=replace(cfg.time, dt=dt))
     cfgs = [cfg] * len(specs)
     if t_rest_factors is not None:
-        cfgs = [replace(cfg, recovery=replace(cfg.recovery, t_rest=cfg.recovery.t_rest * float(f)))
-                for f in t_rest_factors]
+        cfgs = [
+            replace(cfg, recovery=replace(cfg.recovery, t_rest=cfg.recovery.t_rest * float(f))) for f in t_rest_factors
+        ]
     plant = Plant.build([s for s, _ in specs], cfgs, trace=True)
     traces = run_plant(plant, controller_levels(make(controller, params=controller_params)))
     rng = np.random.default_rng(np.random.SeedSequence([0x5E45, seed]))

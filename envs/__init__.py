@@ -23,9 +23,13 @@ def register_envs() -> None:
     for env_id, kwargs in ENV_IDS.items():
         if env_id in registry:
             continue
-        register(id=env_id, entry_point="envs.rl.coach_env:CoachEnv",
-                 vector_entry_point="envs.rl.vector_env:CoachVectorEnv",
-                 max_episode_steps=MAX_EPISODE_STEPS, kwargs=dict(kwargs))
+        register(
+            id=env_id,
+            entry_point="envs.rl.coach_env:CoachEnv",
+            vector_entry_point="envs.rl.vector_env:CoachVectorEnv",
+            max_episode_steps=MAX_EPISODE_STEPS,
+            kwargs=dict(kwargs),
+        )
 
 
 try:

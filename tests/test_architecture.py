@@ -68,7 +68,7 @@ def test_no_import_circle_inside_a_package():
             if w.split(".")[0] != v.split(".")[0]:
                 continue  # package-level edges are checked below
             if seen.get(w) == "open":
-                cycles.append(stack[stack.index(w):] + [w])
+                cycles.append(stack[stack.index(w) :] + [w])
             elif w not in seen:
                 visit(w, stack + [w])
         seen[v] = "done"
@@ -105,7 +105,11 @@ def test_baselines_and_the_model_never_import_the_learning_side():
     (``envs.rl.conditions``), as the training does; the controllers themselves do not.
     """
     g = _graph()
-    bad = [f"{m} -> {d}" for m, deps in g.items() for d in deps
-           if (m.startswith("envs.model") or (m.startswith("baselines") and m != "baselines.tune"))
-           and (d.split(".")[0] in ("agents", "diagnosis") or d.startswith("envs.rl") or d.startswith("envs.suite"))]
+    bad = [
+        f"{m} -> {d}"
+        for m, deps in g.items()
+        for d in deps
+        if (m.startswith("envs.model") or (m.startswith("baselines") and m != "baselines.tune"))
+        and (d.split(".")[0] in ("agents", "diagnosis") or d.startswith("envs.rl") or d.startswith("envs.suite"))
+    ]
     assert not bad, bad

@@ -63,7 +63,7 @@ def test_the_same_weights_run_on_two_and_six_axles():
         with torch.no_grad():
             ln = logits(dst, xn)
         for k in range(n // 2):
-            assert torch.allclose(ln[:, 2 * k:2 * k + 2], l2, atol=1e-6)
+            assert torch.allclose(ln[:, 2 * k : 2 * k + 2], l2, atol=1e-6)
 
 
 def _assemble(per: torch.Tensor, veh: torch.Tensor, n: int, H: int) -> torch.Tensor:
@@ -81,10 +81,10 @@ def test_tied_statistics_pool_the_axles_and_tile_to_other_axle_counts():
     m, v = tie_statistics(x.mean(0), x.var(0), n, H)
     per = x[:, :n]  # feature 0 (speed) of block 0 on every axle
     assert np.allclose(m[:n], per.mean()) and np.allclose(v[:n], per.var())
-    assert np.allclose(m[6 * n:6 * n + 3], x.mean(0)[6 * n:6 * n + 3])  # vehicle features stay their own
+    assert np.allclose(m[6 * n : 6 * n + 3], x.mean(0)[6 * n : 6 * n + 3])  # vehicle features stay their own
     m2, v2 = tile_statistics(m, v, n, 2, H)
     assert m2.shape == (obs_size(2, H),)
-    assert np.allclose(m2[:2], m[0]) and np.allclose(m2[2 * 6:2 * 6 + 3], m[6 * n:6 * n + 3])
+    assert np.allclose(m2[:2], m[0]) and np.allclose(m2[2 * 6 : 2 * 6 + 3], m[6 * n : 6 * n + 3])
     m4, v4 = tile_statistics(m, v, n, n, H)
     assert np.array_equal(m4, m) and np.array_equal(v4, v)
 
@@ -124,8 +124,12 @@ def distilled(tmp_path_factory):
     from agents.distill import DistillConfig, distill
 
     out = tmp_path_factory.mktemp("axle_shared")
-    return distill(DistillConfig(rounds=0, runs_per_round=4, epochs=1, holdout_runs=2, policy="axle_shared"),
-                   seed=3, out=out, log=lambda *_: None)
+    return distill(
+        DistillConfig(rounds=0, runs_per_round=4, epochs=1, holdout_runs=2, policy="axle_shared"),
+        seed=3,
+        out=out,
+        log=lambda *_: None,
+    )
 
 
 def test_distilled_axle_shared_run_loads_from_data_and_transfers(distilled):
@@ -154,7 +158,11 @@ def test_transfer_refuses_an_mlp_policy(tmp_path):
     """Only an axle-shared policy runs on another axle count; an MLP run folder is refused by name."""
     from agents.distill import DistillConfig, distill
 
-    mlp = distill(DistillConfig(rounds=0, runs_per_round=2, epochs=1, holdout_runs=1, policy="mlp"),
-                  seed=4, out=tmp_path, log=lambda *_: None)
+    mlp = distill(
+        DistillConfig(rounds=0, runs_per_round=2, epochs=1, holdout_runs=1, policy="mlp"),
+        seed=4,
+        out=tmp_path,
+        log=lambda *_: None,
+    )
     with pytest.raises(ValueError, match=r"model\.zip: not an axle-shared policy \(ActorCriticPolicy\)"):
         transfer(mlp, "coach_2ax")

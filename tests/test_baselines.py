@@ -105,6 +105,7 @@ def test_score_prefers_wsp_on_low_and_blocks_split():
 def test_tune_encode_decode_round_trip():
     """Search vectors map back onto the same constants (inside the box)."""
     from baselines.tune import CLASSES, SPACES, decode, encode
+
     for name in SPACES:
         p = CLASSES[name][1]()
         if name == "oracle":
@@ -123,6 +124,7 @@ def test_tune_evaluator_scores_each_candidate_like_a_single_run():
     from baselines.fuzzy import FuzzyParams
     from baselines.tune import Evaluator, decode, encode, evaluate_params
     from envs.model.params import ModelConfig
+
     runs = [RunSpec(v0_kmh=60, condition="low"), RunSpec(v0_kmh=50, condition="dry")]
     cfgs = [ModelConfig()] * 2
     ev = Evaluator("fuzzy", runs, cfgs, popsize=2)
@@ -136,6 +138,7 @@ def test_tune_evaluator_scores_each_candidate_like_a_single_run():
 def test_cli_runs_one_braking_per_controller():
     """``python -m envs.runs.simulate --controller NAME --json`` works for every baseline."""
     from envs.runs.simulate import main
+
     for name in NAMES:
         buf = io.StringIO()
         with contextlib.redirect_stdout(buf):
@@ -169,6 +172,7 @@ def _random_set(kind: str):
     """Eight randomised runs the tuning never saw (seed 7): plain dry rail, or very low adhesion at speed."""
     from baselines.tune import DRY_RANGES, HARD_RANGES
     from envs.rl.conditions import draw_runs
+
     pairs = draw_runs(7, 8, "coach", DRY_RANGES if kind == "dry" else HARD_RANGES)
     return [r for r, _ in pairs], [c for _, c in pairs]
 
@@ -177,6 +181,7 @@ def _random_set(kind: str):
 def test_tuned_baseline_is_silent_on_random_dry_runs(name):
     """On randomised dry runs (speeds, gradients, both modes) a tuned baseline never holds or vents."""
     from baselines.score import is_dry_run
+
     runs, cfgs = _random_set("dry")
     assert all(is_dry_run(r) for r in runs)
     tot = rollout(Plant.build(runs, cfgs), make(name))

@@ -16,15 +16,24 @@ def _run(*args: str) -> str:
     return out.stdout
 
 
-@pytest.mark.parametrize("args, pattern", [
-    (("bench/bench_kernel.py", "--cycles", "2", "--sizes", "1,16"),
-     r"kernel N=   16: +\d+\.\d+ M env-steps/s.*bare physics \d+\.\d+ M/s, kernel = \d+% of it"),
-    (("bench/bench_env.py", "--quick", "--skip-ppo", "--n", "32"),
-     r"single env step: wsp/Coach-v0 \d+\.\d us, CartPole-v1 \d+\.\d us"),
-    (("bench/bench_suite.py", "--reps", "1", "--no-figures"), r"campaign: \d+\.\d+ s wall"),
-    (("bench/dt_sensitivity.py", "--speeds", "120", "--conditions", "dry"),
-     r"msg1: v0 \+ 0\.001 km/h at dt = 1 ms: \d+\.\d+ %"),
-])
+@pytest.mark.parametrize(
+    "args, pattern",
+    [
+        (
+            ("bench/bench_kernel.py", "--cycles", "2", "--sizes", "1,16"),
+            r"kernel N=   16: +\d+\.\d+ M env-steps/s.*bare physics \d+\.\d+ M/s, kernel = \d+% of it",
+        ),
+        (
+            ("bench/bench_env.py", "--quick", "--skip-ppo", "--n", "32"),
+            r"single env step: wsp/Coach-v0 \d+\.\d us, CartPole-v1 \d+\.\d us",
+        ),
+        (("bench/bench_suite.py", "--reps", "1", "--no-figures"), r"campaign: \d+\.\d+ s wall"),
+        (
+            ("bench/dt_sensitivity.py", "--speeds", "120", "--conditions", "dry"),
+            r"msg1: v0 \+ 0\.001 km/h at dt = 1 ms: \d+\.\d+ %",
+        ),
+    ],
+)
 def test_benchmark_scripts_run(args, pattern):
     assert re.search(pattern, _run(*args)), f"{args[0]} did not print {pattern!r}"
 

@@ -119,7 +119,7 @@ def test_listener_announces_an_unprepared_compile_of_the_projects_code(capsys, m
 
 # A jitted function in the copy that reads a constant of another module at compile time, as the kernel reads
 # envs/model/layout.py and envs/model/params.py; numba alone would stamp its cache with envs/_probe.py only.
-PROBE = '''
+PROBE = """
 from numba import njit
 
 from envs.model import jit_cache  # noqa: F401
@@ -129,12 +129,15 @@ from envs.model.params import KMH
 @njit(cache=True)
 def kmh():
     return KMH
-'''
-PROBE_SCRIPT = "from envs._probe import kmh; import envs.model.kernel as k; print(repr(kmh())); print(type(k.step_cycle_one._cache._impl.locator).__name__)"
+"""
+PROBE_SCRIPT = (
+    "from envs._probe import kmh; import envs.model.kernel as k; print(repr(kmh())); "
+    "print(type(k.step_cycle_one._cache._impl.locator).__name__)"
+)
 
 
 def test_editing_a_constant_another_module_reads_recompiles_the_cached_function(tmp_path):
-    """Edit ``KMH`` in a copy of ``envs/model/params.py``: the cached probe (defined in another file) sees the new value."""
+    """Edit ``KMH`` in a copy of ``envs/model/params.py``: the cached probe (in another file) sees the new value."""
     import shutil
 
     pkg = tmp_path / "pkg"
@@ -145,8 +148,9 @@ def test_editing_a_constant_another_module_reads_recompiles_the_cached_function(
 
     def probe():
         e = {**os.environ, "NUMBA_CACHE_DIR": str(cache), "PYTHONPATH": str(pkg), "WSP_COMPILE_NOTICE": "0"}
-        r = subprocess.run([sys.executable, "-c", PROBE_SCRIPT], cwd=pkg, env=e, capture_output=True, text=True,
-                           timeout=600)
+        r = subprocess.run(
+            [sys.executable, "-c", PROBE_SCRIPT], cwd=pkg, env=e, capture_output=True, text=True, timeout=600
+        )
         assert r.returncode == 0, r.stderr
         value, locator = r.stdout.split()
         return float(value), locator

@@ -34,8 +34,20 @@ def opts(**kw) -> Options:
 
 # The WSP these campaigns are recorded with: MSG1 with fixed constants (those tuned at commit 43ff5b9),
 # written to the sidecars, so that retuning the baselines does not change what this test sees.
-RECORDED_MSG1 = {"c1": 5.07707, "q1": 0.0090091, "c2": 10.0297, "q2": 0.025812, "c3": 17.2304, "q3": 0.0334178,
-                 "a1": -3.54167, "a2": 0.993529, "a3": 1.27712, "a4": 2.77609, "t_quiet": 3.94079, "a_dec": 2.71387}
+RECORDED_MSG1 = {
+    "c1": 5.07707,
+    "q1": 0.0090091,
+    "c2": 10.0297,
+    "q2": 0.025812,
+    "c3": 17.2304,
+    "q3": 0.0334178,
+    "a1": -3.54167,
+    "a2": 0.993529,
+    "a3": 1.27712,
+    "a4": 2.77609,
+    "t_quiet": 3.94079,
+    "a_dec": 2.71387,
+}
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +81,7 @@ def test_shooting_restart_reproduces_a_run_of_the_same_model(camps):
     d = RunData(runs[-1])  # a dry run: known condition, no slide
     pred = shoot([Job(d, Model(frozenset(), {}).config(d.run), contamination(d, (0.3, 0.3)))])[0]
     err = (pred["v"] - d.v[pred["idx"]]) * 3.6
-    assert np.sqrt(np.mean(err ** 2)) < 0.4  # radar noise is 0.2 km/h
+    assert np.sqrt(np.mean(err**2)) < 0.4  # radar noise is 0.2 km/h
 
 
 def test_null_campaign_validates_and_has_no_significant_gap(null_diag):
@@ -180,8 +192,9 @@ def _base_bias(folder):
     base = Model(frozenset(), {})
     phi, _ = nuisance.fit(D, base, iters=2)
     preds = shoot([Job(d, base.config(d.run), contamination(d, phi[i])) for i, d in enumerate(D)])
-    return [axle_bias(d, p).get("modulation") for d, p in zip(D, preds)], \
-        [shoot_parts(d, p)["a"] for d, p in zip(D, preds)]
+    return [axle_bias(d, p).get("modulation") for d, p in zip(D, preds)], [
+        shoot_parts(d, p)["a"] for d, p in zip(D, preds)
+    ]
 
 
 def test_axle_pattern_points_at_load_transfer(camps):
@@ -192,6 +205,7 @@ def test_axle_pattern_points_at_load_transfer(camps):
     """
     bias_lt, loss_lt = _base_bias(camps["load_transfer"])
     bias_0, loss_0 = _base_bias(camps["null"])
+
     def lead_trail(c):  # trailing minus leading axle of each bogie
         return np.array([c[1] - c[0], c[3] - c[2]])
 
@@ -199,9 +213,9 @@ def test_axle_pattern_points_at_load_transfer(camps):
         # the base model lets the (truly heavier) leading axle of each bogie slide more, the trailing
         # one less: its leading axles come out slower than recorded, its trailing ones faster
         assert (lead_trail(c) > 0).all(), c
-        assert lead_trail(c).mean() > 3 * np.sqrt(np.mean(se ** 2)), (c, se)
+        assert lead_trail(c).mean() > 3 * np.sqrt(np.mean(se**2)), (c, se)
     for c, se, _share in bias_0:
-        assert abs(lead_trail(c).mean()) < 3 * np.sqrt(np.mean(se ** 2)), (c, se)
+        assert abs(lead_trail(c).mean()) < 3 * np.sqrt(np.mean(se**2)), (c, se)
     assert min(loss_lt) > 3 * max(loss_0), (loss_lt, loss_0)
 
 

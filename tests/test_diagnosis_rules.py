@@ -74,11 +74,20 @@ def test_nuisance_recovers_level_shape_clean_rail_and_restoration(tmp_path):
         cont = Contamination(mu_min=b, mu_max=mm, noise_std=0.05, noise_corr_m=10.0, seed=11)
         if a != b:
             L = 1400.0  # about the stop from 160 km/h on this rail
-            cont = replace(cont, segments=tuple((L * k / 8, L * (k + 1) / 8, a + (b - a) * (k + 0.5) / 8)
-                                                for k in range(8)))
+            cont = replace(
+                cont, segments=tuple((L * k / 8, L * (k + 1) / 8, a + (b - a) * (k + 0.5) / 8) for k in range(8))
+            )
         specs.append((RunSpec(v0_kmh=v0, condition=cont), None))
-    generate(tmp_path, "null", seed=5, base_effects=NOMINAL, specs=specs, name_controller=False,
-             t_rest_factors=[r[3] for r in rails], controller_params=RECORDED_MSG1)
+    generate(
+        tmp_path,
+        "null",
+        seed=5,
+        base_effects=NOMINAL,
+        specs=specs,
+        name_controller=False,
+        t_rest_factors=[r[3] for r in rails],
+        controller_params=RECORDED_MSG1,
+    )
     runs, _ = read_campaign(tmp_path)
     assert all("controller" not in r.meta.extra for r in runs)
     D = [RunData(r) for r in runs]
@@ -102,8 +111,9 @@ def test_unnamed_controller_is_diagnosed_on_the_recorded_cmd_with_its_predictabi
 
     generate(tmp_path, "load_transfer", seed=3, controller_params=RECORDED_MSG1, name_controller=False, **SMALL)
     runs, _ = read_campaign(tmp_path)
-    d = Diagnosis(runs, (), ["load_transfer", "wheel_diameter"],
-                  Options(folds=4, n_boot=400, replicates=1, design_n=(1, 4, 6, 6)))
+    d = Diagnosis(
+        runs, (), ["load_transfer", "wheel_diameter"], Options(folds=4, n_boot=400, replicates=1, design_n=(1, 4, 6, 6))
+    )
     res = d.run()
     assert d.ctrls == [None] * 4 and not d.w_closed.any()
     assert all(r["en_closed"] is None for r in res["per_run"])

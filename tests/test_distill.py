@@ -25,8 +25,12 @@ def _policy(obs_size: int, n_axles: int, seed: int = 0):
     from stable_baselines3.common.policies import ActorCriticPolicy
 
     torch.manual_seed(seed)
-    return ActorCriticPolicy(spaces.Box(-10, 10, (obs_size,), np.float32),
-                             spaces.MultiDiscrete([7] * n_axles), lambda _: 1e-3, net_arch=[32, 32])
+    return ActorCriticPolicy(
+        spaces.Box(-10, 10, (obs_size,), np.float32),
+        spaces.MultiDiscrete([7] * n_axles),
+        lambda _: 1e-3,
+        net_arch=[32, 32],
+    )
 
 
 @pytest.fixture(scope="module")
@@ -73,6 +77,7 @@ def test_dagger_rounds_mix_teacher_and_student_drivers(data):
 def test_going_on_from_a_folder_that_is_not_a_distilled_run_is_refused(tmp_path):
     """--init-from of a folder without distill.yaml names the folder."""
     from agents.distill import _go_on_from
+
     with pytest.raises(ValueError, match="not a distilled run folder"):
         _go_on_from(tmp_path, "oracle", None, None)
 
@@ -80,6 +85,7 @@ def test_going_on_from_a_folder_that_is_not_a_distilled_run_is_refused(tmp_path)
 def test_bad_teacher_set_is_one_line_and_status_2(capsys):
     """``--teacher-set`` that is not NAME=NUMBER is refused before anything runs."""
     from agents.distill import main
+
     assert main(["--teacher-set", "v_cap_kmh=fast", "--out", "/nonexistent"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--teacher-set" in err[0]

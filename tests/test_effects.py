@@ -49,18 +49,27 @@ def test_a_block_mixing_effects_gives_each_vehicle_its_own_run():
     effects run), bit for bit.
     """
     run = RunSpec(v0_kmh=140, condition="low")
-    cfgs = [ModelConfig(effects=frozenset()), ModelConfig(effects=EFFECTS), cfg_with(),
-            cfg_with("pad_friction"), cfg_with("pneumatic_lag"), cfg_with("sensor", "load_transfer")]
+    cfgs = [
+        ModelConfig(effects=frozenset()),
+        ModelConfig(effects=EFFECTS),
+        cfg_with(),
+        cfg_with("pad_friction"),
+        cfg_with("pneumatic_lag"),
+        cfg_with("sensor", "load_transfer"),
+    ]
     seq = []
     lv = random_levels(21)
-    batch = run_plant(Plant.build([run] * len(cfgs), cfgs, trace=True),
-                      lambda p, c: seq[c] if c < len(seq) else seq.append(lv(p, c).copy()) or seq[c])
+    batch = run_plant(
+        Plant.build([run] * len(cfgs), cfgs, trace=True),
+        lambda p, c: seq[c] if c < len(seq) else seq.append(lv(p, c).copy()) or seq[c],
+    )
     for k, cfg in enumerate(cfgs):
-        alone = run_plant(Plant.build([run], cfg, trace=True), lambda p, c: seq[c][k:k + 1])[0]
+        alone = run_plant(Plant.build([run], cfg, trace=True), lambda p, c: seq[c][k : k + 1])[0]
         traces_equal(batch[k], alone)
 
 
 # --- load transfer (HIL-WSP rig eq. 1) -------------------------------------------------------
+
 
 def test_axle_loads_match_seed_004_eq_1_by_hand():
     # m_c 36 t, m_b 3.2 t, m_w 1.4 t, h_gc 1.8, h_gb 0.6, h_b 0.8, h_t 1.06, i = 19 m, p = 2.5 m,
@@ -71,8 +80,12 @@ def test_axle_loads_match_seed_004_eq_1_by_hand():
     assert N_a == pytest.approx(178_793.4, abs=0.1) and N_p == pytest.approx(174_246.0, abs=0.1)
     dfront = (3.2e3 * vdot * (0.6 - 0.8) + 2 * Ta * 0.8) / 2.5  # = (768 - 22 400) / 2.5
     dback = (3.2e3 * vdot * (0.6 - 0.8) + 2 * Tp * 0.8) / 2.5
-    hand = [(3.2e3 * g + N_a) / 2 - dfront + 1.4e3 * g, (3.2e3 * g + N_a) / 2 + dfront + 1.4e3 * g,
-            (3.2e3 * g + N_p) / 2 - dback + 1.4e3 * g, (3.2e3 * g + N_p) / 2 + dback + 1.4e3 * g]
+    hand = [
+        (3.2e3 * g + N_a) / 2 - dfront + 1.4e3 * g,
+        (3.2e3 * g + N_a) / 2 + dfront + 1.4e3 * g,
+        (3.2e3 * g + N_p) / 2 - dback + 1.4e3 * g,
+        (3.2e3 * g + N_p) / 2 + dback + 1.4e3 * g,
+    ]
     got = kernel.axle_loads(36e3, 3.2e3, 1.4e3, 1.8, 0.6, 0.8, 1.06, 19.0, 2.5, vdot, Ta, Tp, 0.0)
     np.testing.assert_allclose(got, hand, rtol=1e-12)
     assert hand[0] - hand[1] == pytest.approx(2 * 8652.8, abs=0.5)  # leading axle of each bogie loaded
@@ -94,6 +107,7 @@ def test_load_transfer_in_a_dry_stop_loads_the_leading_axle():
 
 # --- pad friction -------------------------------------------------------------------------------
 
+
 def test_pad_friction_interpolates_the_table_at_and_between_points():
     pf = effect_params("pad_friction")
     tab = VEH.mu_p * np.outer(pf.speed_factor, pf.force_factor)
@@ -107,8 +121,10 @@ def test_pad_friction_interpolates_the_table_at_and_between_points():
 
 
 def test_pad_friction_speed_dependence_shortens_the_dry_stop_from_120():
-    base, pad = simulate([RunSpec(v0_kmh=120, condition="dry")] * 1, ModelConfig())[0], \
-        simulate(RunSpec(v0_kmh=120, condition="dry"), cfg_with("pad_friction", pad_friction={"hot_per_MJ": 0}))[0]
+    base, pad = (
+        simulate([RunSpec(v0_kmh=120, condition="dry")] * 1, ModelConfig())[0],
+        simulate(RunSpec(v0_kmh=120, condition="dry"), cfg_with("pad_friction", pad_friction={"hot_per_MJ": 0}))[0],
+    )
     hot = simulate(RunSpec(v0_kmh=120, condition="dry"), cfg_with("pad_friction", pad_friction={"hot_per_MJ": 0.03}))[0]
     # the table is >= nominal below 120 km/h at the coach's clamping force: stronger brake
     assert pad.stopping_distance_m < base.stopping_distance_m - 5
@@ -118,10 +134,10 @@ def test_pad_friction_speed_dependence_shortens_the_dry_stop_from_120():
 
 # --- pneumatic lag ----------------------------------------------------------------------------------
 
+
 def pressure_after_vent_command(dead_s):
     veh = replace(VEH, tau_in=1e-4)  # p_in = p_max at once, so only the valve timing differs
-    cfg = replace(cfg_with("pneumatic_lag", pneumatic_lag={"dead_time_s": dead_s, "relay_tau_s": 0.0}),
-                  vehicle=veh)
+    cfg = replace(cfg_with("pneumatic_lag", pneumatic_lag={"dead_time_s": dead_s, "relay_tau_s": 0.0}), vehicle=veh)
     plant = Plant.build([RunSpec(v0_kmh=100, condition="dry", kind="drag", drag_s=30.0)], cfg, trace=True)
     tr = run_plant(plant, lambda p, c: np.full((1, 4), 3 if c < 30 else -3, dtype=np.int64), max_time_s=4.0)[0]
     return tr.ts_t, tr.ts_pressure[:, 0]
@@ -133,7 +149,7 @@ def test_dead_time_shifts_the_pressure_response_by_exactly_its_value():
     k = int(np.argmin(np.abs(t - 3.0)))  # the vent command at t = 3.0 s
     assert p0[k] == p2[k] == pytest.approx(VEH.p_max_R)
     assert p0[k + 1] < p0[k] and p2[k + 2] == p2[k]  # still full for 20 ms
-    np.testing.assert_array_equal(p2[k + 2:k + 60], p0[k:k + 58])
+    np.testing.assert_array_equal(p2[k + 2 : k + 60], p0[k : k + 58])
 
 
 def test_choked_vent_starts_at_the_base_rate_and_is_slower_at_low_pressure():
@@ -145,7 +161,7 @@ def test_choked_vent_starts_at_the_base_rate_and_is_slower_at_low_pressure():
     # faster at first (choked) and then slower (the pressure ratio falls to 1)
     i5 = k + int(np.argmax(p[k:] < 0.05 * VEH.p_max_R))
     assert (t[i5] - 3.0) != pytest.approx(VEH.T_V * math.log(20), abs=0.02)
-    assert (p[k:] >= 0).all() and np.all(np.diff(p[k:k + 300]) <= 0)
+    assert (p[k:] >= 0).all() and np.all(np.diff(p[k : k + 300]) <= 0)
 
 
 def test_relay_lag_delays_the_brake_demand():
@@ -157,6 +173,7 @@ def test_relay_lag_delays_the_brake_demand():
 
 
 # --- sensor --------------------------------------------------------------------------------------------
+
 
 def sensor_samples(**sensor):
     cfg = cfg_with("sensor", sensor=sensor)
@@ -198,6 +215,7 @@ def test_wheel_diameters_scale_the_speeds_the_ecu_sees():
 
 # --- train coupling -------------------------------------------------------------------------------------------
 
+
 def test_coupler_mode_frequency_is_sqrt_k_over_m_eff():
     veh = replace(VEH, F_f=1e9, c0=0.0, c1=0.0, c2=0.0, tau_in=1e-3)  # no brake, no resistance
     tc = {"rest_mass": 200_000.0, "k": 3.0e6, "c": 0.0, "rest_decel": 0.3}
@@ -209,7 +227,7 @@ def test_coupler_mode_frequency_is_sqrt_k_over_m_eff():
     spec = np.abs(np.fft.rfft(resid * np.hanning(len(resid)), n=16 * len(resid)))
     f = np.fft.rfftfreq(16 * len(resid), d=t[1] - t[0])
     f_peak = f[np.argmax(spec[1:]) + 1]
-    m_v = veh.m + 4 * veh.J / veh.r ** 2  # the wheelsets' inertia moves with the vehicle
+    m_v = veh.m + 4 * veh.J / veh.r**2  # the wheelsets' inertia moves with the vehicle
     m_eff = m_v * tc["rest_mass"] / (m_v + tc["rest_mass"])
     assert f_peak == pytest.approx(math.sqrt(tc["k"] / m_eff) / (2 * math.pi), rel=0.02)
     assert 1.0 < f_peak < 2.0  # Pugi 2013 §5.1
@@ -217,9 +235,15 @@ def test_coupler_mode_frequency_is_sqrt_k_over_m_eff():
 
 # --- robustness, parameters ---------------------------------------------------------------------------------------
 
+
 @settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(seed=st.integers(0, 2 ** 31), mu_min=st.floats(0.01, 0.3), v0=st.floats(10.0, 240.0),
-       grad=st.floats(-50.0, 50.0), drag=st.booleans())
+@given(
+    seed=st.integers(0, 2**31),
+    mu_min=st.floats(0.01, 0.3),
+    v0=st.floats(10.0, 240.0),
+    grad=st.floats(-50.0, 50.0),
+    drag=st.booleans(),
+)
 def test_no_nan_or_inf_with_all_effects_under_random_levels_and_parameters(seed, mu_min, v0, grad, drag):
     rng = np.random.default_rng(seed)
     cfg = ModelConfig(effects=frozenset(EFFECTS)).with_effect_params(draw_effect_params(rng, EFFECTS))

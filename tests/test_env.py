@@ -117,13 +117,16 @@ def test_pickle_round_trip_continues_identically():
     _same(env.reset(seed=9), clone.reset(seed=9))
 
 
-@pytest.mark.parametrize("action, what", [
-    (np.full(3, 6), "shape"),
-    (np.full((1, 4), 6), "shape"),
-    (np.full(4, 6.0), "dtype"),
-    (np.array([6, 6, 7, 6]), "outside"),
-    (np.array([6, -1, 6, 6]), "outside"),
-])
+@pytest.mark.parametrize(
+    "action, what",
+    [
+        (np.full(3, 6), "shape"),
+        (np.full((1, 4), 6), "shape"),
+        (np.full(4, 6.0), "dtype"),
+        (np.array([6, 6, 7, 6]), "outside"),
+        (np.array([6, -1, 6, 6]), "outside"),
+    ],
+)
 def test_bad_actions_raise_value_error(action, what):
     env = CoachEnv()
     env.reset(seed=0)
@@ -151,22 +154,22 @@ def test_info_and_privileged_observation_match_the_plant():
         assert info["v"] == p.v[0] and info["x"] == p.x[0] and info["t"] == p.t[0]
         for key in ("slide", "psi", "mu", "pressure", "wheel_speed", "watchdog"):
             assert np.array_equal(info[key], getattr(p, key)[0]), key
-        priv = obs[-(4 * n + 1):]
+        priv = obs[-(4 * n + 1) :]
         vs = env.core.v_scale
         assert priv[0] == np.float32(np.clip(p.v[0] / vs, -0.1, 1.5))
-        assert np.array_equal(priv[1:1 + n], np.clip(p.slide[0], -1, 1).astype(np.float32))
-        assert np.array_equal(priv[1 + n:1 + 2 * n], np.clip(p.psi[0] / 0.4, -2.5, 2.5).astype(np.float32))
-        assert np.array_equal(priv[1 + 2 * n:1 + 3 * n], np.clip(p.mu[0] / 0.4, 0, 2.5).astype(np.float32))
-        assert np.allclose(priv[1 + 3 * n:], p.pressure[0] / p.configs[0].vehicle.p_max_R, atol=1e-6)
+        assert np.array_equal(priv[1 : 1 + n], np.clip(p.slide[0], -1, 1).astype(np.float32))
+        assert np.array_equal(priv[1 + n : 1 + 2 * n], np.clip(p.psi[0] / 0.4, -2.5, 2.5).astype(np.float32))
+        assert np.array_equal(priv[1 + 2 * n : 1 + 3 * n], np.clip(p.mu[0] / 0.4, 0, 2.5).astype(np.float32))
+        assert np.allclose(priv[1 + 3 * n :], p.pressure[0] / p.configs[0].vehicle.p_max_R, atol=1e-6)
         # the ECU block of this cycle
         B = observation.block_size(n)
         assert np.allclose(obs[:n], p.v_meas[0] / vs, atol=1e-6)
-        assert np.allclose(obs[3 * n:4 * n], np.clip(p.sigma_kmh[0] / 30.0, -6, 6), atol=1e-5)
-        assert np.array_equal(obs[4 * n:5 * n], (p.level[0] / 3.0).astype(np.float32))
-        assert np.array_equal(obs[5 * n:6 * n], (p.phase[0] / 2.0).astype(np.float32))
+        assert np.allclose(obs[3 * n : 4 * n], np.clip(p.sigma_kmh[0] / 30.0, -6, 6), atol=1e-5)
+        assert np.array_equal(obs[4 * n : 5 * n], (p.level[0] / 3.0).astype(np.float32))
+        assert np.array_equal(obs[5 * n : 6 * n], (p.phase[0] / 2.0).astype(np.float32))
         assert obs[6 * n + 1] == np.float32(p.demand[0])
         if k:
-            assert np.array_equal(obs[B:2 * B], prev[:B])  # history: last cycle's block  # noqa: F821
+            assert np.array_equal(obs[B : 2 * B], prev[:B])  # history: last cycle's block  # noqa: F821
         prev = obs.copy()  # noqa: F841
     assert np.isclose(info["v"], p.v[0]) and obs.dtype == np.float32
 
@@ -276,8 +279,14 @@ def test_make_conditions_forms():
     assert isinstance(rnd, RandomConditions) and rnd.ranges.mu_min == (0.05, 0.06)
     run, _ = draw_run(np.random.default_rng(1), rnd.ranges)
     assert run.contamination().mu_min >= 0.25
-    for bad in ({"mode": "random", "p_dry": 2.0}, {"mode": "random", "nope": 1}, {"mode": "sometimes"},
-                {"mode": "fixed", "speed": 3}, "not_a_condition", 3.5):
+    for bad in (
+        {"mode": "random", "p_dry": 2.0},
+        {"mode": "random", "nope": 1},
+        {"mode": "sometimes"},
+        {"mode": "fixed", "speed": 3},
+        "not_a_condition",
+        3.5,
+    ):
         with pytest.raises(ValueError):
             make_conditions(bad)
     with pytest.raises(ValueError, match="mu_min"):
@@ -301,7 +310,13 @@ def test_effects_can_be_randomised_per_episode():
 
 
 def test_bad_env_arguments():
-    for kw in ({"obs_mode": "true"}, {"history": 0}, {"render_mode": "human"}, {"reward": {"speed": 1.0}},
-               {"preset": "tram"}, {"effects": ["warp_drive"]}):
+    for kw in (
+        {"obs_mode": "true"},
+        {"history": 0},
+        {"render_mode": "human"},
+        {"reward": {"speed": 1.0}},
+        {"preset": "tram"},
+        {"effects": ["warp_drive"]},
+    ):
         with pytest.raises(ValueError):
             CoachEnv(**kw)

@@ -15,10 +15,18 @@ from envs.rl.reward import PARTS
 def _reference(core, k=0):
     """``info`` as it was built before the cached views: by indexing the plant each time."""
     p = core.plant
-    return {"v": float(p.SV[k, SV_V]), "x": float(p.SV[k, SV_X]), "t": float(p.SV[k, SV_STEP] * p.dt),
-            "slide": p.OA[OA_SLIDE, k].copy(), "psi": p.OA[OA_PSI, k].copy(), "mu": p.OA[OA_MU, k].copy(),
-            "pressure": p.SA[SA_P, k].copy(), "wheel_speed": p.SA[SA_OM, k] * p.AX[k, :, AX_RT],
-            "watchdog": p.OA[OA_WDON, k] > 0, "rewards": dict(zip(PARTS, core.parts[k].tolist()))}
+    return {
+        "v": float(p.SV[k, SV_V]),
+        "x": float(p.SV[k, SV_X]),
+        "t": float(p.SV[k, SV_STEP] * p.dt),
+        "slide": p.OA[OA_SLIDE, k].copy(),
+        "psi": p.OA[OA_PSI, k].copy(),
+        "mu": p.OA[OA_MU, k].copy(),
+        "pressure": p.SA[SA_P, k].copy(),
+        "wheel_speed": p.SA[SA_OM, k] * p.AX[k, :, AX_RT],
+        "watchdog": p.OA[OA_WDON, k] > 0,
+        "rewards": dict(zip(PARTS, core.parts[k].tolist())),
+    }
 
 
 def _same(a, b):

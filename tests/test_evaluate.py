@@ -41,8 +41,20 @@ def test_results_layout(two_runs):
     t = r["controllers"]["msg1"]["tests"]["EN6"]
     assert set(t) == {"passed", "pass_fraction", "criteria", "mean", "std", "runs"}
     run = t["runs"][1]
-    for k in ("seed", "stopping_distance_m", "braking_time_s", "gm_pct", "as_pct", "lock_above_30_s", "vent_slots",
-              "air_rel", "eta", "initial_adhesion", "slide_speed_max_kmh", "slide_speed_above_30_s"):
+    for k in (
+        "seed",
+        "stopping_distance_m",
+        "braking_time_s",
+        "gm_pct",
+        "as_pct",
+        "lock_above_30_s",
+        "vent_slots",
+        "air_rel",
+        "eta",
+        "initial_adhesion",
+        "slide_speed_max_kmh",
+        "slide_speed_above_30_s",
+    ):
         assert k in run
     assert run["seed"] == 1 and len(run["as_pct"]) == 4 and len(run["as_pct"][0]) == 6
     assert r["controllers"]["none"]["tests"]["EN6"]["passed"] is False
@@ -64,8 +76,25 @@ def test_policy_file_is_evaluated_under_its_stem(tmp_path):
     pol = tmp_path / "always_fill.py"
     pol.write_text("from envs.model.ecu import NoWsp\n\n\nclass Policy(NoWsp):\n    name = 'always_fill'\n")
     out = tmp_path / "out"
-    assert main(["--controllers", "", "--policy", str(pol), "--tests", "EN6", "--reps", "1", "--quiet",
-                 "--no-figures", "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "--controllers",
+                "",
+                "--policy",
+                str(pol),
+                "--tests",
+                "EN6",
+                "--reps",
+                "1",
+                "--quiet",
+                "--no-figures",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     r = json.loads((out / "results.json").read_text())
     assert r["controllers"]["always_fill"]["role"] == "requested"
     a = r["controllers"]["always_fill"]["tests"]["EN6"]["runs"][0]
@@ -73,14 +102,17 @@ def test_policy_file_is_evaluated_under_its_stem(tmp_path):
     assert a["stopping_distance_m"] == b["stopping_distance_m"] and a["air_rel"] == 1.0
 
 
-@pytest.mark.parametrize("args, msg", [
-    (["--tests", "T06,T99"], "unknown test(s) ['T99']"),
-    (["--controllers", "msg1,pid"], "unknown controller(s) ['pid']"),
-    (["--suite", "tram"], "unknown suite 'tram'"),
-    (["--policy", "/nonexistent/policy.zip"], "no such file"),
-    (["--effects", "magic"], "unknown effect 'magic'"),
-    (["--reps", "0"], "--reps 0"),
-])
+@pytest.mark.parametrize(
+    "args, msg",
+    [
+        (["--tests", "T06,T99"], "unknown test(s) ['T99']"),
+        (["--controllers", "msg1,pid"], "unknown controller(s) ['pid']"),
+        (["--suite", "tram"], "unknown suite 'tram'"),
+        (["--policy", "/nonexistent/policy.zip"], "no such file"),
+        (["--effects", "magic"], "unknown effect 'magic'"),
+        (["--reps", "0"], "--reps 0"),
+    ],
+)
 def test_bad_arguments_exit_2_before_any_work(tmp_path, capsys, args, msg):
     out = tmp_path / "out"
     assert main(args + ["--out", str(out), "--quiet"]) == 2
@@ -97,8 +129,13 @@ def test_unusable_policies_exit_2(tmp_path, capsys):
     zipf = tmp_path / "model.zip"
     zipf.write_bytes(b"PK\x05\x06" + b"\x00" * 18)
     # a folder is a run folder: it holds model.zip, but not the env.json beside it
-    for p, msg in ((bad_py, "subclass named 'Policy'"), (broken, "SyntaxError"), (tmp_path, "env.json"),
-                   (zipf, "load_policy"), (tmp_path / "x.txt", "no such file")):
+    for p, msg in (
+        (bad_py, "subclass named 'Policy'"),
+        (broken, "SyntaxError"),
+        (tmp_path, "env.json"),
+        (zipf, "load_policy"),
+        (tmp_path / "x.txt", "no such file"),
+    ):
         assert main(["--policy", str(p), "--out", str(tmp_path / "out"), "--quiet"]) == 2
         assert msg in capsys.readouterr().err
     txt = tmp_path / "x.txt"
@@ -109,8 +146,9 @@ def test_unusable_policies_exit_2(tmp_path, capsys):
 
 
 def test_the_script_itself_exits_2_on_a_bad_test():
-    p = subprocess.run([sys.executable, "evaluate.py", "--tests", "NOPE"], cwd=ROOT, capture_output=True, text=True,
-                       timeout=120)
+    p = subprocess.run(
+        [sys.executable, "evaluate.py", "--tests", "NOPE"], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
     assert p.returncode == 2 and "unknown test(s) ['NOPE']" in p.stderr and p.stdout == ""
 
 
@@ -129,13 +167,36 @@ def test_sweep_cells_are_the_single_campaigns_and_are_tabulated(tmp_path):
     sweep.write_text(SWEEP)
     assert main(["--sweep", str(sweep), "--out", str(tmp_path / "out"), "--quiet"]) == 0
     alone = tmp_path / "alone"
-    assert main(["--controllers", "msg1", "--tests", "EN6", "--reps", "2", "--seed", "4", "--effects",
-                 "pneumatic_lag", "--out", str(alone), "--no-figures", "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "--controllers",
+                "msg1",
+                "--tests",
+                "EN6",
+                "--reps",
+                "2",
+                "--seed",
+                "4",
+                "--effects",
+                "pneumatic_lag",
+                "--out",
+                str(alone),
+                "--no-figures",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     cell = tmp_path / "out" / "pneumatic+lag_seed4" / "results.json"
     assert strip_timing(json.loads(cell.read_text())) == strip_timing(json.loads((alone / "results.json").read_text()))
     summary = json.loads((tmp_path / "out" / "sweep.json").read_text())
-    assert [(c["effects"], c["seed"]) for c in summary["cells"]] == [("nominal", 3), ("nominal", 4),
-                                                                     ("pneumatic_lag", 3), ("pneumatic_lag", 4)]
+    assert [(c["effects"], c["seed"]) for c in summary["cells"]] == [
+        ("nominal", 3),
+        ("nominal", 4),
+        ("pneumatic_lag", 3),
+        ("pneumatic_lag", 4),
+    ]
     rows = {(r["effects"], r["seed"], r["controller"]): r for r in summary["rows"]}
     ctrls = ("msg1", "none", "oracle")  # the suite adds its references
     assert set(rows) == {(e, s, c) for e in ("nominal", "pneumatic_lag") for s in (3, 4) for c in ctrls}
@@ -143,14 +204,17 @@ def test_sweep_cells_are_the_single_campaigns_and_are_tabulated(tmp_path):
     assert "## effects `pneumatic_lag`, campaign seed 4" in (tmp_path / "out" / "sweep.md").read_text()
 
 
-@pytest.mark.parametrize("text,why", [
-    ("effects: pneumatic_lag\n", "'effects' must be a list"),
-    ("seeds: [0, 0]\n", "listed twice"),
-    ("colour: red\n", "unknown key"),
-    ("controllers: msg2\n", "unknown controller"),
-    ("policies: {p: /nonexistent/policy}\n", "/nonexistent/policy"),
-    ("reps: 0\n", "positive integer"),
-])
+@pytest.mark.parametrize(
+    "text,why",
+    [
+        ("effects: pneumatic_lag\n", "'effects' must be a list"),
+        ("seeds: [0, 0]\n", "listed twice"),
+        ("colour: red\n", "unknown key"),
+        ("controllers: msg2\n", "unknown controller"),
+        ("policies: {p: /nonexistent/policy}\n", "/nonexistent/policy"),
+        ("reps: 0\n", "positive integer"),
+    ],
+)
 def test_bad_sweep_file_is_one_line_and_nothing_runs(tmp_path, capsys, text, why):
     sweep = tmp_path / "s.yaml"
     sweep.write_text(text)

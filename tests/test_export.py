@@ -62,15 +62,39 @@ from envs.suite.cli import main as evaluate_main  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 HP = {
-    "ppo": {"policy": "MlpPolicy", "policy_kwargs": {"net_arch": [32, 32]}, "n_envs": 8, "n_timesteps": 2048,
-            "n_steps": 256, "batch_size": 512, "n_epochs": 4, "learning_rate": 3.0e-3, "normalize": True,
-            "env_kwargs": {"history": 2}},
-    "sac": {"policy": "MlpPolicy", "policy_kwargs": {"net_arch": [32, 32]}, "n_envs": 4, "n_timesteps": 512,
-            "learning_starts": 128, "batch_size": 64, "normalize": True, "env_kwargs": {"history": 3}},
+    "ppo": {
+        "policy": "MlpPolicy",
+        "policy_kwargs": {"net_arch": [32, 32]},
+        "n_envs": 8,
+        "n_timesteps": 2048,
+        "n_steps": 256,
+        "batch_size": 512,
+        "n_epochs": 4,
+        "learning_rate": 3.0e-3,
+        "normalize": True,
+        "env_kwargs": {"history": 2},
+    },
+    "sac": {
+        "policy": "MlpPolicy",
+        "policy_kwargs": {"net_arch": [32, 32]},
+        "n_envs": 4,
+        "n_timesteps": 512,
+        "learning_starts": 128,
+        "batch_size": 64,
+        "normalize": True,
+        "env_kwargs": {"history": 3},
+    },
 }
 # the axle-shared policy: distilled in seconds (behaviour cloning on 4 teacher runs, one epoch), then gated
-AXLE_DISTILL = {"rounds": 0, "runs_per_round": 4, "epochs": 1, "holdout_runs": 2, "policy": "axle_shared",
-                "net_arch": (32, 32), "history": 2}
+AXLE_DISTILL = {
+    "rounds": 0,
+    "runs_per_round": 4,
+    "epochs": 1,
+    "holdout_runs": 2,
+    "policy": "axle_shared",
+    "net_arch": (32, 32),
+    "history": 2,
+}
 AXLE_GATE = {"params": {"c_on": 3.15138, "q_on": 0.0105564, "a_on": -2.74333, "t_release": 2.77355}}
 KINDS = ("ppo", "sac", "axle_shared")  # "axle_shared": the gated axle-shared policy
 TESTS = ("T06", "T07")  # closed loop: two tests, three repetitions each
@@ -88,8 +112,16 @@ def _run_folder(kind: str, d: Path) -> Path:
         return run
     (d / "hp.yaml").write_text(yaml.safe_dump({"default": {kind: HP[kind]}}))
     # no evaluations or checkpoints during these few steps (and no final check)
-    return train("wsp/Coach-v0", kind, seed=3, out=d / "runs", hyperparams=d / "hp.yaml", eval_every=10**9,
-                 checkpoint_every=10**9, final_check=False)
+    return train(
+        "wsp/Coach-v0",
+        kind,
+        seed=3,
+        out=d / "runs",
+        hyperparams=d / "hp.yaml",
+        eval_every=10**9,
+        checkpoint_every=10**9,
+        final_check=False,
+    )
 
 
 @pytest.fixture(scope="session")
@@ -102,9 +134,16 @@ def exported(tmp_path_factory):
         src = load_source(run)
         c_dir = d / "c"
         _, c_file = write_c(src, c_dir)
-        out[algo] = {"run": run, "src": src, "onnx": export_onnx(src, d / "policy.onnx"), "c_dir": c_dir,
-                     "c_file": c_file, "lib": build_shared([c_file], c_dir / "libwsp_policy.so"),
-                     "fmu": build_fmu(src, d / "policy.fmu"), "dir": d}
+        out[algo] = {
+            "run": run,
+            "src": src,
+            "onnx": export_onnx(src, d / "policy.onnx"),
+            "c_dir": c_dir,
+            "c_file": c_file,
+            "lib": build_shared([c_file], c_dir / "libwsp_policy.so"),
+            "fmu": build_fmu(src, d / "policy.fmu"),
+            "dir": d,
+        }
     return out
 
 
@@ -137,10 +176,15 @@ def loops(exported):
     out = {}
     for algo, e in exported.items():
         torch_ctrl = Recording(load_controller(e["run"]), "torch")
-        ctrls = {"torch": torch_ctrl, "onnx": load_onnx_policy(e["onnx"]), "c": CPolicy(e["lib"]),
-                 "fmu": FmuPolicy(e["fmu"]),
-                 "none": Recording(NoWsp(), "none"), "msg1": Recording(Msg1(Msg1Params()), "msg1"),
-                 "oracle": NoWsp()}
+        ctrls = {
+            "torch": torch_ctrl,
+            "onnx": load_onnx_policy(e["onnx"]),
+            "c": CPolicy(e["lib"]),
+            "fmu": FmuPolicy(e["fmu"]),
+            "none": Recording(NoWsp(), "none"),
+            "msg1": Recording(Msg1(Msg1Params()), "msg1"),
+            "oracle": NoWsp(),
+        }
         if e["src"].gated:
             ctrls["network"] = load_policy(e["run"])
         camp = closed_loop(ctrls, TESTS, REPS, seed=0)
@@ -160,7 +204,7 @@ def suite_observations(src, recorded):
             live = ~np.asarray(ecu.done, dtype=bool)
             obs.append(o[live])
             raw.append(raw_of(ecu)[live])
-            blocks.append(o[live, :src.block_size])
+            blocks.append(o[live, : src.block_size])
     return np.concatenate(obs), np.concatenate(raw), np.concatenate(blocks)
 
 
@@ -246,15 +290,31 @@ def test_onnx_metadata_names_the_layout_units_cycle_and_source(exported):
 
     assert meta["wsp.source_model_sha256"] == hashlib.sha256((e["run"] / "model.zip").read_bytes()).hexdigest()
     assert meta["wsp.project_version"] not in ("", "unknown")
-    assert [i.name for i in model.graph.input] == ["obs"] and [o.name for o in model.graph.output] == \
-        ["levels", "logits"]
+    assert [i.name for i in model.graph.input] == ["obs"] and [o.name for o in model.graph.output] == [
+        "levels",
+        "logits",
+    ]
 
 
 def test_evaluate_runs_an_onnx_policy_as_the_native_one(exported, tmp_path):
     e = exported["sac"]
     out = tmp_path / "out"
-    args = ["--controllers", "", "--policy", f"native={e['run']}", "--policy", f"exported={e['onnx']}",
-            "--tests", "EN6", "--reps", "2", "--quiet", "--no-figures", "--out", str(out)]
+    args = [
+        "--controllers",
+        "",
+        "--policy",
+        f"native={e['run']}",
+        "--policy",
+        f"exported={e['onnx']}",
+        "--tests",
+        "EN6",
+        "--reps",
+        "2",
+        "--quiet",
+        "--no-figures",
+        "--out",
+        str(out),
+    ]
     assert evaluate_main(args) == 0
     r = json.loads((out / "results.json").read_text())
     a, b = (r["controllers"][n]["tests"]["EN6"]["runs"] for n in ("native", "exported"))
@@ -269,8 +329,9 @@ def test_c_source_compiles_strictly_with_no_heap_and_no_library_but_tanhf(export
     text = e["c_file"].read_text()
     assert "static const float wsp_w0[" in text and "malloc" not in text and "static const double wsp_mean[" in text
     obj = tmp_path / f"{algo}.o"
-    p = subprocess.run(["gcc", *CFLAGS, "-pedantic", "-c", str(e["c_file"]), "-o", str(obj)],
-                       capture_output=True, text=True)
+    p = subprocess.run(
+        ["gcc", *CFLAGS, "-pedantic", "-c", str(e["c_file"]), "-o", str(obj)], capture_output=True, text=True
+    )
     assert p.returncode == 0, p.stderr
     undef = subprocess.run(["nm", "-u", str(obj)], capture_output=True, text=True).stdout.split()
     # tanhf from libm; gcc may turn the history's copy loops into memmove/memcpy, which every C toolchain
@@ -318,8 +379,7 @@ def test_axle_shared_exports_hold_one_shared_mlp_the_split_and_the_pooling(expor
     # the conventions of the MLP export: the same inputs, outputs and metadata
     assert set(REQUIRED_META) <= set(meta) and meta["wsp.algo"] == "ppo" and meta["wsp.obs_size"] == "54"
     assert [i.name for i in model.graph.input] == ["obs", "raw", *GATE_STATE]
-    assert [o.name for o in model.graph.output] == ["levels", "net_levels", "logits",
-                                                    *(f"{s}_out" for s in GATE_STATE)]
+    assert [o.name for o in model.graph.output] == ["levels", "net_levels", "logits", *(f"{s}_out" for s in GATE_STATE)]
     # the network in the graph: the split per axle, the pooling over the axle dimension, the MLP once
     ops = [nd.op_type for nd in model.graph.node]
     assert {"Gather", "ReduceMean", "ReduceMax", "ReduceMin", "Tanh", "ArgMax"} <= set(ops)
@@ -337,8 +397,11 @@ def test_axle_shared_exports_hold_one_shared_mlp_the_split_and_the_pooling(expor
     po = _permute_axles(obs, perm, 4, src.history)
     assert not np.array_equal(po, obs)
     pol = load_onnx_policy(e["onnx"])
-    nets = {"torch": src.torch_net_out, "onnx": lambda o: pol.run(o, raw)[1],
-            "c": lambda o: c_forward(e["lib"], src, o)[1]}
+    nets = {
+        "torch": src.torch_net_out,
+        "onnx": lambda o: pol.run(o, raw)[1],
+        "c": lambda o: c_forward(e["lib"], src, o)[1],
+    }
     for what, f in nets.items():
         y, yp = f(obs).reshape(-1, 4, 7), f(po).reshape(-1, 4, 7)
         assert np.max(np.abs(yp - y[:, perm])) <= 1e-5, what  # the mean's sum runs in another order: rounding
@@ -442,6 +505,7 @@ def _drop_meta(key):
         del m.metadata_props[:]
         for k, v in keep:
             m.metadata_props.add(key=k, value=v)
+
     return f
 
 
@@ -450,12 +514,14 @@ def _set_meta(key, value):
         for p in m.metadata_props:
             if p.key == key:
                 p.value = value
+
     return f
 
 
 def _input_size(n):
     def f(m):
         m.graph.input[0].type.tensor_type.shape.dim[1].dim_value = n
+
     return f
 
 
@@ -513,8 +579,11 @@ def test_export_cli_writes_and_checks_each_format(exported, tmp_path, capsys):
     assert p.returncode == 0 and "--format" in p.stdout
 
 
-SHIPPED = sorted(p for p in (ROOT / "policies").glob("*") if (p / "model.zip").is_file()) \
-    if (ROOT / "policies").is_dir() else []
+SHIPPED = (
+    sorted(p for p in (ROOT / "policies").glob("*") if (p / "model.zip").is_file())
+    if (ROOT / "policies").is_dir()
+    else []
+)
 
 
 @pytest.mark.skipif(not SHIPPED, reason="no shipped policy under policies/ yet")

@@ -66,9 +66,15 @@ def gated(tmp_path_factory):
     d = tmp_path_factory.mktemp("gated")
     src = load_source(SHIPPED)
     _, c_file = write_c(src, d / "c")
-    return {"src": src, "onnx": export_onnx(src, d / "policy.onnx"), "c_dir": d / "c", "c_file": c_file,
-            "lib": build_shared([c_file], d / "c" / "libwsp_policy.so"), "fmu": build_fmu(src, d / "policy.fmu"),
-            "dir": d}
+    return {
+        "src": src,
+        "onnx": export_onnx(src, d / "policy.onnx"),
+        "c_dir": d / "c",
+        "c_file": c_file,
+        "lib": build_shared([c_file], d / "c" / "libwsp_policy.so"),
+        "fmu": build_fmu(src, d / "policy.fmu"),
+        "dir": d,
+    }
 
 
 @pytest.fixture(scope="module")
@@ -76,9 +82,16 @@ def loop(gated):
     """The closed-loop campaign of the Python gated policy, its three exports, the bare network and references."""
     py = Recording(load_controller(SHIPPED), "python")
     fmu = FmuPolicy(gated["fmu"])
-    ctrls = {"python": py, "onnx": load_onnx_policy(gated["onnx"]), "c": CPolicy(gated["lib"]), "fmu": fmu,
-             "network": load_policy(SHIPPED), "none": Recording(NoWsp(), "none"),
-             "msg1": Recording(Msg1(Msg1Params()), "msg1"), "oracle": NoWsp()}  # a cheap stand-in reference
+    ctrls = {
+        "python": py,
+        "onnx": load_onnx_policy(gated["onnx"]),
+        "c": CPolicy(gated["lib"]),
+        "fmu": fmu,
+        "network": load_policy(SHIPPED),
+        "none": Recording(NoWsp(), "none"),
+        "msg1": Recording(Msg1(Msg1Params()), "msg1"),
+        "oracle": NoWsp(),
+    }  # a cheap stand-in reference
     try:
         camp = closed_loop(ctrls, TESTS, REPS, seed=0)
     finally:
@@ -195,8 +208,9 @@ def test_gated_c_compiles_strictly_and_reports_its_gate_and_footprint(gated):
     text = gated["c_file"].read_text()
     assert "malloc" not in text and "static void wsp_gate(" in text
     obj = gated["dir"] / "g.o"
-    p = subprocess.run(["gcc", *CFLAGS, "-pedantic", "-c", str(gated["c_file"]), "-o", str(obj)],
-                       capture_output=True, text=True)
+    p = subprocess.run(
+        ["gcc", *CFLAGS, "-pedantic", "-c", str(gated["c_file"]), "-o", str(obj)], capture_output=True, text=True
+    )
     assert p.returncode == 0, p.stderr
     undef = subprocess.run(["nm", "-u", str(obj)], capture_output=True, text=True).stdout.split()
     assert set(undef) - {"U"} <= {"tanhf", "memmove", "memcpy", "memset"}, undef
@@ -222,8 +236,7 @@ def test_gated_onnx_names_its_gate_and_state(gated):
     assert [s["name"] for s in gate["state"]] == list(GATE_STATE)
     assert [e["name"] for e in json.loads(meta["wsp.raw_layout"])] == [e["name"] for e in raw_entries(4)]
     assert [i.name for i in model.graph.input] == ["obs", "raw", *GATE_STATE]
-    assert [o.name for o in model.graph.output] == ["levels", "net_levels", "logits",
-                                                    *(f"{s}_out" for s in GATE_STATE)]
+    assert [o.name for o in model.graph.output] == ["levels", "net_levels", "logits", *(f"{s}_out" for s in GATE_STATE)]
     assert meta["wsp.source_gate_sha256"] != ""
 
 
@@ -241,6 +254,7 @@ def _gate_meta(key, value):
                 g = json.loads(p.value)
                 g["params"][key] = value
                 p.value = json.dumps(g)
+
     return f
 
 
@@ -286,10 +300,18 @@ BAD_GATES = [
     ("a constant missing", json.dumps({"params": {"c_on": 0.5, "q_on": 0.01, "a_on": -4.0}}), "t_release", True),
     ("not finite", '{"params": {"c_on": 0.5, "q_on": 0.01, "a_on": -4.0, "t_release": NaN}}', "not finite", True),
     ("a list of constants", json.dumps({"params": [0.5, 0.01, -4.0, 4.0]}), "expected", True),
-    ("a string", json.dumps({"params": {"c_on": "0.5", "q_on": 0.01, "a_on": -4.0, "t_release": 4.0}}),
-     "not numbers", False),
-    ("no release time", json.dumps({"params": {"c_on": 0.5, "q_on": 0.01, "a_on": -4.0, "t_release": 0.0}}),
-     "'t_release' = 0.0: expected > 0 s", False),
+    (
+        "a string",
+        json.dumps({"params": {"c_on": "0.5", "q_on": 0.01, "a_on": -4.0, "t_release": 4.0}}),
+        "not numbers",
+        False,
+    ),
+    (
+        "no release time",
+        json.dumps({"params": {"c_on": 0.5, "q_on": 0.01, "a_on": -4.0, "t_release": 0.0}}),
+        "'t_release' = 0.0: expected > 0 s",
+        False,
+    ),
 ]
 
 
@@ -318,16 +340,39 @@ def test_evaluate_and_sil_run_the_gated_exports_as_the_gated_policy(gated, loop,
     from envs.suite.cli import main as evaluate_main
 
     out = tmp_path / "out"
-    args = ["--controllers", "", "--policy", f"exported={gated['onnx']}", "--tests", "EN6", "--reps", "2",
-            "--quiet", "--no-figures", "--out", str(out)]
+    args = [
+        "--controllers",
+        "",
+        "--policy",
+        f"exported={gated['onnx']}",
+        "--tests",
+        "EN6",
+        "--reps",
+        "2",
+        "--quiet",
+        "--no-figures",
+        "--out",
+        str(out),
+    ]
     assert evaluate_main(args) == 0
     runs = json.loads((out / "results.json").read_text())["controllers"]["exported"]["tests"]["EN6"]["runs"]
     # the Python gated policy's runs of the closed loop (same seed, same repetitions), as results.json rounds them
     native = [round(loop["camp"].traces[("python", "EN6", k)].stopping_distance_m, 3) for k in range(2)]
     assert [x["stopping_distance_m"] for x in runs] == native and native[0] != native[1]
     capsys.readouterr()
-    args = [str(SHIPPED), "--onnx", str(gated["onnx"]), "--c", str(gated["lib"]), "--fmu", str(gated["fmu"]),
-            "--tests", "EN6", "--reps", "1"]
+    args = [
+        str(SHIPPED),
+        "--onnx",
+        str(gated["onnx"]),
+        "--c",
+        str(gated["lib"]),
+        "--fmu",
+        str(gated["fmu"]),
+        "--tests",
+        "EN6",
+        "--reps",
+        "1",
+    ]
     assert sil_main(args) == 0
     text = capsys.readouterr().out
     assert all(f"{n}: identical to torch" in text for n in EXPORTS), text
@@ -366,8 +411,9 @@ def test_a_release_time_of_whole_cycles_releases_on_the_same_cycle_everywhere(tm
     _, c_file = write_c(src, tmp_path / "c")
     check_gated(ref, run_levels(CPolicy(build_shared([c_file], tmp_path / "c" / "lib.so")), traj, 4), "c")
     text = c_file.read_text()
-    (tmp_path / "c" / "wsp_policy.c").write_text(text.replace("quiet < WSP_GATE_T_RELEASE_EPS",
-                                                              "quiet < WSP_GATE_T_RELEASE"))
+    (tmp_path / "c" / "wsp_policy.c").write_text(
+        text.replace("quiet < WSP_GATE_T_RELEASE_EPS", "quiet < WSP_GATE_T_RELEASE")
+    )
     lib = build_shared([c_file], tmp_path / "c" / "lib_no_eps.so")
     with pytest.raises(ValueError, match="differs from the gated Python policy"):
         check_gated(ref, run_levels(CPolicy(lib), traj, 4), "c without the 1e-9")

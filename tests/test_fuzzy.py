@@ -19,8 +19,10 @@ def tri(x, a, b, c):
 
 
 # Inputs: seven terms on [-1, 1], outer ones as shoulders (inputs are clipped first).
-IN_TERMS = {name: (-1.0 + (2.0 / 6.0) * (k - 1), -1.0 + (2.0 / 6.0) * k, -1.0 + (2.0 / 6.0) * (k + 1))
-            for k, name in enumerate(NAMES)}
+IN_TERMS = {
+    name: (-1.0 + (2.0 / 6.0) * (k - 1), -1.0 + (2.0 / 6.0) * k, -1.0 + (2.0 / 6.0) * (k + 1))
+    for k, name in enumerate(NAMES)
+}
 # Output: seven terms centred at the levels -3..3.
 OUT_TERMS = {name: (k - 4.0, k - 3.0, k - 2.0) for k, name in enumerate(NAMES)}
 # Mac Vicar-Whelan: the output term of (e term i, de term j) is i + j - 3, saturated.
@@ -98,14 +100,23 @@ def test_vectorised_mamdani_matches_reference_crisp_output():
 def test_controller_directions():
     """Large slide vents (U3), no slide with a target fills (P3), on target and steady holds (H)."""
     from envs.model.ecu import EcuObs
+
     p = fuzzy.FuzzyParams(e_scale=5.0, de_scale=1.0, c_t=5.0, q_t=0.0)
     ctrl = fuzzy.Fuzzy(p)
     ctrl.reset(3, 1)
     v = 30.0
     sig = np.array([20.0, 0.0, 5.0])  # [km/h] slide
-    obs = EcuObs(t=np.zeros(3), v_ref=np.full(3, v), v_meas=(v - sig / 3.6)[:, None], acc=np.zeros((3, 1)),
-                 sigma_kmh=sig[:, None], level=np.full((3, 1), 3), phase=np.zeros((3, 1), int),
-                 demand=np.ones(3), done=np.zeros(3, bool))
+    obs = EcuObs(
+        t=np.zeros(3),
+        v_ref=np.full(3, v),
+        v_meas=(v - sig / 3.6)[:, None],
+        acc=np.zeros((3, 1)),
+        sigma_kmh=sig[:, None],
+        level=np.full((3, 1), 3),
+        phase=np.zeros((3, 1), int),
+        demand=np.ones(3),
+        done=np.zeros(3, bool),
+    )
     assert ctrl.act(obs)[:, 0].tolist() == [-3, 3, 0]
 
 
@@ -199,15 +210,32 @@ def _ecu_obs(t: float, v_ref: float, v_axles, acc=None):
 
     v = np.asarray(v_axles, float)[None, :]
     na = v.shape[1]
-    return EcuObs(t=np.array([t]), v_ref=np.array([v_ref]), v_meas=v,
-                  acc=np.zeros((1, na)) if acc is None else np.asarray(acc, float)[None, :],
-                  sigma_kmh=(v_ref - v) / fuzzy.KMH, level=np.full((1, na), 3), phase=np.zeros((1, na), int),
-                  demand=np.ones(1), done=np.zeros(1, bool))
+    return EcuObs(
+        t=np.array([t]),
+        v_ref=np.array([v_ref]),
+        v_meas=v,
+        acc=np.zeros((1, na)) if acc is None else np.asarray(acc, float)[None, :],
+        sigma_kmh=(v_ref - v) / fuzzy.KMH,
+        level=np.full((1, na), 3),
+        phase=np.zeros((1, na), int),
+        demand=np.ones(1),
+        done=np.zeros(1, bool),
+    )
 
 
 def _fuzzy(**kw):
-    base = dict(e_scale=1.0, de_scale=1.0, c_t=0.5, q_t=0.05, c_on=2.0, q_on=0.02, a_on=-3.0, t_release=1.0,
-                a_dec=2.0, a_acc=0.5)
+    base = dict(
+        e_scale=1.0,
+        de_scale=1.0,
+        c_t=0.5,
+        q_t=0.05,
+        c_on=2.0,
+        q_on=0.02,
+        a_on=-3.0,
+        t_release=1.0,
+        a_dec=2.0,
+        a_acc=0.5,
+    )
     ctrl = fuzzy.Fuzzy(fuzzy.FuzzyParams(**{**base, **kw}))
     ctrl.reset(1, 4)
     return ctrl

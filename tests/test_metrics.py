@@ -113,8 +113,10 @@ def test_lock_event_below_30_only_and_at_end():
     v = np.array([29, 20, 10, 5, 1]) * KMH
     ax = np.array([29, 1, 15, 1, 0]) * KMH
     ev = lock_events(t, v, ax[:, None])
-    assert [(e.t_start, e.t_end, e.above_30_s, e.below_30_s) for e in ev] == [(1.0, 2.0, 0.0, 1.0),
-                                                                                (3.0, 4.0, 0.0, 1.0)]
+    assert [(e.t_start, e.t_end, e.above_30_s, e.below_30_s) for e in ev] == [
+        (1.0, 2.0, 0.0, 1.0),
+        (3.0, 4.0, 0.0, 1.0),
+    ]
     assert not any(e.above_30 for e in ev)
 
 
@@ -122,7 +124,7 @@ def test_stopping_distance_from_v_and_x():
     """Stopping distance from the position and from integrating the speed."""
     t = np.linspace(0.0, 12.0, 121)
     v = np.maximum(20.0 - 2.0 * t, 0.0)  # [m/s] stops at t = 10 s after 100 m
-    x = np.where(t < 10.0, 20.0 * t - t ** 2, 100.0)
+    x = np.where(t < 10.0, 20.0 * t - t**2, 100.0)
     # the first sample below 0.5 km/h is t = 10 s (v = 0): trapezoids are exact on a linear v
     assert stopping_distance(t, v) == pytest.approx(100.0, abs=1e-9)
     assert stopping_distance(t, v, x) == pytest.approx(100.0, abs=1e-9)

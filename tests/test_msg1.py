@@ -32,10 +32,17 @@ def obs_of(t, v_ref, v_meas, acc) -> EcuObs:
     v_meas = np.atleast_2d(np.asarray(v_meas, float))
     n, nax = v_meas.shape
     v_ref = np.broadcast_to(np.asarray(v_ref, float), (n,)).copy()
-    return EcuObs(t=np.full(n, float(t)), v_ref=v_ref, v_meas=v_meas,
-                  acc=np.broadcast_to(np.asarray(acc, float), (n, nax)).copy(),
-                  sigma_kmh=(v_ref[:, None] - v_meas) / KMH, level=np.full((n, nax), 3),
-                  phase=np.zeros((n, nax), int), demand=np.ones(n), done=np.zeros(n, bool))
+    return EcuObs(
+        t=np.full(n, float(t)),
+        v_ref=v_ref,
+        v_meas=v_meas,
+        acc=np.broadcast_to(np.asarray(acc, float), (n, nax)).copy(),
+        sigma_kmh=(v_ref[:, None] - v_meas) / KMH,
+        level=np.full((n, nax), 3),
+        phase=np.zeros((n, nax), int),
+        demand=np.ones(n),
+        done=np.zeros(n, bool),
+    )
 
 
 def test_every_cell_of_the_decision_table():
@@ -57,6 +64,7 @@ def test_every_cell_of_the_decision_table():
 def test_thresholds_depend_on_speed():
     """At 20 km/h the floors ``c_k`` rule, at 160 km/h the slopes ``q_k * v_ref``."""
     from baselines.msg1 import thresholds
+
     d = thresholds(P, np.array([20.0, 160.0]))
     assert [float(x[0, 0]) for x in d] == [2.0, 4.0, 8.0]
     assert [round(float(x[1, 0]), 6) for x in d] == [6.4, 12.8, 24.0]
@@ -79,13 +87,15 @@ def run_cycle(seq, axle_speed_ms=30.0):
 def test_phase_sequence_of_a_slide_cycle():
     """Passive, detection by a < a1, a1->a3, a3->a4, a4->a4, a4->a2, a2->a1, then passive after 1.5 s quiet."""
     # v_ref = 108 km/h: dsigma = 4.32, 8.64, 16.2 km/h
-    seq = [(0.0, 0.0),    # passive
-           (1.0, -3.0),   # a < a1: detected, a1->a3, sigma < ds1: H
-           (6.0, -3.0),   # a1->a3, ds1 < sigma < ds2: U1
-           (10.0, 1.0),   # a > a3: a3->a4, ds2 < sigma: H
-           (8.0, 2.5),    # a >= a4: a4->a4, ds1 < sigma < ds2: P2
-           (5.0, 1.0),    # a < a4: a4->a2: H
-           (3.0, -0.5)]   # a < a2: a2->a1, sigma < ds1: P2
+    seq = [
+        (0.0, 0.0),  # passive
+        (1.0, -3.0),  # a < a1: detected, a1->a3, sigma < ds1: H
+        (6.0, -3.0),  # a1->a3, ds1 < sigma < ds2: U1
+        (10.0, 1.0),  # a > a3: a3->a4, ds2 < sigma: H
+        (8.0, 2.5),  # a >= a4: a4->a4, ds1 < sigma < ds2: P2
+        (5.0, 1.0),  # a < a4: a4->a2: H
+        (3.0, -0.5),
+    ]  # a < a2: a2->a1, sigma < ds1: P2
     seq += [(1.0, -0.5)] * 16  # quiet in a2->a1
     phases, levels = run_cycle(seq)
     assert phases[:7] == [PASSIVE, 0, 0, 1, 2, 3, 4]
@@ -97,11 +107,13 @@ def test_phase_sequence_of_a_slide_cycle():
 
 def test_short_cycle_and_redetection():
     """a3->a4 falls straight to a2->a1 when a < a2; a2->a1 restarts at a1->a3 when a < a1; slide detects too."""
-    seq = [(5.0, 0.0),    # sigma >= ds1 (4.32): detected by slide, a1->a3, U1
-           (5.0, 1.0),    # a > a3: a3->a4, H
-           (5.0, -1.0),   # a < a2: a2->a1, P1
-           (5.0, -3.0),   # a < a1: a1->a3 again, U1
-           (30.0, 2.5)]   # sigma > ds3: U3 whatever the phase (a > a3 then a >= a4: chained to a4->a4)
+    seq = [
+        (5.0, 0.0),  # sigma >= ds1 (4.32): detected by slide, a1->a3, U1
+        (5.0, 1.0),  # a > a3: a3->a4, H
+        (5.0, -1.0),  # a < a2: a2->a1, P1
+        (5.0, -3.0),  # a < a1: a1->a3 again, U1
+        (30.0, 2.5),
+    ]  # sigma > ds3: U3 whatever the phase (a > a3 then a >= a4: chained to a4->a4)
     phases, levels = run_cycle(seq)
     assert phases == [0, 1, 4, 0, 2]
     assert levels == [-1, 0, 1, -1, -3]
@@ -121,6 +133,7 @@ def test_reset_some_makes_axles_passive():
 def test_reference_speed_estimator(a_dec):
     """The controller's own estimator follows model.md §10 (defaults reproduce the plant's ``v_ref``)."""
     from envs.model.plant import Plant, RunSpec
+
     plant = Plant.build([RunSpec(v0_kmh=120, condition="low")])
     plant.reset()
     ctrl = Msg1(Msg1Params(a_dec=a_dec))

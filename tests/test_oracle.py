@@ -155,6 +155,7 @@ def test_slide_speed_cap_bounds_the_target_and_is_off_at_zero():
     for cap in (0.0, 12.0):
         ctrl = Oracle(replace(base, v_cap_kmh=cap))
         targets = []
+
         def each(obs, _plant, c=ctrl, t=targets):
             t.append(c.target * np.maximum(obs.v, 1.0)[:, None] * 3.6)  # [km/h]
 

@@ -78,18 +78,37 @@ finite = st.floats(allow_nan=False, allow_infinity=False)
 
 
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(m=st.floats(20_000, 90_000), mu_p=st.floats(0.2, 0.5), r=st.floats(0.38, 0.5), J=st.floats(60, 250),
-       mu_min=st.floats(0.005, 0.35), mu_gap=st.floats(0.0, 0.3), noise=st.floats(0.0, 0.3),
-       v0=st.floats(5.0, 240.0), grad=st.floats(-50.0, 50.0), seg=st.booleans(), drag=st.booleans(),
-       t_rest=st.floats(0.5, 10.0), seed=st.integers(0, 2 ** 31), mode=st.sampled_from(["R", "P"]))
-def test_no_nan_or_inf_under_random_levels_and_parameters(m, mu_p, r, J, mu_min, mu_gap, noise, v0, grad,
-                                                           seg, drag, t_rest, seed, mode):
+@given(
+    m=st.floats(20_000, 90_000),
+    mu_p=st.floats(0.2, 0.5),
+    r=st.floats(0.38, 0.5),
+    J=st.floats(60, 250),
+    mu_min=st.floats(0.005, 0.35),
+    mu_gap=st.floats(0.0, 0.3),
+    noise=st.floats(0.0, 0.3),
+    v0=st.floats(5.0, 240.0),
+    grad=st.floats(-50.0, 50.0),
+    seg=st.booleans(),
+    drag=st.booleans(),
+    t_rest=st.floats(0.5, 10.0),
+    seed=st.integers(0, 2**31),
+    mode=st.sampled_from(["R", "P"]),
+)
+def test_no_nan_or_inf_under_random_levels_and_parameters(
+    m, mu_p, r, J, mu_min, mu_gap, noise, v0, grad, seg, drag, t_rest, seed, mode
+):
     veh = replace(VehicleParams(), m=m, mu_p=mu_p, r=r, J=J)
     cfg = ModelConfig(vehicle=veh, recovery=replace(ModelConfig().recovery, t_rest=t_rest))
-    cond = Contamination(mu_min=mu_min, mu_max=min(1.0, mu_min + mu_gap), noise_std=noise, seed=seed,
-                         segments=((30.0, 60.0, 0.01),) if seg else ())
-    run = RunSpec(v0_kmh=v0, mode=mode, gradient_permille=grad, condition=cond, kind="drag" if drag else "stop",
-                  drag_s=5.0)
+    cond = Contamination(
+        mu_min=mu_min,
+        mu_max=min(1.0, mu_min + mu_gap),
+        noise_std=noise,
+        seed=seed,
+        segments=((30.0, 60.0, 0.01),) if seg else (),
+    )
+    run = RunSpec(
+        v0_kmh=v0, mode=mode, gradient_permille=grad, condition=cond, kind="drag" if drag else "stop", drag_s=5.0
+    )
     plant = Plant.build([run], cfg)
     tr = run_plant(plant, random_levels(seed, 0.5), max_time_s=30.0)[0]
     for name in ("v", "x", "v_ref", "v_meas", "wheel_speed", "pressure", "slide", "mu"):
@@ -100,16 +119,33 @@ def test_no_nan_or_inf_under_random_levels_and_parameters(m, mu_p, r, J, mu_min,
     assert (tr.pressure >= 0).all() and (tr.pressure <= veh.p_max(mode) * (1 + 1e-12)).all()
 
 
-RUNS = [RunSpec(v0_kmh=120, condition="low"),
-        RunSpec(v0_kmh=160, condition=condition("sudden").with_noise(0.05, 10.0, 4)),
-        RunSpec(v0_kmh=100, condition="low", kind="drag", drag_s=6.0),
-        RunSpec(v0_kmh=50, condition="very_low", gradient_permille=-30.0, mode="P"),
-        RunSpec(v0_kmh=176, condition=condition("soap_patch").with_noise(0.05, 10.0, 9))]
+RUNS = [
+    RunSpec(v0_kmh=120, condition="low"),
+    RunSpec(v0_kmh=160, condition=condition("sudden").with_noise(0.05, 10.0, 4)),
+    RunSpec(v0_kmh=100, condition="low", kind="drag", drag_s=6.0),
+    RunSpec(v0_kmh=50, condition="very_low", gradient_permille=-30.0, mode="P"),
+    RunSpec(v0_kmh=176, condition=condition("soap_patch").with_noise(0.05, 10.0, 9)),
+]
 
 
 def traces_equal(a, b):
-    for name in ("t", "v", "x", "v_ref", "v_meas", "wheel_speed", "pressure", "slide", "mu", "air_nl",
-                 "slide_energy_j", "lock_time_30_s", "vent_slots", "ts_wheel", "ts_pressure"):
+    for name in (
+        "t",
+        "v",
+        "x",
+        "v_ref",
+        "v_meas",
+        "wheel_speed",
+        "pressure",
+        "slide",
+        "mu",
+        "air_nl",
+        "slide_energy_j",
+        "lock_time_30_s",
+        "vent_slots",
+        "ts_wheel",
+        "ts_pressure",
+    ):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
     assert a.stopping_distance_m == b.stopping_distance_m and a.braking_time_s == b.braking_time_s
 
@@ -129,7 +165,7 @@ def test_same_seed_bit_identical_and_batch_equals_single_runs():
     for a, b in zip(batch, again):
         traces_equal(a, b)
     for k, run in enumerate(RUNS):
-        single = run_plant(Plant.build([run], trace=True), lambda p, c: seq[c][k:k + 1])[0]
+        single = run_plant(Plant.build([run], trace=True), lambda p, c: seq[c][k : k + 1])[0]
         traces_equal(batch[k], single)
 
 
@@ -176,10 +212,29 @@ def test_emu_trailer_preset_brakes_plausibly():
 
 
 def test_simulate_cli_prints_the_metrics():
-    out = subprocess.run([sys.executable, "-m", "envs.runs.simulate", "--preset", "coach", "--v0", "120", "--mode", "R",
-                          "--condition", "dry", "--json"], capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "envs.runs.simulate",
+            "--preset",
+            "coach",
+            "--v0",
+            "120",
+            "--mode",
+            "R",
+            "--condition",
+            "dry",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     res = json.loads(out.stdout)
     assert 440 < res["stopping_distance_m"] < 490
     assert res["lock_time_above_30_s"] == [0.0] * 4 and res["air_rel"] == 1.0
-    bad = subprocess.run([sys.executable, "-m", "envs.runs.simulate", "--condition", "wet"], capture_output=True, text=True)
+    bad = subprocess.run(
+        [sys.executable, "-m", "envs.runs.simulate", "--condition", "wet"], capture_output=True, text=True
+    )
     assert bad.returncode == 2 and "wet" in bad.stderr

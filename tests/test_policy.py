@@ -35,12 +35,35 @@ from envs.suite.runner import run_campaign
 ROOT = Path(__file__).resolve().parent.parent
 TINY = {"policy": "MlpPolicy", "policy_kwargs": {"net_arch": [16]}}
 HP = {
-    "ppo": {**TINY, "n_envs": 4, "n_timesteps": 256, "n_steps": 64, "batch_size": 64, "n_epochs": 1,
-            "normalize": False, "env_kwargs": {"history": 3}},
-    "ppo_norm": {**TINY, "n_envs": 4, "n_timesteps": 256, "n_steps": 64, "batch_size": 64, "n_epochs": 1,
-                 "normalize": True, "env_kwargs": {"history": 2}},
-    "sac": {**TINY, "n_envs": 2, "n_timesteps": 128, "learning_starts": 64, "batch_size": 32, "normalize": True,
-            "env_kwargs": {"history": 1}},
+    "ppo": {
+        **TINY,
+        "n_envs": 4,
+        "n_timesteps": 256,
+        "n_steps": 64,
+        "batch_size": 64,
+        "n_epochs": 1,
+        "normalize": False,
+        "env_kwargs": {"history": 3},
+    },
+    "ppo_norm": {
+        **TINY,
+        "n_envs": 4,
+        "n_timesteps": 256,
+        "n_steps": 64,
+        "batch_size": 64,
+        "n_epochs": 1,
+        "normalize": True,
+        "env_kwargs": {"history": 2},
+    },
+    "sac": {
+        **TINY,
+        "n_envs": 2,
+        "n_timesteps": 128,
+        "learning_starts": 64,
+        "batch_size": 32,
+        "normalize": True,
+        "env_kwargs": {"history": 1},
+    },
 }
 
 
@@ -52,8 +75,16 @@ def runs(tmp_path_factory):
         d = tmp_path_factory.mktemp(key)
         algo = key.split("_")[0]
         (d / "hp.yaml").write_text(yaml.safe_dump({"default": {algo: hp}}))
-        out[key] = train("wsp/Coach-v0", algo, seed=1, out=d / "runs", hyperparams=d / "hp.yaml", eval_every=10**9,
-                         checkpoint_every=10**9, final_check=False)  # no evaluations during these few steps
+        out[key] = train(
+            "wsp/Coach-v0",
+            algo,
+            seed=1,
+            out=d / "runs",
+            hyperparams=d / "hp.yaml",
+            eval_every=10**9,
+            checkpoint_every=10**9,
+            final_check=False,
+        )  # no evaluations during these few steps
     return out
 
 
@@ -71,8 +102,9 @@ def env_reference(run_dir: Path, run, cfg):
     model = {"ppo": PPO, "sac": SAC}[rec["algo"]].load(run_dir / "model.zip", device="cpu")
     vn = None
     if rec["normalize"]:
-        vn = VecNormalize.load(str(run_dir / VECNORM_FILE),
-                               DummyVecEnv([lambda: gym.make(rec["env_id"], **rec["env_kwargs"])]))
+        vn = VecNormalize.load(
+            str(run_dir / VECNORM_FILE), DummyVecEnv([lambda: gym.make(rec["env_id"], **rec["env_kwargs"])])
+        )
         vn.training = False
     obs, _ = env.reset(seed=0, options={"run": run, "config": cfg})
     seen, levels = [], []
@@ -107,7 +139,9 @@ def test_policy_in_the_suite_is_the_policy_in_the_env(runs, key):
     ctrl = load_policy(runs[key] / "model.zip")
     assert ctrl.name == "model" and (ctrl.vecnormalize is not None) == HP[key]["normalize"]
     seen = recording(ctrl)
-    camp = run_campaign(suite, *resolve_controllers({"pol": ctrl}), tests=["EN6"], reps=reps, seed=seed, keep_reps=range(reps))
+    camp = run_campaign(
+        suite, *resolve_controllers({"pol": ctrl}), tests=["EN6"], reps=reps, seed=seed, keep_reps=range(reps)
+    )
     cfg0 = suite.config(None)
     ends = set()
     for k in range(reps):  # the policy's rows are repetition 0 and 1 of EN6, in that order
@@ -145,6 +179,7 @@ def _edit(field, value):
         else:
             rec[field] = value
         (d / ENV_FILE).write_text(json.dumps(rec))
+
     return f
 
 
@@ -155,12 +190,14 @@ def _rm(*names):
     def f(d: Path):
         for n in names:
             (d / n).unlink()
+
     return f
 
 
 def _write(name, data: bytes):
     def f(d: Path):
         (d / name).write_bytes(data)
+
     return f
 
 
@@ -168,6 +205,7 @@ def _foreign_vecnormalize(runs):
     def f(d: Path):
         shutil.copy(runs["ppo_norm"] / VECNORM_JSON, d / VECNORM_JSON)  # statistics of a history-2 observation
         _edit("normalize", True)(d)
+
     return f
 
 
@@ -180,11 +218,21 @@ BAD = [
     ("wrong history", _edit("history", 1), ["the model observes", "'history' 1", "(27,)"]),
     ("wrong axles", _edit("n_axles", 2), [ENV_FILE, "field 'n_axles' = 2", "4 axles"]),
     ("wrong algo", _edit("algo", "sac"), [ENV_FILE, "field 'continuous' = False"]),
-    ("wrong algo and continuous", lambda d: (_edit("algo", "sac")(d), _edit("continuous", True)(d)),
-     ["cannot be loaded as an SB3 SAC model", "ActorCriticPolicy", "expects stable_baselines3.sac.policies.SACPolicy"]),
+    (
+        "wrong algo and continuous",
+        lambda d: (_edit("algo", "sac")(d), _edit("continuous", True)(d)),
+        [
+            "cannot be loaded as an SB3 SAC model",
+            "ActorCriticPolicy",
+            "expects stable_baselines3.sac.policies.SACPolicy",
+        ],
+    ),
     ("no vecnormalize.json", _edit("normalize", True), [VECNORM_JSON, "missing", "'normalize' true"]),
-    ("broken model", _write("model.zip", b"PK\x03\x04 not a zip at all"),
-     ["cannot be loaded as an SB3 PPO model", "not a readable zip"]),
+    (
+        "broken model",
+        _write("model.zip", b"PK\x03\x04 not a zip at all"),
+        ["cannot be loaded as an SB3 PPO model", "not a readable zip"],
+    ),
 ]
 
 
@@ -219,8 +267,13 @@ def test_evaluate_exits_2_on_a_broken_zip(runs, tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("evaluate.py: error:") and "cannot be loaded as an SB3 PPO model" in err
     _rm(ENV_FILE, "config.yaml")(d)
-    p = subprocess.run([sys.executable, "evaluate.py", "--policy", str(broken), "--out", str(tmp_path / "out")],
-                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    p = subprocess.run(
+        [sys.executable, "evaluate.py", "--policy", str(broken), "--out", str(tmp_path / "out")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert p.returncode == 2 and f"{d / ENV_FILE}: missing" in p.stderr and p.stdout == ""
     assert not (tmp_path / "out").exists()
 
@@ -230,8 +283,25 @@ def test_evaluate_a_trained_model_end_to_end(runs, tmp_path):
     zipf = d / "tiny_ppo.zip"
     shutil.copy(d / "model.zip", zipf)
     out = tmp_path / "out"
-    assert main(["--policy", str(zipf), "--tests", "T06", "--reps", "1", "--seed", "0", "--quiet", "--no-figures",
-                 "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "--policy",
+                str(zipf),
+                "--tests",
+                "T06",
+                "--reps",
+                "1",
+                "--seed",
+                "0",
+                "--quiet",
+                "--no-figures",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     r = json.loads((out / "results.json").read_text())
     assert list(r["controllers"]) == ["none", "msg1", "fuzzy", "oracle", "tiny_ppo"]
     assert r["controllers"]["tiny_ppo"]["role"] == "requested" and r["tests"] == ["T06"]
@@ -320,8 +390,11 @@ def test_policy_kwargs_that_only_a_pickle_holds_are_refused(runs, tmp_path):
     import base64
     import pickle
 
-    kw = {":type:": "<class 'dict'>", ":serialized:": base64.b64encode(pickle.dumps({"net_arch": [16]})).decode(),
-          "net_arch": [16]}
+    kw = {
+        ":type:": "<class 'dict'>",
+        ":serialized:": base64.b64encode(pickle.dumps({"net_arch": [16]})).decode(),
+        "net_arch": [16],
+    }
     zp = _with_data(runs["ppo"], tmp_path / "run", lambda data: data.__setitem__("policy_kwargs", kw))
     with pytest.raises(ValueError, match="'policy_kwargs' are a pickle"):
         load_policy(zp)
@@ -349,12 +422,32 @@ def test_a_run_with_only_vecnormalize_pkl_needs_trust_and_then_acts_the_same(run
 def test_evaluate_compares_two_runs_named_in_one_call(runs, tmp_path, capsys):
     out = tmp_path / "out"
     a, b = runs["ppo"], runs["ppo_norm"]
-    assert main(["--policy", str(a / "model.zip"), "--policy", str(b / "model.zip"), "--out", str(out),
-                 "--quiet"]) == 2  # both are "model"
+    assert (
+        main(["--policy", str(a / "model.zip"), "--policy", str(b / "model.zip"), "--out", str(out), "--quiet"]) == 2
+    )  # both are "model"
     err = capsys.readouterr().err
     assert "clashes" in err and "NAME=PATH" in err
-    assert main(["--controllers", "", "--policy", f"h3={a}", "--policy", f"h2={b / 'model.zip'}", "--tests", "EN6",
-                 "--reps", "1", "--quiet", "--no-figures", "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "--controllers",
+                "",
+                "--policy",
+                f"h3={a}",
+                "--policy",
+                f"h2={b / 'model.zip'}",
+                "--tests",
+                "EN6",
+                "--reps",
+                "1",
+                "--quiet",
+                "--no-figures",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     r = json.loads((out / "results.json").read_text())
     assert [n for n, c in r["controllers"].items() if c["role"] == "requested"] == ["h3", "h2"]
     suite = load_suite("coach")

@@ -22,8 +22,9 @@ try:
     import ray
 except ImportError:
     ray = None
-needs_ray = pytest.mark.skipif(ray is None, reason="the optional extra 'ray' is not installed "
-                                                   "(pip install -e '.[ray]')")
+needs_ray = pytest.mark.skipif(
+    ray is None, reason="the optional extra 'ray' is not installed (pip install -e '.[ray]')"
+)
 SMALL = ["--tests", "EN6,T01", "--reps", "2", "--seed", "3", "--quiet"]
 
 
@@ -76,7 +77,9 @@ def test_ray_policy_files_travel_by_object_store(cluster, tmp_path):
     dist = run_campaign_ray(suite, *resolve_controllers({"p": files}), tests=["EN6"], reps=2, seed=1, keep_reps=())
     from envs.suite.distributed import build_controller
 
-    local = run_campaign(suite, *resolve_controllers({"p": build_controller("p", files)}), tests=["EN6"], reps=2, seed=1, keep_reps=())
+    local = run_campaign(
+        suite, *resolve_controllers({"p": build_controller("p", files)}), tests=["EN6"], reps=2, seed=1, keep_reps=()
+    )
     assert strip_timing(build_results(dist)) == strip_timing(build_results(local))
     assert dist.controllers == ["p", "none", "oracle", "msg1"]
 
@@ -157,11 +160,12 @@ def test_ray_sweep_of_two_trials(cluster, tmp_path, capsys):
         assert r["evaluations"] == (2 if done else 1) and r["timesteps"] == (2048 if done else 1024)
         run = Path(r["run_dir"])
         assert run.parent == out / r["set"]  # an ordinary run folder (complete when done)
-        for f in ("env.json", "config.yaml", "best/model.zip") + (("model.zip", "train.yaml", "vecnormalize.json")
-                                                                 if done else ()):
+        for f in ("env.json", "config.yaml", "best/model.zip") + (
+            ("model.zip", "train.yaml", "vecnormalize.json") if done else ()
+        ):
             assert (run / f).is_file(), f
         lines = [json.loads(x) for x in (run / "eval.jsonl").read_text().splitlines()]
-        assert [x["timesteps"] for x in lines][:r["evaluations"]] == [1024, 2048][:r["evaluations"]]
+        assert [x["timesteps"] for x in lines][: r["evaluations"]] == [1024, 2048][: r["evaluations"]]
         assert min(x["figure"] for x in lines) == pytest.approx(r["best_figure"])
         load_controller(run / "best")  # evaluate.py --policy takes it
     assert "| rank | trial |" in (out / "summary.md").read_text()
@@ -178,12 +182,15 @@ def test_train_sweep_without_ray_is_one_clear_line(monkeypatch, tmp_path, capsys
     assert len(err) == 1 and "pip install -e '.[ray]'" in err[0]
 
 
-@pytest.mark.parametrize("text, why", [
-    ("seeds: [0]\nlearning_rate: 1.0e-3\n", "unknown keys ['learning_rate']"),
-    ("grid: {n_epochs: [5]}\nsets: [{name: a}]\n", "'grid' or 'sets', not both"),
-    ("eval: {tests: [T99]}\n", "T99"),
-    ("seeds: []\n", "'seeds'"),
-])
+@pytest.mark.parametrize(
+    "text, why",
+    [
+        ("seeds: [0]\nlearning_rate: 1.0e-3\n", "unknown keys ['learning_rate']"),
+        ("grid: {n_epochs: [5]}\nsets: [{name: a}]\n", "'grid' or 'sets', not both"),
+        ("eval: {tests: [T99]}\n", "T99"),
+        ("seeds: []\n", "'seeds'"),
+    ],
+)
 def test_sweep_file_is_checked(tmp_path, text, why):
     from agents.sweep import load_sweep
 
@@ -197,8 +204,9 @@ def test_sweep_trials_are_sets_times_seeds(tmp_path):
 
     (tmp_path / "s.yaml").write_text(SWEEP.replace("seeds: [0]", "seeds: [0, 4]"))
     s = load_sweep(tmp_path / "s.yaml")
-    assert [t["name"] for t in s["trials"]] == [f"learning_rate={lr}_n_steps=64_s{seed}"
-                                                for lr in ("0.0003", "0.001") for seed in (0, 4)]
+    assert [t["name"] for t in s["trials"]] == [
+        f"learning_rate={lr}_n_steps=64_s{seed}" for lr in ("0.0003", "0.001") for seed in (0, 4)
+    ]
     assert s["trials"][3]["hp"]["learning_rate"] == 1.0e-3 and s["trials"][3]["hp"]["n_timesteps"] == 2048
     assert s["eval_tests"] == ["EN6"] and s["eval_reps"] == 1 and s["name"] == "two"
 
@@ -220,8 +228,14 @@ def test_unreachable_cluster_is_one_clear_line():
 def _bench_kw():
     from diagnosis.core import Options
 
-    return dict(n_runs=4, scenarios=["pad_friction"], seed=3, candidates=["pad_friction", "sensor"],
-                options=Options(folds=4, n_boot=400, replicates=1, design_n=(1, 4, 6, 6)), log=lambda m: None)
+    return dict(
+        n_runs=4,
+        scenarios=["pad_friction"],
+        seed=3,
+        candidates=["pad_friction", "sensor"],
+        options=Options(folds=4, n_boot=400, replicates=1, design_n=(1, 4, 6, 6)),
+        log=lambda m: None,
+    )
 
 
 def _strip_timing(x):
@@ -254,8 +268,10 @@ def test_ray_diagnosis_benchmark_equals_local(cluster, tmp_path):
     rows = [[{k: v for k, v in r.items() if k != "time_s"} for r in s["per_scenario"]] for s in (local, dist)]
     assert rows[0] == rows[1] and rows[0][0]["predicted"] == "pad_friction"
     assert _diagnosis_text(tmp_path / "local") == _diagnosis_text(tmp_path / "ray")
-    files = [sorted(str(p.relative_to(r)) for p in (r / "diagnoses").rglob("*")) for r in (tmp_path / "local",
-                                                                                         tmp_path / "ray")]
+    files = [
+        sorted(str(p.relative_to(r)) for p in (r / "diagnoses").rglob("*"))
+        for r in (tmp_path / "local", tmp_path / "ray")
+    ]
     assert files[0] == files[1] and "diagnoses/S00/report.md" in files[0]
 
     # diagnose.py --runs DIR --ray: the same campaign's candidate fits as Ray tasks, the local diagnosis
@@ -263,12 +279,22 @@ def test_ray_diagnosis_benchmark_equals_local(cluster, tmp_path):
 
     kw = _bench_kw()
     campaign, out = tmp_path / "local" / "campaigns" / "S00", tmp_path / "runs_ray" / "diagnoses" / "S00"
-    res = diagnose_folder(campaign, out, frozenset(), kw["candidates"], seed=kw["seed"], options=kw["options"],
-                          log=lambda m: None, fit_map=ray_fit_map(""))
+    res = diagnose_folder(
+        campaign,
+        out,
+        frozenset(),
+        kw["candidates"],
+        seed=kw["seed"],
+        options=kw["options"],
+        log=lambda m: None,
+        fit_map=ray_fit_map(""),
+    )
     assert res["verdict"]["effect"] == "pad_friction"
     local_out = tmp_path / "local" / "diagnoses" / "S00"
-    texts = [json.dumps(_strip_timing(json.loads((o / "diagnosis.json").read_text())), indent=1)
-             .replace(str(o), "OUT") for o in (local_out, out)]
+    texts = [
+        json.dumps(_strip_timing(json.loads((o / "diagnosis.json").read_text())), indent=1).replace(str(o), "OUT")
+        for o in (local_out, out)
+    ]
     assert texts[0] == texts[1]
 
 
@@ -280,8 +306,11 @@ def test_ray_sweep_equals_local(cluster, tmp_path):
     assert evaluate_main(["--sweep", str(sweep), "--out", str(tmp_path / "local"), "--quiet"]) == 0
     assert evaluate_main(["--sweep", str(sweep), "--out", str(tmp_path / "ray"), "--ray", "--quiet"]) == 0
     for cell in ("nominal_seed2", "pneumatic+lag_seed2"):
-        assert _before_timing(tmp_path / "ray" / cell / "results.json") == \
-            _before_timing(tmp_path / "local" / cell / "results.json")
+        assert _before_timing(tmp_path / "ray" / cell / "results.json") == _before_timing(
+            tmp_path / "local" / cell / "results.json"
+        )
         assert "ray" in json.loads((tmp_path / "ray" / cell / "results.json").read_text())["timing"]
-    assert json.loads((tmp_path / "ray" / "sweep.json").read_text())["rows"] == \
-        json.loads((tmp_path / "local" / "sweep.json").read_text())["rows"]
+    assert (
+        json.loads((tmp_path / "ray" / "sweep.json").read_text())["rows"]
+        == json.loads((tmp_path / "local" / "sweep.json").read_text())["rows"]
+    )

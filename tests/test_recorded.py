@@ -10,23 +10,41 @@ from envs.model.plant import Plant, RunSpec
 from envs.model.run import run_plant
 from envs.runs.recorded import RecordedRunError, from_trace, meta_for, read_campaign, read_run, save_run, write_run
 
-META = {"vehicle": "coach", "vehicle_overrides": {"m": 47500}, "test": "T06", "kind": "stop",
-        "v0_kmh": 120.0, "brake_mode": "R", "gradient_permille": 0.0, "condition": "low",
-        "notes": "free text", "operator": "rig 2"}
+META = {
+    "vehicle": "coach",
+    "vehicle_overrides": {"m": 47500},
+    "test": "T06",
+    "kind": "stop",
+    "v0_kmh": 120.0,
+    "brake_mode": "R",
+    "gradient_permille": 0.0,
+    "condition": "low",
+    "notes": "free text",
+    "operator": "rig 2",
+}
 N_ROWS = 20
 
 
 def good_rows() -> tuple[list[str], list[list[str]]]:
     """Build a 4-axle run at 10 Hz: header and rows of strings."""
-    header = ["t", "v"] + [f"v{i}" for i in range(1, 5)] + [f"p{i}" for i in range(1, 5)] + \
-        [f"cmd{i}" for i in range(1, 5)] + ["x", "a", "event"]
+    header = (
+        ["t", "v"]
+        + [f"v{i}" for i in range(1, 5)]
+        + [f"p{i}" for i in range(1, 5)]
+        + [f"cmd{i}" for i in range(1, 5)]
+        + ["x", "a", "event"]
+    )
     rows = []
     for j in range(N_ROWS):
         t = 0.1 * j
         v = 120.0 - 5.0 * t
-        rows.append([f"{t:.1f}", f"{v:.3f}"] + [f"{v - i:.3f}" for i in range(4)] +
-                    [f"{300 + i:.1f}" for i in range(4)] + [str((j + i) % 7 - 3) for i in range(4)] +
-                    [f"{v / 3.6 * t:.3f}", "-1.389", "ok" if j % 2 else ""])
+        rows.append(
+            [f"{t:.1f}", f"{v:.3f}"]
+            + [f"{v - i:.3f}" for i in range(4)]
+            + [f"{300 + i:.1f}" for i in range(4)]
+            + [str((j + i) % 7 - 3) for i in range(4)]
+            + [f"{v / 3.6 * t:.3f}", "-1.389", "ok" if j % 2 else ""]
+        )
     return header, rows
 
 
@@ -65,7 +83,7 @@ def _set(rows, row, col, value):
 
 def _drop(header, rows, col):
     k = header.index(col)
-    return [h for h in header if h != col], [r[:k] + r[k + 1:] for r in rows]
+    return [h for h in header if h != col], [r[:k] + r[k + 1 :] for r in rows]
 
 
 def _bad_csv(kind):
@@ -122,9 +140,27 @@ def _bad_csv(kind):
     raise KeyError(kind)
 
 
-BAD_KINDS = ["missing_column", "non_monotonic", "nan", "inf", "not_a_number", "empty_cell", "short_row",
-             "wrong_axle_count", "too_many_axles", "unknown_preset", "bad_override_name", "bad_override_value",
-             "cmd_range", "cmd_fraction", "low_rate", "bad_condition", "missing_key", "bad_kind", "no_header"]
+BAD_KINDS = [
+    "missing_column",
+    "non_monotonic",
+    "nan",
+    "inf",
+    "not_a_number",
+    "empty_cell",
+    "short_row",
+    "wrong_axle_count",
+    "too_many_axles",
+    "unknown_preset",
+    "bad_override_name",
+    "bad_override_value",
+    "cmd_range",
+    "cmd_fraction",
+    "low_rate",
+    "bad_condition",
+    "missing_key",
+    "bad_kind",
+    "no_header",
+]
 
 
 @pytest.mark.parametrize("kind", BAD_KINDS)

@@ -1,4 +1,7 @@
-"""Replay and EN 15595 validation: round trips, a dry run, a model gap, the CLI (envs.runs.replay, envs.runs.validation)."""
+"""Replay and EN 15595 validation: round trips, a dry run, a model gap, the CLI.
+
+Of envs.runs.replay and envs.runs.validation.
+"""
 
 import json
 import subprocess
@@ -18,8 +21,14 @@ from envs.runs.replay import cmd_schedule, main, replay
 from envs.runs.validation import as_errors, target_deceleration, theoretical_distance
 
 REPO = Path(__file__).resolve().parents[1]
-JSON_KEYS = {"distance_real_m", "distance_sim_m", "distance_error_pct", "speed_error_max_kmh", "as_error_pct",
-             "validated"}
+JSON_KEYS = {
+    "distance_real_m",
+    "distance_sim_m",
+    "distance_error_pct",
+    "speed_error_max_kmh",
+    "as_error_pct",
+    "validated",
+}
 
 
 def slide_rule(plant: Plant, cycle: int) -> np.ndarray:
@@ -126,10 +135,15 @@ def test_effect_params(low_wsp, tmp_path):
         replay(rec, effect_params={"pad_friction": {"hot_per_MJ": 0.0}})
     with pytest.raises(ValueError, match="no parameter"):
         replay(rec, effects="adhesion_recovery,lever_hysteresis,pad_friction", effect_params={"pad_friction": {"k": 1}})
-    hot = replay(rec, effects="adhesion_recovery,lever_hysteresis,pad_friction",
-                 effect_params={"pad_friction": {"hot_per_MJ": 0.05}})
-    assert hot["distance_sim_m"] != replay(rec, effects="adhesion_recovery,lever_hysteresis,pad_friction")[
-        "distance_sim_m"]
+    hot = replay(
+        rec,
+        effects="adhesion_recovery,lever_hysteresis,pad_friction",
+        effect_params={"pad_friction": {"hot_per_MJ": 0.05}},
+    )
+    assert (
+        hot["distance_sim_m"]
+        != replay(rec, effects="adhesion_recovery,lever_hysteresis,pad_friction")["distance_sim_m"]
+    )
     with pytest.raises(ValueError, match="effect is off"):
         replay(rec, effects="none", effect_params={"adhesion_recovery": {"t_rest": 1.0}})
 
@@ -163,7 +177,7 @@ def test_theoretical_distance_closed_form():
     a = target_deceleration(veh, "R")
     assert 1.2 < a < 1.6  # the coach's full-application deceleration
     v0 = 100.0 / 3.6
-    assert theoretical_distance(veh, "R", 100.0) == pytest.approx(v0 ** 2 / (2 * a), rel=1e-3)
+    assert theoretical_distance(veh, "R", 100.0) == pytest.approx(v0**2 / (2 * a), rel=1e-3)
 
 
 def test_cli_json_and_text(low_wsp, capsys):
@@ -188,8 +202,13 @@ def test_cli_bad_file_exit_2(tmp_path, low_wsp):
     bad = tmp_path / "bad.csv"
     bad.write_text("\n".join(lines) + "\n")
     bad.with_suffix(".json").write_text(Path(csv).with_suffix(".json").read_text())
-    proc = subprocess.run([sys.executable, "-m", "envs.runs.replay", str(bad), "--json"], cwd=REPO,
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "envs.runs.replay", str(bad), "--json"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2 and proc.stdout == ""
     assert "bad.csv" in proc.stderr and "row 5" in proc.stderr and "'v2'" in proc.stderr and "NaN" in proc.stderr
 

@@ -113,12 +113,6 @@ def ranking() -> dict:
     return out
 
 
-def test_print_ranking():
-    for name, r in sorted(ranking().items(), key=lambda kv: -kv[1]["return"]):
-        print(f"{name:14s} return {r['return']:8.3f}  distance {r['distance_m']:7.1f} m  lock>30 {r['lock_s']:7.2f} "
-              f"axle-s  over-slide {100 * r['over']:6.2f} %  air {r['air']:5.2f} x")
-
-
 def test_protected_stops_score_above_unprotected():
     r = ranking()
     assert r["none"]["lock_s"] > 100
@@ -129,8 +123,12 @@ def test_protected_stops_score_above_unprotected():
 
 def _qualifies(a: dict, b: dict) -> bool:
     """``a`` stops clearly shorter than ``b`` without locks, inside the limit, with no more air."""
-    return (a["distance_m"] <= CLEARLY_SHORTER * b["distance_m"] and a["lock_s"] == 0.0 and a["over"] <= INSIDE_LIMIT
-            and a["air"] <= b["air"])
+    return (
+        a["distance_m"] <= CLEARLY_SHORTER * b["distance_m"]
+        and a["lock_s"] == 0.0
+        and a["over"] <= INSIDE_LIMIT
+        and a["air"] <= b["air"]
+    )
 
 
 def test_shorter_protected_thrifty_stop_scores_above_a_longer_one():
@@ -241,3 +239,16 @@ def test_reward_config_checks():
     with pytest.raises(ValueError):
         RewardConfig.from_weights(None, s_lim=-1.0)
     assert RewardConfig().weight_vector().shape == (len(PARTS),)
+
+
+def print_ranking() -> None:
+    """The table of docs/env.md: ``python -m tests.test_reward`` (a report, not a test)."""
+    for name, r in sorted(ranking().items(), key=lambda kv: -kv[1]["return"]):
+        print(
+            f"{name:14s} return {r['return']:8.3f}  distance {r['distance_m']:7.1f} m  lock>30 {r['lock_s']:7.2f} "
+            f"axle-s  over-slide {100 * r['over']:6.2f} %  air {r['air']:5.2f} x"
+        )
+
+
+if __name__ == "__main__":
+    print_ranking()

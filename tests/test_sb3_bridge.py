@@ -72,8 +72,16 @@ def test_ppo_and_sac_train_through_the_adapter():
     act, _ = model.predict(venv.reset(), deterministic=True)
     assert act.shape == (8, 4) and act.min() >= 0 and act.max() <= 6
     venv = VecMonitor(Sb3VecEnv(num_envs=4, continuous=True, conditions=SHORT))
-    sac = SAC("MlpPolicy", venv, learning_starts=64, batch_size=32, buffer_size=2000, device="cpu", seed=0,
-              policy_kwargs={"net_arch": [32, 32]})
+    sac = SAC(
+        "MlpPolicy",
+        venv,
+        learning_starts=64,
+        batch_size=32,
+        buffer_size=2000,
+        device="cpu",
+        seed=0,
+        policy_kwargs={"net_arch": [32, 32]},
+    )
     sac.learn(200)
     assert sac.num_timesteps >= 200
 
@@ -84,14 +92,42 @@ def test_train_script_smoke(tmp_path):
     from agents.train import load_hyperparams
     from agents.train_cli import main
 
-    hp = {"default": {"ppo": {"policy": "MlpPolicy", "n_envs": 4, "n_timesteps": 10, "normalize": True,
-                              "env_kwargs": {"history": 2, "conditions": SHORT}, "n_steps": 32, "batch_size": 64,
-                              "n_epochs": 1, "policy_kwargs": {"net_arch": [16]}}}}
+    hp = {
+        "default": {
+            "ppo": {
+                "policy": "MlpPolicy",
+                "n_envs": 4,
+                "n_timesteps": 10,
+                "normalize": True,
+                "env_kwargs": {"history": 2, "conditions": SHORT},
+                "n_steps": 32,
+                "batch_size": 64,
+                "n_epochs": 1,
+                "policy_kwargs": {"net_arch": [16]},
+            }
+        }
+    }
     path = tmp_path / "hp.yaml"
     path.write_text(yaml.safe_dump(hp))
     assert load_hyperparams("wsp/Coach-v0", "ppo", path)["n_steps"] == 32
-    rc = main(["--algo", "ppo", "--timesteps", "256", "--n-envs", "4", "--seed", "3", "--out", str(tmp_path / "runs"),
-               "--hyperparams", str(path), "-v", "0"])
+    rc = main(
+        [
+            "--algo",
+            "ppo",
+            "--timesteps",
+            "256",
+            "--n-envs",
+            "4",
+            "--seed",
+            "3",
+            "--out",
+            str(tmp_path / "runs"),
+            "--hyperparams",
+            str(path),
+            "-v",
+            "0",
+        ]
+    )
     assert rc == 0
     (run,) = (tmp_path / "runs").iterdir()
     for name in ("model.zip", "vecnormalize.pkl", "config.yaml", "args.yaml", "cmd.txt", "train.yaml"):
@@ -132,6 +168,7 @@ def test_action_prior_starts_from_plain_braking():
 
 def test_dithered_continuous_actions_average_to_the_value_and_repeat_with_the_seed():
     """With dither the level index is floor(x) or floor(x)+1, x = 3 (u + 1), averaging to x; a seed repeats it."""
+
     def draw(seed, u, n=400):
         venv = Sb3VecEnv(num_envs=2, continuous=True, dither=True)
         venv.seed(seed)

@@ -11,21 +11,40 @@ from envs.suite.scorecard import main, scorecard
 
 
 def _run(seed, s, passed=True, silent=True, lock_ev=0, slide=(0.0, 0.0), air=2.0):
-    return {"seed": seed, "stopping_distance_m": s, "passed": passed, "criteria": {"silent": silent},
-            "lock_events_above_30": lock_ev, "lock_above_30_s": 1.5 * lock_ev, "slide_speed_above_30_s": list(slide),
-            "air_rel": air}
+    return {
+        "seed": seed,
+        "stopping_distance_m": s,
+        "passed": passed,
+        "criteria": {"silent": silent},
+        "lock_events_above_30": lock_ev,
+        "lock_above_30_s": 1.5 * lock_ev,
+        "slide_speed_above_30_s": list(slide),
+        "air_rel": air,
+    }
 
 
 def _results():
     def test(runs, silent_crit=False):
-        return {"passed": all(r["passed"] for r in runs), "criteria": {"silent": {}} if silent_crit else {},
-                "runs": runs}
-    msg1 = {"tests": {"T01": test([_run(0, 450.0), _run(1, 450.0)], True),
-                      "T06": test([_run(0, 600.0, air=6.0), _run(1, 650.0, lock_ev=1, passed=False, air=7.0)]),
-                      "EN5": test([_run(0, 1000.0, slide=(2.0, 1.0)), _run(1, 900.0)])}}
-    pol = {"tests": {"T01": test([_run(0, 450.0), _run(1, 450.0, silent=False, passed=False)], True),
-                     "T06": test([_run(0, 540.0, air=3.0), _run(1, 585.0, air=3.0)]),
-                     "EN5": test([_run(0, 950.0), _run(1, 900.0, slide=(0.5, 0.0))])}}
+        return {
+            "passed": all(r["passed"] for r in runs),
+            "criteria": {"silent": {}} if silent_crit else {},
+            "runs": runs,
+        }
+
+    msg1 = {
+        "tests": {
+            "T01": test([_run(0, 450.0), _run(1, 450.0)], True),
+            "T06": test([_run(0, 600.0, air=6.0), _run(1, 650.0, lock_ev=1, passed=False, air=7.0)]),
+            "EN5": test([_run(0, 1000.0, slide=(2.0, 1.0)), _run(1, 900.0)]),
+        }
+    }
+    pol = {
+        "tests": {
+            "T01": test([_run(0, 450.0), _run(1, 450.0, silent=False, passed=False)], True),
+            "T06": test([_run(0, 540.0, air=3.0), _run(1, 585.0, air=3.0)]),
+            "EN5": test([_run(0, 950.0), _run(1, 900.0, slide=(0.5, 0.0))]),
+        }
+    }
     return {"seed": 0, "reps": 2, "effects": ["adhesion_recovery"], "controllers": {"msg1": msg1, "policy": pol}}
 
 

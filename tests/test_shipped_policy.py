@@ -8,8 +8,11 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-SHIPPED = sorted(p for p in (ROOT / "policies").glob("*") if (p / "suite.json").is_file()) \
-    if (ROOT / "policies").is_dir() else []
+SHIPPED = (
+    sorted(p for p in (ROOT / "policies").glob("*") if (p / "suite.json").is_file())
+    if (ROOT / "policies").is_dir()
+    else []
+)
 TESTS = ("T04", "EN5")  # a fast dry stop (silence) and the very-low stop (locks), every repetition
 
 
@@ -24,8 +27,14 @@ def test_shipped_policy_reproduces_its_committed_report(folder):
 
     ref = json.loads((folder / "suite.json").read_text())
     name, ctrl = load_policy(str(folder))
-    camp = run_campaign(load_suite("coach"), *resolve_controllers({name: ctrl}), tests=list(TESTS), reps=ref["reps"], seed=ref["seed"],
-                        keep_reps=())
+    camp = run_campaign(
+        load_suite("coach"),
+        *resolve_controllers({name: ctrl}),
+        tests=list(TESTS),
+        reps=ref["reps"],
+        seed=ref["seed"],
+        keep_reps=(),
+    )
     for t in TESTS:
         runs = camp.runs[name][t]
         assert [r["stopping_distance_m"] for r in runs] == ref["tests"][t]["stopping_distance_m"], t

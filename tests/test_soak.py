@@ -62,9 +62,13 @@ def test_soak_draws_effects_beyond_the_nominal_model():
     assert NOMINAL < seen and len(seen - NOMINAL) >= 5
 
 
-@pytest.mark.parametrize("arrays, expected", [
-    ({"a": np.zeros(3)}, None), ({"a": np.array([[0.0, -np.inf]])}, "a[0, 1] = -inf"),
-    ({"a": np.zeros(2), "b": np.array([np.nan])}, "b[0] = nan"),
-])
+@pytest.mark.parametrize(
+    "arrays, expected",
+    [
+        ({"a": np.zeros(3)}, None),
+        ({"a": np.array([[0.0, -np.inf]])}, "a[0, 1] = -inf"),
+        ({"a": np.zeros(2), "b": np.array([np.nan])}, "b[0] = nan"),
+    ],
+)
 def test_first_non_finite(arrays, expected):
     assert soak.first_non_finite(arrays) == expected

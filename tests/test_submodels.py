@@ -31,9 +31,17 @@ def run_levels(seq, run=None, cfg=None):
     rows = []
     for lv in seq:
         plant.step(np.full((1, plant.n_axles), lv, dtype=np.int64))
-        rows.append(dict(t=plant.t[0], p=plant.pressure[0].copy(), phase=plant.phase[0].copy(),
-                         wd=plant.watchdog[0].copy(), air=plant.d_air[0].copy(), vent=plant.d_vent_slots[0].copy(),
-                         pin=plant.demand[0] * VEH.p_max_R))
+        rows.append(
+            dict(
+                t=plant.t[0],
+                p=plant.pressure[0].copy(),
+                phase=plant.phase[0].copy(),
+                wd=plant.watchdog[0].copy(),
+                air=plant.d_air[0].copy(),
+                vent=plant.d_vent_slots[0].copy(),
+                pin=plant.demand[0] * VEH.p_max_R,
+            )
+        )
     return rows
 
 
@@ -43,6 +51,7 @@ def p_in(t):
 
 
 # --- pneumatics (model.md §3) ----------------------------------------------------------
+
 
 def test_fill_follows_the_first_order_lag_of_p_in():
     rows = run_levels([3] * 40)
@@ -114,6 +123,7 @@ def test_watchdog_keeps_quiet_while_the_valve_fills():
 
 # --- clamp hysteresis (model.md §5) ------------------------------------------------------------
 
+
 def clamp(Nprev, p, hyst=1.0):
     return kernel.clamp_force(Nprev, p, VEH.A_k, VEH.F_f, VEH.eta * VEH.i_p, (2 - VEH.eta) * VEH.i_p, hyst)
 
@@ -150,8 +160,11 @@ def polach_ref(w, v, mu):
     s = w / max(v, 0.5)
     f = mu * ((1 - 0.4) * math.exp(-B * abs(w)) + 0.4)
     eps = C_EPS * abs(s) / (Q * f)
-    return math.copysign(1.0, s) * (2 * f / math.pi) * (kA * eps / (1 + (kA * eps) ** 2) + math.atan(kS * eps)) \
-        if s != 0 else 0.0
+    return (
+        math.copysign(1.0, s) * (2 * f / math.pi) * (kA * eps / (1 + (kA * eps) ** 2) + math.atan(kS * eps))
+        if s != 0
+        else 0.0
+    )
 
 
 def polach_k(w, v, mu):
@@ -174,8 +187,9 @@ def test_polach_matches_an_independent_evaluation(mu, v):
 @pytest.mark.parametrize("mu", [0.06, 0.2, 0.3])
 def test_polach_peak_is_where_the_slope_vanishes(mu):
     v = 30.0
-    res = minimize_scalar(lambda s: -polach_ref(s * v, v, mu), bounds=(1e-5, 0.5), method="bounded",
-                          options={"xatol": 1e-10})
+    res = minimize_scalar(
+        lambda s: -polach_ref(s * v, v, mu), bounds=(1e-5, 0.5), method="bounded", options={"xatol": 1e-10}
+    )
     s_peak = res.x
     assert 0.0 < s_peak < 0.1
     _, slope = polach_k(s_peak * v, v, mu)
@@ -196,6 +210,7 @@ def test_polynomial_exp_atan_and_cos_are_accurate():
 
 
 # --- adhesion recovery (model.md §7) ------------------------------------------------------------
+
 
 def test_cleaning_law_closed_form():
     E_min, E_lim = 1000.0, 7500.0
@@ -241,9 +256,16 @@ def test_no_recovery_means_the_contaminated_friction():
 
 
 def test_kernel_profile_matches_the_description():
-    cond = Contamination(mu_min=0.08, mu_max=0.2, segments=((10.0, 30.0, 0.03), (20.0, 25.0, 0.5)),
-                         noise_std=0.1, noise_corr_m=5.0, seed=3)
+    cond = Contamination(
+        mu_min=0.08,
+        mu_max=0.2,
+        segments=((10.0, 30.0, 0.03), (20.0, 25.0, 0.5)),
+        noise_std=0.1,
+        noise_corr_m=5.0,
+        seed=3,
+    )
     from envs.model.layout import pack_vehicle
+
     P, AX, SEG, FOU = pack_vehicle(ModelConfig(), 100.0, "R", 0.0, cond)
     xs = np.linspace(-30, 200, 777)
     got = np.array([kernel.mu_profile(x, P, SEG, FOU) for x in xs])
@@ -252,6 +274,7 @@ def test_kernel_profile_matches_the_description():
 
 
 # --- translation (model.md §8) -------------------------------------------------------------------
+
 
 def test_constant_force_stop_distance_is_v2_over_2a():
     # No brake (a return spring no pressure overcomes), no resistance, 50 per
@@ -263,13 +286,14 @@ def test_constant_force_stop_distance_is_v2_over_2a():
     plant.reset()
     while not plant.done[0]:
         plant.step(np.full((1, 4), 3, dtype=np.int64))
-    a = veh.m * G_ACC * 0.05 / (veh.m + 4 * veh.J / veh.r ** 2)
+    a = veh.m * G_ACC * 0.05 / (veh.m + 4 * veh.J / veh.r**2)
     v0, v1 = 60.0 * KMH, plant.v[0]
-    assert plant.stop_distance[0] == pytest.approx((v0 ** 2 - v1 ** 2) / (2 * a), rel=1e-4)
+    assert plant.stop_distance[0] == pytest.approx((v0**2 - v1**2) / (2 * a), rel=1e-4)
     assert plant.stop_time[0] == pytest.approx((v0 - v1) / a, abs=2e-3)
 
 
 def test_low_adhesion_locks_unprotected_wheels_and_dry_does_not():
     from envs.model.run import simulate
+
     dry, low = simulate([RunSpec(v0_kmh=120, condition="dry"), RunSpec(v0_kmh=120, condition=condition("low"))])
     assert (dry.lock_time_30_s == 0).all() and (low.lock_time_30_s > 5).all()

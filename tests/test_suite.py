@@ -7,14 +7,32 @@ from envs.suite.cli import resolve_controllers
 from envs.suite.programme import available_suites, load_suite, suite_from_dict
 from envs.suite.runner import run_campaign
 
-COACH_IDS = ["T01", "T02", "T04", "T06", "T07", "T09", "T12", "T18", "EN5", "EN6", "R12", "EN12", "EN13", "P06",
-             "SOAP", "SUD"]
+COACH_IDS = [
+    "T01",
+    "T02",
+    "T04",
+    "T06",
+    "T07",
+    "T09",
+    "T12",
+    "T18",
+    "EN5",
+    "EN6",
+    "R12",
+    "EN12",
+    "EN13",
+    "P06",
+    "SOAP",
+    "SUD",
+]
 
 
 @pytest.fixture(scope="module")
 def camp():
     """A small campaign: dry, low and drag tests, two repetitions, MSG1 and the references."""
-    return run_campaign(load_suite("coach"), *resolve_controllers(["none", "msg1"]), tests=["T01", "T06", "T12"], reps=2, seed=5)
+    return run_campaign(
+        load_suite("coach"), *resolve_controllers(["none", "msg1"]), tests=["T01", "T06", "T12"], reps=2, seed=5
+    )
 
 
 def test_coach_programme_is_the_spec_table():
@@ -22,8 +40,12 @@ def test_coach_programme_is_the_spec_table():
     assert s.ids == COACH_IDS and s.reps == 10 and s.preset == "coach"
     assert (s.noise_std, s.noise_corr_m, s.t_rest_rel) == (0.05, 10.0, 0.2)
     t06, t07, t12, p06 = s.test("T06"), s.test("T07"), s.test("T12"), s.test("P06")
-    assert (t06.v0_kmh, t06.condition, t06.criteria.max_distance_m, t06.criteria.no_lock_above_kmh) == \
-        (120.0, "low", 700.0, 30.0)
+    assert (t06.v0_kmh, t06.condition, t06.criteria.max_distance_m, t06.criteria.no_lock_above_kmh) == (
+        120.0,
+        "low",
+        700.0,
+        30.0,
+    )
     assert t07.criteria.max_ratio_to == ("T02", 1.5)
     assert s.test("EN12").criteria.max_ratio_to == ("R12", 1.5) and s.test("EN12").gradient_permille == -20.0
     assert (t12.kind, t12.drag_s, t12.criteria.never_locked) == ("drag", 20.0, True)
@@ -38,8 +60,13 @@ def test_emu_trailer_programme_loads_within_the_kernel_limits():
 
 
 def test_bad_programmes_are_rejected():
-    base = {"suite": "x", "preset": "coach", "tests": [
-        {"id": "A", "kind": "stop", "mode": "R", "v0_kmh": 100, "condition": "dry", "criteria": {"silent": True}}]}
+    base = {
+        "suite": "x",
+        "preset": "coach",
+        "tests": [
+            {"id": "A", "kind": "stop", "mode": "R", "v0_kmh": 100, "condition": "dry", "criteria": {"silent": True}}
+        ],
+    }
     suite_from_dict(base)
     bad_crit = dict(base, tests=[dict(base["tests"][0], criteria={"max_speed": 3})])
     with pytest.raises(ValueError, match="unknown criteria"):

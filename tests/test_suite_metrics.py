@@ -42,8 +42,14 @@ def test_as_window_ends_at_15_kmh():
 def test_gm_known_answer():
     t = np.arange(6.0)
     v = np.array([100.0, 90.0, 80.0, 70.0, 60.0, 50.0]) * KMH  # GM window [0, 4] s (down to 60 km/h)
-    slides = [[0.0, 9.9, 11.0, 30.0], [12.0, 9.9, 0.0, 30.0], [12.0, 9.9, 0.0, 30.0], [0.0, 9.9, 0.0, 30.0],
-              [50.0, 50.0, 50.0, 50.0], [50.0, 50.0, 50.0, 50.0]]
+    slides = [
+        [0.0, 9.9, 11.0, 30.0],
+        [12.0, 9.9, 0.0, 30.0],
+        [12.0, 9.9, 0.0, 30.0],
+        [0.0, 9.9, 0.0, 30.0],
+        [50.0, 50.0, 50.0, 50.0],
+        [50.0, 50.0, 50.0, 50.0],
+    ]
     m = run_metrics(make_trace(t, v, _slid(v, slides)))
     assert m["gm_pct_axles"] == [50.0, 0.0, 25.0, 100.0]  # 9.9 % is below the limit
     assert m["gm_pct"] == pytest.approx(43.75)
@@ -81,7 +87,9 @@ def test_lock_below_30_passes_no_lock_but_fails_never_locked():
     w = np.array([40.0, 0.0, 0.0, 10.0, 0.0]) * KMH
     m = run_metrics(make_trace(t, v, w))
     assert check_criteria(m, Criteria(no_lock_above_kmh=30.0, never_locked=True)) == {
-        "no_lock_above_kmh": True, "never_locked": False}
+        "no_lock_above_kmh": True,
+        "never_locked": False,
+    }
 
 
 def test_air_of_known_pressure_history():
@@ -105,8 +113,15 @@ def test_air_from_cycle_samples_matches_the_kernel():
 def test_valve_states_follow_the_patterns():
     lv = np.array([[3, 2, 1, 0, -1, -2, -3]] * 4)
     vs = valve_states(lv)
-    assert vs.T.tolist() == [[1, 1, 1, 1], [1, 0, 1, 0], [1, 0, 0, 1], [0, 0, 0, 0], [-1, 0, 0, -1],
-                             [-1, 0, -1, 0], [-1, -1, -1, -1]]
+    assert vs.T.tolist() == [
+        [1, 1, 1, 1],
+        [1, 0, 1, 0],
+        [1, 0, 0, 1],
+        [0, 0, 0, 0],
+        [-1, 0, 0, -1],
+        [-1, 0, -1, 0],
+        [-1, -1, -1, -1],
+    ]
     # a new level restarts its pattern
     assert valve_states(np.array([[1], [1], [2], [2], [1]]))[:, 0].tolist() == [1, 0, 1, 0, 1]
 
@@ -180,8 +195,9 @@ def test_initial_adhesion_torque_balance():
 def test_initial_adhesion_on_simulated_low_rail():
     from baselines.registry import CONTROLLERS
 
-    low, dry = simulate([RunSpec(v0_kmh=120, condition="low"), RunSpec(v0_kmh=120, condition="dry")],
-                        controller=CONTROLLERS["msg1"]())
+    low, dry = simulate(
+        [RunSpec(v0_kmh=120, condition="low"), RunSpec(v0_kmh=120, condition="dry")], controller=CONTROLLERS["msg1"]()
+    )
     mu_low, lim_low = initial_adhesion(low)
     mu_dry, lim_dry = initial_adhesion(dry)
     assert lim_low and 0.05 < mu_low < 0.075  # suite.md §1: initial adhesion about 0.06 on `low`

@@ -15,13 +15,33 @@ from agents.train import train
 
 def _tiny_hp(tmp_path, sac_learning_starts: int = 100):
     """Hyperparameters of a tiny run: 8 envs, small nets, short rollouts."""
-    hp = {"default": {
-        "ppo": {"policy": "MlpPolicy", "n_envs": 8, "n_timesteps": 2048, "normalize": True,
-                "env_kwargs": {"history": 2}, "prior_level": 3, "n_steps": 128, "batch_size": 256,
-                "n_epochs": 2, "policy_kwargs": {"net_arch": [16, 16]}},
-        "sac": {"policy": "MlpPolicy", "n_envs": 4, "n_timesteps": 400, "normalize": True,
-                "env_kwargs": {"history": 2}, "learning_starts": sac_learning_starts, "batch_size": 32,
-                "buffer_size": 5000, "policy_kwargs": {"net_arch": [16, 16]}}}}
+    hp = {
+        "default": {
+            "ppo": {
+                "policy": "MlpPolicy",
+                "n_envs": 8,
+                "n_timesteps": 2048,
+                "normalize": True,
+                "env_kwargs": {"history": 2},
+                "prior_level": 3,
+                "n_steps": 128,
+                "batch_size": 256,
+                "n_epochs": 2,
+                "policy_kwargs": {"net_arch": [16, 16]},
+            },
+            "sac": {
+                "policy": "MlpPolicy",
+                "n_envs": 4,
+                "n_timesteps": 400,
+                "normalize": True,
+                "env_kwargs": {"history": 2},
+                "learning_starts": sac_learning_starts,
+                "batch_size": 32,
+                "buffer_size": 5000,
+                "policy_kwargs": {"net_arch": [16, 16]},
+            },
+        }
+    }
     path = tmp_path / "hp.yaml"
     path.write_text(yaml.safe_dump(hp))
     return path
@@ -30,13 +50,22 @@ def _tiny_hp(tmp_path, sac_learning_starts: int = 100):
 @pytest.fixture(scope="module")
 def ppo_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("train")
-    run = train("wsp/Coach-v0", "ppo", timesteps=2048, seed=3, out=tmp / "runs", hyperparams=_tiny_hp(tmp),
-                eval_every=1024, checkpoint_every=1024)
+    run = train(
+        "wsp/Coach-v0",
+        "ppo",
+        timesteps=2048,
+        seed=3,
+        out=tmp / "runs",
+        hyperparams=_tiny_hp(tmp),
+        eval_every=1024,
+        checkpoint_every=1024,
+    )
     return tmp, run
 
 
 def _actor(path):
     from stable_baselines3.common.save_util import load_from_zip_file
+
     _, params, _ = load_from_zip_file(str(path), device="cpu", load_data=False)
     return {k: v for k, v in params["policy"].items() if k.startswith(("action_net", "mlp_extractor.policy_net"))}
 
@@ -44,9 +73,21 @@ def _actor(path):
 def test_a_run_folder_holds_everything_a_user_needs(ppo_run):
     """Model, normalisation as data, env record with commit, configs, checkpoints, evaluations, the best policy."""
     _, run = ppo_run
-    for name in ("model.zip", "vecnormalize.json", "env.json", "config.yaml", "args.yaml", "cmd.txt", "train.yaml",
-                 "eval.jsonl", "best/model.zip", "best/env.json", "best/vecnormalize.json", "best/eval.json",
-                 "checkpoints/latest.json"):
+    for name in (
+        "model.zip",
+        "vecnormalize.json",
+        "env.json",
+        "config.yaml",
+        "args.yaml",
+        "cmd.txt",
+        "train.yaml",
+        "eval.jsonl",
+        "best/model.zip",
+        "best/env.json",
+        "best/vecnormalize.json",
+        "best/eval.json",
+        "checkpoints/latest.json",
+    ):
         assert (run / name).is_file(), name
     rec = json.loads((run / "env.json").read_text())
     assert rec["env_id"] == "wsp/Coach-v0" and rec["history"] == 2 and "commit" in rec
@@ -64,6 +105,7 @@ def test_a_run_folder_holds_everything_a_user_needs(ppo_run):
 def test_loading_the_run_applies_its_frozen_normalisation(ppo_run):
     """The evaluated policy normalises with the saved statistics, and acts as the saved model does."""
     from agents.policy import load_policy
+
     _, run = ppo_run
     pol = load_policy(run / "model.zip")
     stats = json.loads((run / "vecnormalize.json").read_text())
@@ -97,8 +139,19 @@ def test_resume_refuses_a_folder_that_is_not_a_run(tmp_path):
 def test_init_from_starts_from_the_source_policy_and_the_warmup_keeps_the_actor(ppo_run):
     """--init-from copies the policy; --critic-warmup over the whole run leaves the actor as it came."""
     tmp, run = ppo_run
-    run2 = train("wsp/Coach-v0", "ppo", timesteps=1024, seed=4, out=tmp / "runs2", hyperparams=_tiny_hp(tmp),
-                 eval_every=10 ** 9, checkpoint_every=10 ** 9, init=run, critic_warmup=10 ** 9, final_check=False)
+    run2 = train(
+        "wsp/Coach-v0",
+        "ppo",
+        timesteps=1024,
+        seed=4,
+        out=tmp / "runs2",
+        hyperparams=_tiny_hp(tmp),
+        eval_every=10**9,
+        checkpoint_every=10**9,
+        init=run,
+        critic_warmup=10**9,
+        final_check=False,
+    )
     a, b = _actor(run / "model.zip"), _actor(run2 / "model.zip")
     assert all(torch.equal(a[k], b[k]) for k in a)
     src, dst = (json.loads((r / "vecnormalize.json").read_text()) for r in (run, run2))
@@ -118,14 +171,29 @@ def test_init_from_refuses_another_observation_layout(ppo_run):
 
 def test_sac_run_warns_when_it_ends_before_learning_starts(tmp_path, capsys):
     """A SAC run shorter than learning_starts says that it learned nothing; a longer one trains and saves."""
-    run = train("wsp/Coach-v0", "sac", timesteps=400, seed=1, out=tmp_path / "runs",
-                hyperparams=_tiny_hp(tmp_path, sac_learning_starts=1000), eval_every=10 ** 9,
-                checkpoint_every=10 ** 9)
+    run = train(
+        "wsp/Coach-v0",
+        "sac",
+        timesteps=400,
+        seed=1,
+        out=tmp_path / "runs",
+        hyperparams=_tiny_hp(tmp_path, sac_learning_starts=1000),
+        eval_every=10**9,
+        checkpoint_every=10**9,
+    )
     err = capsys.readouterr().err
     assert "will not update its policy" in err and (run / "model.zip").is_file()
-    run = train("wsp/Coach-v0", "sac", timesteps=400, seed=1, out=tmp_path / "runs_b",
-                hyperparams=_tiny_hp(tmp_path, sac_learning_starts=100), eval_every=10 ** 9,
-                checkpoint_every=10 ** 9, final_check=False)
+    run = train(
+        "wsp/Coach-v0",
+        "sac",
+        timesteps=400,
+        seed=1,
+        out=tmp_path / "runs_b",
+        hyperparams=_tiny_hp(tmp_path, sac_learning_starts=100),
+        eval_every=10**9,
+        checkpoint_every=10**9,
+        final_check=False,
+    )
     assert "will not update" not in capsys.readouterr().err
     assert json.loads((run / "env.json").read_text())["continuous"] is True
 

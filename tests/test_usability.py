@@ -47,26 +47,42 @@ def recorded(tmp_path_factory):
 def _copy_run(src: Path, dst: Path, csv_bytes: bytes | None = None, side_bytes: bytes | None = None) -> Path:
     dst.parent.mkdir(parents=True, exist_ok=True)
     dst.write_bytes(src.read_bytes() if csv_bytes is None else csv_bytes)
-    dst.with_suffix(".json").write_bytes(src.with_suffix(".json").read_bytes() if side_bytes is None
-                                         else side_bytes)
+    dst.with_suffix(".json").write_bytes(src.with_suffix(".json").read_bytes() if side_bytes is None else side_bytes)
     return dst
 
 
 # --- one meaning of --effects -------------------------------------------------------------
-@pytest.mark.parametrize("spec, expected", [
-    (None, NOMINAL), ("", NOMINAL), ("nominal", NOMINAL), ("none", frozenset()),
-    ("pad_friction", NOMINAL | {"pad_friction"}), ("+pad_friction", NOMINAL | {"pad_friction"}),
-    ("pad_friction,load_transfer", NOMINAL | {"pad_friction", "load_transfer"}),
-    ("-lever_hysteresis", {"adhesion_recovery"}), ("none,pad_friction", {"pad_friction"}),
-    ("all", frozenset(EFFECTS)), ("all,-sensor", frozenset(EFFECTS) - {"sensor"}),
-    (["pad_friction"], NOMINAL | {"pad_friction"}), (["none", "sensor"], {"sensor"}),
-])
+@pytest.mark.parametrize(
+    "spec, expected",
+    [
+        (None, NOMINAL),
+        ("", NOMINAL),
+        ("nominal", NOMINAL),
+        ("none", frozenset()),
+        ("pad_friction", NOMINAL | {"pad_friction"}),
+        ("+pad_friction", NOMINAL | {"pad_friction"}),
+        ("pad_friction,load_transfer", NOMINAL | {"pad_friction", "load_transfer"}),
+        ("-lever_hysteresis", {"adhesion_recovery"}),
+        ("none,pad_friction", {"pad_friction"}),
+        ("all", frozenset(EFFECTS)),
+        ("all,-sensor", frozenset(EFFECTS) - {"sensor"}),
+        (["pad_friction"], NOMINAL | {"pad_friction"}),
+        (["none", "sensor"], {"sensor"}),
+    ],
+)
 def test_effects_words(spec, expected):
     assert model_effects(spec) == frozenset(expected)
 
 
-@pytest.mark.parametrize("spec, what", [("warp_drive", "warp_drive"), ("pad_friction,none", "must come first"),
-                                        ("-warp", "warp"), (["pad_friction", ""], "empty")])
+@pytest.mark.parametrize(
+    "spec, what",
+    [
+        ("warp_drive", "warp_drive"),
+        ("pad_friction,none", "must come first"),
+        ("-warp", "warp"),
+        (["pad_friction", ""], "empty"),
+    ],
+)
 def test_bad_effects_words_are_named(spec, what):
     with pytest.raises(ValueError, match=what):
         model_effects(spec)
@@ -88,8 +104,9 @@ def test_every_entry_point_adds_the_named_effects_to_the_nominal_model(capsys, r
     assert sim["effects"] == want
     # the same stop as the set given in full, and not the stop without the nominal effects (on low
     # rail adhesion recovery changes a locked stop: it is not a no-op here)
-    full = _json_of(capsys, 0, simulate_main, argv + ["--effects", "none,adhesion_recovery,lever_hysteresis,"
-                                                                   "pad_friction"])
+    full = _json_of(
+        capsys, 0, simulate_main, argv + ["--effects", "none,adhesion_recovery,lever_hysteresis,pad_friction"]
+    )
     bare = _json_of(capsys, 0, simulate_main, argv + ["--effects", "none,pad_friction"])
     assert full["effects"] == want and full["stopping_distance_m"] == sim["stopping_distance_m"]
     assert bare["effects"] == ["pad_friction"] and bare["stopping_distance_m"] != sim["stopping_distance_m"]
@@ -128,7 +145,7 @@ def test_evaluate_accepts_fuzzy_pi_as_fuzzy(tmp_path):
     from envs.suite.cli import _parser, _prepare
 
     prep = _prepare(_parser().parse_args(["--controllers", "none,fuzzy_pi", "--out", str(tmp_path)]))
-    assert list(prep["controllers"]) == ["none", "fuzzy"]
+    assert [n for n in prep["controllers"] if prep["roles"][n] == "requested"] == ["none", "fuzzy"]
     with pytest.raises(ValueError, match="fuzzy_pi"):  # the list of choices names the alias once
         _prepare(_parser().parse_args(["--controllers", "fuzzy_p", "--out", str(tmp_path)]))
 
@@ -182,8 +199,12 @@ def test_a_bad_file_does_not_abort_a_campaign(recorded, tmp_path, capsys):
 def test_byte_order_mark_is_accepted(recorded, tmp_path):
     src = recorded[0]
     bom = b"\xef\xbb\xbf"
-    p = _copy_run(src, tmp_path / "bom.csv", csv_bytes=bom + src.read_bytes(),
-                  side_bytes=bom + src.with_suffix(".json").read_bytes())
+    p = _copy_run(
+        src,
+        tmp_path / "bom.csv",
+        csv_bytes=bom + src.read_bytes(),
+        side_bytes=bom + src.with_suffix(".json").read_bytes(),
+    )
     a, b = read_run(src), read_run(p)
     np.testing.assert_array_equal(a.t, b.t)
     np.testing.assert_array_equal(a.v_axles_ms, b.v_axles_ms)
@@ -199,17 +220,29 @@ def _edit_cell(src: Path, dst: Path, row: int, column: str, value: str) -> Path:
     return _copy_run(src, dst, csv_bytes=("\n".join(lines) + "\n").encode())
 
 
-@pytest.mark.parametrize("column, value, ok", [
-    ("v", "-40", False), ("v3", "-40", False), ("v", "-0.3", True), ("v", "400", False),
-    ("p2", "900", False), ("p2", "-50", False), ("p2", "-4", True), ("p2", "390", True),
-])
+@pytest.mark.parametrize(
+    "column, value, ok",
+    [
+        ("v", "-40", False),
+        ("v3", "-40", False),
+        ("v", "-0.3", True),
+        ("v", "400", False),
+        ("p2", "900", False),
+        ("p2", "-50", False),
+        ("p2", "-4", True),
+        ("p2", "390", True),
+    ],
+)
 def test_physically_impossible_values_are_refused(recorded, tmp_path, column, value, ok, capsys):
     p = _edit_cell(recorded[0], tmp_path / "edit.csv", 30, column, value)
     if ok:
         read_run(p)
         return
-    with pytest.raises(RecordedRunError, match=rf"edit\.csv: row 30 \(line 31\), column '{column}': "
-                                               rf"{value} (km/h|kPa) is physically impossible"):
+    with pytest.raises(
+        RecordedRunError,
+        match=rf"edit\.csv: row 30 \(line 31\), column '{column}': "
+        rf"{value} (km/h|kPa) is physically impossible",
+    ):
         read_run(p)
     assert replay_main([str(p), "--json"]) == 2
     assert capsys.readouterr().out == ""
@@ -288,8 +321,19 @@ def test_empty_campaign_says_what_it_looked_for(tmp_path, capsys):
 # --- recorded runs a user can make --------------------------------------------------------
 def test_simulate_records_a_run_that_replays_and_validates(tmp_path, capsys):
     run = tmp_path / "new" / "deep" / "msg1_low.csv"
-    argv = ["--v0", "60", "--condition", "low", "--controller", "msg1", "--effects", "pad_friction", "--json",
-            "--record", str(run)]
+    argv = [
+        "--v0",
+        "60",
+        "--condition",
+        "low",
+        "--controller",
+        "msg1",
+        "--effects",
+        "pad_friction",
+        "--json",
+        "--record",
+        str(run),
+    ]
     out = _json_of(capsys, 0, simulate_main, argv)
     assert run.is_file() and run.with_suffix(".json").is_file() and out["recorded"] == str(run)
     rec = read_run(run)

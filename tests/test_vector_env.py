@@ -34,11 +34,13 @@ def _same(a, b, where=""):
 
 
 def _compare(n, mode, steps, seed=3, **kw):
-    native = gym.make_vec("wsp/Coach-v0", num_envs=n, vectorization_mode="vector_entry_point",
-                          autoreset_mode=mode.value, **kw)
+    native = gym.make_vec(
+        "wsp/Coach-v0", num_envs=n, vectorization_mode="vector_entry_point", autoreset_mode=mode.value, **kw
+    )
     assert isinstance(native, CoachVectorEnv) and native.metadata["autoreset_mode"] == mode
-    sync = gym.make_vec("wsp/Coach-v0", num_envs=n, vectorization_mode="sync",
-                        vector_kwargs={"autoreset_mode": mode}, **kw)
+    sync = gym.make_vec(
+        "wsp/Coach-v0", num_envs=n, vectorization_mode="sync", vector_kwargs={"autoreset_mode": mode}, **kw
+    )
     _same(native.reset(seed=seed), sync.reset(seed=seed), "reset")
     rng = np.random.default_rng(seed)
     ends = 0
@@ -65,8 +67,16 @@ def test_vector_env_truncation_equals_time_limit_wrapper(mode):
 
 def test_vector_env_equals_single_envs_with_effects_randomised():
     effects = ["load_transfer", "pad_friction", "pneumatic_lag", "sensor", "wheel_diameter", "train_coupling"]
-    assert _compare(3, AutoresetMode.NEXT_STEP, steps=200, conditions={**SHORT, "effects": effects, "p_effect": 0.6},
-                    obs_mode="privileged") >= 2
+    assert (
+        _compare(
+            3,
+            AutoresetMode.NEXT_STEP,
+            steps=200,
+            conditions={**SHORT, "effects": effects, "p_effect": 0.6},
+            obs_mode="privileged",
+        )
+        >= 2
+    )
 
 
 def test_per_env_randomisation_and_seeding():
@@ -101,8 +111,11 @@ def test_disabled_mode_and_reset_mask():
 def test_vector_env_rejects_bad_actions_and_pickles():
     vec = CoachVectorEnv(num_envs=2)
     vec.reset(seed=0)
-    for bad, what in ((np.full((2, 3), 6), "shape"), (np.full((2, 4), 6.0), "dtype"),
-                      (np.array([[6, 6, 6, 6], [6, 9, 6, 6]]), r"actions\[1, 1\]")):
+    for bad, what in (
+        (np.full((2, 3), 6), "shape"),
+        (np.full((2, 4), 6.0), "dtype"),
+        (np.array([[6, 6, 6, 6], [6, 9, 6, 6]]), r"actions\[1, 1\]"),
+    ):
         with pytest.raises(ValueError, match=what):
             vec.step(bad)
     for _ in range(5):

@@ -76,11 +76,31 @@ from .source import Source
 CFLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-O2"]
 BASENAME = "wsp_policy"
 # the chain of calls of one wsp_policy_step (for the stack figure)
-STEP_CHAIN = ("wsp_policy_step", "wsp_policy_step_r", "wsp_net_step", "wsp_gate", "wsp_policy_forward", "wsp_pool",
-              "wsp_axle_net", "wsp_dense", "wsp_activate", "wsp_head")
-STEP_CHAIN_RAW = ("wsp_policy_step_raw", "wsp_policy_step_raw_r", "wsp_policy_step_r", "wsp_net_step", "wsp_gate",
-                  "wsp_policy_forward", "wsp_pool", "wsp_axle_net", "wsp_dense", "wsp_activate",
-                  "wsp_head")  # step_r: ungated only; wsp_pool and wsp_axle_net: the axle-shared network
+STEP_CHAIN = (
+    "wsp_policy_step",
+    "wsp_policy_step_r",
+    "wsp_net_step",
+    "wsp_gate",
+    "wsp_policy_forward",
+    "wsp_pool",
+    "wsp_axle_net",
+    "wsp_dense",
+    "wsp_activate",
+    "wsp_head",
+)
+STEP_CHAIN_RAW = (
+    "wsp_policy_step_raw",
+    "wsp_policy_step_raw_r",
+    "wsp_policy_step_r",
+    "wsp_net_step",
+    "wsp_gate",
+    "wsp_policy_forward",
+    "wsp_pool",
+    "wsp_axle_net",
+    "wsp_dense",
+    "wsp_activate",
+    "wsp_head",
+)  # step_r: ungated only; wsp_pool and wsp_axle_net: the axle-shared network
 
 
 def _f32(x: float) -> str:
@@ -97,7 +117,7 @@ def _f64(x: float) -> str:
 
 def _array(ctype: str, name: str, values, fmt, per_line: int = 6) -> str:
     vals = [fmt(v) for v in np.asarray(values).ravel()]
-    lines = [", ".join(vals[i:i + per_line]) for i in range(0, len(vals), per_line)]
+    lines = [", ".join(vals[i : i + per_line]) for i in range(0, len(vals), per_line)]
     return f"static const {ctype} {name}[{len(vals)}] = {{\n    " + ",\n    ".join(lines) + "\n};\n"
 
 
@@ -105,17 +125,19 @@ def _header(src: Source) -> str:
     n, B, H = src.n_axles, src.block_size, src.history
     rows = []
     for k, e in enumerate(block_entries(n, src.v_scale)):
-        rows.append(f" *   [{k:3d}] {e['name']:<14} {e['definition']:<42} [{e['unit']}] "
-                    f"in [{e['low']:g}, {e['high']:g}]")
-    raws = [f" *   [{k:3d}] {e['name']:<14} {e['definition']:<50} [{e['unit']}]"
-            for k, e in enumerate(raw_entries(n))]
+        rows.append(
+            f" *   [{k:3d}] {e['name']:<14} {e['definition']:<42} [{e['unit']}] in [{e['low']:g}, {e['high']:g}]"
+        )
+    raws = [f" *   [{k:3d}] {e['name']:<14} {e['definition']:<50} [{e['unit']}]" for k, e in enumerate(raw_entries(n))]
     out_what = "7 logits per axle" if src.head == "argmax" else "the squashed action u in [-1, 1] per axle"
     net_doc = ""
     if src.shared:
         widths = ", ".join(str(layer.n_out) for layer in src.layers[:-1])
-        net_doc = (f"\n * Network: axle-shared (agents.axle_shared.AxleSharedPolicy), one MLP [{widths}] applied to "
-                   f"each axle on\n * its own features, their mean, max and min over the axles and the vehicle's "
-                   f"features (wsp_policy.c).")
+        net_doc = (
+            f"\n * Network: axle-shared (agents.axle_shared.AxleSharedPolicy), one MLP [{widths}] applied to "
+            f"each axle on\n * its own features, their mean, max and min over the axles and the vehicle's "
+            f"features (wsp_policy.c)."
+        )
     m = src.meta
     gate_doc, gate_defs, gate_fields = "", "#define WSP_GATED 0\n", ""
     gate_state = ", and the activation gate" if src.gated else ""
@@ -130,27 +152,29 @@ def _header(src: Source) -> str:
  *   sigma = (v_ref - v_meas[i]) / (1 / 3.6) [km/h];
  *   slide = sigma >= max(c_on, q_on v_ref / (1 / 3.6)) or acc[i] < a_on;
  *   active |= slide; quiet = (active and not slide) ? quiet + dt : 0; active &= quiet < t_release - 1e-9;
- * dt = max(t - t_prev, 0), 0 at a run's first cycle.  Constants: c_on = {c['c_on']!r} km/h, q_on = {c['q_on']!r},
- * a_on = {c['a_on']!r} m/s2, t_release = {c['t_release']!r} s.  The state (active, quiet, t_prev) is part of
+ * dt = max(t - t_prev, 0), 0 at a run's first cycle.  Constants: c_on = {c["c_on"]!r} km/h, q_on = {c["q_on"]!r},
+ * a_on = {c["a_on"]!r} m/s2, t_release = {c["t_release"]!r} s.  The state (active, quiet, t_prev) is part of
  * wsp_policy_state; the reset clears it (every axle passive).
  * The raw steps (wsp_policy_step_raw, wsp_policy_step_raw_r, the FMU) read v_meas, acc, v_ref and t in double:
  * their levels are bit for bit the Python policy's; a non-finite raw signal gives +3 and leaves the state as it was.
  * The block steps (wsp_policy_step, wsp_policy_step_r) decode the gate's inputs from the float32 block
  * (sigma_kmh * 30, acc * 10, v_ref * V_s, t * 100), which rounds them: a decision can differ where a slide or
  * deceleration lies within float32 rounding of its threshold."""
-        gate_defs = (f"#define WSP_GATED 1\n"
-                     f"#define WSP_GATE_C_ON {_f64(c['c_on'])} /* [km/h] */\n"
-                     f"#define WSP_GATE_Q_ON {_f64(c['q_on'])} /* [-] per km/h of v_ref */\n"
-                     f"#define WSP_GATE_A_ON ({_f64(c['a_on'])}) /* [m/s2] */\n"
-                     f"#define WSP_GATE_T_RELEASE {_f64(c['t_release'])} /* [s] */\n")
+        gate_defs = (
+            f"#define WSP_GATED 1\n"
+            f"#define WSP_GATE_C_ON {_f64(c['c_on'])} /* [km/h] */\n"
+            f"#define WSP_GATE_Q_ON {_f64(c['q_on'])} /* [-] per km/h of v_ref */\n"
+            f"#define WSP_GATE_A_ON ({_f64(c['a_on'])}) /* [m/s2] */\n"
+            f"#define WSP_GATE_T_RELEASE {_f64(c['t_release'])} /* [s] */\n"
+        )
         gate_fields = """    int32_t gate_active[WSP_N_AXLES]; /* gate: 1 while the axle is active */
     double gate_quiet[WSP_N_AXLES]; /* gate: [s] quiet time of an active axle */
     double gate_t; /* gate: [s] the input t of the previous cycle */
 """
     return f"""/* {BASENAME}.h: a WSP policy exported by python -m agents.export (do not edit).
  *
- * Source run {m.get('source_run')} (model.zip sha256 {m.get('source_model_sha256', '')[:16]}..., commit
- * {m.get('source_commit')}); env {src.record['env_id']}, preset {src.record['preset']}, {src.record['algo']}.
+ * Source run {m.get("source_run")} (model.zip sha256 {m.get("source_model_sha256", "")[:16]}..., commit
+ * {m.get("source_commit")}); env {src.record["env_id"]}, preset {src.record["preset"]}, {src.record["algo"]}.
  * ECU cycle {src.ecu_cycle_s:g} s: call wsp_policy_step (or wsp_policy_step_raw) once per cycle.
  *
  * Block of one cycle (WSP_BLOCK_SIZE float32, value = clip(quantity / scale, low, high); V_s = {src.v_scale!r} m/s):
@@ -211,18 +235,22 @@ def _source(src: Source) -> str:
     else:
         width = max([src.obs_size] + [layer.n_out for layer in src.layers])
     libm = any(layer.activation == "tanh" for layer in src.layers) or src.head == "squash"
-    parts = [f"""/* {BASENAME}.c: the policy of {BASENAME}.h (generated; do not edit).
+    parts = [
+        f"""/* {BASENAME}.c: the policy of {BASENAME}.h (generated; do not edit).
  *
- * Dependency-free C99: no heap{', tanhf from libm' if libm else ', no libm'}.
+ * Dependency-free C99: no heap{", tanhf from libm" if libm else ", no libm"}.
  * Compile as ISO C (gcc -std=c99 ...): floating-point contraction (FMA) stays off, so sums run in loop order.
  * No -ffast-math: the code relies on IEEE float and double arithmetic, and on x != x for NaN.
  */
 #include "{BASENAME}.h"
-""" + ("#include <math.h>\n" if libm else "") + f"""
+"""
+        + ("#include <math.h>\n" if libm else "")
+        + f"""
 #define WSP_WIDTH {width} /* the widest layer (or the {"per-axle input" if src.shared else "input"}) */
 #define WSP_V_SCALE {_f64(src.v_scale)} /* [m/s] V_s of the preset */
 #define WSP_SIGMA_PER_MPS {_f64(3.6 / 30.0)} /* km/h per m/s over the slide scale of 30 km/h */
-"""]
+"""
+    ]
     if src.mean is not None:
         parts.append(f"#define WSP_CLIP_OBS {_f64(src.clip_obs)}\n\n")
         parts.append("/* normalisation: (obs - mean) / std in double, std = sqrt(var + epsilon) */\n")
@@ -242,8 +270,10 @@ def _source(src: Source) -> str:
 """)
     for k, layer in enumerate(src.layers):
         what = "per-axle layer" if src.shared else "layer"
-        parts.append(f"\n/* {what} {k}: {layer.n_in} -> {layer.n_out}, {layer.activation or 'linear'}; "
-                     "weights row-major (out, in) */\n")
+        parts.append(
+            f"\n/* {what} {k}: {layer.n_in} -> {layer.n_out}, {layer.activation or 'linear'}; "
+            "weights row-major (out, in) */\n"
+        )
         parts.append(_array("float", f"wsp_w{k}", layer.weight, _f32))
         parts.append(_array("float", f"wsp_b{k}", layer.bias, _f32))
     parts.append("""
@@ -353,7 +383,7 @@ int wsp_policy_forward(const float *obs_full, float *net_out, int8_t *levels)
     int i;
     for (i = 0; i < WSP_OBS_SIZE; ++i) {{
 {norm}    }}
-{''.join(calls)}    wsp_head({cur}, levels);
+{"".join(calls)}    wsp_head({cur}, levels);
     if (net_out) {{
         for (i = 0; i < WSP_NET_OUT_SIZE; ++i) {{
             net_out[i] = {cur}[i];
@@ -453,7 +483,8 @@ def _state_code(src: Source) -> str:
     """The stateful part of the C source: init, the steps (network, then the gate where there is one), dims."""
     gated = src.gated
     net_step = "wsp_net_step" if gated else "wsp_policy_step_r"
-    out = ["""
+    out = [
+        """
 void wsp_policy_init(wsp_policy_state *state)
 {
     int i;
@@ -461,14 +492,23 @@ void wsp_policy_init(wsp_policy_state *state)
         state->obs[i] = 0.0f;
     }
     state->started = 0;
-""" + ("""    for (i = 0; i < WSP_N_AXLES; ++i) {
+"""
+        + (
+            """    for (i = 0; i < WSP_N_AXLES; ++i) {
         state->gate_active[i] = 0;
         state->gate_quiet[i] = 0.0;
     }
     state->gate_t = 0.0;
-""" if gated else "") + "}\n"]
-    out.append(("\n/* the network's step: history, then the network's levels */\nstatic int " if gated else "\nint ")
-               + net_step + """(wsp_policy_state *state, const float *obs, int8_t *levels)
+"""
+            if gated
+            else ""
+        )
+        + "}\n"
+    ]
+    out.append(
+        ("\n/* the network's step: history, then the network's levels */\nstatic int " if gated else "\nint ")
+        + net_step
+        + """(wsp_policy_state *state, const float *obs, int8_t *levels)
 {
     int i, j;
     for (i = 0; i < WSP_BLOCK_SIZE; ++i) {
@@ -497,13 +537,14 @@ void wsp_policy_init(wsp_policy_state *state)
     }
     return wsp_policy_forward(state->obs, 0, levels);
 }
-""")
+"""
+    )
     if gated:
         from .gate import constants
 
         out.append(f"""
-#define WSP_KMH {_f64(constants(src.gate)['kmh'])} /* [m/s per km/h]: 1 / 3.6 */
-#define WSP_GATE_T_RELEASE_EPS {_f64(constants(src.gate)['t_release_eps'])} /* [s] t_release - 1e-9, in double */
+#define WSP_KMH {_f64(constants(src.gate)["kmh"])} /* [m/s per km/h]: 1 / 3.6 */
+#define WSP_GATE_T_RELEASE_EPS {_f64(constants(src.gate)["t_release_eps"])} /* [s] t_release - 1e-9, in double */
 
 /* The activation gate (baselines.ecu.SlideActivation), in the Python gate's double operations and order:
    sigma_kmh and acc per axle, v_ref_kmh and t of this cycle; fresh: the run's first cycle (dt = 0). */
@@ -633,10 +674,19 @@ int wsp_policy_step_raw_r(wsp_policy_state *state, const double *raw, int8_t *le
     return WSP_OK;
 }
 """)
-    params = ("    params[0] = WSP_GATE_C_ON;\n    params[1] = WSP_GATE_Q_ON;\n    params[2] = WSP_GATE_A_ON;\n"
-              "    params[3] = WSP_GATE_T_RELEASE;\n    return 1;\n") if gated else "    (void)params;\n    return 0;\n"
-    init = "static wsp_policy_state wsp_default_state; /* zero: as after wsp_policy_reset */" if gated else \
-        "static wsp_policy_state wsp_default_state = {{0.0f}, 0};"
+    params = (
+        (
+            "    params[0] = WSP_GATE_C_ON;\n    params[1] = WSP_GATE_Q_ON;\n    params[2] = WSP_GATE_A_ON;\n"
+            "    params[3] = WSP_GATE_T_RELEASE;\n    return 1;\n"
+        )
+        if gated
+        else "    (void)params;\n    return 0;\n"
+    )
+    init = (
+        "static wsp_policy_state wsp_default_state; /* zero: as after wsp_policy_reset */"
+        if gated
+        else "static wsp_policy_state wsp_default_state = {{0.0f}, 0};"
+    )
     out.append(f"""
 {init}
 
@@ -706,8 +756,18 @@ def _run(cmd: list[str], what: str) -> None:
 def build_shared(sources: list[Path], out: Path, include: list[Path] = (), isystem: list[Path] = ()) -> Path:
     """Compile ``sources`` with :data:`CFLAGS` into the shared library ``out`` (``-lm`` linked)."""
     out.parent.mkdir(parents=True, exist_ok=True)
-    cmd = [compiler(), *CFLAGS, "-fPIC", "-shared", *[f"-I{p}" for p in include],
-           *[a for p in isystem for a in ("-isystem", str(p))], *map(str, sources), "-o", str(out), "-lm"]
+    cmd = [
+        compiler(),
+        *CFLAGS,
+        "-fPIC",
+        "-shared",
+        *[f"-I{p}" for p in include],
+        *[a for p in isystem for a in ("-isystem", str(p))],
+        *map(str, sources),
+        "-o",
+        str(out),
+        "-lm",
+    ]
     _run(cmd, "compiling the C export")
     return out
 
@@ -729,15 +789,22 @@ def footprint(src: Source, c_file: Path) -> dict:
     chain = sum(stack.get(f, 0) for f in STEP_CHAIN)  # upper bound: functions inlined into others count 0
     chain_raw = sum(stack.get(f, 0) for f in STEP_CHAIN_RAW if not (src.gated and f == "wsp_policy_step_r"))
     n = src.n_axles
-    return {"network": src.network, "weight_bytes": int(weights), "normalisation_bytes": int(norm),
-            "macs_per_cycle": src.macs(), "activations_per_cycle": src.tanh_count(),
-            "pool_ops_per_cycle": src.pool_ops(),
-            "stack_bytes_step": int(chain), "stack_bytes_step_raw": int(chain_raw), "stack_by_function": stack,
-            "state_bytes": state_bytes(src),
-            "gated": src.gated,
-            # the gate's double operations per cycle on the raw path: n + 1 divisions, n subtractions, a multiply,
-            # n additions, a subtraction; its comparisons are not counted
-            "gate_double_ops": 3 * n + 3 if src.gated else 0}
+    return {
+        "network": src.network,
+        "weight_bytes": int(weights),
+        "normalisation_bytes": int(norm),
+        "macs_per_cycle": src.macs(),
+        "activations_per_cycle": src.tanh_count(),
+        "pool_ops_per_cycle": src.pool_ops(),
+        "stack_bytes_step": int(chain),
+        "stack_bytes_step_raw": int(chain_raw),
+        "stack_by_function": stack,
+        "state_bytes": state_bytes(src),
+        "gated": src.gated,
+        # the gate's double operations per cycle on the raw path: n + 1 divisions, n subtractions, a multiply,
+        # n additions, a subtraction; its comparisons are not counted
+        "gate_double_ops": 3 * n + 3 if src.gated else 0,
+    }
 
 
 def state_bytes(src: Source) -> int:
@@ -809,16 +876,24 @@ def bench_step(c_dir: Path, reps: int = 20000, raw: bool = False) -> float:
         main = Path(tmp) / "bench.c"
         exe = Path(tmp) / "bench"
         main.write_text(_BENCH % {"reps": int(reps), "raw": int(bool(raw))})
-        _run([compiler(), *CFLAGS, f"-I{c_dir}", str(main), str(c_dir / f"{BASENAME}.c"), "-o", str(exe), "-lm"],
-             "compiling the step benchmark")
+        _run(
+            [compiler(), *CFLAGS, f"-I{c_dir}", str(main), str(c_dir / f"{BASENAME}.c"), "-o", str(exe), "-lm"],
+            "compiling the step benchmark",
+        )
         p = subprocess.run([str(exe)], capture_output=True, text=True, timeout=300)
         if p.returncode != 0:
             raise ValueError(f"the step benchmark failed: {p.stderr.strip()[:500]}")
         return float(p.stdout.split()[0])
 
 
-def mcu_estimate_ms(fp: dict, mhz: float = 100.0, cycles_per_mac: float = 4.0, cycles_per_tanh: float = 200.0,
-                    cycles_per_norm: float = 300.0, obs_size: int = 0) -> float:
+def mcu_estimate_ms(
+    fp: dict,
+    mhz: float = 100.0,
+    cycles_per_mac: float = 4.0,
+    cycles_per_tanh: float = 200.0,
+    cycles_per_norm: float = 300.0,
+    obs_size: int = 0,
+) -> float:
     """[ms] A rough step time on a small MCU; an estimate for sizing, not a measurement.
 
     ``cycles_per_mac`` per MAC (float32 FPU, flash wait states) and per operation of the axle-shared pooling,
@@ -831,5 +906,15 @@ def mcu_estimate_ms(fp: dict, mhz: float = 100.0, cycles_per_mac: float = 4.0, c
     return cycles / (mhz * 1e3)
 
 
-__all__ = ["BASENAME", "CFLAGS", "bench_step", "build_shared", "c_sources", "compiler", "footprint",
-           "mcu_estimate_ms", "state_bytes", "write_c"]
+__all__ = [
+    "BASENAME",
+    "CFLAGS",
+    "bench_step",
+    "build_shared",
+    "c_sources",
+    "compiler",
+    "footprint",
+    "mcu_estimate_ms",
+    "state_bytes",
+    "write_c",
+]

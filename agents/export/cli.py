@@ -54,9 +54,11 @@ def check(src: Source, levels: np.ndarray, out: np.ndarray, obs: np.ndarray, wha
 
 def _report(res: dict) -> str:
     near = res["mismatches"]
-    return (f"{res['observations']} observations: {res['decisions'] - near}/{res['decisions']} levels equal"
-            + (f" ({near} at near-ties, torch margin < {TOL_OUT:g})" if near else "")
-            + f", outputs within {res['max_abs_out']:.2e} ({res['max_rel_out']:.2e} of their size)")
+    return (
+        f"{res['observations']} observations: {res['decisions'] - near}/{res['decisions']} levels equal"
+        + (f" ({near} at near-ties, torch margin < {TOL_OUT:g})" if near else "")
+        + f", outputs within {res['max_abs_out']:.2e} ({res['max_rel_out']:.2e} of their size)"
+    )
 
 
 def _gate_line(src: Source, ctrl, what: str) -> str:
@@ -66,11 +68,13 @@ def _gate_line(src: Source, ctrl, what: str) -> str:
     traj, ref = gate_check_reference(src)
     res = check_gated(ref, run_levels(ctrl, traj, src.n_axles), what)
     near = res["mismatches"]
-    return (f"gate vs the Python gated policy along {traj[0].n} x {res['cycles']} cycles of ECU signals that "
-            f"activate and release it: {res['decisions'] - near}/{res['decisions']} levels equal"
-            + (f" ({near} at the network's near-ties)" if near else "")
-            + f"; axles active {100 * res['active_share']:.0f} % of the time, the gate held "
-            f"{res['gate_overrides']} network levels at +3")
+    return (
+        f"gate vs the Python gated policy along {traj[0].n} x {res['cycles']} cycles of ECU signals that "
+        f"activate and release it: {res['decisions'] - near}/{res['decisions']} levels equal"
+        + (f" ({near} at the network's near-ties)" if near else "")
+        + f"; axles active {100 * res['active_share']:.0f} % of the time, the gate held "
+        f"{res['gate_overrides']} network levels at +3"
+    )
 
 
 def network_line(src: Source) -> str:
@@ -78,9 +82,11 @@ def network_line(src: Source) -> str:
     widths = " -> ".join([str(src.layers[0].n_in)] + [str(layer.n_out) for layer in src.layers])
     acts = sorted({layer.activation for layer in src.layers} - {None})
     if src.shared:
-        return (f"network: axle-shared, one MLP {widths} ({', '.join(acts)}) applied to each of the {src.n_axles} "
-                f"axles on its own {src.axle_features} features, their mean, max and min over the axles and the "
-                f"vehicle's {src.vehicle_features}; 7 logits per axle")
+        return (
+            f"network: axle-shared, one MLP {widths} ({', '.join(acts)}) applied to each of the {src.n_axles} "
+            f"axles on its own {src.axle_features} features, their mean, max and min over the axles and the "
+            f"vehicle's {src.vehicle_features}; 7 logits per axle"
+        )
     return f"network: MLP {widths} ({', '.join(acts) or 'linear'}) on the whole observation, head {src.head}"
 
 
@@ -90,8 +96,10 @@ def export(src: Source, fmt: str, out: Path, n_check: int = 4096, bench: bool = 
     lines = [network_line(src)]
     if src.gated:
         g = src.gate
-        lines.append(f"inside its activation gate ({src.gate_file}: c_on {g.c_on!r} km/h, q_on {g.q_on!r}, "
-                     f"a_on {g.a_on!r} m/s2, t_release {g.t_release!r} s)")
+        lines.append(
+            f"inside its activation gate ({src.gate_file}: c_on {g.c_on!r} km/h, q_on {g.q_on!r}, "
+            f"a_on {g.a_on!r} m/s2, t_release {g.t_release!r} s)"
+        )
     if fmt == "onnx":
         from .onnx_policy import export_onnx, load_onnx_policy
 
@@ -103,15 +111,20 @@ def export(src: Source, fmt: str, out: Path, n_check: int = 4096, bench: bool = 
         else:
             lv, y = pol.run(obs)
         res = check(src, lv, y, obs, str(path))
-        ins = (f"input 'obs' ({src.obs_size},)" if not src.gated else
-               f"inputs 'obs' ({src.obs_size},), 'raw' ({src.raw_size},) and the gate state")
-        lines += [f"wrote {path} ({path.stat().st_size} bytes; {ins}, outputs 'levels' and "
-                  f"'{'logits' if src.head == 'argmax' else 'action'}'"
-                  + (", 'net_levels' and the next gate state)" if src.gated else ")"),
-                  f"onnxruntime vs torch on {_report(res)}" + (" (the network's levels)" if src.gated else ""),
-                  f"metadata: env {meta['wsp.env_id']}, cycle {meta['wsp.ecu_cycle_s']} s, "
-                  f"run {meta['wsp.source_run']}, "
-                  f"commit {meta['wsp.source_commit']}, project {meta['wsp.project_version']}"]
+        ins = (
+            f"input 'obs' ({src.obs_size},)"
+            if not src.gated
+            else f"inputs 'obs' ({src.obs_size},), 'raw' ({src.raw_size},) and the gate state"
+        )
+        lines += [
+            f"wrote {path} ({path.stat().st_size} bytes; {ins}, outputs 'levels' and "
+            f"'{'logits' if src.head == 'argmax' else 'action'}'"
+            + (", 'net_levels' and the next gate state)" if src.gated else ")"),
+            f"onnxruntime vs torch on {_report(res)}" + (" (the network's levels)" if src.gated else ""),
+            f"metadata: env {meta['wsp.env_id']}, cycle {meta['wsp.ecu_cycle_s']} s, "
+            f"run {meta['wsp.source_run']}, "
+            f"commit {meta['wsp.source_commit']}, project {meta['wsp.project_version']}",
+        ]
         if src.gated:
             lines.append(_gate_line(src, pol, str(path)))
     elif fmt == "c":
@@ -122,14 +135,19 @@ def export(src: Source, fmt: str, out: Path, n_check: int = 4096, bench: bool = 
         lv, y = c_forward(lib, src, obs)
         res = check(src, lv, y, obs, str(lib))
         fp = footprint(src, cp)
-        lines += [f"wrote {hp}, {cp} and compiled {lib} (gcc -std=c99 -Wall -Wextra -Werror -O2)",
-                  f"C vs torch on {_report(res)}" + (" (wsp_policy_forward, the network)" if src.gated else ""),
-                  f"footprint: weights {fp['weight_bytes']} bytes (+{fp['normalisation_bytes']} normalisation), "
-                  f"{fp['macs_per_cycle']} multiply-accumulates and {fp['activations_per_cycle']} tanhf per cycle"
-                  + (f" ({src.n_axles} passes of the shared MLP), {fp['pool_ops_per_cycle']} operations of the "
-                     "pooling" if src.shared else "")
-                  + (f", {fp['gate_double_ops']} double operations of the gate" if src.gated else "")
-                  + f", stack {fp['stack_bytes_step']} bytes per step, state {fp['state_bytes']} bytes per vehicle"]
+        lines += [
+            f"wrote {hp}, {cp} and compiled {lib} (gcc -std=c99 -Wall -Wextra -Werror -O2)",
+            f"C vs torch on {_report(res)}" + (" (wsp_policy_forward, the network)" if src.gated else ""),
+            f"footprint: weights {fp['weight_bytes']} bytes (+{fp['normalisation_bytes']} normalisation), "
+            f"{fp['macs_per_cycle']} multiply-accumulates and {fp['activations_per_cycle']} tanhf per cycle"
+            + (
+                f" ({src.n_axles} passes of the shared MLP), {fp['pool_ops_per_cycle']} operations of the pooling"
+                if src.shared
+                else ""
+            )
+            + (f", {fp['gate_double_ops']} double operations of the gate" if src.gated else "")
+            + f", stack {fp['stack_bytes_step']} bytes per step, state {fp['state_bytes']} bytes per vehicle",
+        ]
         if src.gated:
             from ..sil import CPolicy
 
@@ -138,18 +156,21 @@ def export(src: Source, fmt: str, out: Path, n_check: int = 4096, bench: bool = 
             us = bench_step(out)
             est = mcu_estimate_ms(fp, obs_size=src.obs_size)
             raw = f" ({bench_step(out, raw=True):.2f} us from the raw signals)" if src.gated else ""
-            lines.append(f"one step: {us:.2f} us on this machine{raw}; about {est:.2f} ms estimated on a 100 MHz MCU "
-                         f"(4 cycles per MAC{' or pooling operation' if src.shared else ''}, 200 per tanhf, "
-                         "300 per normalised input"
-                         + (" or double operation of the gate" if src.gated else "") + "): "
-                         f"{100 * est / (1e3 * src.ecu_cycle_s):.1f} % of the "
-                         f"{src.ecu_cycle_s * 1e3:g} ms cycle")
+            lines.append(
+                f"one step: {us:.2f} us on this machine{raw}; about {est:.2f} ms estimated on a 100 MHz MCU "
+                f"(4 cycles per MAC{' or pooling operation' if src.shared else ''}, 200 per tanhf, "
+                "300 per normalised input" + (" or double operation of the gate" if src.gated else "") + "): "
+                f"{100 * est / (1e3 * src.ecu_cycle_s):.1f} % of the "
+                f"{src.ecu_cycle_s * 1e3:g} ms cycle"
+            )
     elif fmt == "fmu":
         from .fmu import build_fmu
 
         path = build_fmu(src, out)
-        lines.append(f"wrote {path} ({path.stat().st_size} bytes): FMI 2.0 co-simulation, step "
-                     f"{src.ecu_cycle_s:g} s, {src.raw_size} inputs, {src.n_axles} outputs; FMPy's validation passed")
+        lines.append(
+            f"wrote {path} ({path.stat().st_size} bytes): FMI 2.0 co-simulation, step "
+            f"{src.ecu_cycle_s:g} s, {src.raw_size} inputs, {src.n_axles} outputs; FMPy's validation passed"
+        )
         lines.append(_fmu_smoke(path, src))
         if src.gated:
             from ..sil import FmuPolicy
@@ -175,13 +196,19 @@ def _fmu_smoke(path: Path, src: Source) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line of ``python -m agents.export``."""
-    ap = argparse.ArgumentParser(prog="python -m agents.export", description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m agents.export",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     ap.add_argument("policy", metavar="POLICY", help="a run folder, its model.zip, or a folder under policies/")
     ap.add_argument("--format", required=True, choices=FORMATS)
     ap.add_argument("--out", required=True, help="the .onnx file, the C folder, or the .fmu file")
-    ap.add_argument("--trust-pickle", action="store_true",
-                    help="let SB3 unpickle a model that cannot be read as data (runs code stored in it)")
+    ap.add_argument(
+        "--trust-pickle",
+        action="store_true",
+        help="let SB3 unpickle a model that cannot be read as data (runs code stored in it)",
+    )
     ap.add_argument("--no-bench", action="store_true", help="C: skip timing the step")
     a = ap.parse_args(argv)
     try:

@@ -407,26 +407,36 @@ def model_description(src: Source, guid: str, stop_time: float = 60.0) -> str:
     var_xml, outs = [], []
     for k, e in enumerate(raws):
         unit = f' unit="{e["unit"]}"' if e["unit"] in _UNITS else ""
-        var_xml.append(f'    <ScalarVariable name="{e["name"]}" valueReference="{k}" causality="input" '
-                       f'variability="discrete" description={quoteattr(e["definition"] + " [" + e["unit"] + "]")}>'
-                       f'<Real start="0"{unit}/></ScalarVariable>\n')
+        var_xml.append(
+            f'    <ScalarVariable name="{e["name"]}" valueReference="{k}" causality="input" '
+            f'variability="discrete" description={quoteattr(e["definition"] + " [" + e["unit"] + "]")}>'
+            f'<Real start="0"{unit}/></ScalarVariable>\n'
+        )
     for i in range(src.n_axles):
-        var_xml.append(f'    <ScalarVariable name="level_cmd[{i}]" valueReference="{vr_out0 + i}" causality="output" '
-                       f'variability="discrete" initial="exact" description="commanded level of axle {i}, -3..3">'
-                       f'<Integer start="{OUT_START}"/></ScalarVariable>\n')
+        var_xml.append(
+            f'    <ScalarVariable name="level_cmd[{i}]" valueReference="{vr_out0 + i}" causality="output" '
+            f'variability="discrete" initial="exact" description="commanded level of axle {i}, -3..3">'
+            f'<Integer start="{OUT_START}"/></ScalarVariable>\n'
+        )
         outs.append(f'      <Unknown index="{len(raws) + i + 1}" dependencies=""/>\n')
     rec, m = src.record, src.meta
-    desc = (f"WSP policy of run {m.get('source_run')} ({rec['algo']}, env {rec['env_id']}, preset {rec['preset']}, "
-            f"history {src.history}; model sha256 {m.get('source_model_sha256')}, commit {m.get('source_commit')})")
+    desc = (
+        f"WSP policy of run {m.get('source_run')} ({rec['algo']}, env {rec['env_id']}, preset {rec['preset']}, "
+        f"history {src.history}; model sha256 {m.get('source_model_sha256')}, commit {m.get('source_commit')})"
+    )
     if src.shared:
         widths = ", ".join(str(layer.n_out) for layer in src.layers[:-1])
-        desc += (f", an axle-shared network (one MLP [{widths}] applied to each axle on its own features, their mean, "
-                 "max and min over the axles and the vehicle's features)")
+        desc += (
+            f", an axle-shared network (one MLP [{widths}] applied to each axle on its own features, their mean, "
+            "max and min over the axles and the vehicle's features)"
+        )
     if src.gated:
         g = src.gate
-        desc += (f", inside its activation gate (gate.json sha256 {m.get('source_gate_sha256')}: c_on {g.c_on!r} km/h, "
-                 f"q_on {g.q_on!r}, a_on {g.a_on!r} m/s2, t_release {g.t_release!r} s; its state is internal, "
-                 "cleared by fmi2Reset)")
+        desc += (
+            f", inside its activation gate (gate.json sha256 {m.get('source_gate_sha256')}: c_on {g.c_on!r} km/h, "
+            f"q_on {g.q_on!r}, a_on {g.a_on!r} m/s2, t_release {g.t_release!r} s; its state is internal, "
+            "cleared by fmi2Reset)"
+        )
     return f"""<?xml version="1.0" encoding="UTF-8"?>
 <fmiModelDescription fmiVersion="2.0" modelName="{MODEL_ID}" guid="{guid}" description={quoteattr(desc)}
   generationTool="wsp-gym {project_version()} agents.export" variableNamingConvention="structured"
@@ -438,10 +448,10 @@ def model_description(src: Source, guid: str, stop_time: float = 60.0) -> str:
 {unit_xml}  </UnitDefinitions>
   <DefaultExperiment startTime="0" stopTime="{stop_time:g}" stepSize="{src.ecu_cycle_s!r}"/>
   <ModelVariables>
-{''.join(var_xml)}  </ModelVariables>
+{"".join(var_xml)}  </ModelVariables>
   <ModelStructure>
     <Outputs>
-{''.join(outs)}    </Outputs>
+{"".join(outs)}    </Outputs>
   </ModelStructure>
 </fmiModelDescription>
 """

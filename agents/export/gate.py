@@ -48,10 +48,12 @@ from ..gated import GATE_FILE, GateParams, load_gate
 RELEASE_EPS = 1e-9  # [s] SlideActivation's rounding allowance on t_release
 FIELDS = ("c_on", "q_on", "a_on", "t_release")
 # the gate's state, per vehicle: name, dtype, shape (n: axles), what it is
-STATE = (("gate_active", "bool", "(batch, n)", "the axle is active: the network's level applies"),
-         ("gate_quiet", "float64", "(batch, n)", "[s] quiet time of an active axle (0 when passive)"),
-         ("gate_t", "float64", "(batch, 1)", "[s] the input t of the vehicle's previous cycle"),
-         ("gate_started", "bool", "(batch, 1)", "false until the first cycle after a reset (then dt = 0)"))
+STATE = (
+    ("gate_active", "bool", "(batch, n)", "the axle is active: the network's level applies"),
+    ("gate_quiet", "float64", "(batch, n)", "[s] quiet time of an active axle (0 when passive)"),
+    ("gate_t", "float64", "(batch, 1)", "[s] the input t of the vehicle's previous cycle"),
+    ("gate_started", "bool", "(batch, 1)", "false until the first cycle after a reset (then dt = 0)"),
+)
 
 
 def read_gate(folder: str | Path) -> GateParams | None:
@@ -63,10 +65,16 @@ def read_gate(folder: str | Path) -> GateParams | None:
     rec = json.loads(path.read_text(encoding="utf-8"))
     bad = [k for k in FIELDS if isinstance(rec["params"][k], bool) or not isinstance(rec["params"][k], (int, float))]
     if bad:
-        raise ValueError(f"{path}: params {bad} are not numbers: expected {{'params': {{c_on, q_on, a_on, "
-                         "t_release}}}} with a number each")
-    checks = (("c_on", gate.c_on >= 0.0, ">= 0 km/h"), ("q_on", gate.q_on >= 0.0, ">= 0"),
-              ("a_on", gate.a_on < 0.0, "< 0 m/s^2 (a deceleration)"), ("t_release", gate.t_release > 0.0, "> 0 s"))
+        raise ValueError(
+            f"{path}: params {bad} are not numbers: expected {{'params': {{c_on, q_on, a_on, "
+            "t_release}}}} with a number each"
+        )
+    checks = (
+        ("c_on", gate.c_on >= 0.0, ">= 0 km/h"),
+        ("q_on", gate.q_on >= 0.0, ">= 0"),
+        ("a_on", gate.a_on < 0.0, "< 0 m/s^2 (a deceleration)"),
+        ("t_release", gate.t_release > 0.0, "> 0 s"),
+    )
     for key, ok, want in checks:
         if not ok:
             raise ValueError(f"{path}: params {key!r} = {getattr(gate, key)!r}: expected {want}")
@@ -75,26 +83,48 @@ def read_gate(folder: str | Path) -> GateParams | None:
 
 def constants(gate: GateParams) -> dict[str, float]:
     """The doubles every export holds: the four constants, ``t_release - 1e-9`` and ``1 / 3.6``."""
-    return {"c_on": float(gate.c_on), "q_on": float(gate.q_on), "a_on": float(gate.a_on),
-            "t_release": float(gate.t_release), "t_release_eps": float(gate.t_release) - RELEASE_EPS, "kmh": KMH}
+    return {
+        "c_on": float(gate.c_on),
+        "q_on": float(gate.q_on),
+        "a_on": float(gate.a_on),
+        "t_release": float(gate.t_release),
+        "t_release_eps": float(gate.t_release) - RELEASE_EPS,
+        "kmh": KMH,
+    }
 
 
 def description(gate: GateParams, n_axles: int) -> dict:
     """The gate as the ONNX metadata ``wsp.gate`` records it (JSON-able; see the module docstring)."""
-    return {"params": constants(gate), "file": GATE_FILE, "logic": "baselines.ecu.SlideActivation",
-            "reads": {"v_meas[i]": "raw[i]", "acc[i]": "raw[n + i]", "v_ref": f"raw[{4 * n_axles}]",
-                      "t": f"raw[{4 * n_axles + 2}]"},
-            "time": "dt = max(t - t_prev, 0), 0 at a run's first cycle (gate_started false); one call per ECU cycle",
-            "rule": "slide = sigma_kmh >= max(c_on, q_on v_ref_kmh) or acc < a_on, sigma_kmh = (v_ref - v_meas) / kmh;"
-                    " active |= slide; quiet = active and not slide ? quiet + dt : 0;"
-                    " active &= quiet < t_release_eps; quiet = active ? quiet : 0;"
-                    " levels = active ? network levels : 3",
-            "state": [{"name": s, "dtype": d, "shape": sh.replace("n", str(n_axles)), "definition": w}
-                      for s, d, sh, w in STATE]}
+    return {
+        "params": constants(gate),
+        "file": GATE_FILE,
+        "logic": "baselines.ecu.SlideActivation",
+        "reads": {
+            "v_meas[i]": "raw[i]",
+            "acc[i]": "raw[n + i]",
+            "v_ref": f"raw[{4 * n_axles}]",
+            "t": f"raw[{4 * n_axles + 2}]",
+        },
+        "time": "dt = max(t - t_prev, 0), 0 at a run's first cycle (gate_started false); one call per ECU cycle",
+        "rule": "slide = sigma_kmh >= max(c_on, q_on v_ref_kmh) or acc < a_on, sigma_kmh = (v_ref - v_meas) / kmh;"
+        " active |= slide; quiet = active and not slide ? quiet + dt : 0;"
+        " active &= quiet < t_release_eps; quiet = active ? quiet : 0;"
+        " levels = active ? network levels : 3",
+        "state": [
+            {"name": s, "dtype": d, "shape": sh.replace("n", str(n_axles)), "definition": w} for s, d, sh, w in STATE
+        ],
+    }
 
 
-def gate_trajectories(n_axles: int, v_scale: float, gate: GateParams | None = None, n: int = 64, cycles: int = 240,
-                      seed: int = 0, cycle_s: float = 0.1):
+def gate_trajectories(
+    n_axles: int,
+    v_scale: float,
+    gate: GateParams | None = None,
+    n: int = 64,
+    cycles: int = 240,
+    seed: int = 0,
+    cycle_s: float = 0.1,
+):
     """``cycles`` :class:`envs.model.ecu.EcuObs` of ``n`` vehicles that activate and release a gate.
 
     Slides and decelerations come in bursts of a few cycles, with long quiet
@@ -134,10 +164,17 @@ def gate_trajectories(n_axles: int, v_scale: float, gate: GateParams | None = No
             v_meas = np.where(edge & ~on_acc, _edge_speeds(v_ref, thr, rng.integers(0, 2, shape)), v_meas)
             a_edge = np.where(rng.random(shape) < 0.5, np.nextafter(gate.a_on, -np.inf), gate.a_on)
             acc = np.where(on_acc, a_edge, acc)
-        obs = EcuObs(t=t.astype(float), v_ref=v_ref, v_meas=v_meas, acc=acc,
-                     sigma_kmh=(v_ref[:, None] - v_meas) / KMH,
-                     level=rng.integers(-3, 4, shape), phase=rng.integers(0, 3, shape),
-                     demand=np.ones(n), done=kk >= stop)
+        obs = EcuObs(
+            t=t.astype(float),
+            v_ref=v_ref,
+            v_meas=v_meas,
+            acc=acc,
+            sigma_kmh=(v_ref[:, None] - v_meas) / KMH,
+            level=rng.integers(-3, 4, shape),
+            phase=rng.integers(0, 3, shape),
+            demand=np.ones(n),
+            done=kk >= stop,
+        )
         out.append(obs)
     return out
 
@@ -206,16 +243,35 @@ def check_gated(ref: dict, levels: np.ndarray, what: str, near: float = 1e-5) ->
     lv = np.asarray(levels, dtype=np.int64)
     bad = lv != ref["levels"]
     real = bad & ~(ref["active"] & (ref["margin"] <= near))
-    res = {"cycles": int(lv.shape[0]), "decisions": int(lv.size), "mismatches": int(bad.sum()),
-           "unexplained": int(real.sum()), "active_share": float(ref["active"].mean()),
-           "gate_overrides": int((~ref["active"] & (ref["net"] != 3)).sum())}
+    res = {
+        "cycles": int(lv.shape[0]),
+        "decisions": int(lv.size),
+        "mismatches": int(bad.sum()),
+        "unexplained": int(real.sum()),
+        "active_share": float(ref["active"].mean()),
+        "gate_overrides": int((~ref["active"] & (ref["net"] != 3)).sum()),
+    }
     if res["unexplained"]:
         c, k, i = (int(x[0]) for x in np.nonzero(real))
-        raise ValueError(f"{what}: differs from the gated Python policy along the gate's check trajectories "
-                         f"(first at cycle {c}, vehicle {k}, axle {i}: {int(lv[c, k, i])} against "
-                         f"{int(ref['levels'][c, k, i])}): {res}")
+        raise ValueError(
+            f"{what}: differs from the gated Python policy along the gate's check trajectories "
+            f"(first at cycle {c}, vehicle {k}, axle {i}: {int(lv[c, k, i])} against "
+            f"{int(ref['levels'][c, k, i])}): {res}"
+        )
     return res
 
 
-__all__ = ["FIELDS", "KMH", "RELEASE_EPS", "STATE", "check_gated", "constants", "description", "gate_check_reference",
-           "gate_trajectories", "read_gate", "reference_levels", "run_levels"]
+__all__ = [
+    "FIELDS",
+    "KMH",
+    "RELEASE_EPS",
+    "STATE",
+    "check_gated",
+    "constants",
+    "description",
+    "gate_check_reference",
+    "gate_trajectories",
+    "read_gate",
+    "reference_levels",
+    "run_levels",
+]

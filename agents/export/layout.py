@@ -26,23 +26,31 @@ import numpy as np
 from envs.rl.observation import ACC_SCALE, SIGMA_SCALE_KMH, T_SCALE, V_EPS, bounds
 
 # per-axle features of a block: name, what it is, unit of the quantity, scale (None: the preset's V_s)
-_AXLE = (("v_meas", "measured axle speed / V_s", "m/s", None),
-         ("acc", "axle acceleration over the cycle / 10", "m/s2", ACC_SCALE),
-         ("slide_ref", f"(v_ref - v_i) / max(v_ref, {V_EPS})", "1", 1.0),
-         ("sigma_kmh", "v_ref - v_i in km/h / 30", "km/h", SIGMA_SCALE_KMH),
-         ("level", "last commanded level (-3..3) / 3", "1", 3.0),
-         ("phase", "pattern phase (0..2) / 2", "1", 2.0))
-_GLOBAL = (("v_ref", "ECU reference speed / V_s", "m/s", None),
-           ("demand", "brake demand p_in / p_max", "1", 1.0),
-           ("t", "time since brake onset / 100", "s", T_SCALE))
+_AXLE = (
+    ("v_meas", "measured axle speed / V_s", "m/s", None),
+    ("acc", "axle acceleration over the cycle / 10", "m/s2", ACC_SCALE),
+    ("slide_ref", f"(v_ref - v_i) / max(v_ref, {V_EPS})", "1", 1.0),
+    ("sigma_kmh", "v_ref - v_i in km/h / 30", "km/h", SIGMA_SCALE_KMH),
+    ("level", "last commanded level (-3..3) / 3", "1", 3.0),
+    ("phase", "pattern phase (0..2) / 2", "1", 2.0),
+)
+_GLOBAL = (
+    ("v_ref", "ECU reference speed / V_s", "m/s", None),
+    ("demand", "brake demand p_in / p_max", "1", 1.0),
+    ("t", "time since brake onset / 100", "s", T_SCALE),
+)
 # raw ECU signals, in the order of the C code's and the FMU's inputs
-_RAW_AXLE = (("v_meas", "measured circumferential axle speed", "m/s"),
-             ("acc", "circumferential axle acceleration over the cycle", "m/s2"),
-             ("level", "level commanded last cycle, -3..3", "1"),
-             ("phase", "pattern phase of the axle, 0..2", "1"))
-_RAW_GLOBAL = (("v_ref", "ECU reference speed", "m/s"),
-               ("demand", "brake demand p_in / p_max", "1"),
-               ("t", "time since brake onset", "s"))
+_RAW_AXLE = (
+    ("v_meas", "measured circumferential axle speed", "m/s"),
+    ("acc", "circumferential axle acceleration over the cycle", "m/s2"),
+    ("level", "level commanded last cycle, -3..3", "1"),
+    ("phase", "pattern phase of the axle, 0..2", "1"),
+)
+_RAW_GLOBAL = (
+    ("v_ref", "ECU reference speed", "m/s"),
+    ("demand", "brake demand p_in / p_max", "1"),
+    ("t", "time since brake onset", "s"),
+)
 
 
 def block_entries(n_axles: int, v_scale: float) -> list[dict]:
@@ -55,11 +63,18 @@ def block_entries(n_axles: int, v_scale: float) -> list[dict]:
     out = []
     for name, what, unit, scale in _AXLE:
         for i in range(n_axles):
-            out.append({"name": f"{name}[{i}]", "definition": what, "unit": unit,
-                        "scale": float(v_scale if scale is None else scale)})
+            out.append(
+                {
+                    "name": f"{name}[{i}]",
+                    "definition": what,
+                    "unit": unit,
+                    "scale": float(v_scale if scale is None else scale),
+                }
+            )
     for name, what, unit, scale in _GLOBAL:
-        out.append({"name": name, "definition": what, "unit": unit,
-                    "scale": float(v_scale if scale is None else scale)})
+        out.append(
+            {"name": name, "definition": what, "unit": unit, "scale": float(v_scale if scale is None else scale)}
+        )
     for e, a, b in zip(out, lo, hi):
         e["low"], e["high"] = float(a), float(b)
     return out
@@ -77,8 +92,11 @@ def obs_entries(n_axles: int, history: int, v_scale: float) -> list[dict]:
 
 def raw_entries(n_axles: int) -> list[dict]:
     """One dict per raw ECU signal: ``name``, ``definition``, ``unit`` (SI), in input order."""
-    out = [{"name": f"{name}[{i}]", "definition": what, "unit": unit}
-           for name, what, unit in _RAW_AXLE for i in range(n_axles)]
+    out = [
+        {"name": f"{name}[{i}]", "definition": what, "unit": unit}
+        for name, what, unit in _RAW_AXLE
+        for i in range(n_axles)
+    ]
     out += [{"name": name, "definition": what, "unit": unit} for name, what, unit in _RAW_GLOBAL]
     return out
 
@@ -86,8 +104,15 @@ def raw_entries(n_axles: int) -> list[dict]:
 def raw_of(obs) -> np.ndarray:
     """The raw signals ``(n, 4 n_axles + 3)`` float64 of an :class:`envs.model.ecu.EcuObs`, in input order."""
     n = obs.n
-    cols = [obs.v_meas, obs.acc, obs.level, obs.phase, np.reshape(obs.v_ref, (n, 1)),
-            np.reshape(obs.demand, (n, 1)), np.reshape(obs.t, (n, 1))]
+    cols = [
+        obs.v_meas,
+        obs.acc,
+        obs.level,
+        obs.phase,
+        np.reshape(obs.v_ref, (n, 1)),
+        np.reshape(obs.demand, (n, 1)),
+        np.reshape(obs.t, (n, 1)),
+    ]
     return np.ascontiguousarray(np.concatenate([np.asarray(c, dtype=np.float64).reshape(n, -1) for c in cols], axis=1))
 
 

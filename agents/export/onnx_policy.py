@@ -62,9 +62,23 @@ NET_LEVELS = "net_levels"  # gated graphs: the network's levels before the gate
 RAW = "raw"  # gated graphs: the raw ECU signals the gate reads
 GATE_STATE = ("gate_active", "gate_quiet", "gate_t", "gate_started")
 GATE_CONSTS = ("c_on", "q_on", "a_on", "t_release_eps", "kmh")  # initializers gate_<name> (float64 scalars)
-REQUIRED_META = ("wsp.format", "wsp.env_id", "wsp.preset", "wsp.algo", "wsp.n_axles", "wsp.history",
-                 "wsp.obs_size", "wsp.ecu_cycle_s", "wsp.v_scale_mps", "wsp.obs_layout", "wsp.net_output",
-                 "wsp.project_version", "wsp.source_run", "wsp.source_model_sha256", "wsp.source_commit")
+REQUIRED_META = (
+    "wsp.format",
+    "wsp.env_id",
+    "wsp.preset",
+    "wsp.algo",
+    "wsp.n_axles",
+    "wsp.history",
+    "wsp.obs_size",
+    "wsp.ecu_cycle_s",
+    "wsp.v_scale_mps",
+    "wsp.obs_layout",
+    "wsp.net_output",
+    "wsp.project_version",
+    "wsp.source_run",
+    "wsp.source_model_sha256",
+    "wsp.source_commit",
+)
 
 
 def _axle_shared_module(src: Source, mlp):
@@ -148,26 +162,38 @@ def metadata(src: Source) -> dict[str, str]:
     out_name = "logits" if src.head == "argmax" else "action"
     return {
         "wsp.format": FORMAT,
-        "wsp.env_id": str(rec["env_id"]), "wsp.preset": str(rec["preset"]), "wsp.algo": str(rec["algo"]),
-        "wsp.n_axles": str(src.n_axles), "wsp.history": str(src.history), "wsp.obs_size": str(src.obs_size),
+        "wsp.env_id": str(rec["env_id"]),
+        "wsp.preset": str(rec["preset"]),
+        "wsp.algo": str(rec["algo"]),
+        "wsp.n_axles": str(src.n_axles),
+        "wsp.history": str(src.history),
+        "wsp.obs_size": str(src.obs_size),
         "wsp.normalize": json.dumps(src.mean is not None),
-        "wsp.ecu_cycle_s": repr(src.ecu_cycle_s), "wsp.v_scale_mps": repr(src.v_scale),
+        "wsp.ecu_cycle_s": repr(src.ecu_cycle_s),
+        "wsp.v_scale_mps": repr(src.v_scale),
         "wsp.obs_layout": json.dumps(obs_entries(src.n_axles, src.history, src.v_scale)),
-        "wsp.net_output": json.dumps({"name": out_name, "head": src.head,
-                                      "levels": "int8, one per axle, -3..3 (U3..P3)"}),
+        "wsp.net_output": json.dumps(
+            {"name": out_name, "head": src.head, "levels": "int8, one per axle, -3..3 (U3..P3)"}
+        ),
         "wsp.network": json.dumps(network_description(src)),
         "wsp.project_version": project_version(),
         **{f"wsp.{k}": str(v) for k, v in src.meta.items()},
-        **({} if src.gate is None else {
-            "wsp.gate": json.dumps(_gate_description(src)),
-            "wsp.raw_layout": json.dumps(raw_entries(src.n_axles))}),
+        **(
+            {}
+            if src.gate is None
+            else {
+                "wsp.gate": json.dumps(_gate_description(src)),
+                "wsp.raw_layout": json.dumps(raw_entries(src.n_axles)),
+            }
+        ),
     }
 
 
 def network_description(src: Source) -> dict:
     """The network as the metadata ``wsp.network`` records it: its kind, layers and (axle-shared) per-axle input."""
-    layers = [{"in": layer.n_in, "out": layer.n_out, "activation": layer.activation or "linear"}
-              for layer in src.layers]
+    layers = [
+        {"in": layer.n_in, "out": layer.n_out, "activation": layer.activation or "linear"} for layer in src.layers
+    ]
     if not src.shared:
         return {"kind": "mlp", "layers": layers, "input": INPUT + " (normalised)"}
     from envs.rl.observation import names
@@ -178,13 +204,18 @@ def network_description(src: Source) -> dict:
     obs_names = names(n, H)
     own = [obs_names[k].replace("[0]", "[i]") for k in axle_index(n, H)[0]]
     generic = [x.replace("[i]", "") for x in own]
-    return {"kind": "axle_shared", "layers": layers, "applied": f"to each of the {n} axles, the same weights",
-            "axle_input": own + [f"{p}_axles({x})" for p in POOLS for x in generic]
-            + [obs_names[k] for k in vehicle_index(n, H)],
-            "axle_entries": "own feature 6 j + f of axle i is obs[j (6 n + 3) + f n + i]; vehicle feature 3 j + g "
-                            "is obs[j (6 n + 3) + 6 n + g]",
-            "output": f"7 logits per axle, {out_name_of(src)}[7 i .. 7 i + 6] for axle i",
-            "input": INPUT + " (normalised)"}
+    return {
+        "kind": "axle_shared",
+        "layers": layers,
+        "applied": f"to each of the {n} axles, the same weights",
+        "axle_input": own
+        + [f"{p}_axles({x})" for p in POOLS for x in generic]
+        + [obs_names[k] for k in vehicle_index(n, H)],
+        "axle_entries": "own feature 6 j + f of axle i is obs[j (6 n + 3) + f n + i]; vehicle feature 3 j + g "
+        "is obs[j (6 n + 3) + 6 n + g]",
+        "output": f"7 logits per axle, {out_name_of(src)}[7 i .. 7 i + 6] for axle i",
+        "input": INPUT + " (normalised)",
+    }
 
 
 def out_name_of(src: Source) -> str:
@@ -216,12 +247,16 @@ def _add_gate(model, src: Source) -> None:
     g = model.graph
     c = constants(src.gate)
     inits = [numpy_helper.from_array(np.array(c[k], dtype=np.float64), f"gate_{k}") for k in GATE_CONSTS]
-    inits += [numpy_helper.from_array(np.array(0.0, dtype=np.float64), "gate_zero"),
-              numpy_helper.from_array(np.array(3, dtype=np.int8), "gate_three"),
-              numpy_helper.from_array(np.array(True), "gate_true")]
+    inits += [
+        numpy_helper.from_array(np.array(0.0, dtype=np.float64), "gate_zero"),
+        numpy_helper.from_array(np.array(3, dtype=np.int8), "gate_three"),
+        numpy_helper.from_array(np.array(True), "gate_true"),
+    ]
     for name, lo, hi in (("vm", 0, n), ("acc", n, 2 * n), ("vref", 4 * n, 4 * n + 1), ("t", 4 * n + 2, 4 * n + 3)):
-        inits += [numpy_helper.from_array(np.array([lo], dtype=np.int64), f"gate_{name}_lo"),
-                  numpy_helper.from_array(np.array([hi], dtype=np.int64), f"gate_{name}_hi")]
+        inits += [
+            numpy_helper.from_array(np.array([lo], dtype=np.int64), f"gate_{name}_lo"),
+            numpy_helper.from_array(np.array([hi], dtype=np.int64), f"gate_{name}_hi"),
+        ]
     inits.append(numpy_helper.from_array(np.array([1], dtype=np.int64), "gate_axis1"))
     g.initializer.extend(inits)
 
@@ -229,15 +264,30 @@ def _add_gate(model, src: Source) -> None:
         g.node.append(helper.make_node(op, ins, [out], name=f"gate/{out}"))
         return out
 
-    vm, acc, vref, t = (node("Slice", [RAW, f"gate_{x}_lo", f"gate_{x}_hi", "gate_axis1"], f"gate_in_{x}")
-                        for x in ("vm", "acc", "vref", "t"))
+    vm, acc, vref, t = (
+        node("Slice", [RAW, f"gate_{x}_lo", f"gate_{x}_hi", "gate_axis1"], f"gate_in_{x}")
+        for x in ("vm", "acc", "vref", "t")
+    )
     sigma = node("Div", [node("Sub", [vref, vm], "gate_dv"), "gate_kmh"], "gate_sigma_kmh")
-    thr = node("Max", ["gate_c_on", node("Mul", ["gate_q_on", node("Div", [vref, "gate_kmh"], "gate_vref_kmh")],
-                                          "gate_q_vref")], "gate_threshold")
-    slide = node("Or", [node("GreaterOrEqual", [sigma, thr], "gate_slide_sigma"),
-                        node("Less", [acc, "gate_a_on"], "gate_slide_acc")], "gate_slide")
-    dt = node("Where", ["gate_started", node("Max", [node("Sub", [t, "gate_t"], "gate_dt_raw"), "gate_zero"],
-                                             "gate_dt_pos"), "gate_zero"], "gate_dt")
+    thr = node(
+        "Max",
+        ["gate_c_on", node("Mul", ["gate_q_on", node("Div", [vref, "gate_kmh"], "gate_vref_kmh")], "gate_q_vref")],
+        "gate_threshold",
+    )
+    slide = node(
+        "Or",
+        [node("GreaterOrEqual", [sigma, thr], "gate_slide_sigma"), node("Less", [acc, "gate_a_on"], "gate_slide_acc")],
+        "gate_slide",
+    )
+    dt = node(
+        "Where",
+        [
+            "gate_started",
+            node("Max", [node("Sub", [t, "gate_t"], "gate_dt_raw"), "gate_zero"], "gate_dt_pos"),
+            "gate_zero",
+        ],
+        "gate_dt",
+    )
     act1 = node("Or", ["gate_active", slide], "gate_active1")
     quiet_m = node("And", [act1, node("Not", [slide], "gate_no_slide")], "gate_is_quiet")
     q1 = node("Where", [quiet_m, node("Add", ["gate_quiet", dt], "gate_quiet_sum"), "gate_zero"], "gate_quiet1")
@@ -247,20 +297,28 @@ def _add_gate(model, src: Source) -> None:
     node("Or", ["gate_started", "gate_true"], "gate_started_out")
     node("Where", [act2, NET_LEVELS, "gate_three"], LEVELS)
     b = "batch"
-    g.input.extend([helper.make_tensor_value_info(RAW, TensorProto.DOUBLE, [b, src.raw_size]),
-                    helper.make_tensor_value_info("gate_active", TensorProto.BOOL, [b, n]),
-                    helper.make_tensor_value_info("gate_quiet", TensorProto.DOUBLE, [b, n]),
-                    helper.make_tensor_value_info("gate_t", TensorProto.DOUBLE, [b, 1]),
-                    helper.make_tensor_value_info("gate_started", TensorProto.BOOL, [b, 1])])
+    g.input.extend(
+        [
+            helper.make_tensor_value_info(RAW, TensorProto.DOUBLE, [b, src.raw_size]),
+            helper.make_tensor_value_info("gate_active", TensorProto.BOOL, [b, n]),
+            helper.make_tensor_value_info("gate_quiet", TensorProto.DOUBLE, [b, n]),
+            helper.make_tensor_value_info("gate_t", TensorProto.DOUBLE, [b, 1]),
+            helper.make_tensor_value_info("gate_started", TensorProto.BOOL, [b, 1]),
+        ]
+    )
     outs = list(g.output)
     del g.output[:]
-    g.output.extend([helper.make_tensor_value_info(LEVELS, TensorProto.INT8, [b, n]),
-                     helper.make_tensor_value_info(NET_LEVELS, TensorProto.INT8, [b, n]),
-                     *[o for o in outs if o.name != NET_LEVELS],
-                     helper.make_tensor_value_info("gate_active_out", TensorProto.BOOL, [b, n]),
-                     helper.make_tensor_value_info("gate_quiet_out", TensorProto.DOUBLE, [b, n]),
-                     helper.make_tensor_value_info("gate_t_out", TensorProto.DOUBLE, [b, 1]),
-                     helper.make_tensor_value_info("gate_started_out", TensorProto.BOOL, [b, 1])])
+    g.output.extend(
+        [
+            helper.make_tensor_value_info(LEVELS, TensorProto.INT8, [b, n]),
+            helper.make_tensor_value_info(NET_LEVELS, TensorProto.INT8, [b, n]),
+            *[o for o in outs if o.name != NET_LEVELS],
+            helper.make_tensor_value_info("gate_active_out", TensorProto.BOOL, [b, n]),
+            helper.make_tensor_value_info("gate_quiet_out", TensorProto.DOUBLE, [b, n]),
+            helper.make_tensor_value_info("gate_t_out", TensorProto.DOUBLE, [b, 1]),
+            helper.make_tensor_value_info("gate_started_out", TensorProto.BOOL, [b, 1]),
+        ]
+    )
 
 
 def export_onnx(src: Source, out: str | Path) -> Path:
@@ -278,21 +336,34 @@ def export_onnx(src: Source, out: str | Path) -> Path:
     with warnings.catch_warnings():  # the TorchScript exporter: deprecated, but needs no onnxscript and is exact here
         warnings.simplefilter("ignore")
         lv_name = NET_LEVELS if src.gated else LEVELS
-        torch.onnx.export(mod, (dummy,), buf, dynamo=False, opset_version=OPSET, input_names=[INPUT],
-                          output_names=[lv_name, out_name], do_constant_folding=True,
-                          dynamic_axes={INPUT: {0: "batch"}, lv_name: {0: "batch"}, out_name: {0: "batch"}})
+        torch.onnx.export(
+            mod,
+            (dummy,),
+            buf,
+            dynamo=False,
+            opset_version=OPSET,
+            input_names=[INPUT],
+            output_names=[lv_name, out_name],
+            do_constant_folding=True,
+            dynamic_axes={INPUT: {0: "batch"}, lv_name: {0: "batch"}, out_name: {0: "batch"}},
+        )
     model = onnx.load_from_string(buf.getvalue())
     if src.gated:
         _add_gate(model, src)
     model.producer_name = "wsp-gym agents.export"
     model.producer_version = project_version()
-    model.doc_string = (f"WSP policy {src.meta.get('source_run', '')}: env '{src.record['env_id']}' "
-                        f"({src.n_axles} axles, history {src.history}); input '{INPUT}' is the env's ecu "
-                        f"observation before normalisation, output '{LEVELS}' one level per axle (-3..3)"
-                        + ("" if not src.gated else
-                           f"; inside its activation gate (metadata 'wsp.gate'): input '{RAW}' holds the raw ECU "
-                           f"signals it reads, its state goes in as {list(GATE_STATE)} and comes out as "
-                           f"{[s + '_out' for s in GATE_STATE]}"))
+    model.doc_string = (
+        f"WSP policy {src.meta.get('source_run', '')}: env '{src.record['env_id']}' "
+        f"({src.n_axles} axles, history {src.history}); input '{INPUT}' is the env's ecu "
+        f"observation before normalisation, output '{LEVELS}' one level per axle (-3..3)"
+        + (
+            ""
+            if not src.gated
+            else f"; inside its activation gate (metadata 'wsp.gate'): input '{RAW}' holds the raw ECU "
+            f"signals it reads, its state goes in as {list(GATE_STATE)} and comes out as "
+            f"{[s + '_out' for s in GATE_STATE]}"
+        )
+    )
     del model.metadata_props[:]
     for k, v in metadata(src).items():
         model.metadata_props.add(key=k, value=v)
@@ -336,8 +407,10 @@ def read_onnx(path: str | Path) -> tuple[bytes, dict, object]:
         raise ValueError(f"{p}: not a valid ONNX model ({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
     domains = {o.domain for o in model.opset_import} | {nd.domain for nd in model.graph.node}
     if domains - {"", "ai.onnx"} or len(model.functions):
-        raise ValueError(f"{p}: uses operators outside the standard ONNX domain ({sorted(domains - {''})}); "
-                         "an exported policy has only standard operators")
+        raise ValueError(
+            f"{p}: uses operators outside the standard ONNX domain ({sorted(domains - {''})}); "
+            "an exported policy has only standard operators"
+        )
     for t in model.graph.initializer:
         if t.data_location == onnx.TensorProto.EXTERNAL:
             raise ValueError(f"{p}: tensor {t.name!r} refers to external data; an exported policy holds its weights")
@@ -351,14 +424,16 @@ def read_onnx(path: str | Path) -> tuple[bytes, dict, object]:
     outs = [o.name for o in model.graph.output]
     n, hist, size = (_int(meta, k, p) for k in ("wsp.n_axles", "wsp.history", "wsp.obs_size"))
     if size != hist * (6 * n + 3):
-        raise ValueError(f"{p}: metadata 'wsp.obs_size' = {size}, but {hist} blocks of {n} axles are "
-                         f"{hist * (6 * n + 3)} values")
+        raise ValueError(
+            f"{p}: metadata 'wsp.obs_size' = {size}, but {hist} blocks of {n} axles are {hist * (6 * n + 3)} values"
+        )
     gated = "wsp.gate" in meta
     want_in = [INPUT, RAW, *GATE_STATE] if gated else [INPUT]
     if [i.name for i in ins] != want_in:
-        raise ValueError(f"{p}: inputs {[i.name for i in ins]}: expected {want_in}"
-                         + (" (an activation gate's inputs need its metadata 'wsp.gate')" if len(ins) > 1 and not gated
-                            else ""))
+        raise ValueError(
+            f"{p}: inputs {[i.name for i in ins]}: expected {want_in}"
+            + (" (an activation gate's inputs need its metadata 'wsp.gate')" if len(ins) > 1 and not gated else "")
+        )
     dims = [d.dim_value if d.HasField("dim_value") else None for d in ins[0].type.tensor_type.shape.dim]
     if len(dims) != 2 or dims[1] != size:
         raise ValueError(f"{p}: input {INPUT!r} of shape {dims}: expected (batch, {size}) as its metadata says")
@@ -371,8 +446,10 @@ def read_onnx(path: str | Path) -> tuple[bytes, dict, object]:
     except ValueError:
         raise ValueError(f"{p}: metadata 'wsp.obs_layout' is not JSON") from None
     if not (isinstance(layout, list) and len(layout) == size):
-        raise ValueError(f"{p}: metadata 'wsp.obs_layout' names {len(layout) if isinstance(layout, list) else 0} "
-                         f"entries, expected {size}")
+        raise ValueError(
+            f"{p}: metadata 'wsp.obs_layout' names {len(layout) if isinstance(layout, list) else 0} "
+            f"entries, expected {size}"
+        )
     return blob, meta, model
 
 
@@ -385,22 +462,29 @@ def _check_gate(p: Path, model, meta: dict, ins, outs: list, n: int) -> None:
     want_out = [LEVELS, NET_LEVELS, *(f"{s}_out" for s in GATE_STATE)]
     if [o for o in outs if o in want_out] != want_out:
         raise ValueError(f"{p}: outputs {outs}: a gated policy (metadata 'wsp.gate') returns {want_out}")
-    shapes = {RAW: (TensorProto.DOUBLE, 4 * n + 3), "gate_active": (TensorProto.BOOL, n),
-              "gate_quiet": (TensorProto.DOUBLE, n), "gate_t": (TensorProto.DOUBLE, 1),
-              "gate_started": (TensorProto.BOOL, 1)}
+    shapes = {
+        RAW: (TensorProto.DOUBLE, 4 * n + 3),
+        "gate_active": (TensorProto.BOOL, n),
+        "gate_quiet": (TensorProto.DOUBLE, n),
+        "gate_t": (TensorProto.DOUBLE, 1),
+        "gate_started": (TensorProto.BOOL, 1),
+    }
     for i in ins[1:]:
         typ, width = shapes[i.name]
         dims = [d.dim_value if d.HasField("dim_value") else None for d in i.type.tensor_type.shape.dim]
         if i.type.tensor_type.elem_type != typ or len(dims) != 2 or dims[1] != width:
-            raise ValueError(f"{p}: input {i.name!r} of shape {dims} (type {i.type.tensor_type.elem_type}): expected "
-                             f"(batch, {width}) of {TensorProto.DataType.Name(typ).lower()} for {n} axles")
+            raise ValueError(
+                f"{p}: input {i.name!r} of shape {dims} (type {i.type.tensor_type.elem_type}): expected "
+                f"(batch, {width}) of {TensorProto.DataType.Name(typ).lower()} for {n} axles"
+            )
     try:
         gate = json.loads(meta["wsp.gate"])
         params = {k: float(gate["params"][k]) for k in FIELDS}
         raw_layout = json.loads(meta.get("wsp.raw_layout", "null"))
     except (ValueError, KeyError, TypeError) as e:
-        raise ValueError(f"{p}: metadata 'wsp.gate' does not hold the gate's constants {list(FIELDS)} "
-                         f"({type(e).__name__}: {e})") from None
+        raise ValueError(
+            f"{p}: metadata 'wsp.gate' does not hold the gate's constants {list(FIELDS)} ({type(e).__name__}: {e})"
+        ) from None
     if not (isinstance(raw_layout, list) and len(raw_layout) == 4 * n + 3):
         raise ValueError(f"{p}: metadata 'wsp.raw_layout' must name the {4 * n + 3} raw signals of {n} axles")
     from ..gated import GateParams
@@ -411,8 +495,10 @@ def _check_gate(p: Path, model, meta: dict, ins, outs: list, n: int) -> None:
         t = graph.get(f"gate_{k}")
         val = None if t is None else numpy_helper.to_array(t)
         if val is None or val.dtype != np.float64 or val.size != 1 or float(val) != want[k]:
-            raise ValueError(f"{p}: the graph's gate constant 'gate_{k}' = {None if val is None else val.tolist()} "
-                             f"does not match metadata 'wsp.gate' ({k} = {want[k]!r})")
+            raise ValueError(
+                f"{p}: the graph's gate constant 'gate_{k}' = {None if val is None else val.tolist()} "
+                f"does not match metadata 'wsp.gate' ({k} = {want[k]!r})"
+            )
 
 
 class OnnxPolicy(EnvObsController):
@@ -482,8 +568,12 @@ class OnnxPolicy(EnvObsController):
 
 def gate_reset_state(n: int, n_axles: int) -> dict[str, np.ndarray]:
     """The gate state of ``n`` vehicles after a reset (every axle passive, no previous cycle)."""
-    return {"gate_active": np.zeros((n, n_axles), dtype=bool), "gate_quiet": np.zeros((n, n_axles)),
-            "gate_t": np.zeros((n, 1)), "gate_started": np.zeros((n, 1), dtype=bool)}
+    return {
+        "gate_active": np.zeros((n, n_axles), dtype=bool),
+        "gate_quiet": np.zeros((n, n_axles)),
+        "gate_t": np.zeros((n, 1)),
+        "gate_started": np.zeros((n, 1), dtype=bool),
+    }
 
 
 def load_onnx_policy(path: str | Path) -> OnnxPolicy:
@@ -499,8 +589,9 @@ def load_onnx_policy(path: str | Path) -> OnnxPolicy:
     try:
         core = EpisodeBatch(1, preset=meta["wsp.preset"], obs_mode="ecu", history=hist)
     except Exception as e:
-        raise ValueError(f"{p}: metadata 'wsp.preset' {meta['wsp.preset']!r}, 'wsp.history' {hist}: "
-                         f"{type(e).__name__}: {e}") from None
+        raise ValueError(
+            f"{p}: metadata 'wsp.preset' {meta['wsp.preset']!r}, 'wsp.history' {hist}: {type(e).__name__}: {e}"
+        ) from None
     if core.n_axles != n:
         raise ValueError(f"{p}: metadata 'wsp.n_axles' = {n}, but preset {meta['wsp.preset']!r} has {core.n_axles}")
     try:
@@ -508,11 +599,19 @@ def load_onnx_policy(path: str | Path) -> OnnxPolicy:
     except ValueError:
         raise ValueError(f"{p}: metadata 'wsp.v_scale_mps' = {meta['wsp.v_scale_mps']!r}: expected a number") from None
     if v_scale != core.v_scale:
-        raise ValueError(f"{p}: metadata 'wsp.v_scale_mps' = {v_scale!r}, but preset {meta['wsp.preset']!r} "
-                         f"scales speeds by {core.v_scale!r}: exported for another vehicle model")
+        raise ValueError(
+            f"{p}: metadata 'wsp.v_scale_mps' = {v_scale!r}, but preset {meta['wsp.preset']!r} "
+            f"scales speeds by {core.v_scale!r}: exported for another vehicle model"
+        )
     algo = meta["wsp.algo"]
-    record = {"env_id": meta["wsp.env_id"], "preset": meta["wsp.preset"], "n_axles": n, "history": hist,
-              "algo": algo, "continuous": algo == "sac"}
+    record = {
+        "env_id": meta["wsp.env_id"],
+        "preset": meta["wsp.preset"],
+        "n_axles": n,
+        "history": hist,
+        "algo": algo,
+        "continuous": algo == "sac",
+    }
     try:
         sess = session(blob)
     except Exception as e:
@@ -520,5 +619,19 @@ def load_onnx_policy(path: str | Path) -> OnnxPolicy:
     return OnnxPolicy(sess, record, meta, name=p.stem, v_scale=core.v_scale)
 
 
-__all__ = ["GATE_STATE", "INPUT", "LEVELS", "NET_LEVELS", "OnnxPolicy", "RAW", "REQUIRED_META", "export_onnx",
-           "gate_reset_state", "load_onnx_policy", "metadata", "network_description", "read_onnx", "session"]
+__all__ = [
+    "GATE_STATE",
+    "INPUT",
+    "LEVELS",
+    "NET_LEVELS",
+    "OnnxPolicy",
+    "RAW",
+    "REQUIRED_META",
+    "export_onnx",
+    "gate_reset_state",
+    "load_onnx_policy",
+    "metadata",
+    "network_description",
+    "read_onnx",
+    "session",
+]

@@ -210,8 +210,10 @@ def _layers(seq, where: str) -> list[Layer]:
                 raise ValueError(f"{where}: an activation {type(m).__name__} that follows no linear layer")
             out[-1].activation = "tanh" if isinstance(m, nn.Tanh) else "relu"
         else:
-            raise ValueError(f"{where}: a layer {type(m).__name__}, which the export does not know "
-                             "(SB3's MlpPolicy: Linear with Tanh or ReLU)")
+            raise ValueError(
+                f"{where}: a layer {type(m).__name__}, which the export does not know "
+                "(SB3's MlpPolicy: Linear with Tanh or ReLU)"
+            )
     return out
 
 
@@ -260,17 +262,23 @@ def _shared_layers(pol, n: int, H: int, where: str) -> list[Layer]:
 
     ext = pol.mlp_extractor
     if not isinstance(pol.action_net, nn.Identity):
-        raise ValueError(f"{where}: an axle-shared policy whose action_net is {type(pol.action_net).__name__}; "
-                         "the export takes the identity (the per-axle MLP gives the logits)")
+        raise ValueError(
+            f"{where}: an axle-shared policy whose action_net is {type(pol.action_net).__name__}; "
+            "the export takes the identity (the per-axle MLP gives the logits)"
+        )
     if (int(getattr(ext, "n", -1)), int(getattr(ext, "H", -1))) != (n, H):
-        raise ValueError(f"{where}: an axle-shared network for {getattr(ext, 'n', '?')} axles and history "
-                         f"{getattr(ext, 'H', '?')}; its env.json has {n} axles, history {H}")
+        raise ValueError(
+            f"{where}: an axle-shared network for {getattr(ext, 'n', '?')} axles and history "
+            f"{getattr(ext, 'H', '?')}; its env.json has {n} axles, history {H}"
+        )
     layers = _layers(ext.policy_net, where)
     F, G = N_AXLE_FEATURES * H, N_VEHICLE_FEATURES * H
     if layers[0].n_in != 4 * F + G or layers[-1].n_out != 7:
-        raise ValueError(f"{where}: the per-axle network maps {layers[0].n_in} inputs to {layers[-1].n_out} outputs; "
-                         f"the export reads an axle-shared network of {4 * F + G} inputs (own, mean, max and min "
-                         f"over the axles: {F} each; vehicle: {G}) and 7 logits")
+        raise ValueError(
+            f"{where}: the per-axle network maps {layers[0].n_in} inputs to {layers[-1].n_out} outputs; "
+            f"the export reads an axle-shared network of {4 * F + G} inputs (own, mean, max and min "
+            f"over the axles: {F} each; vehicle: {G}) and 7 logits"
+        )
     rng = np.random.default_rng(0)
     x = rng.normal(0.0, 1.5, size=(64, H * (N_AXLE_FEATURES * n + N_VEHICLE_FEATURES))).astype(np.float32)
     with torch.no_grad():
@@ -278,9 +286,11 @@ def _shared_layers(pol, n: int, H: int, where: str) -> list[Layer]:
     got = axle_shared_forward(layers, x, n, H)
     if ref.shape != got.shape or not np.allclose(got, ref, rtol=0.0, atol=1e-4):
         err = float(np.max(np.abs(got - ref))) if ref.shape == got.shape else float("inf")
-        raise ValueError(f"{where}: the axle-shared policy's forward pass is not the network the export reads "
-                         f"(per axle: own, mean, max, min, vehicle features, then the MLP; largest difference "
-                         f"{err:.3g}): agents.export does not know this version of the class")
+        raise ValueError(
+            f"{where}: the axle-shared policy's forward pass is not the network the export reads "
+            f"(per axle: own, mean, max, min, vehicle features, then the MLP; largest difference "
+            f"{err:.3g}): agents.export does not know this version of the class"
+        )
     return layers
 
 
@@ -333,8 +343,10 @@ def load_source(policy: str | Path, trust_pickle: bool = False) -> Source:
     core = EpisodeBatch(1, preset=rec["preset"], obs_mode="ecu", history=int(rec["history"]))
     d = int(core.obs.shape[1])
     if network == "mlp" and (layers[0].n_in != d or layers[-1].n_out != (7 * n if head == "argmax" else n)):
-        raise ValueError(f"{where}: the network maps {layers[0].n_in} inputs to {layers[-1].n_out} outputs; "
-                         f"the env of its env.json has {d} inputs and {n} axles")
+        raise ValueError(
+            f"{where}: the network maps {layers[0].n_in} inputs to {layers[-1].n_out} outputs; "
+            f"the env of its env.json has {d} inputs and {n} axles"
+        )
     if layers[-1].activation is not None:
         raise ValueError(f"{where}: the output layer has an activation {layers[-1].activation}")
     for k, layer in enumerate(layers):
@@ -349,15 +361,33 @@ def load_source(policy: str | Path, trust_pickle: bool = False) -> Source:
     from ..policy import git_commit
 
     run_dir = zp.parent
-    meta = {"source_run": run_dir.name, "source_model": str(zp), "source_model_sha256": _sha256(zp),
-            "source_commit": str(rec.get("commit", "unknown")), "export_commit": git_commit()}
+    meta = {
+        "source_run": run_dir.name,
+        "source_model": str(zp),
+        "source_model_sha256": _sha256(zp),
+        "source_commit": str(rec.get("commit", "unknown")),
+        "export_commit": git_commit(),
+    }
     gate_file = None
     if gate is not None:
         gate_file = run_dir / GATE_FILE
         meta["source_gate_sha256"] = _sha256(gate_file)
-    return Source(ctrl=ctrl, record=rec, model_file=zp, layers=layers, head=head, mean=mean, std=std,
-                  clip_obs=clip, v_scale=float(core.v_scale), ecu_cycle_s=float(core.T_c), meta=meta, gate=gate,
-                  gate_file=gate_file, network=network)
+    return Source(
+        ctrl=ctrl,
+        record=rec,
+        model_file=zp,
+        layers=layers,
+        head=head,
+        mean=mean,
+        std=std,
+        clip_obs=clip,
+        v_scale=float(core.v_scale),
+        ecu_cycle_s=float(core.T_c),
+        meta=meta,
+        gate=gate,
+        gate_file=gate_file,
+        network=network,
+    )
 
 
 def random_observations(src: Source, n: int, seed: int = 0) -> np.ndarray:
@@ -369,13 +399,14 @@ def random_observations(src: Source, n: int, seed: int = 0) -> np.ndarray:
     obs = rng.uniform(lo, hi, size=(n, lo.size)).astype(np.float32)
     B, na = src.block_size, src.n_axles
     for j in range(src.history):
-        obs[:, j * B + 4 * na: j * B + 5 * na] = rng.integers(-3, 4, size=(n, na)) / 3.0
-        obs[:, j * B + 5 * na: j * B + 6 * na] = rng.integers(0, 3, size=(n, na)) / 2.0
+        obs[:, j * B + 4 * na : j * B + 5 * na] = rng.integers(-3, 4, size=(n, na)) / 3.0
+        obs[:, j * B + 5 * na : j * B + 6 * na] = rng.integers(0, 3, size=(n, na)) / 2.0
     return obs
 
 
-def compare(levels: np.ndarray, ref_levels: np.ndarray, net_out: np.ndarray, ref_out: np.ndarray, head: str,
-            near: float = 1e-5) -> dict:
+def compare(
+    levels: np.ndarray, ref_levels: np.ndarray, net_out: np.ndarray, ref_out: np.ndarray, head: str, near: float = 1e-5
+) -> dict:
     """Parity figures of an implementation against the torch policy on the same observations.
 
     ``mismatches``: levels that differ; ``unexplained``: those whose torch
@@ -392,15 +423,21 @@ def compare(levels: np.ndarray, ref_levels: np.ndarray, net_out: np.ndarray, ref
     bad = lv != ref
     y, y_ref = np.asarray(net_out, np.float64), np.asarray(ref_out, np.float64)
     d = np.abs(y - y_ref)
-    return {"observations": int(len(ref)), "decisions": int(ref.size), "mismatches": int(bad.sum()),
-            "unexplained": int((bad & (m > near)).sum()), "max_abs_out": float(np.max(d)),
-            "max_rel_out": float(np.max(d / np.maximum(1.0, np.abs(y_ref).max(axis=tuple(range(1, y_ref.ndim)),
-                                                                               keepdims=True)))),
-            "min_margin": float(m.min())}
+    return {
+        "observations": int(len(ref)),
+        "decisions": int(ref.size),
+        "mismatches": int(bad.sum()),
+        "unexplained": int((bad & (m > near)).sum()),
+        "max_abs_out": float(np.max(d)),
+        "max_rel_out": float(
+            np.max(d / np.maximum(1.0, np.abs(y_ref).max(axis=tuple(range(1, y_ref.ndim)), keepdims=True)))
+        ),
+        "min_margin": float(m.min()),
+    }
 
 
 def project_version() -> str:
-    """This package's version (``wsp-gym``)."""
+    """The version of the installed package (``wsp-gym``)."""
     from importlib.metadata import PackageNotFoundError, version
 
     try:
@@ -409,6 +446,20 @@ def project_version() -> str:
         return "unknown"
 
 
-__all__ = ["ACTIVATIONS", "FORMAT", "NETWORKS", "POOLS", "Layer", "Source", "axle_index", "axle_inputs",
-           "axle_shared_forward", "compare", "load_source", "margins", "project_version", "random_observations",
-           "vehicle_index"]
+__all__ = [
+    "ACTIVATIONS",
+    "FORMAT",
+    "NETWORKS",
+    "POOLS",
+    "Layer",
+    "Source",
+    "axle_index",
+    "axle_inputs",
+    "axle_shared_forward",
+    "compare",
+    "load_source",
+    "margins",
+    "project_version",
+    "random_observations",
+    "vehicle_index",
+]

@@ -1,1 +1,5 @@
-"""The braked-vehicle model: parameters, effects, rail, state layout, the numba kernel, the plant, whole-run simulation and the controller interface (docs/model.md)."""
+"""The braked-vehicle model (docs/model.md).
+
+Parameters, effects, rail, state layout, the numba kernel, the plant, whole-run simulation and the
+controller interface.
+"""

@@ -109,8 +109,10 @@ def _estimate(names: Iterable[str]) -> float:
 
 def _say(what: str, seconds: float) -> None:
     where = os.environ.get("NUMBA_CACHE_DIR") or "__pycache__"
-    line = (f"wsp-gym: numba is compiling {what}: once, then cached in {where} for later runs; about "
-            f"{seconds:.0f} s on a quiet 2-core machine{_load()}")
+    line = (
+        f"wsp-gym: numba is compiling {what}: once, then cached in {where} for later runs; about "
+        f"{seconds:.0f} s on a quiet 2-core machine{_load()}"
+    )
     _write(line)
 
 

@@ -55,11 +55,20 @@ class EcuObs:
     @classmethod
     def from_plant(cls, plant, privileged: bool = False) -> "EcuObs":
         """The ECU view of a :class:`envs.model.plant.Plant` (copies, safe to keep)."""
-        obs = cls(t=plant.t.copy(), v_ref=plant.v_ref.copy(), v_meas=plant.v_meas.copy(),
-                  acc=plant.acc.copy(), sigma_kmh=plant.sigma_kmh, level=plant.level,
-                  phase=plant.phase, demand=plant.demand, done=plant.done.copy())
+        obs = cls(
+            t=plant.t.copy(),
+            v_ref=plant.v_ref.copy(),
+            v_meas=plant.v_meas.copy(),
+            acc=plant.acc.copy(),
+            sigma_kmh=plant.sigma_kmh,
+            level=plant.level,
+            phase=plant.phase,
+            demand=plant.demand,
+            done=plant.done.copy(),
+        )
         if privileged:
             from envs.model.layout import AX_Q
+
             obs.v = plant.v.copy()
             obs.slide = plant.slide.copy()
             obs.mu = plant.mu.copy()

@@ -166,14 +166,21 @@ def _check(name: str, obj, where: str = "effect params") -> None:
                 raise ValueError(f"{where}: effect {name}: {f.name}={val!r} must be finite numbers")
     bad = {
         "load_transfer": lambda p: min(p.m_b, p.m_w, p.h_gc, p.h_gb, p.h_b, p.h_t) < 0,
-        "pad_friction": lambda p: (p.dv_kmh <= 0 or p.dN <= 0 or not 2 <= len(p.speed_factor) <= 8
-                                   or len(p.force_factor) != 4 or min(p.speed_factor + p.force_factor) <= 0
-                                   or not 0 < p.hot_floor <= 1 or p.hot_per_MJ < 0),
+        "pad_friction": lambda p: (
+            p.dv_kmh <= 0
+            or p.dN <= 0
+            or not 2 <= len(p.speed_factor) <= 8
+            or len(p.force_factor) != 4
+            or min(p.speed_factor + p.force_factor) <= 0
+            or not 0 < p.hot_floor <= 1
+            or p.hot_per_MJ < 0
+        ),
         "pneumatic_lag": lambda p: not (0 <= p.dead_time_s < 0.1 and 0 < p.b_crit < 1 and p.relay_tau_s >= 0),
         "sensor": lambda p: not (p.teeth >= 4 and p.noise_kmh >= 0 and abs(p.radius_error) < 0.2),
         "wheel_diameter": lambda p: min(p.diameters_mm) <= 100 or max(p.diameters_mm) > 2000,
-        "train_coupling": lambda p: (min(p.rest_mass, p.k) <= 0 or p.c < 0 or p.rest_decel < 0
-                                     or not 0 < p.adhesion_use <= 1),
+        "train_coupling": lambda p: (
+            min(p.rest_mass, p.k) <= 0 or p.c < 0 or p.rest_decel < 0 or not 0 < p.adhesion_use <= 1
+        ),
         "adhesion_recovery": lambda p: not (p.t_rest > 0 and 0 <= p.E_min < p.E_lim and p.dx_c > 0),
     }[name]
     if bad(obj):
@@ -214,7 +221,10 @@ def load_effect_params(path: str | Path | None) -> dict:
 
 
 def checked_effect_params(given: dict, effects) -> dict:
-    """``{effect: parameters}`` from plain mappings or parameter objects (``--effect-params``); each effect must be on."""
+    """``{effect: parameters}`` from plain mappings or parameter objects (``--effect-params``).
+
+    Each effect must be on.
+    """
     out = {}
     for name, vals in given.items():
         if name not in effects:
@@ -233,7 +243,7 @@ def draw_effect_params(rng: np.random.Generator, effects, n_axles: int = 4) -> d
         if name == "wheel_diameter":
             vals["diameters_mm"] = tuple(float(d) for d in rng.uniform(850.0, 920.0, n_axles))
         if name == "sensor":
-            vals["seed"] = float(rng.integers(0, 2 ** 31))
+            vals["seed"] = float(rng.integers(0, 2**31))
             vals["teeth"] = float(round(vals["teeth"]))
         if name == "pneumatic_lag":
             vals["dead_time_s"] = round(vals["dead_time_s"], 3)  # whole physics steps of 1 ms
@@ -245,8 +255,10 @@ def draw_effect_params(rng: np.random.Generator, effects, n_axles: int = 4) -> d
 
 def to_dict(params: dict) -> dict:
     """Plain ``{effect: {field: value}}`` of a parameter set (for JSON files)."""
-    return {name: {f.name: (list(v) if isinstance(v := getattr(obj, f.name), tuple) else v)
-                   for f in fields(obj)} for name, obj in params.items()}
+    return {
+        name: {f.name: (list(v) if isinstance(v := getattr(obj, f.name), tuple) else v) for f in fields(obj)}
+        for name, obj in params.items()
+    }
 
 
 def params_set(cfg) -> dict:

@@ -59,8 +59,10 @@ def parse_effects(spec: str | Iterable[str] | None, where: str = "--effects") ->
 
 def _check_name(name: str, where: str) -> None:
     if name not in EFFECTS:
-        raise ValueError(f"{where}: unknown effect {name!r}; expected names from {list(EFFECTS)}, "
-                         f"'-name' to remove one, or one of {list(STARTS)} first")
+        raise ValueError(
+            f"{where}: unknown effect {name!r}; expected names from {list(EFFECTS)}, "
+            f"'-name' to remove one, or one of {list(STARTS)} first"
+        )
     if name not in IMPLEMENTED:
         raise ValueError(f"{where}: effect {name!r} is not implemented yet (available: {sorted(IMPLEMENTED)})")
 
@@ -98,8 +100,7 @@ def model_effects(spec: str | Iterable[str] | None, where: str = "--effects") ->
     for k, w in enumerate(words):
         if w in STARTS:
             if k:
-                raise ValueError(f"{where}: {w!r} must come first (it starts from that model: "
-                                 f"{', '.join(words)})")
+                raise ValueError(f"{where}: {w!r} must come first (it starts from that model: {', '.join(words)})")
             out = set(STARTS[w])
         elif w.startswith("-"):
             _check_name(w[1:], where)
@@ -122,7 +123,10 @@ def effects_spec(effects: Iterable[str]) -> str:
     names = sorted(effects, key=EFFECTS.index)
     return ",".join(["none", *names])
 
+
 #: The ``--effects`` help text every command line shows.
-EFFECTS_HELP = ("effects of the model: the nominal one (adhesion_recovery, lever_hysteresis) plus those named, "
-                "comma-separated; '-name' removes one; 'none' is the base model and 'none,a,b' exactly a and b; "
-                "'all' every effect (default: the nominal model)")
+EFFECTS_HELP = (
+    "effects of the model: the nominal one (adhesion_recovery, lever_hysteresis) plus those named, "
+    "comma-separated; '-name' removes one; 'none' is the base model and 'none,a,b' exactly a and b; "
+    "'all' every effect (default: the nominal model)"
+)

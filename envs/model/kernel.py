@@ -223,15 +223,21 @@ _PASS = dict(_JIT, forceinline=True, no_cpython_wrapper=True, no_cfunc_wrapper=T
 # (numpy.polynomial.chebyshev), written in monomials.  Max errors: exp(-z) 6e-16 relative, the atan
 # ratio 2e-16, the cosine 2e-15 absolute.  Evaluated by Estrin's scheme (:func:`_poly10`): a short
 # dependency chain, so the vectorised loops are not bound by FMA latency.
+# fmt: off
 _EXP = (1.0, -0.9999999999999826, 0.499999999998839, -0.16666666663837695, 0.04166666630566658,
         -0.008333330599594025, 0.0013888758543166998, -0.00019837253500994384, 2.4721601786711157e-05,
         -2.655786790941384e-06, 2.0313889029810565e-07)
+# fmt: on
+# fmt: off
 _ATAN = (0.9999999999999999, -0.33333333333327275, 0.19999999998650594, -0.1428571416658165,
          0.11111105654968234, -0.09090761857475767, 0.07689805565409707, -0.06639013332321538,
          0.05682217036851369, -0.04330908885977888, 0.02093098577045753)
+# fmt: on
+# fmt: off
 _COS = (1.0, -0.5000000000000013, 0.041666666666672215, -0.0013888888888950082, 2.4801587304309293e-05,
         -2.75573192640609e-07, 2.0876756127606847e-09, -1.1470699582282709e-11, 4.7786355234717734e-14,
         -1.5538348334282835e-16, 3.700462956099334e-19)
+# fmt: on
 _TWO_PI_HI = 6.2831853069365025  # 2 pi rounded to 33 bits: q * _TWO_PI_HI is exact for |q| < 2^20
 _TWO_PI_LO = 2.430840202602477e-10  # 2 pi - _TWO_PI_HI
 _INV_TWO_PI = 0.15915494309189535
@@ -347,7 +353,10 @@ def polach(w, inv_vv, mu, Q, c_eps, A):
 
 @njit(forceinline=True, **_JIT)
 def atan_reduce_ratio(y, x):
-    """:func:`atan_reduce` of ``y / x`` (``y >= 0``, ``x > 0``) without dividing: ``atan(y/x) = base + atan(num/den)``."""
+    """:func:`atan_reduce` of ``y / x`` (``y >= 0``, ``x > 0``) without dividing.
+
+    ``atan(y/x) = base + atan(num/den)``.
+    """
     hi = y > _TAN_3PI_8 * x
     mid = y > _TAN_PI_8 * x
     num = -x if hi else (y - x if mid else y)
@@ -451,8 +460,12 @@ def axle_loads(m_c, m_b, m_w, h_gc, h_gb, h_b, h_t, i_dist, p_dist, vdot, T_wa, 
     N_p = 0.5 * m_c * g + (m_c * vdot * (h_gc - h_b) + T_t * (h_t - h_b)) / i_dist
     ma = (m_b * vdot * (h_gb - h_b) + 2.0 * T_wa * h_b) / p_dist
     mp = (m_b * vdot * (h_gb - h_b) + 2.0 * T_wp * h_b) / p_dist
-    return (0.5 * (m_b * g + N_a) - ma + m_w * g, 0.5 * (m_b * g + N_a) + ma + m_w * g,
-            0.5 * (m_b * g + N_p) - mp + m_w * g, 0.5 * (m_b * g + N_p) + mp + m_w * g)
+    return (
+        0.5 * (m_b * g + N_a) - ma + m_w * g,
+        0.5 * (m_b * g + N_a) + ma + m_w * g,
+        0.5 * (m_b * g + N_p) - mp + m_w * g,
+        0.5 * (m_b * g + N_p) + mp + m_w * g,
+    )
 
 
 @njit(**_PASS)
@@ -466,21 +479,18 @@ def _mix64(z):
 @njit(forceinline=True, **_JIT)
 def gauss_pair(seed, axle, pair):
     """Two independent standard normal numbers determined by ``(seed, axle, pair)`` (Box-Muller, both outputs)."""
-    z = _mix64(np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(axle) * np.uint64(0xD1B54A32D192ED03)
-               + np.uint64(pair) + np.uint64(1))
+    z = _mix64(
+        np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15)
+        + np.uint64(axle) * np.uint64(0xD1B54A32D192ED03)
+        + np.uint64(pair)
+        + np.uint64(1)
+    )
     u1 = (float(z >> np.uint64(11)) + 0.5) * (1.0 / 9007199254740992.0)
     z2 = _mix64(z + np.uint64(0x9E3779B97F4A7C15))
     u2 = float(z2 >> np.uint64(11)) * (1.0 / 9007199254740992.0)
     rad = math.sqrt(-2.0 * math.log(u1))
     th = 2.0 * math.pi * u2
     return rad * cos_poly(th), rad * cos_poly(th - 0.5 * math.pi)
-
-
-@njit(**_JIT)
-def gauss(seed, axle, index):
-    """The standard normal number ``index`` of ``(seed, axle)``: numbers ``2m`` and ``2m + 1`` are :func:`gauss_pair` ``m``."""
-    c, s = gauss_pair(seed, axle, index // 2)
-    return c if index % 2 == 0 else s
 
 
 @njit(**_PASS)
@@ -544,33 +554,44 @@ def reset_vehicles(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, mask, OV, OA):
 BLOCK = 8  # vehicles per block (8 measured faster than 4 or 16: a 43 KB scratch stays in L1)
 LS = BLOCK * MAX_AXLES  # stride of a lane field
 NO_EDGE = -1.0e9  # SA_TPREV of an axle that has seen no tooth edge yet
+# fmt: off
 (F_OM, F_P, F_N, F_EOWN, F_EOTH, F_DEP, F_ARC, F_TNOF, F_WD, F_LEVEL, F_PHASE, F_SLOT, F_VALVE,
  F_STATE, F_CELL, F_MUC, F_NEXT, F_VS, F_PEND, F_DEADN, F_EPAD, F_PHI, F_TPREV,
  F_R, F_RS, F_JDT, F_Q, F_D, F_AK, F_FF, F_NAPP, F_NREL, F_NDRB, F_AIRG, F_CEPS, F_A, F_EMIN, F_IDE,
  F_MUMAX, F_REC, F_HYST, F_AF, F_AV, F_DEC, F_OWNG, F_DTDX, F_R2, F_IDN, F_HOT, F_HFL, F_PL, F_KF,
  F_KV, F_B, F_DEAD, F_SN, F_PITCH, F_EDGE,
  F_V, F_IVV, F_DVP, F_PINM, F_ACT, F_PF0, F_PF1, F_PF2, F_PF3,
- F_F0, F_PSI, F_MU, F_SL, F_AIR, F_ESL, F_EBR, F_TL, F_TL30, F_NV, F_WDON, F_DVMAX, F_PCH, F_DTH, F_IB, F_IPITCH, F_WDREL, F_TWDN,
+ F_F0, F_PSI, F_MU, F_SL, F_AIR, F_ESL, F_EBR, F_TL, F_TL30, F_NV, F_WDON, F_DVMAX, F_PCH, F_DTH, F_IB,
+ F_IPITCH, F_WDREL, F_TWDN,
  F_NEDGE, F_TFIRST, F_TLAST) = (f * LS for f in range(88))
+# fmt: on
 NF = 88
+# fmt: off
 (U_X, U_V, U_PIN, U_ACT, U_SUMF, U_DVP, U_IM, U_C0, U_C1, U_C2, U_FGRAD, U_DRAG, U_DRAGN, U_STEP,
  U_ERES, U_EGRAD, U_DX, U_NTR, U_PMAX, U_AIN, U_AINH, U_VEPS, U_TWDN, U_WDREL, U_TREST, U_DXC,
  U_PINR, U_ARL, U_PL, U_XT, U_VT, U_FC, U_TC, U_TCM, U_TCK, U_TCC, U_TCD, U_GG, U_LT, U_MC, U_MB,
  U_MW, U_HGC, U_HGB, U_HB, U_HT, U_LI, U_LP, U_QS, U_PF, U_PFDV, U_PFNV, U_SEED, U_NOISE, U_TCA, U_ACT0, U_XNX, U_PINB,
  U_FILL) = (f * BLOCK for f in range(59))
+# fmt: on
 U_PT = 59 * BLOCK  # the pad-friction table: U[U_PT + (a * PF_NN + b) * BLOCK + j]
 U_MUB = U_PT + PF_NV * PF_NN * BLOCK  # its column at the vehicle speed: U[U_MUB + b * BLOCK + j]
-NUF = 59 + (PF_NV + 1) * PF_NN  # U_FILL: the last rail cell described (_fill_cells); U_XNX: where the next axle enters a cell; U_TWDN: the safety timer in sensor samples; U_AINH: exp(-dt / (2 tau_in));
-#                           U_ARL: relay decay over dt; U_GG: g * gradient; U_QS: static axle load
+# U_FILL: the last rail cell described (_fill_cells); U_XNX: where the next axle enters a cell;
+# U_TWDN: the safety timer in sensor samples; U_AINH: exp(-dt / (2 tau_in)); U_ARL: relay decay over
+# dt; U_GG: g * gradient; U_QS: static axle load
+NUF = 59 + (PF_NV + 1) * PF_NN
 
+# fmt: off
 _SA_TO_F = ((SA_OM, F_OM), (SA_P, F_P), (SA_N, F_N), (SA_EOWN, F_EOWN), (SA_EOTH, F_EOTH),
             (SA_DEP, F_DEP), (SA_ARC, F_ARC), (SA_TNOF, F_TNOF), (SA_WD, F_WD), (SA_LEVEL, F_LEVEL),
             (SA_PHASE, F_PHASE), (SA_SLOT, F_SLOT), (SA_CELL, F_CELL), (SA_MUC, F_MUC),
             (SA_VALVE, F_VALVE), (SA_VS, F_VS), (SA_STATE, F_STATE), (SA_PEND, F_PEND),
             (SA_DEADN, F_DEADN), (SA_EPAD, F_EPAD), (SA_PHI, F_PHI), (SA_TPREV, F_TPREV), (SA_Q, F_Q))
+# fmt: on
+# fmt: off
 _F_TO_OA = ((F_SL, OA_SLIDE), (F_PSI, OA_PSI), (F_MU, OA_MU), (F_AIR, OA_AIR), (F_ESL, OA_ESLIDE),
             (F_EBR, OA_EBRAKE), (F_TL, OA_TLOCK), (F_TL30, OA_TLOCK30), (F_NV, OA_NVENT),
             (F_WDON, OA_WDON), (F_DVMAX, OA_DVMAX))
+# fmt: on
 
 
 @njit(**_PASS)
@@ -792,23 +813,29 @@ def _axles(nl, dt, W):
         p_old = W[F_P + e]
         p_in = W[F_PINM + e]
         # --- cylinder (model.md §3): exact exponential update with p_in held ---
-        p_lin = (p_in + (p_old - p_in) * W[F_AF + e]) if state > 0.0 else (
-            p_old * W[F_AV + e] if state < 0.0 else p_old)
+        p_lin = (
+            (p_in + (p_old - p_in) * W[F_AF + e]) if state > 0.0 else (p_old * W[F_AV + e] if state < 0.0 else p_old)
+        )
         p_new = W[F_PCH + e] if W[F_PL + e] > 0.0 else p_lin  # pneumatic_lag: the orifice law
         p_new = p_new if act > 0.0 else p_old
         W[F_AIR + e] += max(p_new - p_old, 0.0) * W[F_AIRG + e]
         W[F_P + e] = p_new
         # --- clamp and brake torque (model.md §5); pad friction over force and energy ---
-        Ncl = clamp_force(W[F_N + e], p_new, W[F_AK + e], W[F_FF + e], W[F_NAPP + e], W[F_NREL + e],
-                          W[F_HYST + e])
+        Ncl = clamp_force(W[F_N + e], p_new, W[F_AK + e], W[F_FF + e], W[F_NAPP + e], W[F_NREL + e], W[F_HYST + e])
         W[F_N + e] = Ncl
-        mu_p = pad_mu(Ncl * W[F_IDN + e], W[F_PF0 + e], W[F_PF1 + e], W[F_PF2 + e], W[F_PF3 + e],
-                      W[F_HOT + e] * W[F_EPAD + e], W[F_HFL + e])
+        mu_p = pad_mu(
+            Ncl * W[F_IDN + e],
+            W[F_PF0 + e],
+            W[F_PF1 + e],
+            W[F_PF2 + e],
+            W[F_PF3 + e],
+            W[F_HOT + e] * W[F_EPAD + e],
+            W[F_HFL + e],
+        )
         Mb = Ncl * W[F_NDRB + e] * mu_p
         # --- adhesion (model.md §6-7) ---
         muc = W[F_MUC + e]
-        mu_rec = cleaned_mu(muc, max(W[F_MUMAX + e], muc), W[F_EOWN + e] + W[F_EOTH + e], W[F_EMIN + e],
-                            W[F_IDE + e])
+        mu_rec = cleaned_mu(muc, max(W[F_MUMAX + e], muc), W[F_EOWN + e] + W[F_EOTH + e], W[F_EMIN + e], W[F_IDE + e])
         mu = mu_rec if W[F_REC + e] > 0.0 else muc
         Q, r = W[F_Q + e], W[F_R + e]
         v, ivv, dv = W[F_V + e], W[F_IVV + e], W[F_DVP + e]
@@ -976,9 +1003,21 @@ def _vehicles(nb, nax, dt, W, U, coupled, lag, load):
             vdot = U[U_DVP + j] / dt
             Twa = -0.5 * (W[F_F0 + j] + W[F_F0 + nb + j])  # rail force on each front wheelset, along motion
             Twp = -0.5 * (W[F_F0 + 2 * nb + j] + W[F_F0 + 3 * nb + j])
-            q1, q2, q3, q4 = axle_loads(U[U_MC + j], U[U_MB + j], U[U_MW + j], U[U_HGC + j], U[U_HGB + j],
-                                        U[U_HB + j], U[U_HT + j], U[U_LI + j], U[U_LP + j], vdot, Twa, Twp,
-                                        U[U_FC + j])
+            q1, q2, q3, q4 = axle_loads(
+                U[U_MC + j],
+                U[U_MB + j],
+                U[U_MW + j],
+                U[U_HGC + j],
+                U[U_HGB + j],
+                U[U_HB + j],
+                U[U_HT + j],
+                U[U_LI + j],
+                U[U_LP + j],
+                vdot,
+                Twa,
+                Twp,
+                U[U_FC + j],
+            )
             q_min = 0.01 * U[U_QS + j]  # a wheel never lifts off in this quasi-static model
             W[F_Q + j] = max(q1, q_min) if on else W[F_Q + j]
             W[F_Q + nb + j] = max(q2, q_min) if on else W[F_Q + nb + j]
@@ -1275,8 +1314,7 @@ def n_blocks(n: int) -> int:
 
 def step_cycle_serial(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace):
     """Advance every vehicle by one ECU cycle in the calling thread (:func:`step_blocks` over all blocks)."""
-    return step_blocks(0, n_blocks(AX.shape[0]), 1, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR,
-                       trace)
+    return step_blocks(0, n_blocks(AX.shape[0]), 1, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace)
 
 
 _pool: list = []  # [executor, pid]: the worker threads of step_cycle, made on first use (and after a fork)

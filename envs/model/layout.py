@@ -24,19 +24,23 @@ from envs.model.params import G_ACC, KMH, ModelConfig
 from envs.model.rail import MAX_SEGMENTS, N_FOURIER, Contamination
 
 # --- per-vehicle parameters P ------------------------------------------------
+# fmt: off
 (P_M, P_R, P_J, P_ND, P_RB, P_AK, P_FF, P_ETA, P_IP, P_MUP, P_PMAX, P_TAU_IN, P_TF, P_TV,
  P_VC, P_C0, P_C1, P_C2, P_TWD, P_WDREL, P_GRAD, P_V0, P_DRAG, P_DRAG_T, P_CEPS, P_VEPS,
  P_APOL, P_TREST, P_EMIN, P_ELIM, P_DXC, P_ADEC, P_AACC, P_MUDEF, P_MUMAX, P_NAMP, P_NSEG,
  P_DT, P_NS, P_NV, P_NC) = range(41)
+# fmt: on
 P_FX0 = 41  # first effect flag; flag of EFFECTS[j] is P[P_FX0 + j]
 FX = {name: P_FX0 + j for j, name in enumerate(EFFECTS)}
 # effect parameters (envs.model.effect_params), after the flags
 _E0 = P_FX0 + len(EFFECTS)
+# fmt: off
 (P_LT_MC, P_LT_MB, P_LT_MW, P_LT_HGC, P_LT_HGB, P_LT_HB, P_LT_HT, P_LT_I, P_LT_P,  # load_transfer
  P_PF_DV, P_PF_NV, P_PF_DN, P_PF_HOT, P_PF_FLOOR,  # pad_friction (table at P_PF_TAB)
  P_PL_DEAD, P_PL_B, P_PL_RELAY,  # pneumatic_lag
  P_SN_PITCH, P_SN_EDGE, P_SN_NOISE, P_SN_RERR, P_SN_SEED,  # sensor
  P_TC_M, P_TC_K, P_TC_C, P_TC_DEC, P_TC_ADH) = range(_E0, _E0 + 27)  # train_coupling
+# fmt: on
 PF_NV, PF_NN = 8, 4  # pad-friction table: speed points (at most) x clamping-force points
 P_PF_TAB = _E0 + 27  # mu_p at speed a, force b: P[P_PF_TAB + a * PF_NN + b]
 NP = P_PF_TAB + PF_NV * PF_NN
@@ -46,16 +50,20 @@ AX_D, AX_Q, AX_RT = range(3)  # offset behind axle 1 [m], static vertical load [
 NAX = 3
 
 # --- per-vehicle state SV -----------------------------------------------------
+# fmt: off
 (SV_STEP, SV_X, SV_V, SV_PIN, SV_VREF, SV_DONE, SV_TSTOP, SV_XSTOP, SV_DVP, SV_XT, SV_VT, SV_PINR,
  SV_FC) = range(13)
+# fmt: on
 NSV = 13  # SV_STEP: physics steps since onset; SV_DVP: vehicle speed change of the last step [m/s];
 #           SV_XT, SV_VT: rest of train's displacement [m] and speed [m/s] (train_coupling);
 #           SV_PINR: p_in after the relay valve [Pa] (pneumatic_lag); SV_FC: coupler force [N]
 
 # --- per-axle state SA --------------------------------------------------------
+# fmt: off
 (SA_OM, SA_P, SA_N, SA_EOWN, SA_EOTH, SA_DEP, SA_ARC, SA_VS, SA_VPREV, SA_TNOF, SA_WD,
  SA_LEVEL, SA_PHASE, SA_SLOT, SA_CELL, SA_MUC, SA_VALVE, SA_ACC, SA_STATE, SA_PEND, SA_DEADN,
  SA_EPAD, SA_PHI, SA_TPREV, SA_Q) = range(25)
+# fmt: on
 NSA = 25  # SA_Q: vertical axle load in force [N] (static unless load_transfer);
 #           SA_STATE: valve state in force; SA_PEND, SA_DEADN: state pending after the dead time and the
 #           steps left (pneumatic_lag); SA_EPAD: work dissipated in the pads [J]; SA_PHI: angle past
@@ -67,8 +75,10 @@ NSA = 25  # SA_Q: vertical axle load in force [N] (static unless load_transfer);
 # --- per-cycle outputs ------------------------------------------------------------
 (OV_DX, OV_ERES, OV_EGRAD, OV_NTR) = range(4)  # distance [m], resistance and gradient work [J],
 NOV = 4  #                                       trace rows written this cycle
+# fmt: off
 (OA_SLIDE, OA_PSI, OA_MU, OA_AIR, OA_ESLIDE, OA_EBRAKE, OA_TLOCK, OA_TLOCK30, OA_NVENT,
  OA_WDON, OA_DVMAX) = range(11)
+# fmt: on
 NOA = 11  # slide s [-], psi [-], mu [-], air [NL], slip work [J], brake work [J],
 #           lock time [s], lock time above 30 km/h [s], vent slots [-], watchdog forced F [0/1],
 #           largest slide speed v - omega r this cycle [m/s]
@@ -84,8 +94,14 @@ TR_V, TR_X = 0, 1  # then n_axles circumferential speeds, then n_axles pressures
 TR_FIXED = 2
 
 
-def pack_vehicle(cfg: ModelConfig, v0_kmh: float, mode: str, gradient_permille: float,
-                 contamination: Contamination, drag_s: float | None = None):
+def pack_vehicle(
+    cfg: ModelConfig,
+    v0_kmh: float,
+    mode: str,
+    gradient_permille: float,
+    contamination: Contamination,
+    drag_s: float | None = None,
+):
     """Flatten one vehicle's configuration into ``(P, AX, SEG, FOU)`` rows."""
     veh, tm, ad, rc = cfg.vehicle, cfg.time, cfg.adhesion, cfg.recovery
     veh.validate()
@@ -99,8 +115,10 @@ def pack_vehicle(cfg: ModelConfig, v0_kmh: float, mode: str, gradient_permille: 
     if v0 * 1.2 * tm.dt >= rc.dx_c:
         raise ValueError(f"dt={tm.dt} s is too long for rail cells of {rc.dx_c} m at {v0_kmh} km/h")
     if veh.axle_offsets[-1] >= (RING - n_s - 4) * rc.dx_c:  # the kernel describes n_s + 1 cells ahead
-        raise ValueError(f"vehicle {veh.name}: axles span {veh.axle_offsets[-1]} m, the rail ring holds "
-                         f"{(RING - n_s - 4) * rc.dx_c} m at T_s / dt = {n_s}")
+        raise ValueError(
+            f"vehicle {veh.name}: axles span {veh.axle_offsets[-1]} m, the rail ring holds "
+            f"{(RING - n_s - 4) * rc.dx_c} m at T_s / dt = {n_s}"
+        )
     P = np.zeros(NP)
     P[P_M], P[P_R], P[P_J], P[P_ND], P[P_RB] = veh.m, veh.r, veh.J, veh.n_d, veh.r_b
     P[P_AK], P[P_FF], P[P_ETA], P[P_IP], P[P_MUP] = veh.A_k, veh.F_f, veh.eta, veh.i_p, veh.mu_p
@@ -138,7 +156,7 @@ def _pack_effects(cfg: ModelConfig, P: np.ndarray, AX: np.ndarray) -> None:
     n = veh.n_axles
     # pad friction: without the effect the table is the constant mu_p (same kernel path)
     P[P_PF_DV], P[P_PF_NV], P[P_PF_DN], P[P_PF_FLOOR] = 1.0, 2.0, 1.0, 1.0
-    P[P_PF_TAB:P_PF_TAB + PF_NV * PF_NN] = veh.mu_p
+    P[P_PF_TAB : P_PF_TAB + PF_NV * PF_NN] = veh.mu_p
     if "load_transfer" in on:
         lt = cfg.params_of("load_transfer")
         d = veh.axle_offsets
@@ -159,19 +177,21 @@ def _pack_effects(cfg: ModelConfig, P: np.ndarray, AX: np.ndarray) -> None:
         tab = veh.mu_p * np.outer(pf.speed_factor, pf.force_factor)
         full = np.repeat(tab[-1:], PF_NV, axis=0)
         full[:nv] = tab
-        P[P_PF_TAB:P_PF_TAB + PF_NV * PF_NN] = full.ravel()
+        P[P_PF_TAB : P_PF_TAB + PF_NV * PF_NN] = full.ravel()
     if "pneumatic_lag" in on:
         pl = cfg.params_of("pneumatic_lag")
         dead = pl.dead_time_s / cfg.time.dt
         if abs(dead - round(dead)) > 1e-6 or pl.dead_time_s >= cfg.time.T_v:
-            raise ValueError(f"effect pneumatic_lag: dead_time_s={pl.dead_time_s} must be a whole number of "
-                             f"dt={cfg.time.dt} s and shorter than T_v={cfg.time.T_v} s")
+            raise ValueError(
+                f"effect pneumatic_lag: dead_time_s={pl.dead_time_s} must be a whole number of "
+                f"dt={cfg.time.dt} s and shorter than T_v={cfg.time.T_v} s"
+            )
         P[P_PL_DEAD], P[P_PL_B], P[P_PL_RELAY] = round(dead), pl.b_crit, pl.relay_tau_s
     if "sensor" in on:
         sn = cfg.params_of("sensor")
         P[P_SN_PITCH] = 2.0 * np.pi / round(sn.teeth)
         P[P_SN_EDGE], P[P_SN_NOISE], P[P_SN_RERR] = sn.edge_timing, sn.noise_kmh * KMH, sn.radius_error
-        P[P_SN_SEED] = float(int(sn.seed) % (2 ** 31))
+        P[P_SN_SEED] = float(int(sn.seed) % (2**31))
     if "wheel_diameter" in on:
         wd = cfg.params_of("wheel_diameter")
         if len(wd.diameters_mm) != n:

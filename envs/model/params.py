@@ -29,6 +29,7 @@ class TimeParams:
 
     def steps(self) -> tuple[int, int, int]:
         """Physics steps per sample, per valve slot and per ECU cycle."""
+
         def ratio(a: float, b: float, name: str) -> int:
             n = round(a / b)
             if n < 1 or abs(n * b - a) > 1e-9 * a:
@@ -129,8 +130,25 @@ class VehicleParams:
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first non-physical field."""
-        positive = ["m", "r", "J", "n_d", "r_b", "A_k", "eta", "i_p", "mu_p", "p_max_R",
-                    "p_max_P", "tau_in", "T_F", "T_V", "V_c", "v_max_kmh", "T_wd"]
+        positive = [
+            "m",
+            "r",
+            "J",
+            "n_d",
+            "r_b",
+            "A_k",
+            "eta",
+            "i_p",
+            "mu_p",
+            "p_max_R",
+            "p_max_P",
+            "tau_in",
+            "T_F",
+            "T_V",
+            "V_c",
+            "v_max_kmh",
+            "T_wd",
+        ]
         for k in positive:
             val = getattr(self, k)
             if not (math.isfinite(val) and val > 0):
@@ -179,15 +197,25 @@ class ModelConfig:
 PRESETS: dict[str, VehicleParams] = {
     "coach": VehicleParams(),
     "emu_trailer": VehicleParams(
-        name="emu_trailer", m=61_400.0, axle_offsets=(0.0, 3.0, 17.4, 20.4),
-        n_d=3.0, mu_p=0.42, p_max_R=270e3, p_max_P=200e3, v_max_kmh=250.0,
-        c0=900.0, c1=10.0, c2=2.6),
+        name="emu_trailer",
+        m=61_400.0,
+        axle_offsets=(0.0, 3.0, 17.4, 20.4),
+        n_d=3.0,
+        mu_p=0.42,
+        p_max_R=270e3,
+        p_max_P=200e3,
+        v_max_kmh=250.0,
+        c0=900.0,
+        c1=10.0,
+        c2=2.6,
+    ),
     # ``coach_2ax`` and ``coach_6ax`` (ours): the coach's axles, wheels and brake equipment on two and on six
     # axles, with the coach's 12 t per axle; rolling resistance scales with the axles, the aerodynamic term
     # stays.  They exist to test a policy on another axle count with everything per axle unchanged.
     "coach_2ax": VehicleParams(name="coach_2ax", m=24_000.0, axle_offsets=(0.0, 10.0), c0=350.0, c1=4.0),
-    "coach_6ax": VehicleParams(name="coach_6ax", m=72_000.0, axle_offsets=(0.0, 2.5, 11.0, 13.5, 22.0, 24.5),
-                               c0=1050.0, c1=12.0),
+    "coach_6ax": VehicleParams(
+        name="coach_6ax", m=72_000.0, axle_offsets=(0.0, 2.5, 11.0, 13.5, 22.0, 24.5), c0=1050.0, c1=12.0
+    ),
 }
 
 

@@ -129,21 +129,64 @@ class Plant:
         self._levels = np.zeros((N, nax), dtype=np.int64)
         self._step, self._reset = steppers(N)
         if prepare:  # compile (or load) the steppers now, announced, rather than silently at the first step
-            compile_notice.prepare(self.kernel_calls(), what="the plant kernel for " + (
-                "one vehicle" if N == 1 else "a batch"))
+            compile_notice.prepare(
+                self.kernel_calls(), what="the plant kernel for " + ("one vehicle" if N == 1 else "a batch")
+            )
 
     def kernel_calls(self) -> list:
         """``(dispatcher, example arguments)`` of the compiled kernel calls :meth:`step` and :meth:`reset` make."""
         one = self._step is kernel.step_cycle_one
         step, blocks = (kernel.step_cycle_one, ()) if one else (kernel.step_blocks, (0, 1, 1))
-        return [(step, (*blocks, self.P, self.AX, self.SEG, self.FOU, self.SV, self.SA, self.RE, self.RT, self.RC,
-                        self.RM, self._levels, self.OV, self.OA, self.TR, self.trace)),
-                (self._reset, (self.P, self.AX, self.SEG, self.FOU, self.SV, self.SA, self.RE, self.RT, self.RC,
-                               self.RM, np.ones(self.n, dtype=np.bool_), self.OV, self.OA))]
+        return [
+            (
+                step,
+                (
+                    *blocks,
+                    self.P,
+                    self.AX,
+                    self.SEG,
+                    self.FOU,
+                    self.SV,
+                    self.SA,
+                    self.RE,
+                    self.RT,
+                    self.RC,
+                    self.RM,
+                    self._levels,
+                    self.OV,
+                    self.OA,
+                    self.TR,
+                    self.trace,
+                ),
+            ),
+            (
+                self._reset,
+                (
+                    self.P,
+                    self.AX,
+                    self.SEG,
+                    self.FOU,
+                    self.SV,
+                    self.SA,
+                    self.RE,
+                    self.RT,
+                    self.RC,
+                    self.RM,
+                    np.ones(self.n, dtype=np.bool_),
+                    self.OV,
+                    self.OA,
+                ),
+            ),
+        ]
 
     @classmethod
-    def build(cls, runs: Sequence[RunSpec], configs: Sequence[ModelConfig] | ModelConfig | None = None,
-              trace: bool = False, prepare: bool = True) -> "Plant":
+    def build(
+        cls,
+        runs: Sequence[RunSpec],
+        configs: Sequence[ModelConfig] | ModelConfig | None = None,
+        trace: bool = False,
+        prepare: bool = True,
+    ) -> "Plant":
         """A plant for ``runs[k]`` with ``configs[k]`` (one config may serve all).
 
         ``prepare``: compile its kernel steppers now (:mod:`envs.model.compile_notice`).
@@ -157,8 +200,12 @@ class Plant:
         nax = {c.vehicle.n_axles for c in configs}
         if len(nax) != 1:
             raise ValueError(f"all vehicles of a batch need the same number of axles, got {sorted(nax)}")
-        rows = [pack_vehicle(c, r.v0_kmh, r.mode, r.gradient_permille, r.contamination(),
-                             r.drag_s if r.kind == "drag" else None) for c, r in zip(configs, runs)]
+        rows = [
+            pack_vehicle(
+                c, r.v0_kmh, r.mode, r.gradient_permille, r.contamination(), r.drag_s if r.kind == "drag" else None
+            )
+            for c, r in zip(configs, runs)
+        ]
         for r in runs:
             if r.kind not in ("stop", "drag"):
                 raise ValueError(f"run kind {r.kind!r}: expected 'stop' or 'drag'")
@@ -174,8 +221,14 @@ class Plant:
             raise ValueError("a row's run must keep the batch's axle count and time steps")
         if run.kind not in ("stop", "drag"):
             raise ValueError(f"run kind {run.kind!r}: expected 'stop' or 'drag'")
-        rows = pack_vehicle(config, run.v0_kmh, run.mode, run.gradient_permille, run.contamination(),
-                            run.drag_s if run.kind == "drag" else None)
+        rows = pack_vehicle(
+            config,
+            run.v0_kmh,
+            run.mode,
+            run.gradient_permille,
+            run.contamination(),
+            run.drag_s if run.kind == "drag" else None,
+        )
         self.P[k], self.AX[k], self.SEG[k], self.FOU[k] = rows
         self.runs[k], self.configs[k] = run, config
 
@@ -184,8 +237,21 @@ class Plant:
         """Put the vehicles in ``mask`` (default: all) at brake onset."""
         if mask is None:
             mask = np.ones(self.n, dtype=np.bool_)
-        self._reset(self.P, self.AX, self.SEG, self.FOU, self.SV, self.SA,
-                              self.RE, self.RT, self.RC, self.RM, np.asarray(mask, dtype=np.bool_), self.OV, self.OA)
+        self._reset(
+            self.P,
+            self.AX,
+            self.SEG,
+            self.FOU,
+            self.SV,
+            self.SA,
+            self.RE,
+            self.RT,
+            self.RC,
+            self.RM,
+            np.asarray(mask, dtype=np.bool_),
+            self.OV,
+            self.OA,
+        )
 
     def step(self, levels: np.ndarray) -> None:
         """Advance one ECU cycle with per-axle levels in -3..3, shape ``(n, n_axles)``."""
@@ -204,8 +270,23 @@ class Plant:
         ``ValueError`` naming it, with nothing stepped.  :meth:`step` (any integer array) and the env's
         episode batch (its own level buffer) both come here.
         """
-        bad = self._step(self.P, self.AX, self.SEG, self.FOU, self.SV, self.SA, self.RE,
-                         self.RT, self.RC, self.RM, levels, self.OV, self.OA, self.TR, self.trace)
+        bad = self._step(
+            self.P,
+            self.AX,
+            self.SEG,
+            self.FOU,
+            self.SV,
+            self.SA,
+            self.RE,
+            self.RT,
+            self.RC,
+            self.RM,
+            levels,
+            self.OV,
+            self.OA,
+            self.TR,
+            self.trace,
+        )
         if bad >= 0:
             k, i = divmod(int(bad), self.n_axles)
             raise ValueError(f"levels[{k}, {i}] = {int(levels[k, i])}: levels must lie in -3..3")
@@ -214,9 +295,16 @@ class Plant:
         """End the runs of ``mask`` where they are (a time limit cut them): the kernel no longer steps them."""
         self.SV[mask, SV_DONE] = 1.0
 
-    def restart(self, rows: np.ndarray, v: np.ndarray, wheel_speed: np.ndarray, radius: np.ndarray,
-                pressure: np.ndarray | None = None, move_train: np.ndarray | None = None,
-                stopped_below: float = 0.0) -> None:
+    def restart(
+        self,
+        rows: np.ndarray,
+        v: np.ndarray,
+        wheel_speed: np.ndarray,
+        radius: np.ndarray,
+        pressure: np.ndarray | None = None,
+        move_train: np.ndarray | None = None,
+        stopped_below: float = 0.0,
+    ) -> None:
         """Put the running state of ``rows`` at given values mid-run (a multiple-shooting restart).
 
         ``v`` [m/s] ``(len(rows),)`` the vehicle speed; ``wheel_speed`` [m/s] ``(len(rows), n_axles)`` the
@@ -408,4 +496,4 @@ class Plant:
         """[J] kinetic energy of each vehicle, translation plus wheelset rotation."""
         J = np.array([c.vehicle.J for c in self.configs])
         m = np.array([c.vehicle.m for c in self.configs])
-        return 0.5 * m * self.v ** 2 + 0.5 * J * (self.omega ** 2).sum(axis=1)
+        return 0.5 * m * self.v**2 + 0.5 * J * (self.omega**2).sum(axis=1)

@@ -128,21 +128,36 @@ def run_plant(plant: Plant, levels: LevelSource, max_time_s: float = DEFAULT_MAX
         last = stop_cycle[k] if stop_cycle[k] >= 0 else len(stacked["t"]) - 1
         sl = slice(0, last + 1)
         tr = RunTrace(
-            t=stacked["t"][sl, k], v=stacked["v"][sl, k], x=stacked["x"][sl, k],
-            v_ref=stacked["v_ref"][sl, k], v_meas=stacked["v_meas"][sl, k],
-            wheel_speed=stacked["wheel_speed"][sl, k], pressure=stacked["pressure"][sl, k],
-            level=lv_all[sl, k], slide=stacked["slide"][sl, k], mu=stacked["mu"][sl, k],
-            air_nl=tot["air"][k], slide_energy_j=tot["esl"][k], brake_energy_j=tot["ebr"][k],
-            resistance_energy_j=float(eres[k]), gradient_energy_j=float(egrad[k]),
-            lock_time_s=tot["tl"][k], lock_time_30_s=tot["tl30"][k], vent_slots=tot["nv"][k],
-            watchdog_cycles=tot["wd"][k], slide_speed_max_ms=tot["dv"][k],
+            t=stacked["t"][sl, k],
+            v=stacked["v"][sl, k],
+            x=stacked["x"][sl, k],
+            v_ref=stacked["v_ref"][sl, k],
+            v_meas=stacked["v_meas"][sl, k],
+            wheel_speed=stacked["wheel_speed"][sl, k],
+            pressure=stacked["pressure"][sl, k],
+            level=lv_all[sl, k],
+            slide=stacked["slide"][sl, k],
+            mu=stacked["mu"][sl, k],
+            air_nl=tot["air"][k],
+            slide_energy_j=tot["esl"][k],
+            brake_energy_j=tot["ebr"][k],
+            resistance_energy_j=float(eres[k]),
+            gradient_energy_j=float(egrad[k]),
+            lock_time_s=tot["tl"][k],
+            lock_time_30_s=tot["tl30"][k],
+            vent_slots=tot["nv"][k],
+            watchdog_cycles=tot["wd"][k],
+            slide_speed_max_ms=tot["dv"][k],
             stopping_distance_m=float(plant.stop_distance[k] if plant.done[k] else plant.x[k]),
             braking_time_s=float(plant.stop_time[k] if plant.done[k] else plant.t[k]),
-            finished=bool(plant.done[k]), energy0_j=float(E0[k]), energy1_j=float(E1[k]))
+            finished=bool(plant.done[k]),
+            energy0_j=float(E0[k]),
+            energy1_j=float(E1[k]),
+        )
         if plant.trace:
             a = np.stack(ts[k])
             tr.ts_t, tr.ts_v, tr.ts_x = a[:, 0], a[:, 1], a[:, 2]
-            tr.ts_wheel, tr.ts_pressure = a[:, 3:3 + nax], a[:, 3 + nax:3 + 2 * nax]
+            tr.ts_wheel, tr.ts_pressure = a[:, 3 : 3 + nax], a[:, 3 + nax : 3 + 2 * nax]
         out.append(tr)
     return out
 
@@ -164,8 +179,13 @@ def no_wsp(plant: Plant, cycle: int) -> np.ndarray:
     return np.full((plant.n, plant.n_axles), 3, dtype=np.int64)
 
 
-def simulate(runs: RunSpec | Sequence[RunSpec], config: ModelConfig | Sequence[ModelConfig] | None = None,
-             controller=None, trace: bool = False, max_time_s: float = DEFAULT_MAX_TIME_S) -> list[RunTrace]:
+def simulate(
+    runs: RunSpec | Sequence[RunSpec],
+    config: ModelConfig | Sequence[ModelConfig] | None = None,
+    controller=None,
+    trace: bool = False,
+    max_time_s: float = DEFAULT_MAX_TIME_S,
+) -> list[RunTrace]:
     """Run brakings in one batch; ``controller`` None means no WSP."""
     runs = [runs] if isinstance(runs, RunSpec) else list(runs)
     plant = Plant.build(runs, config, trace=trace)

@@ -42,8 +42,11 @@ def read_text(path: str | Path) -> str:
     try:
         return raw.decode("utf-8-sig")
     except UnicodeDecodeError as e:
-        raise TextFileError(p, f"not UTF-8 text (byte 0x{raw[e.start]:02x} at byte {e.start}): save it as UTF-8 "
-                               "(a binary file or Latin-1 text is refused)") from None
+        raise TextFileError(
+            p,
+            f"not UTF-8 text (byte 0x{raw[e.start]:02x} at byte {e.start}): save it as UTF-8 "
+            "(a binary file or Latin-1 text is refused)",
+        ) from None
 
 
 def read_json_or_yaml(path: str | Path):

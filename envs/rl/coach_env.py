@@ -48,8 +48,10 @@ def dtype_fault(a: np.ndarray, name: str) -> str:
             bad = ~np.isfinite(a) | (a != np.round(a))
         if bad.any():
             j = np.unravel_index(int(np.flatnonzero(bad.reshape(-1))[0]), a.shape)
-            return (f"{name}[{', '.join(str(int(i)) for i in j)}] = {a[j]} is not an integer level index 0..6 "
-                    f"(dtype {a.dtype}; actions are never cast)")
+            return (
+                f"{name}[{', '.join(str(int(i)) for i in j)}] = {a[j]} is not an integer level index 0..6 "
+                f"(dtype {a.dtype}; actions are never cast)"
+            )
     verb = "has" if name == "action" else "have"
     return f"{name} {verb} dtype {a.dtype}, expected integers (index k + 3 of level k in -3..3)"
 
@@ -188,14 +190,24 @@ class CoachEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(self, preset: str = "coach", conditions=None, obs_mode: str = "ecu", history: int = 1,
-                 reward=None, effects=None, render_mode: str | None = None, privileged_info: bool = True):
+    def __init__(
+        self,
+        preset: str = "coach",
+        conditions=None,
+        obs_mode: str = "ecu",
+        history: int = 1,
+        reward=None,
+        effects=None,
+        render_mode: str | None = None,
+        privileged_info: bool = True,
+    ):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode={render_mode!r}: expected None or one of {self.metadata['render_modes']}")
         self.render_mode = render_mode
         self.privileged_info = bool(privileged_info)
-        self.core = EpisodeBatch(1, preset=preset, conditions=conditions, obs_mode=obs_mode, history=history,
-                                 reward=reward, effects=effects)
+        self.core = EpisodeBatch(
+            1, preset=preset, conditions=conditions, obs_mode=obs_mode, history=history, reward=reward, effects=effects
+        )
         self.n_axles = self.core.n_axles
         self.action_space = spaces.MultiDiscrete(np.full(self.n_axles, 7, dtype=np.int64))
         self.observation_space = spaces.Box(self.core.obs_low, self.core.obs_high, dtype=np.float32)
@@ -258,14 +270,27 @@ class CoachEnv(gym.Env):
         core.step()
         if self._history is not None:
             self._record()
-        return (core.obs[0].copy(), float(core.reward[0]), bool(self._sv[0, SV_DONE] > 0.0), False,
-                core.info_row(0, self.privileged_info))
+        return (
+            core.obs[0].copy(),
+            float(core.reward[0]),
+            bool(self._sv[0, SV_DONE] > 0.0),
+            False,
+            core.info_row(0, self.privileged_info),
+        )
 
     # --- rendering ----------------------------------------------------------------------
     def _record(self) -> None:
         p = self.core.plant
-        self._history.append((float(p.t[0]), float(p.v[0]), float(p.v_ref[0]), p.v_meas[0].copy(),
-                              p.pressure[0].copy(), p.level[0].copy()))
+        self._history.append(
+            (
+                float(p.t[0]),
+                float(p.v[0]),
+                float(p.v_ref[0]),
+                p.v_meas[0].copy(),
+                p.pressure[0].copy(),
+                p.level[0].copy(),
+            )
+        )
 
     def render(self):
         """Draw the run so far (speeds, pressures, levels) as an RGB array (``render_mode="rgb_array"``)."""

@@ -50,7 +50,8 @@ import numpy as np
 
 from envs.model.effect_params import draw_effect_params
 from envs.model.effects import NOMINAL, model_effects, parse_effects
-from envs.model.params import ModelConfig, RecoveryParams, preset
+from envs.model.params import ModelConfig, RecoveryParams
+from envs.model.params import preset as vehicle_preset  # the name "preset" is a parameter here
 from envs.model.plant import RunSpec
 from envs.model.rail import MAX_SEGMENTS, Contamination, condition
 
@@ -111,14 +112,19 @@ class Ranges:
             if f.name == "effects":
                 parse_effects(val, where="conditions.ranges.effects")
                 if "adhesion_recovery" in val or "lever_hysteresis" in val:
-                    raise ValueError("conditions.ranges.effects: list only effects beyond the nominal model "
-                                     "(adhesion_recovery and lever_hysteresis are always on)")
+                    raise ValueError(
+                        "conditions.ranges.effects: list only effects beyond the nominal model "
+                        "(adhesion_recovery and lever_hysteresis are always on)"
+                    )
             elif f.name.startswith("p_"):
                 if not (isinstance(val, (int, float)) and 0.0 <= val <= 1.0):
                     raise ValueError(f"conditions.ranges.{f.name}={val!r} must be a probability in [0, 1]")
             elif isinstance(val, tuple):
-                if len(val) != 2 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in val) \
-                        or val[1] < val[0]:
+                if (
+                    len(val) != 2
+                    or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in val)
+                    or val[1] < val[0]
+                ):
                     raise ValueError(f"conditions.ranges.{f.name}={val!r} must be a pair (lo, hi) with lo <= hi")
         if self.mu_min[0] <= 0 or self.patch_mu[0] <= 0 or self.step_mu[0] <= 0 or self.dry_mu[0] <= 0:
             raise ValueError("conditions.ranges: friction coefficients must be positive")
@@ -132,8 +138,9 @@ class Ranges:
             if getattr(self, k)[0] <= 0:
                 raise ValueError(f"conditions.ranges.{k}={getattr(self, k)} must be positive")
         if not (0 < self.v0_min_kmh and 0 < self.v0_max_rel):
-            raise ValueError(f"conditions.ranges: v0_min_kmh={self.v0_min_kmh} and v0_max_rel={self.v0_max_rel} "
-                             "must be positive")
+            raise ValueError(
+                f"conditions.ranges: v0_min_kmh={self.v0_min_kmh} and v0_max_rel={self.v0_max_rel} must be positive"
+            )
         if max(abs(self.gradient_permille[0]), abs(self.gradient_permille[1])) > 50.0:
             raise ValueError(f"conditions.ranges.gradient_permille={self.gradient_permille} must lie within +-50")
 
@@ -153,8 +160,9 @@ def _estimated_stop_m(v0_kmh: float, decel: float = 0.7) -> float:
     return v0 * v0 / (2.0 * decel) + 1.5 * v0
 
 
-def draw_run(rng: np.random.Generator, ranges: Ranges = DEFAULT_RANGES,
-             preset: str = "coach") -> tuple[RunSpec, ModelConfig]:
+def draw_run(
+    rng: np.random.Generator, ranges: Ranges = DEFAULT_RANGES, preset: str = "coach"
+) -> tuple[RunSpec, ModelConfig]:
     """Draw one run and its model config from ``ranges`` with generator ``rng``.
 
     The model is the nominal one (model.md §9) of vehicle ``preset``, with the
@@ -164,7 +172,7 @@ def draw_run(rng: np.random.Generator, ranges: Ranges = DEFAULT_RANGES,
     >>> cfg.vehicle.name, run.v0_kmh <= 250.0
     ('emu_trailer', True)
     """
-    veh = _preset(preset)
+    veh = vehicle_preset(preset)
     v_max = veh.v_max_kmh
     # --- the run ---
     drag = rng.random() < ranges.p_drag
@@ -183,16 +191,16 @@ def draw_run(rng: np.random.Generator, ranges: Ranges = DEFAULT_RANGES,
     if rng.random() < ranges.p_dry:
         mu_min = _u(rng, ranges.dry_mu)
         mu_max = mu_min
-        n_p = int(rng.integers(ranges.n_patches[0], ranges.n_patches[1] + 1)) \
-            if rng.random() < ranges.p_dry_patch else 0
+        n_p = (
+            int(rng.integers(ranges.n_patches[0], ranges.n_patches[1] + 1)) if rng.random() < ranges.p_dry_patch else 0
+        )
     else:
         mu_min = _u(rng, ranges.mu_min)
         mu_max = max(_u(rng, ranges.mu_max), mu_min + ranges.mu_gap)
         if rng.random() < ranges.p_step:
             start = _u(rng, (0.0, s_est))
             segments.append((start, start + _u(rng, ranges.step_len_m), _u(rng, ranges.step_mu)))
-        n_p = int(rng.integers(ranges.n_patches[0], ranges.n_patches[1] + 1)) \
-            if rng.random() < ranges.p_patch else 0
+        n_p = int(rng.integers(ranges.n_patches[0], ranges.n_patches[1] + 1)) if rng.random() < ranges.p_patch else 0
     for _ in range(n_p):
         start = _u(rng, (0.0, s_est))
         segments.append((start, start + _u(rng, ranges.patch_len_m), _u(rng, ranges.patch_mu)))
@@ -200,8 +208,14 @@ def draw_run(rng: np.random.Generator, ranges: Ranges = DEFAULT_RANGES,
         noise_std, corr = _u(rng, ranges.noise_std), _u(rng, ranges.noise_corr_m)
     else:
         noise_std, corr = 0.0, 10.0
-    cont = Contamination(mu_min=mu_min, mu_max=min(mu_max, 1.0), segments=tuple(segments[:MAX_SEGMENTS]),
-                         noise_std=noise_std, noise_corr_m=corr, seed=int(rng.integers(2 ** 31)))
+    cont = Contamination(
+        mu_min=mu_min,
+        mu_max=min(mu_max, 1.0),
+        segments=tuple(segments[:MAX_SEGMENTS]),
+        noise_std=noise_std,
+        noise_corr_m=corr,
+        seed=int(rng.integers(2**31)),
+    )
     # --- the model ---
     rc = RecoveryParams()
     e_min = rc.E_min * _u(rng, ranges.E_min_rel)
@@ -210,22 +224,19 @@ def draw_run(rng: np.random.Generator, ranges: Ranges = DEFAULT_RANGES,
     cfg = ModelConfig(vehicle=veh, recovery=rec, effects=NOMINAL)
     if ranges.effects:  # domain randomisation: only drawn when asked, so the nominal stream stays as it was
         on = [e for e in ranges.effects if rng.random() < ranges.p_effect]
-        cfg = replace(cfg, effects=NOMINAL | frozenset(on)).with_effect_params(
-            draw_effect_params(rng, on, veh.n_axles))
-    run = RunSpec(v0_kmh=v0, mode=mode, gradient_permille=grad, condition=cont,
-                  kind="drag" if drag else "stop", drag_s=drag_s)
+        cfg = replace(cfg, effects=NOMINAL | frozenset(on)).with_effect_params(draw_effect_params(rng, on, veh.n_axles))
+    run = RunSpec(
+        v0_kmh=v0, mode=mode, gradient_permille=grad, condition=cont, kind="drag" if drag else "stop", drag_s=drag_s
+    )
     return run, cfg
 
 
-def draw_runs(seed: int, n: int, preset: str = "coach",
-              ranges: Ranges = DEFAULT_RANGES) -> list[tuple[RunSpec, ModelConfig]]:
+def draw_runs(
+    seed: int, n: int, preset: str = "coach", ranges: Ranges = DEFAULT_RANGES
+) -> list[tuple[RunSpec, ModelConfig]]:
     """``n`` runs drawn with ``np.random.default_rng(seed)``: a reproducible set (tuning, tests)."""
     rng = np.random.default_rng(seed)
     return [draw_run(rng, ranges, preset) for _ in range(int(n))]
-
-
-def _preset(name: str):
-    return preset(name)
 
 
 @dataclass(frozen=True)
@@ -249,14 +260,15 @@ class FixedConditions:
 
     def draw(self, rng: np.random.Generator) -> tuple[RunSpec, ModelConfig]:
         """Return the fixed run (perturbed with ``rng`` when ``perturb``) and its model config."""
-        cfg = ModelConfig(vehicle=_preset(self.preset), effects=frozenset(self.effects))
+        cfg = ModelConfig(vehicle=vehicle_preset(self.preset), effects=frozenset(self.effects))
         if not self.perturb:
             return self.run, cfg
         return perturb_repetition(self.run, cfg, rng, self.noise_std, self.noise_corr_m, self.t_rest_rel)
 
 
-def perturb_repetition(run: RunSpec, cfg: ModelConfig, rng: np.random.Generator, noise_std: float,
-                       noise_corr_m: float, t_rest_rel: float) -> tuple[RunSpec, ModelConfig]:
+def perturb_repetition(
+    run: RunSpec, cfg: ModelConfig, rng: np.random.Generator, noise_std: float, noise_corr_m: float, t_rest_rel: float
+) -> tuple[RunSpec, ModelConfig]:
     """The suite's repetition perturbation (suite.md §1), drawn from ``rng``: the one copy of the rule.
 
     Three draws, in this order: the seed of a smooth noise of relative std ``noise_std`` and
@@ -265,9 +277,9 @@ def perturb_repetition(run: RunSpec, cfg: ModelConfig, rng: np.random.Generator,
     effect is on.  The suite's repetitions (:meth:`envs.suite.programme.Suite.repetition`) and the
     env's perturbed fixed conditions (:class:`FixedConditions`) both come here.
     """
-    noise_seed = int(rng.integers(2 ** 31))
+    noise_seed = int(rng.integers(2**31))
     factor = 1.0 + t_rest_rel * (2.0 * float(rng.random()) - 1.0)
-    sensor_seed = int(rng.integers(2 ** 31))
+    sensor_seed = int(rng.integers(2**31))
     cfg = replace(cfg, recovery=replace(cfg.recovery, t_rest=cfg.recovery.t_rest * factor))
     if "sensor" in cfg.effects:
         cfg = cfg.with_effect_params({"sensor": replace(cfg.params_of("sensor"), seed=float(sensor_seed))})
@@ -339,16 +351,21 @@ def make_conditions(spec=None, preset: str = "coach") -> Conditions:
             names = {f.name for f in fields(RunSpec)}
             bad = sorted(set(d) - names)
             if bad:
-                raise ValueError(f"conditions: unknown run field(s) {bad}; expected some of "
-                                 f"{sorted(names | fixed_keys | {'brake_mode'})}")
+                raise ValueError(
+                    f"conditions: unknown run field(s) {bad}; expected some of "
+                    f"{sorted(names | fixed_keys | {'brake_mode'})}"
+                )
             if "effects" in extra:
                 extra["effects"] = model_effects(extra["effects"], where="conditions.effects")
             run = RunSpec(**d)
             if isinstance(run.condition, dict):
                 from envs.model.rail import contamination_from_dict
+
                 run = replace(run, condition=contamination_from_dict(run.condition))
             run.contamination().validate()
             return FixedConditions(run, preset, **extra)
         raise ValueError(f"conditions: mode {mode!r}: expected 'random' or 'fixed'")
-    raise ValueError(f"conditions: {spec!r}: expected None, 'random', a condition name, a RunSpec, Ranges, "
-                     "FixedConditions, RandomConditions or a dict with 'mode'")
+    raise ValueError(
+        f"conditions: {spec!r}: expected None, 'random', a condition name, a RunSpec, Ranges, "
+        "FixedConditions, RandomConditions or a dict with 'mode'"
+    )

@@ -53,8 +53,28 @@ OBS_MODES = ("ecu", "privileged")
 
 
 @njit(cache=True)
-def finish_step(P, SV, SA, OA, OV, prev, rows, fill, dref, aref, w, lim, T_c, parts, reward, history, privileged,
-                v_scale, p_scale, obs):
+def finish_step(
+    P,
+    SV,
+    SA,
+    OA,
+    OV,
+    prev,
+    rows,
+    fill,
+    dref,
+    aref,
+    w,
+    lim,
+    T_c,
+    parts,
+    reward,
+    history,
+    privileged,
+    v_scale,
+    p_scale,
+    obs,
+):
     """:func:`envs.rl.reward.compute_reward` and then :func:`envs.rl.observation.write_obs`, in one call.
 
     One call instead of two saves a numba dispatch (about 0.6 us, a tenth of
@@ -109,8 +129,16 @@ def reward_config(reward) -> RewardConfig:
 class EpisodeBatch:
     """``n`` braking episodes over one plant: reset rows, step all, read obs and rewards."""
 
-    def __init__(self, n: int, preset: str = "coach", conditions=None, obs_mode: str = "ecu",
-                 history: int = 1, reward=None, effects=None):
+    def __init__(
+        self,
+        n: int,
+        preset: str = "coach",
+        conditions=None,
+        obs_mode: str = "ecu",
+        history: int = 1,
+        reward=None,
+        effects=None,
+    ):
         if obs_mode not in OBS_MODES:
             raise ValueError(f"obs_mode={obs_mode!r}: expected one of {list(OBS_MODES)}")
         if not (isinstance(history, (int, np.integer)) and 1 <= history <= 64):
@@ -151,11 +179,48 @@ class EpisodeBatch:
         """Compile (or load from the cache) every numba function a reset and a step call, after one line on stderr."""
         p = self.plant
         calls = p.kernel_calls() + [
-            (write_obs, (p.P, p.SV, p.SA, p.OA, self._all, self._all, self.history, self.privileged, self.v_scale,
-                         self.p_scale, self.obs)),
-            (finish_step, (p.P, p.SV, p.SA, p.OA, p.OV, self.prev, self._all, self._none, self.dref, self.aref,
-                           self.w, self.lim, self.T_c, self.parts, self.reward, self.history, self.privileged,
-                           self.v_scale, self.p_scale, self.obs))]
+            (
+                write_obs,
+                (
+                    p.P,
+                    p.SV,
+                    p.SA,
+                    p.OA,
+                    self._all,
+                    self._all,
+                    self.history,
+                    self.privileged,
+                    self.v_scale,
+                    self.p_scale,
+                    self.obs,
+                ),
+            ),
+            (
+                finish_step,
+                (
+                    p.P,
+                    p.SV,
+                    p.SA,
+                    p.OA,
+                    p.OV,
+                    self.prev,
+                    self._all,
+                    self._none,
+                    self.dref,
+                    self.aref,
+                    self.w,
+                    self.lim,
+                    self.T_c,
+                    self.parts,
+                    self.reward,
+                    self.history,
+                    self.privileged,
+                    self.v_scale,
+                    self.p_scale,
+                    self.obs,
+                ),
+            ),
+        ]
         if self.n == 1:
             calls.append((to_levels, (self.levels[0], self.levels[0])))
         else:
@@ -185,8 +250,7 @@ class EpisodeBatch:
         self.prev[1, m] = p.phase[m]
         self.parts[m] = 0.0
         self.reward[m] = 0.0
-        write_obs(p.P, p.SV, p.SA, p.OA, m, m, self.history, self.privileged, self.v_scale, self.p_scale,
-                  self.obs)
+        write_obs(p.P, p.SV, p.SA, p.OA, m, m, self.history, self.privileged, self.v_scale, self.p_scale, self.obs)
 
     # --- stepping ---------------------------------------------------------------------
     def set_levels(self, levels: np.ndarray) -> None:
@@ -197,9 +261,28 @@ class EpisodeBatch:
         """Advance one ECU cycle for every row not yet done (done rows stay as they are, reward 0)."""
         p = self.plant
         p.advance(self.levels)  # the one kernel call (nothing stepped when a level is out of range)
-        finish_step(p.P, p.SV, p.SA, p.OA, p.OV, self.prev, self._all, self._none, self.dref, self.aref, self.w,
-                    self.lim, self.T_c, self.parts, self.reward, self.history, self.privileged, self.v_scale,
-                    self.p_scale, self.obs)
+        finish_step(
+            p.P,
+            p.SV,
+            p.SA,
+            p.OA,
+            p.OV,
+            self.prev,
+            self._all,
+            self._none,
+            self.dref,
+            self.aref,
+            self.w,
+            self.lim,
+            self.T_c,
+            self.parts,
+            self.reward,
+            self.history,
+            self.privileged,
+            self.v_scale,
+            self.p_scale,
+            self.obs,
+        )
 
     @property
     def done(self) -> np.ndarray:
@@ -263,9 +346,18 @@ class EpisodeBatch:
         for j, name in enumerate(PARTS):
             rewards[name] = parts[:, j].copy()
             rewards["_" + name] = np.ones(n, dtype=np.bool_)
-        info = {"v": p.v.copy(), "x": p.x.copy(), "t": p.t, "slide": p.slide.copy(), "psi": p.psi.copy(),
-                "mu": p.mu.copy(), "pressure": p.pressure.copy(), "wheel_speed": p.wheel_speed,
-                "watchdog": p.watchdog, "rewards": rewards}
+        info = {
+            "v": p.v.copy(),
+            "x": p.x.copy(),
+            "t": p.t,
+            "slide": p.slide.copy(),
+            "psi": p.psi.copy(),
+            "mu": p.mu.copy(),
+            "pressure": p.pressure.copy(),
+            "wheel_speed": p.wheel_speed,
+            "watchdog": p.watchdog,
+            "rewards": rewards,
+        }
         for key in list(info):
             info["_" + key] = np.ones(n, dtype=np.bool_)
         return info

@@ -180,8 +180,20 @@ def write_obs(P, SV, SA, OA, rows, fill, history, privileged, v_scale, p_scale, 
         if not rows[k]:
             continue
         o = out[k]
-        _ecu_blocks(o, fill[k], history, nax, SV[k, SV_VREF], SA[SA_VS, k], SA[SA_ACC, k], SA[SA_LEVEL, k],
-                    SA[SA_PHASE, k], SV[k, SV_PIN] / P[k, P_PMAX], SV[k, SV_STEP] * P[k, P_DT], v_scale)
+        _ecu_blocks(
+            o,
+            fill[k],
+            history,
+            nax,
+            SV[k, SV_VREF],
+            SA[SA_VS, k],
+            SA[SA_ACC, k],
+            SA[SA_LEVEL, k],
+            SA[SA_PHASE, k],
+            SV[k, SV_PIN] / P[k, P_PMAX],
+            SV[k, SV_STEP] * P[k, P_DT],
+            v_scale,
+        )
         if privileged:
             b = history * B
             v = SV[k, SV_V]
@@ -204,5 +216,6 @@ def write_obs_ecu(v_ref, v_meas, acc, level, phase, demand, t, fill, history, v_
     """
     n, nax = v_meas.shape
     for k in range(n):
-        _ecu_blocks(out[k], fill[k], history, nax, v_ref[k], v_meas[k], acc[k], level[k], phase[k], demand[k], t[k],
-                    v_scale)
+        _ecu_blocks(
+            out[k], fill[k], history, nax, v_ref[k], v_meas[k], acc[k], level[k], phase[k], demand[k], t[k], v_scale
+        )

@@ -108,11 +108,14 @@ class RewardConfig:
                 raise ValueError(f"reward weight {k}={val}: expected a finite number >= 0 (each part is a cost)")
             w[k] = val
         cfg = replace(cls(), weights=w, **limits)
-        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
-                   for v in (cfg.s_lim, cfg.dv_floor_kmh, cfg.dv_cap_kmh)) \
-                or not (0 < cfg.s_lim and 0 <= cfg.dv_floor_kmh <= cfg.dv_cap_kmh):
-            raise ValueError(f"slide limit s_lim={cfg.s_lim}, dv_floor_kmh={cfg.dv_floor_kmh}, "
-                             f"dv_cap_kmh={cfg.dv_cap_kmh}: need s_lim > 0 and 0 <= floor <= cap")
+        if not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+            for v in (cfg.s_lim, cfg.dv_floor_kmh, cfg.dv_cap_kmh)
+        ) or not (0 < cfg.s_lim and 0 <= cfg.dv_floor_kmh <= cfg.dv_cap_kmh):
+            raise ValueError(
+                f"slide limit s_lim={cfg.s_lim}, dv_floor_kmh={cfg.dv_floor_kmh}, "
+                f"dv_cap_kmh={cfg.dv_cap_kmh}: need s_lim > 0 and 0 <= floor <= cap"
+            )
         return cfg
 
     def weight_vector(self) -> np.ndarray:

@@ -51,8 +51,10 @@ def continuous_to_index(u: np.ndarray, name: str = "action") -> np.ndarray:
     bad = ~np.isfinite(x)
     if bad.any():
         j = np.unravel_index(int(np.flatnonzero(bad.reshape(-1))[0]), x.shape)
-        raise ValueError(f"{name}[{', '.join(str(int(i)) for i in j)}] = {x[j]} is not a number in [-1, 1] "
-                         "(continuous action of level index round(3 (u + 1)))")
+        raise ValueError(
+            f"{name}[{', '.join(str(int(i)) for i in j)}] = {x[j]} is not a number in [-1, 1] "
+            "(continuous action of level index round(3 (u + 1)))"
+        )
     return np.clip(np.rint((x + 1.0) * 3.0), 0, 6).astype(np.int64)
 
 
@@ -90,8 +92,15 @@ class Sb3VecEnv(VecEnv):
     ``obs_mode``, ``history``, ``reward``, ...).
     """
 
-    def __init__(self, num_envs: int = 8, env_id: str = "wsp/Coach-v0", continuous: bool = False,
-                 vector_env: CoachVectorEnv | None = None, dither: bool = False, **env_kwargs):
+    def __init__(
+        self,
+        num_envs: int = 8,
+        env_id: str = "wsp/Coach-v0",
+        continuous: bool = False,
+        vector_env: CoachVectorEnv | None = None,
+        dither: bool = False,
+        **env_kwargs,
+    ):
         if vector_env is None:
             import envs  # noqa: F401  (registers the ids)
 

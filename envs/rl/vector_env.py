@@ -51,8 +51,9 @@ def _mode(mode) -> AutoresetMode:
     for m in AutoresetMode:
         if m.value.lower() == key or m.name.replace("_", "").lower() == key:
             return m
-    raise ValueError(f"autoreset_mode={mode!r}: expected an AutoresetMode or one of "
-                     "'next_step', 'same_step', 'disabled'")
+    raise ValueError(
+        f"autoreset_mode={mode!r}: expected an AutoresetMode or one of 'next_step', 'same_step', 'disabled'"
+    )
 
 
 class CoachVectorEnv(VectorEnv):
@@ -65,13 +66,30 @@ class CoachVectorEnv(VectorEnv):
 
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
 
-    def __init__(self, num_envs: int = 1, max_episode_steps: int | None = MAX_EPISODE_STEPS, autoreset_mode="next_step",
-                 preset: str = "coach", conditions=None, obs_mode: str = "ecu", history: int = 1, reward=None,
-                 effects=None, render_mode: str | None = None):
+    def __init__(
+        self,
+        num_envs: int = 1,
+        max_episode_steps: int | None = MAX_EPISODE_STEPS,
+        autoreset_mode="next_step",
+        preset: str = "coach",
+        conditions=None,
+        obs_mode: str = "ecu",
+        history: int = 1,
+        reward=None,
+        effects=None,
+        render_mode: str | None = None,
+    ):
         if render_mode is not None:
             raise ValueError(f"render_mode={render_mode!r}: the vector env does not render; render a single env")
-        self.core = EpisodeBatch(num_envs, preset=preset, conditions=conditions, obs_mode=obs_mode,
-                                 history=history, reward=reward, effects=effects)
+        self.core = EpisodeBatch(
+            num_envs,
+            preset=preset,
+            conditions=conditions,
+            obs_mode=obs_mode,
+            history=history,
+            reward=reward,
+            effects=effects,
+        )
         self.num_envs = self.core.n
         self.n_axles = self.core.n_axles
         self.autoreset_mode = _mode(autoreset_mode)
@@ -114,8 +132,9 @@ class CoachVectorEnv(VectorEnv):
                 if len(seeds) != n:
                     raise ValueError(f"reset: {len(seeds)} seeds for {n} envs")
             old = self._rngs
-            self._rngs = [seeding.np_random(s)[0] if (s is not None or old is None) else old[i]
-                          for i, s in enumerate(seeds)]
+            self._rngs = [
+                seeding.np_random(s)[0] if (s is not None or old is None) else old[i] for i, s in enumerate(seeds)
+            ]
         if seed is not None:
             self._np_random, self._np_random_seed = seeding.np_random(seed if isinstance(seed, int) else None)
         mask = self._all
@@ -246,7 +265,11 @@ def run_controller(controller, runs, max_steps: int = MAX_EPISODE_STEPS, **env_k
         total += rew
         parts += env.core.parts
         steps += active
-    out = {"return": total, "parts": {k: parts[:, j] for j, k in enumerate(PARTS)},
-           "distance_m": np.where(plant.done, plant.stop_distance, plant.x), "steps": steps,
-           "finished": plant.done.copy()}
+    out = {
+        "return": total,
+        "parts": {k: parts[:, j] for j, k in enumerate(PARTS)},
+        "distance_m": np.where(plant.done, plant.stop_distance, plant.x),
+        "steps": steps,
+        "finished": plant.done.copy(),
+    }
     return out

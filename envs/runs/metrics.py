@@ -129,8 +129,13 @@ class GM(NamedTuple):
     mean: float
 
 
-def gm(t: np.ndarray, v: np.ndarray, v_axles: np.ndarray, v_end: float = GM_END_SPEED,
-       slide_limit_pct: float = GM_SLIDE_PCT) -> GM:
+def gm(
+    t: np.ndarray,
+    v: np.ndarray,
+    v_axles: np.ndarray,
+    v_end: float = GM_END_SPEED,
+    slide_limit_pct: float = GM_SLIDE_PCT,
+) -> GM:
     """GM [%] (HIL-WSP rig eq. 6): share of the time from onset down to ``v_end`` [m/s] with slide > 10 %.
 
     Per axle and the mean over axles; the window and weighting as in :func:`as_bands`.
@@ -167,8 +172,13 @@ class LockEvent:
         return self.above_30_s > 0.0
 
 
-def lock_events(t: np.ndarray, v: np.ndarray, v_axles: np.ndarray, lock_speed: float = LOCK_SPEED,
-                split_speed: float = LOCK_VEH_SPEED) -> list[LockEvent]:
+def lock_events(
+    t: np.ndarray,
+    v: np.ndarray,
+    v_axles: np.ndarray,
+    lock_speed: float = LOCK_SPEED,
+    split_speed: float = LOCK_VEH_SPEED,
+) -> list[LockEvent]:
     """Lock events of every axle, each split at ``split_speed`` [m/s] (suite.md §3).
 
     An axle is locked while its speed [m/s] is below ``lock_speed`` (2 km/h).
@@ -188,8 +198,11 @@ def lock_events(t: np.ndarray, v: np.ndarray, v_axles: np.ndarray, lock_speed: f
             seg = slice(s, e)
             above = float((w[seg] * fast[seg]).sum())
             below = float((w[seg] * ~fast[seg]).sum())
-            out.append(LockEvent(axle=i, t_start=float(t[s]), t_end=float(t[min(e, t.size - 1)]),
-                                 above_30_s=above, below_30_s=below))
+            out.append(
+                LockEvent(
+                    axle=i, t_start=float(t[s]), t_end=float(t[min(e, t.size - 1)]), above_30_s=above, below_30_s=below
+                )
+            )
     return out
 
 
@@ -202,8 +215,12 @@ def lock_summary(events: list[LockEvent], n_axles: int) -> dict:
         n_above[ev.axle] += ev.above_30
         t_above[ev.axle] += ev.above_30_s
         t_below[ev.axle] += ev.below_30_s
-    return {"events": len(events), "events_above_30": int(n_above.sum()),
-            "lock_time_above_30_s": t_above.tolist(), "lock_time_below_30_s": t_below.tolist()}
+    return {
+        "events": len(events),
+        "events_above_30": int(n_above.sum()),
+        "lock_time_above_30_s": t_above.tolist(),
+        "lock_time_below_30_s": t_below.tolist(),
+    }
 
 
 def stop_index(v: np.ndarray, stop_speed: float = STOP_SPEED) -> int:
@@ -212,8 +229,9 @@ def stop_index(v: np.ndarray, stop_speed: float = STOP_SPEED) -> int:
     return int(idx[0]) if idx.size else len(v) - 1
 
 
-def stopping_distance(t: np.ndarray, v: np.ndarray, x: np.ndarray | None = None,
-                      stop_speed: float = STOP_SPEED) -> float:
+def stopping_distance(
+    t: np.ndarray, v: np.ndarray, x: np.ndarray | None = None, stop_speed: float = STOP_SPEED
+) -> float:
     """[m] distance from brake onset to the first sample below ``stop_speed`` (0.5 km/h).
 
     Uses the position ``x`` [m] when given (minus its value at onset), else the
@@ -231,7 +249,7 @@ def stopping_distance(t: np.ndarray, v: np.ndarray, x: np.ndarray | None = None,
     j = stop_index(vv, stop_speed)
     if tt[0] > 0.0:  # onset before the first sample: hold the first speed back to t = 0
         tt, vv, j = np.insert(tt, 0, 0.0), np.insert(vv, 0, vv[0]), j + 1
-    return float(np.sum(0.5 * (vv[1:j + 1] + vv[:j]) * np.diff(tt[:j + 1])))
+    return float(np.sum(0.5 * (vv[1 : j + 1] + vv[:j]) * np.diff(tt[: j + 1])))
 
 
 def braking_time(t: np.ndarray, v: np.ndarray, stop_speed: float = STOP_SPEED) -> float:

@@ -59,8 +59,18 @@ MAX_GAP_S = 1.0 / MIN_RATE_HZ  # [s] longest allowed sample interval
 GAP_TOL_S = 1e-6  # [s] round-off allowed on that interval
 KPA = 1e3  # [Pa per kPa]
 DATA_SUFFIXES = (".csv", ".parquet")
-KNOWN_KEYS = ("vehicle", "vehicle_overrides", "test", "kind", "v0_kmh", "brake_mode",
-              "gradient_permille", "condition", "notes", "drag_s")
+KNOWN_KEYS = (
+    "vehicle",
+    "vehicle_overrides",
+    "test",
+    "kind",
+    "v0_kmh",
+    "brake_mode",
+    "gradient_permille",
+    "condition",
+    "notes",
+    "drag_s",
+)
 REQUIRED_KEYS = ("vehicle", "kind", "v0_kmh", "brake_mode")
 # Physically possible values (beyond them a file is refused, not replayed).  The tolerances are wide
 # against measurement noise (a speed sensor reads a little below zero at standstill, a pressure
@@ -75,8 +85,15 @@ _AXLE_COL = re.compile(r"^(v|p|cmd)([1-9][0-9]*)$")
 class RecordedRunError(ValueError):
     """A recorded run that cannot be used; the message names file, row/column/key and fault."""
 
-    def __init__(self, file, fault: str, row: int | None = None, column: str | None = None,
-                 key: str | None = None, line: bool = False):
+    def __init__(
+        self,
+        file,
+        fault: str,
+        row: int | None = None,
+        column: str | None = None,
+        key: str | None = None,
+        line: bool = False,
+    ):
         self.file, self.fault, self.row, self.column, self.key = str(file), fault, row, column, key
         where = []
         if row is not None:
@@ -146,9 +163,14 @@ class RecordedRun:
     def run_spec(self, condition_default: str = "low") -> RunSpec:
         """Return the :class:`RunSpec` of this test; an unknown condition becomes ``condition_default``."""
         drag_s = self.meta.drag_s if self.meta.drag_s is not None else float(self.t[-1])
-        return RunSpec(v0_kmh=self.meta.v0_kmh, mode=self.meta.brake_mode,
-                       gradient_permille=self.meta.gradient_permille,
-                       condition=self.meta.condition or condition_default, kind=self.meta.kind, drag_s=drag_s)
+        return RunSpec(
+            v0_kmh=self.meta.v0_kmh,
+            mode=self.meta.brake_mode,
+            gradient_permille=self.meta.gradient_permille,
+            condition=self.meta.condition or condition_default,
+            kind=self.meta.kind,
+            drag_s=drag_s,
+        )
 
 
 # --- the sidecar --------------------------------------------------------------------
@@ -201,18 +223,23 @@ def parse_meta(d: object, file: str | Path = "<sidecar>") -> RunMeta:
         raise RecordedRunError(file, f"{over!r} is not an object", key="vehicle_overrides")
     cond = d.get("condition")
     if cond is not None and cond not in CONDITIONS:
-        raise RecordedRunError(file, f"unknown adhesion condition {cond!r}; expected one of "
-                                     f"{sorted(CONDITIONS)} or null", key="condition")
+        raise RecordedRunError(
+            file, f"unknown adhesion condition {cond!r}; expected one of {sorted(CONDITIONS)} or null", key="condition"
+        )
     test = d.get("test")
     meta = RunMeta(
-        vehicle=vehicle, vehicle_overrides=dict(over), test=None if test is None else str(test),
+        vehicle=vehicle,
+        vehicle_overrides=dict(over),
+        test=None if test is None else str(test),
         kind=_choice(d, "kind", file, ("stop", "drag")),
         v0_kmh=_number(d, "v0_kmh", file, 1e-9, 250.0),
         brake_mode=_choice(d, "brake_mode", file, ("R", "P")),
         gradient_permille=_number(d, "gradient_permille", file, -50.0, 50.0, default=0.0),
-        condition=cond, notes=_text(d, "notes", file),
+        condition=cond,
+        notes=_text(d, "notes", file),
         drag_s=_number(d, "drag_s", file, 1e-9, 3600.0),
-        extra={k: v for k, v in d.items() if k not in KNOWN_KEYS})
+        extra={k: v for k, v in d.items() if k not in KNOWN_KEYS},
+    )
     try:
         meta.vehicle_params()
     except ValueError as e:
@@ -296,8 +323,7 @@ def _parquet_numbers(path: Path, name: str, col) -> np.ndarray:
     return col.cast(pa.float64()).to_numpy(zero_copy_only=False).astype(float)
 
 
-def _axle_columns(path, header: list[str], prefix: str, n_axles: int, vehicle: str,
-                  required: bool) -> list[str] | None:
+def _axle_columns(path, header: list[str], prefix: str, n_axles: int, vehicle: str, required: bool) -> list[str] | None:
     found = sorted(int(m.group(2)) for h in header if (m := _AXLE_COL.match(h)) and m.group(1) == prefix)
     if not found and not required:
         return None
@@ -307,14 +333,18 @@ def _axle_columns(path, header: list[str], prefix: str, n_axles: int, vehicle: s
     m = len(found)
     if found == list(range(1, m + 1)):  # a contiguous set of the wrong size
         col = f"{prefix}{n_axles + 1}" if m > n_axles else f"{prefix}{m + 1}"
-        raise RecordedRunError(path, f"wrong axle count: {m} columns {prefix}1..{prefix}{m}, "
-                                     f"vehicle {vehicle!r} has {n_axles} axles", column=col)
+        raise RecordedRunError(
+            path,
+            f"wrong axle count: {m} columns {prefix}1..{prefix}{m}, vehicle {vehicle!r} has {n_axles} axles",
+            column=col,
+        )
     missing = [i for i in want if i not in found]
     if missing:
         raise RecordedRunError(path, "missing column", column=f"{prefix}{missing[0]}")
     extra = [i for i in found if i not in want]
-    raise RecordedRunError(path, f"wrong axle count: vehicle {vehicle!r} has {n_axles} axles",
-                           column=f"{prefix}{extra[0]}")
+    raise RecordedRunError(
+        path, f"wrong axle count: vehicle {vehicle!r} has {n_axles} axles", column=f"{prefix}{extra[0]}"
+    )
 
 
 def _first_bad(mask: np.ndarray) -> int | None:
@@ -335,26 +365,38 @@ def _check_time(path, t: np.ndarray, line: bool) -> None:
     dt = np.diff(t)
     j = _first_bad(dt <= 0)
     if j is not None:
-        raise RecordedRunError(path, f"time not strictly increasing: t={t[j + 1]} s after t={t[j]} s",
-                               row=j + 2, column="t", line=line)
+        raise RecordedRunError(
+            path, f"time not strictly increasing: t={t[j + 1]} s after t={t[j]} s", row=j + 2, column="t", line=line
+        )
     j = _first_bad(dt > MAX_GAP_S + GAP_TOL_S)
     if j is not None:
-        raise RecordedRunError(path, f"gap of {dt[j]:.4g} s since the previous row: rate below "
-                                     f"{MIN_RATE_HZ:g} Hz", row=j + 2, column="t", line=line)
+        raise RecordedRunError(
+            path,
+            f"gap of {dt[j]:.4g} s since the previous row: rate below {MIN_RATE_HZ:g} Hz",
+            row=j + 2,
+            column="t",
+            line=line,
+        )
 
 
 def _check_cmd(path, name: str, a: np.ndarray, line: bool) -> None:
     j = _first_bad((a != np.round(a)) | (a < -3) | (a > 3))
     if j is not None:
-        raise RecordedRunError(path, f"cmd {a[j]:g} is not an integer level in -3..3", row=j + 1,
-                               column=name, line=line)
+        raise RecordedRunError(
+            path, f"cmd {a[j]:g} is not an integer level in -3..3", row=j + 1, column=name, line=line
+        )
 
 
 def _check_range(path, name: str, a: np.ndarray, lo: float, hi: float, unit: str, why: str, line: bool) -> None:
     j = _first_bad((a < lo) | (a > hi))
     if j is not None:
-        raise RecordedRunError(path, f"{a[j]:g} {unit} is physically impossible: expected {lo:g}..{hi:g} {unit} "
-                                     f"({why})", row=j + 1, column=name, line=line)
+        raise RecordedRunError(
+            path,
+            f"{a[j]:g} {unit} is physically impossible: expected {lo:g}..{hi:g} {unit} ({why})",
+            row=j + 1,
+            column=name,
+            line=line,
+        )
 
 
 def _check_physics(path, meta: RunMeta, veh: VehicleParams, num: dict, groups: dict, line: bool) -> None:
@@ -395,10 +437,17 @@ def _build(path: Path, meta: RunMeta, header: list[str], raw: dict, numbers, lin
 
     cmd = stack(groups["cmd"], 1.0)
     return RecordedRun(
-        meta=meta, t=num["t"], v_ms=num["v"] * KMH, v_axles_ms=stack(groups["v"], KMH),
-        p_pa=stack(groups["p"], KPA), cmd=None if cmd is None else np.rint(cmd).astype(np.int64),
-        x_m=num.get("x"), a_ms2=num.get("a"),
-        extra_columns={h: raw[h] for h in header if h not in used}, path=path)
+        meta=meta,
+        t=num["t"],
+        v_ms=num["v"] * KMH,
+        v_axles_ms=stack(groups["v"], KMH),
+        p_pa=stack(groups["p"], KPA),
+        cmd=None if cmd is None else np.rint(cmd).astype(np.int64),
+        x_m=num.get("x"),
+        a_ms2=num.get("a"),
+        extra_columns={h: raw[h] for h in header if h not in used},
+        path=path,
+    )
 
 
 def read_run(path: str | Path) -> RecordedRun:
@@ -451,23 +500,46 @@ def from_trace(trace, meta: RunMeta) -> RecordedRun:
     cycle = np.searchsorted(trace.t, t + 1e-9, side="right") - 1
     cmd = np.asarray(trace.level)[np.clip(cycle, 0, len(trace.level) - 1)].astype(np.int64)
     a = np.gradient(v, t) if len(t) > 1 else np.zeros_like(v)
-    return RecordedRun(meta=meta, t=np.array(t, dtype=float), v_ms=np.array(v, dtype=float),
-                       v_axles_ms=np.array(va, dtype=float), p_pa=np.array(p, dtype=float),
-                       cmd=cmd, x_m=np.array(x, dtype=float), a_ms2=a)
+    return RecordedRun(
+        meta=meta,
+        t=np.array(t, dtype=float),
+        v_ms=np.array(v, dtype=float),
+        v_axles_ms=np.array(va, dtype=float),
+        p_pa=np.array(p, dtype=float),
+        cmd=cmd,
+        x_m=np.array(x, dtype=float),
+        a_ms2=a,
+    )
 
 
-def meta_for(run: RunSpec, vehicle: str = "coach", vehicle_overrides: dict | None = None,
-             test: str | None = None, notes: str | None = None, effects=None, **extra) -> RunMeta:
+def meta_for(
+    run: RunSpec,
+    vehicle: str = "coach",
+    vehicle_overrides: dict | None = None,
+    test: str | None = None,
+    notes: str | None = None,
+    effects=None,
+    **extra,
+) -> RunMeta:
     """Build the sidecar of a simulated ``run``; ``effects`` (if given) is kept as ``simulated_effects``."""
     cond = run.condition if isinstance(run.condition, str) else None
     if not isinstance(run.condition, str):
         extra.setdefault("contamination", asdict(run.condition))
     if effects is not None:
         extra.setdefault("simulated_effects", sorted(effects))
-    return RunMeta(vehicle=vehicle, vehicle_overrides=dict(vehicle_overrides or {}), test=test,
-                   kind=run.kind, v0_kmh=float(run.v0_kmh), brake_mode=run.mode,
-                   gradient_permille=float(run.gradient_permille), condition=cond, notes=notes,
-                   drag_s=float(run.drag_s) if run.kind == "drag" else None, extra=extra)
+    return RunMeta(
+        vehicle=vehicle,
+        vehicle_overrides=dict(vehicle_overrides or {}),
+        test=test,
+        kind=run.kind,
+        v0_kmh=float(run.v0_kmh),
+        brake_mode=run.mode,
+        gradient_permille=float(run.gradient_permille),
+        condition=cond,
+        notes=notes,
+        drag_s=float(run.drag_s) if run.kind == "drag" else None,
+        extra=extra,
+    )
 
 
 def _columns(rec: RecordedRun) -> dict[str, tuple[np.ndarray, str]]:
@@ -498,8 +570,7 @@ def save_run(path: str | Path, rec: RecordedRun) -> Path:
     cols = _columns(rec)
     if path.suffix == ".csv":
         data = np.column_stack([c for c, _ in cols.values()])
-        np.savetxt(path, data, fmt=[f for _, f in cols.values()], delimiter=",",
-                   header=",".join(cols), comments="")
+        np.savetxt(path, data, fmt=[f for _, f in cols.values()], delimiter=",", header=",".join(cols), comments="")
     elif path.suffix == ".parquet":
         import pyarrow as pa
         import pyarrow.parquet as pq
@@ -514,8 +585,17 @@ def save_run(path: str | Path, rec: RecordedRun) -> Path:
     return path
 
 
-def write_run(path: str | Path, trace, run: RunSpec, vehicle: str = "coach", vehicle_overrides: dict | None = None,
-              test: str | None = None, notes: str | None = None, effects=None, **extra) -> Path:
+def write_run(
+    path: str | Path,
+    trace,
+    run: RunSpec,
+    vehicle: str = "coach",
+    vehicle_overrides: dict | None = None,
+    test: str | None = None,
+    notes: str | None = None,
+    effects=None,
+    **extra,
+) -> Path:
     """Save a simulated ``trace`` of ``run`` as a recorded run (``.csv`` or ``.parquet`` + ``.json``).
 
     ``vehicle``/``vehicle_overrides`` name the preset the trace was simulated
@@ -530,8 +610,10 @@ def write_run(path: str | Path, trace, run: RunSpec, vehicle: str = "coach", veh
     validate; it is refused with a ``ValueError`` saying so.
     """
     if trace.ts_t is None:
-        raise ValueError(f"{path}: the trace holds only the ECU-cycle rows (every 0.1 s); a recorded run is "
-                         "written at the sensor rate so that its replay validates: simulate with trace=True")
+        raise ValueError(
+            f"{path}: the trace holds only the ECU-cycle rows (every 0.1 s); a recorded run is "
+            "written at the sensor rate so that its replay validates: simulate with trace=True"
+        )
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     meta = meta_for(run, vehicle, vehicle_overrides, test, notes, effects, **extra)
     return save_run(path, from_trace(trace, meta))

@@ -47,7 +47,6 @@ from envs.model.run import DEFAULT_MAX_TIME_S, run_plant
 from envs.runs.recorded import RecordedRun, RecordedRunError, cmd_schedule, from_trace, read_run  # noqa: F401  (cmd_schedule: the replay's level schedule)
 
 DEFAULT_CONDITION = "low"  # suite.md §1: what an unknown adhesion is replayed on
-RECOVERY_KEYS = ("t_rest", "E_min", "E_lim")  # RecoveryParams fields --effect-params may set
 
 
 def config_for(run: RecordedRun, effects=None, effect_params: dict | None = None) -> ModelConfig:
@@ -76,8 +75,13 @@ def load_adhesion(path: str | Path) -> Contamination:
         raise ValueError(f"{p}: {e}" if str(p) not in str(e) else str(e)) from None
 
 
-def simulate_recorded(run: RecordedRun, cfg: ModelConfig, condition_default: str = DEFAULT_CONDITION,
-                      max_time_s: float = DEFAULT_MAX_TIME_S, adhesion: Contamination | None = None) -> RecordedRun:
+def simulate_recorded(
+    run: RecordedRun,
+    cfg: ModelConfig,
+    condition_default: str = DEFAULT_CONDITION,
+    max_time_s: float = DEFAULT_MAX_TIME_S,
+    adhesion: Contamination | None = None,
+) -> RecordedRun:
     """Simulate ``run``'s test with its cmd open loop; the result as a :class:`RecordedRun`.
 
     ``adhesion`` (a contamination) replaces the rail of the sidecar's condition.
@@ -95,9 +99,14 @@ def simulate_recorded(run: RecordedRun, cfg: ModelConfig, condition_default: str
     return from_trace(trace, run.meta)
 
 
-def replay(run: RecordedRun, effects=None, effect_params: dict | None = None,
-           condition_default: str = DEFAULT_CONDITION, adhesion: Contamination | None = None,
-           adhesion_source: str | None = None) -> dict:
+def replay(
+    run: RecordedRun,
+    effects=None,
+    effect_params: dict | None = None,
+    condition_default: str = DEFAULT_CONDITION,
+    adhesion: Contamination | None = None,
+    adhesion_source: str | None = None,
+) -> dict:
     """Replay ``run`` open loop with ``effects`` (``None`` = nominal) and return the validation metrics.
 
     ``adhesion`` (a :class:`envs.model.rail.Contamination`, e.g. a diagnosis's estimate
@@ -119,16 +128,37 @@ def replay(run: RecordedRun, effects=None, effect_params: dict | None = None,
     else:
         cond = condition_default if assumed else run.meta.condition
         note = f"adhesion condition unknown (null in the sidecar): replayed on {cond!r}" if assumed else None
-    head = {"file": str(run.path) if run.path else None, "test": run.meta.test, "vehicle": run.meta.vehicle,
-            "effects": sorted(cfg.effects), "effect_params": params_set(cfg), "condition": cond,
-            "condition_assumed": assumed, "adhesion": None if adhesion is None else asdict(adhesion),
-            "note": note, "cmd_recorded": run.cmd is not None}
+    head = {
+        "file": str(run.path) if run.path else None,
+        "test": run.meta.test,
+        "vehicle": run.meta.vehicle,
+        "effects": sorted(cfg.effects),
+        "effect_params": params_set(cfg),
+        "condition": cond,
+        "condition_assumed": assumed,
+        "adhesion": None if adhesion is None else asdict(adhesion),
+        "note": note,
+        "cmd_recorded": run.cmd is not None,
+    }
     return json_safe({**head, **validate(run, sim)})
 
 
-SUMMARY_KEYS = ("file", "test", "effects", "condition", "note", "distance_real_m", "distance_sim_m",
-                "distance_error_pct", "speed_error_max_kmh", "as_error_pct", "as_error_checked_pct",
-                "distance_theory_m", "dry_error_pct", "validated")
+SUMMARY_KEYS = (
+    "file",
+    "test",
+    "effects",
+    "condition",
+    "note",
+    "distance_real_m",
+    "distance_sim_m",
+    "distance_error_pct",
+    "speed_error_max_kmh",
+    "as_error_pct",
+    "as_error_checked_pct",
+    "distance_theory_m",
+    "dry_error_pct",
+    "validated",
+)
 
 
 def _fmt(v) -> str:
@@ -145,9 +175,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("run", help="recorded run: NAME.csv or NAME.parquet with NAME.json beside it")
     ap.add_argument("--effects", default=None, help=EFFECTS_HELP)
     ap.add_argument("--effect-params", default=None, help="YAML/JSON file of effect parameters")
-    ap.add_argument("--adhesion", default=None, metavar="FILE",
-                    help="JSON/YAML contamination of the rail (mu_min, mu_max, segments, ...) replacing the sidecar's "
-                         "condition, e.g. a run's estimate that diagnose.py wrote (OUT/replay/NAME.adhesion.json)")
+    ap.add_argument(
+        "--adhesion",
+        default=None,
+        metavar="FILE",
+        help="JSON/YAML contamination of the rail (mu_min, mu_max, segments, ...) replacing the sidecar's "
+        "condition, e.g. a run's estimate that diagnose.py wrote (OUT/replay/NAME.adhesion.json)",
+    )
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     a = ap.parse_args(argv)
     try:

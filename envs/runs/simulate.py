@@ -31,15 +31,15 @@ def _controller_by_name(name: str):
     try:
         from baselines import registry
     except ImportError:
-        raise ValueError(f"--controller {name!r}: the baselines package is not importable; only 'none' works") \
-            from None
+        raise ValueError(f"--controller {name!r}: the baselines package is not importable; only 'none' works") from None
     if registry.canonical(name) not in registry.CONTROLLERS:
         raise ValueError(f"--controller {name!r}: expected one of {registry.choices()}")
     return registry.CONTROLLERS[registry.canonical(name)]()
 
 
-def _record(path: str, tr: RunTrace, run: RunSpec, vehicle: str, controller: str, cfg: ModelConfig,
-            params_file: str | None) -> dict:
+def _record(
+    path: str, tr: RunTrace, run: RunSpec, vehicle: str, controller: str, cfg: ModelConfig, params_file: str | None
+) -> dict:
     """Write ``tr`` as a recorded run at ``path`` (parents created); the keys ``main`` adds to its output."""
     from envs.model.effects import effects_spec
     from envs.runs.recorded import write_run
@@ -50,8 +50,15 @@ def _record(path: str, tr: RunTrace, run: RunSpec, vehicle: str, controller: str
     extra = {"controller": controller}
     if params:
         extra["simulated_effect_params"] = params
-    write_run(p, tr, run, vehicle=vehicle, effects=cfg.effects, notes="written by python -m envs.runs.simulate --record",
-              **extra)
+    write_run(
+        p,
+        tr,
+        run,
+        vehicle=vehicle,
+        effects=cfg.effects,
+        notes="written by python -m envs.runs.simulate --record",
+        **extra,
+    )
     cmd = f"python -m envs.runs.replay {shlex.quote(str(p))} --effects {effects_spec(cfg.effects)}"
     if params_file:
         cmd += f" --effect-params {shlex.quote(str(params_file))}"
@@ -72,9 +79,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--effects", default=None, help=EFFECTS_HELP)
     ap.add_argument("--effect-params", default=None, help="YAML/JSON file {effect: {parameter: value}}")
     ap.add_argument("--controller", default="none", help="a baseline (none, msg1, fuzzy or fuzzy_pi, oracle)")
-    ap.add_argument("--record", default=None, metavar="RUN.csv",
-                    help="also write the braking as a recorded run (RUN.csv or RUN.parquet with its RUN.json "
-                         "sidecar) at the sensor rate; missing folders are created")
+    ap.add_argument(
+        "--record",
+        default=None,
+        metavar="RUN.csv",
+        help="also write the braking as a recorded run (RUN.csv or RUN.parquet with its RUN.json "
+        "sidecar) at the sensor rate; missing folders are created",
+    )
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     try:
@@ -85,8 +96,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             cfg = cfg.with_effect_params(checked_effect_params(load_effect_params(a.effect_params), cfg.effects))
         if a.condition not in CONDITIONS:
             raise ValueError(f"--condition {a.condition!r}: expected one of {sorted(CONDITIONS)}")
-        run = RunSpec(v0_kmh=a.v0, mode=a.mode, gradient_permille=a.gradient, condition=a.condition,
-                      kind="drag" if a.drag else "stop", drag_s=a.drag or 20.0)
+        run = RunSpec(
+            v0_kmh=a.v0,
+            mode=a.mode,
+            gradient_permille=a.gradient,
+            condition=a.condition,
+            kind="drag" if a.drag else "stop",
+            drag_s=a.drag or 20.0,
+        )
         ctrl = _controller_by_name(a.controller)
         Plant.build([run], cfg, prepare=False)  # validates before any work (and compiles nothing)
     except ValueError as e:
@@ -98,15 +115,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     else:
         tr, ref = simulate(run, cfg, controller=ctrl, trace=trace)[0], simulate(run, cfg)[0]
     name = "none" if ctrl is None else ctrl.name
-    out = {"preset": a.preset, "v0_kmh": a.v0, "mode": a.mode, "condition": a.condition,
-           "gradient_permille": a.gradient, "controller": name, "effects": sorted(cfg.effects),
-           "effect_params": params_set(cfg), **summary(tr, float(ref.air_nl.sum()))}
+    out = {
+        "preset": a.preset,
+        "v0_kmh": a.v0,
+        "mode": a.mode,
+        "condition": a.condition,
+        "gradient_permille": a.gradient,
+        "controller": name,
+        "effects": sorted(cfg.effects),
+        "effect_params": params_set(cfg),
+        **summary(tr, float(ref.air_nl.sum())),
+    }
     if trace:
         try:
             out.update(_record(a.record, tr, run, a.preset, name, cfg, a.effect_params))
         except (OSError, ValueError) as e:
-            print(f"error: --record {a.record!r}: cannot be written ({getattr(e, 'strerror', None) or e})",
-                  file=sys.stderr)
+            print(
+                f"error: --record {a.record!r}: cannot be written ({getattr(e, 'strerror', None) or e})",
+                file=sys.stderr,
+            )
             if a.json:  # what was computed is not lost
                 print(json.dumps(out))
             return 2

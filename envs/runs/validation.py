@@ -65,8 +65,9 @@ def distance_error_pct(s_real: float, s_sim: float) -> float:
     return abs(s_real - s_sim) / s_real * 100.0 if s_real > 0 else float("inf")
 
 
-def speed_errors_kmh(t_real: np.ndarray, v_real: np.ndarray, t_sim: np.ndarray, v_sim: np.ndarray,
-                     v_end: float = AS_END_SPEED) -> tuple[np.ndarray, np.ndarray]:
+def speed_errors_kmh(
+    t_real: np.ndarray, v_real: np.ndarray, t_sim: np.ndarray, v_sim: np.ndarray, v_end: float = AS_END_SPEED
+) -> tuple[np.ndarray, np.ndarray]:
     """Return recorded times [s] and ``|v_real - v_sim|`` [km/h] from onset until ``v_real`` reaches ``v_end``.
 
     Speeds in [m/s]; ``v_sim`` is interpolated linearly onto the recorded times.
@@ -114,7 +115,7 @@ def full_brake_force(veh: VehicleParams, mode: str) -> float:
 
 def effective_mass(veh: VehicleParams) -> float:
     """[kg] ``m + n J / r^2``: the vehicle mass with its wheelsets' rotational inertia."""
-    return veh.m + veh.n_axles * veh.J / veh.r ** 2
+    return veh.m + veh.n_axles * veh.J / veh.r**2
 
 
 def target_deceleration(veh: VehicleParams, mode: str) -> float:
@@ -159,20 +160,24 @@ def theoretical_distance(veh: VehicleParams, mode: str, v0_kmh: float, gradient_
         return y[0]
 
     stopped.terminal, stopped.direction = True, -1
-    sol = solve_ivp(rhs, (0.0, 3600.0), [v0_kmh * KMH, 0.0], events=stopped, rtol=1e-9, atol=1e-9,
-                    max_step=0.05)
+    sol = solve_ivp(rhs, (0.0, 3600.0), [v0_kmh * KMH, 0.0], events=stopped, rtol=1e-9, atol=1e-9, max_step=0.05)
     if not sol.t_events[0].size:
         return float("inf")
     return float(sol.y_events[0][0][1])
 
 
-def dry_check(sim_distance_m: float, veh: VehicleParams, mode: str, v0_kmh: float,
-              gradient_permille: float = 0.0) -> dict:
+def dry_check(
+    sim_distance_m: float, veh: VehicleParams, mode: str, v0_kmh: float, gradient_permille: float = 0.0
+) -> dict:
     """Seed 000 §5.1.1: the simulated distance [m] against :func:`theoretical_distance`."""
     s_th = theoretical_distance(veh, mode, v0_kmh, gradient_permille)
     err = distance_error_pct(s_th, sim_distance_m)
-    return {"target_deceleration_ms2": target_deceleration(veh, mode), "distance_theory_m": s_th,
-            "dry_error_pct": err, "dry_ok": bool(err < DRY_LIMIT_PCT)}
+    return {
+        "target_deceleration_ms2": target_deceleration(veh, mode),
+        "distance_theory_m": s_th,
+        "dry_error_pct": err,
+        "dry_ok": bool(err < DRY_LIMIT_PCT),
+    }
 
 
 def validate(real, sim, as_floor_pct: float = AS_FLOOR_PCT, dry: bool | None = None) -> dict:
@@ -190,21 +195,29 @@ def validate(real, sim, as_floor_pct: float = AS_FLOOR_PCT, dry: bool | None = N
     as_real = as_bands(real.t, real.v_ms, real.v_axles_ms)
     as_sim = as_bands(sim.t, sim.v_ms, sim.v_axles_ms)
     out = {
-        "distance_real_m": s_real, "distance_sim_m": s_sim, "distance_error_pct": d_err,
+        "distance_real_m": s_real,
+        "distance_sim_m": s_sim,
+        "distance_error_pct": d_err,
         "distance_ok": bool(d_err < DISTANCE_LIMIT_PCT),
         "speed_error_max_kmh": float(sp[j]) if j is not None else 0.0,
         "speed_error_at_s": float(tt[j]) if j is not None else None,
         "speed_ok": bool(sp.size == 0 or sp.max() < SPEED_LIMIT_KMH),
-        "as_bands": list(AS_LABELS), "as_real": as_real.tolist(), "as_sim": as_sim.tolist(),
-        "as_floor_pct": as_floor_pct, **as_errors(as_real, as_sim, as_floor_pct),
+        "as_bands": list(AS_LABELS),
+        "as_real": as_real.tolist(),
+        "as_sim": as_sim.tolist(),
+        "as_floor_pct": as_floor_pct,
+        **as_errors(as_real, as_sim, as_floor_pct),
     }
     if dry is None:
         dry = real.meta.condition == "dry" and real.meta.kind == "stop"
     out["dry_check"] = bool(dry)
     out.update({"target_deceleration_ms2": None, "distance_theory_m": None, "dry_error_pct": None, "dry_ok": None})
     if dry:
-        out.update(dry_check(s_sim, real.meta.vehicle_params(), real.meta.brake_mode, real.meta.v0_kmh,
-                             real.meta.gradient_permille))
+        out.update(
+            dry_check(
+                s_sim, real.meta.vehicle_params(), real.meta.brake_mode, real.meta.v0_kmh, real.meta.gradient_permille
+            )
+        )
     ok = out["distance_ok"] and out["speed_ok"] and all(b is not False for b in out["as_ok"])
     out["validated"] = bool(ok and (out["dry_ok"] if dry else True))
     return out

@@ -62,35 +62,65 @@ def prepare_suite() -> list[str]:
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="evaluate.py", description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--controllers", default=DEFAULT_CONTROLLERS,
-                    help=f"baselines, comma-separated (default {DEFAULT_CONTROLLERS}); '' for policies only")
-    ap.add_argument("--policy", action="append", default=[], metavar="[NAME=]PATH",
-                    help="a policy to evaluate too: a .py file defining a Controller subclass 'Policy', an SB3 run "
-                         "folder or .zip (agents.policy.load_policy, data only), or an exported .onnx; repeatable; "
-                         "named NAME, else by the file's stem")
-    ap.add_argument("--trust-pickle", action="store_true",
-                    help="let SB3 unpickle a policy zip and vecnormalize.pkl that cannot be read as data "
-                         "(this runs code stored in the files: only for files you trust)")
-    ap.add_argument("--suite", default="coach", help="programme name (envs/suite/data/suite_<name>.yaml) or a YAML path")
+    ap = argparse.ArgumentParser(
+        prog="evaluate.py", description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--controllers",
+        default=DEFAULT_CONTROLLERS,
+        help=f"baselines, comma-separated (default {DEFAULT_CONTROLLERS}); '' for policies only",
+    )
+    ap.add_argument(
+        "--policy",
+        action="append",
+        default=[],
+        metavar="[NAME=]PATH",
+        help="a policy to evaluate too: a .py file defining a Controller subclass 'Policy', an SB3 run "
+        "folder or .zip (agents.policy.load_policy, data only), or an exported .onnx; repeatable; "
+        "named NAME, else by the file's stem",
+    )
+    ap.add_argument(
+        "--trust-pickle",
+        action="store_true",
+        help="let SB3 unpickle a policy zip and vecnormalize.pkl that cannot be read as data "
+        "(this runs code stored in the files: only for files you trust)",
+    )
+    ap.add_argument(
+        "--suite", default="coach", help="programme name (envs/suite/data/suite_<name>.yaml) or a YAML path"
+    )
     ap.add_argument("--tests", default=None, help="test ids, comma-separated (default: the whole programme)")
     ap.add_argument("--reps", type=int, default=None, help="repetitions per test (default: the suite's, 10)")
     ap.add_argument("--seed", type=int, default=0, help="campaign seed (default 0)")
     ap.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})")
     ap.add_argument("--effects", default=None, help=EFFECTS_HELP)
     ap.add_argument("--no-figures", action="store_true", help="write results.json and report.md only")
-    ap.add_argument("--threads", default="auto",
-                    help="numba threads: a number, or 'auto' (fewer on a loaded machine; default)")
+    ap.add_argument(
+        "--threads", default="auto", help="numba threads: a number, or 'auto' (fewer on a loaded machine; default)"
+    )
     ap.add_argument("--quiet", action="store_true", help="no progress bar, no summary on stdout")
-    ap.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
-                    help="run the campaign as Ray tasks on the cluster at ADDRESS (default: RAY_ADDRESS, a running "
-                         "local cluster, else a new local one); needs pip install -e '.[ray]' (docs/ray.md)")
-    ap.add_argument("--block-reps", type=int, default=None, metavar="N",
-                    help="with --ray: repetitions per task (default: all of a test)")
-    ap.add_argument("--sweep", default=None, metavar="SWEEP.yaml",
-                    help="one campaign per effects x campaign seed of this file into OUT/<effects>_seed<S>/, and "
-                         "OUT/sweep.md (envs.suite.sweep); the file names the controllers, policies, tests, reps")
+    ap.add_argument(
+        "--ray",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="ADDRESS",
+        help="run the campaign as Ray tasks on the cluster at ADDRESS (default: RAY_ADDRESS, a running "
+        "local cluster, else a new local one); needs pip install -e '.[ray]' (docs/ray.md)",
+    )
+    ap.add_argument(
+        "--block-reps",
+        type=int,
+        default=None,
+        metavar="N",
+        help="with --ray: repetitions per task (default: all of a test)",
+    )
+    ap.add_argument(
+        "--sweep",
+        default=None,
+        metavar="SWEEP.yaml",
+        help="one campaign per effects x campaign seed of this file into OUT/<effects>_seed<S>/, and "
+        "OUT/sweep.md (envs.suite.sweep); the file names the controllers, policies, tests, reps",
+    )
     return ap
 
 
@@ -239,8 +269,10 @@ def _prepare(a) -> dict:
     for p in a.policy:
         name, ctrl = load_policy(p, trust_pickle=a.trust_pickle)
         if name in ctrls or name in CONTROLLERS:
-            raise ValueError(f"--policy {p!r}: its name {name!r} clashes with a controller's or another "
-                             "policy's; name it with --policy NAME=PATH")
+            raise ValueError(
+                f"--policy {p!r}: its name {name!r} clashes with a controller's or another "
+                "policy's; name it with --policy NAME=PATH"
+            )
         ctrls[name] = ctrl
         policy_paths[name] = split_policy_arg(p)[1]
     if not ctrls:
@@ -257,8 +289,16 @@ def _prepare(a) -> dict:
         raise ValueError(f"--out {a.out!r}: cannot be created ({e.strerror or e})") from None
     if not os.access(out, os.W_OK):
         raise ValueError(f"--out {a.out!r}: not writable")
-    return {"suite": suite, "tests": tests, "controllers": ctrls, "roles": roles, "effects": effects,
-            "threads": threads, "out": out, "policy_paths": policy_paths}
+    return {
+        "suite": suite,
+        "tests": tests,
+        "controllers": ctrls,
+        "roles": roles,
+        "effects": effects,
+        "threads": threads,
+        "out": out,
+        "policy_paths": policy_paths,
+    }
 
 
 def _print_table(results: dict) -> None:
@@ -272,9 +312,13 @@ def _print_table(results: dict) -> None:
             s = T["mean"]["stopping_distance_m"]
             cells.append(f"{('PASS' if T['passed'] else 'FAIL')} {'' if s is None else f'{s:.0f} m':>7}")
         print(f"{i:<6}" + "".join(f"{c:>{w}}" for c in cells))
-    print(f"{'passed':<6}" + "".join(
-        f"{str(results['controllers'][n]['summary']['tests_passed']) + '/' + str(results['controllers'][n]['summary']['tests_run']):>{w}}"  # noqa: E501
-        for n in names))
+    print(
+        f"{'passed':<6}"
+        + "".join(
+            f"{str(results['controllers'][n]['summary']['tests_passed']) + '/' + str(results['controllers'][n]['summary']['tests_run']):>{w}}"  # noqa: E501
+            for n in names
+        )
+    )
 
 
 class _NoCluster(Exception):
@@ -297,9 +341,18 @@ def _run_on_ray(a, prep: dict, keep: tuple):
         raise _NoCluster(str(e)) from None
     connect_s = time.perf_counter() - t0
     try:
-        camp = run_campaign_ray(prep["suite"], specs, prep["roles"], tests=prep["tests"], reps=a.reps, seed=a.seed,
-                                effects=prep["effects"], progress=not a.quiet, keep_reps=keep,
-                                plan=RayPlan(block_reps=a.block_reps))
+        camp = run_campaign_ray(
+            prep["suite"],
+            specs,
+            prep["roles"],
+            tests=prep["tests"],
+            reps=a.reps,
+            seed=a.seed,
+            effects=prep["effects"],
+            progress=not a.quiet,
+            keep_reps=keep,
+            plan=RayPlan(block_reps=a.block_reps),
+        )
         camp.timing["ray"]["connect_s"] = round(connect_s, 3)
         return camp
     finally:
@@ -343,9 +396,17 @@ def _evaluate(a, argv: list[str], prep: dict) -> int:
         numba.set_num_threads(prep["threads"])
         prepare_suite()  # a cold cache compiles here, announced, before the progress bar
         t0 = time.perf_counter()
-        camp = run_campaign(prep["suite"], prep["controllers"], prep["roles"], tests=prep["tests"], reps=a.reps,
-                            seed=a.seed,
-                            effects=prep["effects"], progress=not a.quiet, keep_reps=keep)
+        camp = run_campaign(
+            prep["suite"],
+            prep["controllers"],
+            prep["roles"],
+            tests=prep["tests"],
+            reps=a.reps,
+            seed=a.seed,
+            effects=prep["effects"],
+            progress=not a.quiet,
+            keep_reps=keep,
+        )
     try:
         load = round(os.getloadavg()[0], 2)
     except OSError:
@@ -364,8 +425,13 @@ def _evaluate(a, argv: list[str], prep: dict) -> int:
     if not a.quiet:
         _print_table(results)
         t = results["timing"]
-        how = (f"{prep['threads']} numba thread(s)" if "ray" not in t else
-               f"{t['ray']['tasks']} Ray tasks on {t['ray']['cluster_cpus']:g} CPUs")
-        print(f"{t['env_steps']:,} env-steps in {t['simulate_s']:.1f} s simulation, {t['total_s']:.1f} s in all "
-              f"({how}); wrote {out / 'results.json'}, {out / 'report.md'}")
+        how = (
+            f"{prep['threads']} numba thread(s)"
+            if "ray" not in t
+            else f"{t['ray']['tasks']} Ray tasks on {t['ray']['cluster_cpus']:g} CPUs"
+        )
+        print(
+            f"{t['env_steps']:,} env-steps in {t['simulate_s']:.1f} s simulation, {t['total_s']:.1f} s in all "
+            f"({how}); wrote {out / 'results.json'}, {out / 'report.md'}"
+        )
     return 0

@@ -76,8 +76,11 @@ def connect(address: str | None = None, **init_kw) -> bool:
         ray.init(address=address or None, **kw)
     except (ConnectionError, RuntimeError, ValueError) as e:
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise ValueError(f"--ray {address or ''}: no Ray cluster to connect to ({type(e).__name__}: {msg})".replace(
-            "--ray :", "--ray:")) from None
+        raise ValueError(
+            f"--ray {address or ''}: no Ray cluster to connect to ({type(e).__name__}: {msg})".replace(
+                "--ray :", "--ray:"
+            )
+        ) from None
     return True
 
 
@@ -92,8 +95,10 @@ def _check_reachable(address: str, timeout_s: float = 10.0) -> None:
     try:
         socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
     except OSError as e:
-        raise ValueError(f"--ray {address}: no Ray cluster to connect to ({e.strerror or type(e).__name__} at "
-                         f"{host}:{port}; start one with ray start --head, see docs/ray.md)") from None
+        raise ValueError(
+            f"--ray {address}: no Ray cluster to connect to ({e.strerror or type(e).__name__} at "
+            f"{host}:{port}; start one with ray start --head, see docs/ray.md)"
+        ) from None
 
 
 # --- controllers as data ---------------------------------------------------------------------
@@ -135,8 +140,10 @@ def policy_files(path: str | Path, trust_pickle: bool = False) -> PolicyFiles:
         files[f.name] = f.read_bytes()
     size = sum(len(b) for b in files.values())
     if size > MAX_POLICY_BYTES:
-        raise ValueError(f"--policy {str(path)!r}: {size / 2**20:.0f} MiB of files to ship to the workers "
-                         f"(at most {MAX_POLICY_BYTES / 2**20:.0f} MiB)")
+        raise ValueError(
+            f"--policy {str(path)!r}: {size / 2**20:.0f} MiB of files to ship to the workers "
+            f"(at most {MAX_POLICY_BYTES / 2**20:.0f} MiB)"
+        )
     return PolicyFiles(files=files, entry=entry, trust_pickle=bool(trust_pickle))
 
 
@@ -166,8 +173,9 @@ def build_controller(name: str, spec):
 
 
 # --- the tasks -------------------------------------------------------------------------------
-def plan_tasks(ids: Sequence[str], names: Sequence[str], reps: int,
-               block_reps: int | None = None) -> list[tuple[str, str, tuple[int, ...]]]:
+def plan_tasks(
+    ids: Sequence[str], names: Sequence[str], reps: int, block_reps: int | None = None
+) -> list[tuple[str, str, tuple[int, ...]]]:
     """The campaign's tasks ``(test, controller, repetitions)``: blocks of ``block_reps`` (default all) repetitions."""
     b = reps if block_reps is None else int(block_reps)
     if b < 1:
@@ -175,18 +183,39 @@ def plan_tasks(ids: Sequence[str], names: Sequence[str], reps: int,
     return [(i, n, tuple(range(k0, min(k0 + b, reps)))) for i in ids for n in names for k0 in range(0, reps, b)]
 
 
-def run_task(suite: Suite, name: str, spec, test: str, ks: Sequence[int], seed: int, effects: frozenset | None,
-             keep_reps: Sequence[int], max_time_s: float) -> tuple[Block, dict]:
+def run_task(
+    suite: Suite,
+    name: str,
+    spec,
+    test: str,
+    ks: Sequence[int],
+    seed: int,
+    effects: frozenset | None,
+    keep_reps: Sequence[int],
+    max_time_s: float,
+) -> tuple[Block, dict]:
     """One task: controller ``name`` on repetitions ``ks`` of ``test`` (what a Ray worker runs); block and timing."""
     import numba
 
     t0, c0 = time.perf_counter(), time.process_time()
     numba.set_num_threads(1)  # a task holds one CPU of the cluster
     ctrl = build_controller(name, spec)
-    block = simulate_block(suite, {name: ctrl}, [test], ks, seed=seed, effects=effects,
-                           keep_reps=[k for k in keep_reps if k in ks], max_time_s=max_time_s)
-    return block, {"task_s": time.perf_counter() - t0, "task_cpu_s": time.process_time() - c0, "pid": os.getpid(),
-                   "node": _node()}
+    block = simulate_block(
+        suite,
+        {name: ctrl},
+        [test],
+        ks,
+        seed=seed,
+        effects=effects,
+        keep_reps=[k for k in keep_reps if k in ks],
+        max_time_s=max_time_s,
+    )
+    return block, {
+        "task_s": time.perf_counter() - t0,
+        "task_cpu_s": time.process_time() - c0,
+        "pid": os.getpid(),
+        "node": _node(),
+    }
 
 
 def _node() -> str:
@@ -209,10 +238,19 @@ class RayPlan:
     extra: dict = field(default_factory=dict)  # more options of the remote function
 
 
-def run_campaign_ray(suite: Suite, controllers: Mapping[str, object], roles: Mapping[str, str] | None = None,
-                     tests: Sequence[str] | None = None, reps: int | None = None, seed: int = 0,
-                     effects: frozenset | None = None, progress: bool = False, keep_reps: Sequence[int] = (0,),
-                     max_time_s: float = DEFAULT_MAX_TIME_S, plan: RayPlan | None = None) -> Campaign:
+def run_campaign_ray(
+    suite: Suite,
+    controllers: Mapping[str, object],
+    roles: Mapping[str, str] | None = None,
+    tests: Sequence[str] | None = None,
+    reps: int | None = None,
+    seed: int = 0,
+    effects: frozenset | None = None,
+    progress: bool = False,
+    keep_reps: Sequence[int] = (0,),
+    max_time_s: float = DEFAULT_MAX_TIME_S,
+    plan: RayPlan | None = None,
+) -> Campaign:
     """:func:`envs.suite.runner.run_campaign` as Ray tasks on the connected cluster (:func:`connect` first).
 
     ``controllers``: name -> a controller, its factory (shipped pickled through the object store:
@@ -242,11 +280,13 @@ def run_campaign_ray(suite: Suite, controllers: Mapping[str, object], roles: Map
     refs = {}
     for j in order:
         i, n, ks = tasks[j]
-        refs[j] = remote.remote(suite_ref, n, spec_refs[n], i, ks, int(seed), effects, tuple(keep_reps),
-                                float(max_time_s))
+        refs[j] = remote.remote(
+            suite_ref, n, spec_refs[n], i, ks, int(seed), effects, tuple(keep_reps), float(max_time_s)
+        )
     bar = None
     if progress:
         from tqdm import tqdm
+
         bar = tqdm(total=len(tasks), unit="task", desc=f"suite {suite.name} on ray", leave=False)
     pending = {r: j for j, r in refs.items()}
     results: dict[int, tuple[Block, dict]] = {}
@@ -267,17 +307,27 @@ def run_campaign_ray(suite: Suite, controllers: Mapping[str, object], roles: Map
     task_s = [results[j][1]["task_s"] for j in range(len(tasks))]
     task_cpu_s = [results[j][1]["task_cpu_s"] for j in range(len(tasks))]
     wall = time.perf_counter() - t_start
-    camp.timing = {"wall_s": round(wall, 3), "cpu_s": round(time.process_time() - cpu_start, 3),
-                   "simulate_s": round(t_sim, 3),
-                   "metrics_s": round(sum(b.timing["metrics_s"] for b in blocks) + camp.timing["merge_s"], 3),
-                   "env_steps": env_steps, "runs": n_runs, "cycles": cycles,
-                   "env_steps_per_s": round(env_steps / t_sim, 1) if t_sim > 0 else math.nan,
-                   "ray": {"tasks": len(tasks), "block_reps": plan.block_reps or reps,
-                           "cluster_cpus": ray.cluster_resources().get("CPU"),
-                           "workers": len({(r[1]["node"], r[1]["pid"]) for r in results.values()}),
-                           "task_s_sum": round(sum(task_s), 3), "task_s_max": round(max(task_s), 3),
-                           "task_cpu_s_sum": round(sum(task_cpu_s), 3),
-                           "task_s": [round(t, 3) for t in task_s], "task_cpu_s": [round(t, 3) for t in task_cpu_s]}}
+    camp.timing = {
+        "wall_s": round(wall, 3),
+        "cpu_s": round(time.process_time() - cpu_start, 3),
+        "simulate_s": round(t_sim, 3),
+        "metrics_s": round(sum(b.timing["metrics_s"] for b in blocks) + camp.timing["merge_s"], 3),
+        "env_steps": env_steps,
+        "runs": n_runs,
+        "cycles": cycles,
+        "env_steps_per_s": round(env_steps / t_sim, 1) if t_sim > 0 else math.nan,
+        "ray": {
+            "tasks": len(tasks),
+            "block_reps": plan.block_reps or reps,
+            "cluster_cpus": ray.cluster_resources().get("CPU"),
+            "workers": len({(r[1]["node"], r[1]["pid"]) for r in results.values()}),
+            "task_s_sum": round(sum(task_s), 3),
+            "task_s_max": round(max(task_s), 3),
+            "task_cpu_s_sum": round(sum(task_cpu_s), 3),
+            "task_s": [round(t, 3) for t in task_s],
+            "task_cpu_s": [round(t, 3) for t in task_cpu_s],
+        },
+    }
     return camp
 
 

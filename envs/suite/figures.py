@@ -19,8 +19,7 @@ from envs.runs.metrics import AS_LABELS
 from .metrics import valve_states
 from .runner import Campaign
 
-_AXLE_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink",
-                 "tab:olive")
+_AXLE_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:olive")
 
 
 def _plt():
@@ -44,8 +43,15 @@ def run_figure(camp: Campaign, test_id: str, rep: int, path: str | Path, results
     nc = len(names)
     from matplotlib.ticker import MaxNLocator
 
-    fig, axes = plt.subplots(4, nc, figsize=(3.6 * nc, 9.0), sharex="row", sharey="row", squeeze=False,
-                             gridspec_kw={"height_ratios": [3, 2, 1.2, 2]})
+    fig, axes = plt.subplots(
+        4,
+        nc,
+        figsize=(3.6 * nc, 9.0),
+        sharex="row",
+        sharey="row",
+        squeeze=False,
+        gridspec_kw={"height_ratios": [3, 2, 1.2, 2]},
+    )
     for ax in axes.flat:  # few ticks: tick objects are most of the drawing time
         ax.xaxis.set_major_locator(MaxNLocator(5))
         ax.yaxis.set_major_locator(MaxNLocator(4))
@@ -74,8 +80,15 @@ def run_figure(camp: Campaign, test_id: str, rep: int, path: str | Path, results
         ax.grid(alpha=0.3)
         ax = axes[2, c]
         vs = valve_states(tr.level[:-1]) if len(tr.t) > 1 else np.zeros((1, nax), dtype=np.int8)
-        ax.imshow(vs.T + 1, aspect="auto", cmap=cmap, vmin=0, vmax=2, interpolation="nearest",
-                  extent=(0.0, float(tr.t[-1]), nax + 0.5, 0.5))
+        ax.imshow(
+            vs.T + 1,
+            aspect="auto",
+            cmap=cmap,
+            vmin=0,
+            vmax=2,
+            interpolation="nearest",
+            extent=(0.0, float(tr.t[-1]), nax + 0.5, 0.5),
+        )
         ax.set_xlim(0.0, t_end)
         ax.set_yticks(range(1, nax + 1))
         ax.set_xlabel("t [s]", fontsize=8)
@@ -100,8 +113,11 @@ def run_figure(camp: Campaign, test_id: str, rep: int, path: str | Path, results
             axes[3, 0].set_ylabel("AS(n) [% of time]")
             axes[3, 0].set_xlabel("slide band [%]", fontsize=8)
             axes[0, 0].legend(fontsize=6, loc="upper right")
-    fig.suptitle(f"{test_id}: {test.kind} {test.mode} from {test.v0_kmh:g} km/h, {test.condition}, "
-                 f"{test.gradient_permille:+g} ‰ — repetition {rep}   (valves: green F, grey H, red V)", fontsize=10)
+    fig.suptitle(
+        f"{test_id}: {test.kind} {test.mode} from {test.v0_kmh:g} km/h, {test.condition}, "
+        f"{test.gradient_permille:+g} ‰ — repetition {rep}   (valves: green F, grey H, red V)",
+        fontsize=10,
+    )
     fig.subplots_adjust(left=0.07, right=0.99, top=0.93, bottom=0.05, hspace=0.35, wspace=0.18)
     path = Path(path)
     fig.savefig(path, dpi=80)
@@ -132,8 +148,11 @@ def summary_figure(results: dict, path: str | Path) -> Path:
     ax.set_xticks(x, ids)
     ax.set_xlim(-0.6, len(ids) - 0.4)
     ax.set_ylabel("stopping distance [m]")
-    ax.set_title(f"suite {results['suite']}: mean stopping distance ± std over {results['reps']} repetitions "
-                 "(dashed: the test's limit)", fontsize=9)
+    ax.set_title(
+        f"suite {results['suite']}: mean stopping distance ± std over {results['reps']} repetitions "
+        "(dashed: the test's limit)",
+        fontsize=9,
+    )
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3, axis="y")
     fig.subplots_adjust(left=0.08, right=0.99, top=0.92, bottom=0.1)

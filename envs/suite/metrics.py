@@ -67,8 +67,10 @@ def patterns() -> dict[int, tuple[int, ...]]:
     """
     from envs.model.kernel import pattern_len, valve_state
 
-    return {L: tuple(int(valve_state(float(L), float(ph))) for ph in range(int(pattern_len(float(L)))))
-            for L in range(-3, 4)}
+    return {
+        L: tuple(int(valve_state(float(L), float(ph))) for ph in range(int(pattern_len(float(L)))))
+        for L in range(-3, 4)
+    }
 
 
 def air_from_pressure(pressure: np.ndarray, V_c_l: float) -> np.ndarray:
@@ -119,8 +121,18 @@ def valve_states(levels: np.ndarray, slots_per_cycle: int = 1) -> np.ndarray:
     return out
 
 
-def make_trace(t, v, wheel_speed, pressure=None, level=None, v_ref=None, v_meas=None, x=None,
-               V_c_l: float = 4.0, finished: bool = True) -> RunTrace:
+def make_trace(
+    t,
+    v,
+    wheel_speed,
+    pressure=None,
+    level=None,
+    v_ref=None,
+    v_meas=None,
+    x=None,
+    V_c_l: float = 4.0,
+    finished: bool = True,
+) -> RunTrace:
     """A :class:`RunTrace` from samples alone, its totals derived from them (zero-order hold).
 
     For hand-built checks and recorded runs: ``t`` [s], ``v`` [m/s],
@@ -152,14 +164,32 @@ def make_trace(t, v, wheel_speed, pressure=None, level=None, v_ref=None, v_meas=
     j = M.stop_index(v)
     dv = np.clip(v[:, None] - ws, 0.0, None).max(axis=0)
     return RunTrace(
-        t=t, v=v, x=x, v_ref=v.copy() if v_ref is None else np.asarray(v_ref, dtype=float),
+        t=t,
+        v=v,
+        x=x,
+        v_ref=v.copy() if v_ref is None else np.asarray(v_ref, dtype=float),
         v_meas=ws.copy() if v_meas is None else np.asarray(v_meas, dtype=float).reshape(n, nax),
-        wheel_speed=ws, pressure=p, level=lv, slide=(v[:, None] - ws) / np.maximum(v, 0.5)[:, None],
-        mu=np.full((n, nax), np.nan), air_nl=air_from_pressure(p, V_c_l), slide_energy_j=np.zeros(nax),
-        brake_energy_j=np.zeros(nax), resistance_energy_j=0.0, gradient_energy_j=0.0, lock_time_s=tl,
-        lock_time_30_s=tl30, vent_slots=vent, watchdog_cycles=np.zeros(nax), slide_speed_max_ms=dv,
-        stopping_distance_m=float(x[j] - x[0]), braking_time_s=float(t[j]), finished=finished,
-        energy0_j=0.0, energy1_j=0.0)
+        wheel_speed=ws,
+        pressure=p,
+        level=lv,
+        slide=(v[:, None] - ws) / np.maximum(v, 0.5)[:, None],
+        mu=np.full((n, nax), np.nan),
+        air_nl=air_from_pressure(p, V_c_l),
+        slide_energy_j=np.zeros(nax),
+        brake_energy_j=np.zeros(nax),
+        resistance_energy_j=0.0,
+        gradient_energy_j=0.0,
+        lock_time_s=tl,
+        lock_time_30_s=tl30,
+        vent_slots=vent,
+        watchdog_cycles=np.zeros(nax),
+        slide_speed_max_ms=dv,
+        stopping_distance_m=float(x[j] - x[0]),
+        braking_time_s=float(t[j]),
+        finished=finished,
+        energy0_j=0.0,
+        energy1_j=0.0,
+    )
 
 
 def initial_adhesion(tr: RunTrace, vehicle: VehicleParams | None = None) -> tuple[float, bool]:
@@ -175,7 +205,7 @@ def initial_adhesion(tr: RunTrace, vehicle: VehicleParams | None = None) -> tupl
     if n < 2:
         return float("nan"), False
     nax = vm.shape[1]
-    act = np.flatnonzero((lv[:n - 1] < 3).any(axis=1))  # cycle c runs from row c to row c + 1
+    act = np.flatnonzero((lv[: n - 1] < 3).any(axis=1))  # cycle c runs from row c to row c + 1
     vr = np.maximum(tr.v_ref, 0.1)[:, None]
     slid = np.flatnonzero((((tr.v_ref[:, None] - vm) / vr) > INIT_SLIDE_LIMIT).any(axis=1))
     ends = []
@@ -187,9 +217,9 @@ def initial_adhesion(tr: RunTrace, vehicle: VehicleParams | None = None) -> tupl
     k_w = min(ends) if ends else n - 1
     if k_w < 1:
         return float("nan"), limited
-    dt = np.diff(t[:k_w + 1])
-    dec = -(vm[1:k_w + 1] - vm[:k_w]) / dt[:, None]  # [m/s^2] measured axle deceleration per cycle
-    pm = 0.5 * (p[1:k_w + 1] + p[:k_w])  # [Pa] cycle-mean cylinder pressure
+    dt = np.diff(t[: k_w + 1])
+    dec = -(vm[1 : k_w + 1] - vm[:k_w]) / dt[:, None]  # [m/s^2] measured axle deceleration per cycle
+    pm = 0.5 * (p[1 : k_w + 1] + p[:k_w])  # [Pa] cycle-mean cylinder pressure
     Fc = np.maximum(0.0, pm * veh.A_k - veh.F_f)
     Mb = veh.n_d * veh.mu_p * veh.r_b * veh.eta * veh.i_p * Fc  # [N m] apply ray (model.md §5)
     Q = veh.m * G_ACC / nax
@@ -229,7 +259,7 @@ def run_metrics(tr: RunTrace, vehicle: VehicleParams | None = None, kind: str = 
     ev = lock_events(tr)
     as_pct = M.as_bands(t, v, ws)
     g = M.gm(t, v, ws)
-    wsp = (tr.level[:max(len(t) - 1, 1)] < 3).sum(axis=0)
+    wsp = (tr.level[: max(len(t) - 1, 1)] < 3).sum(axis=0)
     mu0, limited = initial_adhesion(tr, vehicle)
     lock30 = np.asarray(tr.lock_time_30_s, dtype=float)
     lock = np.asarray(tr.lock_time_s, dtype=float)
@@ -281,8 +311,9 @@ def lock_time_above(tr: RunTrace, speed_kmh: float) -> float:
     return float(sum(e.above_30_s for e in lock_events(tr, speed_kmh)))
 
 
-def check_criteria(m: dict, criteria: Criteria, ref_distance_m: float | None = None,
-                   lock_above_s: float | None = None) -> dict[str, bool]:
+def check_criteria(
+    m: dict, criteria: Criteria, ref_distance_m: float | None = None, lock_above_s: float | None = None
+) -> dict[str, bool]:
     """Each criterion of ``criteria`` met (True) or not by run metrics ``m`` (:func:`run_metrics`).
 
     ``ref_distance_m`` is the mean stopping distance of the ``max_ratio_to``
@@ -303,8 +334,9 @@ def check_criteria(m: dict, criteria: Criteria, ref_distance_m: float | None = N
     if criteria.no_lock_above_kmh is not None:
         if lock_above_s is None:
             if abs(criteria.no_lock_above_kmh - 30.0) > 1e-9:
-                raise ValueError("check_criteria: no_lock_above_kmh other than 30 needs lock_above_s "
-                                 "(see lock_time_above)")
+                raise ValueError(
+                    "check_criteria: no_lock_above_kmh other than 30 needs lock_above_s (see lock_time_above)"
+                )
             out["no_lock_above_kmh"] = bool(m["lock_above_30_s"] == 0.0 and m["lock_events_above_30"] == 0)
         else:
             out["no_lock_above_kmh"] = bool(lock_above_s == 0.0)

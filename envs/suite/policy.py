@@ -53,8 +53,10 @@ def _agents_fn(module: str, fn_name: str, where: str, what: str):
     except ModuleNotFoundError as e:
         if e.name is None or not module.startswith(e.name):
             raise ValueError(f"{where}: {module} cannot be imported: {e}") from None
-        raise ValueError(f"{where}: {what} needs {module}, which this checkout does not have; pass a .py file "
-                         "defining a Controller subclass 'Policy' instead") from None
+        raise ValueError(
+            f"{where}: {what} needs {module}, which this checkout does not have; pass a .py file "
+            "defining a Controller subclass 'Policy' instead"
+        ) from None
     fn = getattr(mod, fn_name, None)
     if not callable(fn):
         raise ValueError(f"{where}: {module} has no {fn_name}(path) -> Controller")
@@ -71,8 +73,9 @@ def load_policy(arg: str | Path, trust_pickle: bool = False):
     if p.is_dir():
         name = name or p.name
         if not (p / "model.zip").is_file():
-            raise ValueError(f"{where}: the folder has no model.zip (a run folder of train.py holds model.zip "
-                             "and env.json)")
+            raise ValueError(
+                f"{where}: the folder has no model.zip (a run folder of train.py holds model.zip and env.json)"
+            )
         p = p / "model.zip"
     elif not p.is_file():
         raise ValueError(f"{where}: no such file")
@@ -115,5 +118,7 @@ def load_policy(arg: str | Path, trust_pickle: bool = False):
             raise ValueError(f"{where}: {type(e).__name__}: {e}") from None
         ctrl.name = name
         return name, _check(ctrl, where)
-    raise ValueError(f"{where}: expected a .py file (a Controller subclass 'Policy'), an SB3 run folder or "
-                     ".zip, or an exported .onnx")
+    raise ValueError(
+        f"{where}: expected a .py file (a Controller subclass 'Policy'), an SB3 run folder or "
+        ".zip, or an exported .onnx"
+    )

@@ -102,14 +102,27 @@ class SuiteTest:
 
     def run_spec(self) -> RunSpec:
         """The unperturbed run of this test."""
-        return RunSpec(v0_kmh=self.v0_kmh, mode=self.mode, gradient_permille=self.gradient_permille,
-                       condition=self.condition, kind=self.kind, drag_s=self.drag_s)
+        return RunSpec(
+            v0_kmh=self.v0_kmh,
+            mode=self.mode,
+            gradient_permille=self.gradient_permille,
+            condition=self.condition,
+            kind=self.kind,
+            drag_s=self.drag_s,
+        )
 
     def to_dict(self) -> dict:
         """The test as in the YAML file."""
-        d = {"id": self.id, "kind": self.kind, "mode": self.mode, "v0_kmh": self.v0_kmh,
-             "condition": self.condition, "gradient_permille": self.gradient_permille,
-             "criteria": self.criteria.to_dict(), "note": self.note}
+        d = {
+            "id": self.id,
+            "kind": self.kind,
+            "mode": self.mode,
+            "v0_kmh": self.v0_kmh,
+            "condition": self.condition,
+            "gradient_permille": self.gradient_permille,
+            "criteria": self.criteria.to_dict(),
+            "note": self.note,
+        }
         if self.kind == "drag":
             d["drag_s"] = self.drag_s
         return d
@@ -165,8 +178,9 @@ class Suite:
         """The model of this suite: its preset with ``effects`` (default the nominal model)."""
         return ModelConfig(vehicle=preset(self.preset), effects=NOMINAL if effects is None else frozenset(effects))
 
-    def repetition(self, test: SuiteTest, seed: int, k: int,
-                   effects: frozenset | None = None) -> tuple[RunSpec, ModelConfig]:
+    def repetition(
+        self, test: SuiteTest, seed: int, k: int, effects: frozenset | None = None
+    ) -> tuple[RunSpec, ModelConfig]:
         """Run and model of repetition ``k`` of ``test`` in a campaign seeded ``seed`` (suite.md §1).
 
         The generator is seeded by ``(seed, crc32(test id), k)``: smooth noise of
@@ -175,8 +189,14 @@ class Suite:
         factor uniform in ``1 ± t_rest_rel``, and the seed of the ``sensor``
         effect's noise where that effect is on.
         """
-        return perturb_repetition(test.run_spec(), self.config(effects), rep_rng(seed, test.id, k), self.noise_std,
-                                  self.noise_corr_m, self.t_rest_rel)
+        return perturb_repetition(
+            test.run_spec(),
+            self.config(effects),
+            rep_rng(seed, test.id, k),
+            self.noise_std,
+            self.noise_corr_m,
+            self.t_rest_rel,
+        )
 
 
 def suite_effects(spec: str | None, where: str = "--effects") -> frozenset:
@@ -195,13 +215,12 @@ def suite_effects(spec: str | None, where: str = "--effects") -> frozenset:
 
 def rep_rng(seed: int, test_id: str, k: int) -> np.random.Generator:
     """The generator of repetition ``k`` of test ``test_id`` under campaign ``seed``."""
-    return np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, zlib.crc32(test_id.encode()),
-                                                         int(k)]))
+    return np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, zlib.crc32(test_id.encode()), int(k)]))
 
 
 def available_suites() -> list[str]:
     """Names of the programmes shipped in ``envs/suite/data`` (``suite_<name>.yaml``)."""
-    return sorted(p.stem[len("suite_"):] for p in DATA_DIR.glob("suite_*.yaml"))
+    return sorted(p.stem[len("suite_") :] for p in DATA_DIR.glob("suite_*.yaml"))
 
 
 def _num(val, where: str, positive: bool = False) -> float:
@@ -281,11 +300,19 @@ def suite_from_dict(d: dict, source: str = "<dict>") -> Suite:
         cond = t.get("condition")
         if cond not in CONDITIONS:
             raise ValueError(f"{where}: condition={cond!r}: expected one of {sorted(CONDITIONS)}")
-        tests.append(SuiteTest(
-            id=tid, kind=kind, mode=mode, v0_kmh=_num(t.get("v0_kmh"), f"{where}.v0_kmh", positive=True),
-            condition=cond, gradient_permille=_num(t.get("gradient_permille", 0.0), f"{where}.gradient_permille"),
-            criteria=_criteria(t.get("criteria"), f"{where}.criteria"),
-            drag_s=_num(t.get("drag_s", 20.0), f"{where}.drag_s", positive=True), note=str(t.get("note", ""))))
+        tests.append(
+            SuiteTest(
+                id=tid,
+                kind=kind,
+                mode=mode,
+                v0_kmh=_num(t.get("v0_kmh"), f"{where}.v0_kmh", positive=True),
+                condition=cond,
+                gradient_permille=_num(t.get("gradient_permille", 0.0), f"{where}.gradient_permille"),
+                criteria=_criteria(t.get("criteria"), f"{where}.criteria"),
+                drag_s=_num(t.get("drag_s", 20.0), f"{where}.drag_s", positive=True),
+                note=str(t.get("note", "")),
+            )
+        )
     if not tests:
         raise ValueError(f"{source}: no tests")
     for t in tests:
@@ -295,18 +322,29 @@ def suite_from_dict(d: dict, source: str = "<dict>") -> Suite:
                 raise ValueError(f"{source}: test {t.id}: max_ratio_to refers to unknown test {ref[0]!r}")
             if ref[0] == t.id or next(u for u in tests if u.id == ref[0]).criteria.max_ratio_to is not None:
                 raise ValueError(f"{source}: test {t.id}: max_ratio_to must refer to a test without one")
-    suite = Suite(name=str(d["suite"]), preset=str(d["preset"]), tests=tuple(tests), reps=reps,
-                  noise_std=_num(rep.get("noise_std", 0.05), f"{source}: repetition.noise_std"),
-                  noise_corr_m=_num(rep.get("noise_corr_m", 10.0), f"{source}: repetition.noise_corr_m", True),
-                  t_rest_rel=_num(rep.get("t_rest_rel", 0.2), f"{source}: repetition.t_rest_rel"),
-                  source=source)
+    suite = Suite(
+        name=str(d["suite"]),
+        preset=str(d["preset"]),
+        tests=tuple(tests),
+        reps=reps,
+        noise_std=_num(rep.get("noise_std", 0.05), f"{source}: repetition.noise_std"),
+        noise_corr_m=_num(rep.get("noise_corr_m", 10.0), f"{source}: repetition.noise_corr_m", True),
+        t_rest_rel=_num(rep.get("t_rest_rel", 0.2), f"{source}: repetition.t_rest_rel"),
+        source=source,
+    )
     if not (0.0 <= suite.noise_std < 1.0 and 0.0 <= suite.t_rest_rel < 1.0):
         raise ValueError(f"{source}: repetition noise_std and t_rest_rel must lie in [0, 1)")
     for t in suite.tests:  # every run must be one the kernel accepts
         run, cfg = suite.repetition(t, 0, 0)
         try:
-            pack_vehicle(cfg, run.v0_kmh, run.mode, run.gradient_permille, run.contamination(),
-                         run.drag_s if run.kind == "drag" else None)
+            pack_vehicle(
+                cfg,
+                run.v0_kmh,
+                run.mode,
+                run.gradient_permille,
+                run.contamination(),
+                run.drag_s if run.kind == "drag" else None,
+            )
         except ValueError as e:
             raise ValueError(f"{source}: test {t.id}: {e}") from None
     return suite

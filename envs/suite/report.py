@@ -26,15 +26,52 @@ from envs.runs.metrics import AS_LABELS
 from .runner import REF_AIR, REF_CMP, Campaign
 
 #: Per-run keys of the results file, in order (the brief's, then the rest of suite.md §3).
-RUN_KEYS = ("seed", "passed", "criteria", "stopping_distance_m", "braking_time_s", "distance_m", "finished",
-            "gm_pct", "gm_pct_axles", "as_pct", "lock_above_30_s", "lock_below_30_s", "lock_events",
-            "lock_events_above_30", "lock_above_30_axles", "lock_time_s", "vent_slots", "wsp_cycles", "silent",
-            "air_nl", "air_rel", "eta", "initial_adhesion", "initial_adhesion_limited", "slide_speed_max_kmh",
-            "slide_speed_above_30_s", "t_rest_s", "noise_seed")
+RUN_KEYS = (
+    "seed",
+    "passed",
+    "criteria",
+    "stopping_distance_m",
+    "braking_time_s",
+    "distance_m",
+    "finished",
+    "gm_pct",
+    "gm_pct_axles",
+    "as_pct",
+    "lock_above_30_s",
+    "lock_below_30_s",
+    "lock_events",
+    "lock_events_above_30",
+    "lock_above_30_axles",
+    "lock_time_s",
+    "vent_slots",
+    "wsp_cycles",
+    "silent",
+    "air_nl",
+    "air_rel",
+    "eta",
+    "initial_adhesion",
+    "initial_adhesion_limited",
+    "slide_speed_max_kmh",
+    "slide_speed_above_30_s",
+    "t_rest_s",
+    "noise_seed",
+)
 #: Scalar per-run metrics averaged over the repetitions (lists are reduced first, see :func:`_scalar`).
-MEAN_KEYS = ("stopping_distance_m", "braking_time_s", "gm_pct", "lock_above_30_s", "lock_below_30_s",
-             "lock_events", "lock_events_above_30", "vent_slots", "air_rel", "eta", "initial_adhesion",
-             "slide_speed_max_kmh", "slide_speed_above_30_s")
+MEAN_KEYS = (
+    "stopping_distance_m",
+    "braking_time_s",
+    "gm_pct",
+    "lock_above_30_s",
+    "lock_below_30_s",
+    "lock_events",
+    "lock_events_above_30",
+    "vent_slots",
+    "air_rel",
+    "eta",
+    "initial_adhesion",
+    "slide_speed_max_kmh",
+    "slide_speed_above_30_s",
+)
 #: Metrics of the paired comparison with MSG1.
 PAIRED_KEYS = ("stopping_distance_m", "gm_pct", "air_rel", "eta")
 CONFIDENCE = 0.95
@@ -95,8 +132,13 @@ def _criteria_summary(test, runs: list[dict], ref_mean: float | None) -> dict:
         if name == "max_distance_m":
             entry["limit_m"] = crit.max_distance_m
         elif name == "max_ratio_to":
-            entry.update({"test": crit.max_ratio_to[0], "ratio": crit.max_ratio_to[1],
-                          "limit_m": _r(None if ref_mean is None else crit.max_ratio_to[1] * ref_mean, 3)})
+            entry.update(
+                {
+                    "test": crit.max_ratio_to[0],
+                    "ratio": crit.max_ratio_to[1],
+                    "limit_m": _r(None if ref_mean is None else crit.max_ratio_to[1] * ref_mean, 3),
+                }
+            )
         elif name == "no_lock_above_kmh":
             entry["speed_kmh"] = crit.no_lock_above_kmh
         out[name] = entry
@@ -107,11 +149,19 @@ def build_results(camp: Campaign, extra_timing: dict | None = None) -> dict:
     """The results dictionary of a campaign (see the module docstring; JSON types only)."""
     suite = camp.suite
     res: dict = {
-        "suite": suite.name, "preset": suite.preset, "reps": camp.reps, "seed": camp.seed,
-        "effects": sorted(camp.effects), "tests": list(camp.tests), "tests_added_as_reference": list(camp.added),
+        "suite": suite.name,
+        "preset": suite.preset,
+        "reps": camp.reps,
+        "seed": camp.seed,
+        "effects": sorted(camp.effects),
+        "tests": list(camp.tests),
+        "tests_added_as_reference": list(camp.added),
         "programme": {i: suite.test(i).to_dict() for i in camp.tests},
-        "repetition": {"noise_std": suite.noise_std, "noise_corr_m": suite.noise_corr_m,
-                       "t_rest_rel": suite.t_rest_rel},
+        "repetition": {
+            "noise_std": suite.noise_std,
+            "noise_corr_m": suite.noise_corr_m,
+            "t_rest_rel": suite.t_rest_rel,
+        },
         "references": {"air": "none", "eta": "oracle", "comparison": REF_CMP},
         "as_bands_pct": list(AS_LABELS),
         "controllers": {},
@@ -123,8 +173,9 @@ def build_results(camp: Campaign, extra_timing: dict | None = None) -> dict:
             runs = camp.runs[n][i]
             ref_mean = None
             if test.criteria.max_ratio_to is not None:
-                ref_mean, _ = mean_std(r["stopping_distance_m"]
-                                       for r in camp.runs[REF_AIR][test.criteria.max_ratio_to[0]])
+                ref_mean, _ = mean_std(
+                    r["stopping_distance_m"] for r in camp.runs[REF_AIR][test.criteria.max_ratio_to[0]]
+                )
             mean, std = {}, {}
             for key in MEAN_KEYS:
                 mu, sd = mean_std(_scalar(r, key) for r in runs)
@@ -133,9 +184,11 @@ def build_results(camp: Campaign, extra_timing: dict | None = None) -> dict:
             mean["as_pct"] = [[_r(a, 3) for a in row] for row in as_mean]
             passed = [r["passed"] for r in runs]
             tests_out[i] = {
-                "passed": bool(all(passed)), "pass_fraction": _r(float(np.mean(passed))),
+                "passed": bool(all(passed)),
+                "pass_fraction": _r(float(np.mean(passed))),
                 "criteria": _criteria_summary(test, runs, ref_mean),
-                "mean": mean, "std": std,
+                "mean": mean,
+                "std": std,
                 "runs": [{k: r[k] for k in RUN_KEYS if k in r} for r in runs],
             }
         stop_ids = [i for i in camp.tests if suite.test(i).kind == "stop"]
@@ -143,7 +196,8 @@ def build_results(camp: Campaign, extra_timing: dict | None = None) -> dict:
         airs = [tests_out[i]["mean"]["air_rel"] for i in camp.tests if tests_out[i]["mean"]["air_rel"] is not None]
         judged = [i for i in camp.tests if i not in camp.added]
         summary = {
-            "tests_passed": sum(tests_out[i]["passed"] for i in judged), "tests_run": len(judged),
+            "tests_passed": sum(tests_out[i]["passed"] for i in judged),
+            "tests_run": len(judged),
             "passed_all": bool(all(tests_out[i]["passed"] for i in judged)),
             "failed": [i for i in judged if not tests_out[i]["passed"]],
             "runs_passed_fraction": _r(float(np.mean([r["passed"] for i in judged for r in camp.runs[n][i]]))),
@@ -151,17 +205,30 @@ def build_results(camp: Campaign, extra_timing: dict | None = None) -> dict:
             "mean_air_rel": _r(float(np.mean(airs))) if airs else None,
             "lock_events_above_30": int(sum(r["lock_events_above_30"] for i in judged for r in camp.runs[n][i])),
         }
-        res["controllers"][n] = {"role": camp.roles[n], "params": camp.params.get(n), "tests": tests_out,
-                                 "summary": summary}
-    comp: dict = {"baseline": REF_CMP, "confidence": CONFIDENCE,
-                  "method": "paired differences over repetitions, two-sided Student-t interval", "controllers": {}}
+        res["controllers"][n] = {
+            "role": camp.roles[n],
+            "params": camp.params.get(n),
+            "tests": tests_out,
+            "summary": summary,
+        }
+    comp: dict = {
+        "baseline": REF_CMP,
+        "confidence": CONFIDENCE,
+        "method": "paired differences over repetitions, two-sided Student-t interval",
+        "controllers": {},
+    }
     for n in camp.controllers:
         if n == REF_CMP:
             continue
         comp["controllers"][n] = {
-            i: {key: paired_diff([_scalar(r, key) for r in camp.runs[n][i]],
-                                 [_scalar(r, key) for r in camp.runs[REF_CMP][i]]) for key in PAIRED_KEYS}
-            for i in camp.tests}
+            i: {
+                key: paired_diff(
+                    [_scalar(r, key) for r in camp.runs[n][i]], [_scalar(r, key) for r in camp.runs[REF_CMP][i]]
+                )
+                for key in PAIRED_KEYS
+            }
+            for i in camp.tests
+        }
     res["comparison"] = comp
     timing = dict(camp.timing)
     timing.update(extra_timing or {})
@@ -190,8 +257,12 @@ def _pm(mean, std, nd: int = 1) -> str:
     return f"{mean:.{nd}f} ± {std:.{nd}f}" if std else f"{mean:.{nd}f}"
 
 
-_METRIC_FMT = {"stopping_distance_m": ("stopping distance [m]", 1), "gm_pct": ("GM [%]", 1),
-               "air_rel": ("relative air [-]", 3), "eta": ("adhesion utilisation eta [-]", 3)}
+_METRIC_FMT = {
+    "stopping_distance_m": ("stopping distance [m]", 1),
+    "gm_pct": ("GM [%]", 1),
+    "air_rel": ("relative air [-]", 3),
+    "eta": ("adhesion utilisation eta [-]", 3),
+}
 
 
 def write_report(results: dict, path: str | Path, figures: dict | None = None, command: str | None = None) -> None:
@@ -202,44 +273,62 @@ def write_report(results: dict, path: str | Path, figures: dict | None = None, c
     R = results
     names = list(R["controllers"])
     lines = [f"# WSP evaluation: suite `{R['suite']}` (preset `{R['preset']}`)", ""]
-    lines += [f"- repetitions: {R['reps']} per test, campaign seed {R['seed']}; model effects: "
-              f"{', '.join(R['effects']) or 'none (base model)'}",
-              "- controllers: " + ", ".join(f"`{n}`" + (" (reference)" if R["controllers"][n]["role"] == "reference"
-                                                          else "") for n in names),
-              "- repetition k of a test runs the same conditions for every controller (paired): smooth noise on "
-              f"mu_min (relative std {R['repetition']['noise_std']:g}, correlation "
-              f"{R['repetition']['noise_corr_m']:g} m), t_rest x (1 ± {R['repetition']['t_rest_rel']:g})",
-              "- references: relative air = air / air of `none` on the same run; eta = s(`oracle`) / s on the same "
-              "run; paired differences against `msg1`"]
+    lines += [
+        f"- repetitions: {R['reps']} per test, campaign seed {R['seed']}; model effects: "
+        f"{', '.join(R['effects']) or 'none (base model)'}",
+        "- controllers: "
+        + ", ".join(f"`{n}`" + (" (reference)" if R["controllers"][n]["role"] == "reference" else "") for n in names),
+        "- repetition k of a test runs the same conditions for every controller (paired): smooth noise on "
+        f"mu_min (relative std {R['repetition']['noise_std']:g}, correlation "
+        f"{R['repetition']['noise_corr_m']:g} m), t_rest x (1 ± {R['repetition']['t_rest_rel']:g})",
+        "- references: relative air = air / air of `none` on the same run; eta = s(`oracle`) / s on the same "
+        "run; paired differences against `msg1`",
+    ]
     if command:
         lines.append(f"- command: `{command}`")
     if R["tests_added_as_reference"]:
         lines.append(f"- run only as distance references: {', '.join(R['tests_added_as_reference'])}")
     t = R.get("timing", {})
     if t:
-        lines.append(f"- simulated {t.get('env_steps', 0):,} env-steps (ECU cycles of one vehicle) in "
-                     f"{t.get('simulate_s', 0):.1f} s; whole campaign {t.get('wall_s', 0):.1f} s")
+        lines.append(
+            f"- simulated {t.get('env_steps', 0):,} env-steps (ECU cycles of one vehicle) in "
+            f"{t.get('simulate_s', 0):.1f} s; whole campaign {t.get('wall_s', 0):.1f} s"
+        )
     lines.append("")
-    lines += ["## Summary", "", "| controller | tests passed | runs passed | mean eta (stop tests) | mean air rel | "
-              "lock events > 30 km/h | failed |", "|---|---|---|---|---|---|---|"]
+    lines += [
+        "## Summary",
+        "",
+        "| controller | tests passed | runs passed | mean eta (stop tests) | mean air rel | "
+        "lock events > 30 km/h | failed |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for n in names:
         s = R["controllers"][n]["summary"]
-        lines.append(f"| `{n}` | {s['tests_passed']}/{s['tests_run']} | {_fmt(100 * s['runs_passed_fraction'], 0)} % "
-                     f"| {_fmt(s['mean_eta'], 3)} | {_fmt(s['mean_air_rel'], 3)} | {s['lock_events_above_30']} | "
-                     f"{', '.join(s['failed']) or '–'} |")
+        lines.append(
+            f"| `{n}` | {s['tests_passed']}/{s['tests_run']} | {_fmt(100 * s['runs_passed_fraction'], 0)} % "
+            f"| {_fmt(s['mean_eta'], 3)} | {_fmt(s['mean_air_rel'], 3)} | {s['lock_events_above_30']} | "
+            f"{', '.join(s['failed']) or '–'} |"
+        )
     lines.append("")
     if figures and "summary" in figures:
         lines += [f"![stopping distance per test and controller]({figures['summary']})", ""]
-    lines += ["## Pass/fail per controller", "",
-              "A test passes when every repetition meets every criterion. Columns: mean ± std over the repetitions; "
-              "lock time summed over the axles; vent slots summed over the axles; mu_0 the initial adhesion "
-              "estimated from the axle decelerations before the first WSP intervention (HIL-WSP rig §3.4).", ""]
+    lines += [
+        "## Pass/fail per controller",
+        "",
+        "A test passes when every repetition meets every criterion. Columns: mean ± std over the repetitions; "
+        "lock time summed over the axles; vent slots summed over the axles; mu_0 the initial adhesion "
+        "estimated from the axle decelerations before the first WSP intervention (HIL-WSP rig §3.4).",
+        "",
+    ]
     for n in names:
         C = R["controllers"][n]
-        lines += [f"### `{n}`", "",
-                  "| test | run | criteria: runs meeting it | result | runs passed | s [m] | t [s] | GM [%] | "
-                  "lock > 30 km/h [axle-s] | vent slots | air rel | eta | mu_0 |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        lines += [
+            f"### `{n}`",
+            "",
+            "| test | run | criteria: runs meeting it | result | runs passed | s [m] | t [s] | GM [%] | "
+            "lock > 30 km/h [axle-s] | vent slots | air rel | eta | mu_0 |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
         for i, T in C["tests"].items():
             p = R["programme"][i]
             run = f"{p['kind']} {p['mode']} {p['v0_kmh']:g} km/h {p['condition']} {p['gradient_permille']:+g} ‰"
@@ -255,20 +344,34 @@ def write_report(results: dict, path: str | Path, figures: dict | None = None, c
                 f"{_pm(m['braking_time_s'], sd['braking_time_s'])} | "
                 f"{_pm(m['gm_pct'], sd['gm_pct'])} | {_pm(m['lock_above_30_s'], sd['lock_above_30_s'], 2)} | "
                 f"{_fmt(m['vent_slots'], 0)} | {_pm(m['air_rel'], sd['air_rel'], 3)} | {_pm(m['eta'], sd['eta'], 3)} | "
-                f"{_fmt(m['initial_adhesion'], 3)} |")
+                f"{_fmt(m['initial_adhesion'], 3)} |"
+            )
         lines.append("")
-    lines += ["## Side by side", "",
-              "Mean ± sample std over the repetitions; the last columns give the paired difference to `msg1` "
-              "(mean over the repetitions of the difference on the same conditions, and its 95 % Student-t "
-              "confidence interval).", ""]
+    lines += [
+        "## Side by side",
+        "",
+        "Mean ± sample std over the repetitions; the last columns give the paired difference to `msg1` "
+        "(mean over the repetitions of the difference on the same conditions, and its 95 % Student-t "
+        "confidence interval).",
+        "",
+    ]
     others = [n for n in names if n != REF_CMP]
     for key, (label, nd) in _METRIC_FMT.items():
-        lines += [f"### {label}", "", "| test | " + " | ".join(f"`{n}`" for n in names) + " | "
-                  + " | ".join(f"`{n}` − `msg1` [95 % CI]" for n in others) + " |",
-                  "|---|" + "---|" * (len(names) + len(others))]
+        lines += [
+            f"### {label}",
+            "",
+            "| test | "
+            + " | ".join(f"`{n}`" for n in names)
+            + " | "
+            + " | ".join(f"`{n}` − `msg1` [95 % CI]" for n in others)
+            + " |",
+            "|---|" + "---|" * (len(names) + len(others)),
+        ]
         for i in R["tests"]:
-            cells = [_pm(R["controllers"][n]["tests"][i]["mean"][key], R["controllers"][n]["tests"][i]["std"][key], nd)
-                     for n in names]
+            cells = [
+                _pm(R["controllers"][n]["tests"][i]["mean"][key], R["controllers"][n]["tests"][i]["std"][key], nd)
+                for n in names
+            ]
             for n in others:
                 d = R["comparison"]["controllers"][n][i][key]
                 if d["mean"] is None:
@@ -280,10 +383,14 @@ def write_report(results: dict, path: str | Path, figures: dict | None = None, c
             lines.append(f"| {i} | " + " | ".join(cells) + " |")
         lines.append("")
     if figures:
-        lines += ["## Figures", "",
-                  "One repetition per test (the first): vehicle speed, v_ref and axle speeds; cylinder pressures; "
-                  "commanded valve states per axle (F fill, H hold, V vent; the safety timer's forced fill not "
-                  "shown); AS(n) per axle.", ""]
+        lines += [
+            "## Figures",
+            "",
+            "One repetition per test (the first): vehicle speed, v_ref and axle speeds; cylinder pressures; "
+            "commanded valve states per axle (F fill, H hold, V vent; the safety timer's forced fill not "
+            "shown); AS(n) per axle.",
+            "",
+        ]
         for i in R["tests"]:
             if i in figures:
                 lines += [f"### {i}", "", f"![{i}]({figures[i]})", ""]

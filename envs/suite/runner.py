@@ -103,12 +103,16 @@ def check_controllers(controllers: Mapping[str, object], roles: Mapping[str, str
     it must hold the :data:`REFERENCES` (:func:`envs.suite.cli.resolve_controllers` adds them).
     """
     if not isinstance(controllers, Mapping) or any(isinstance(c, str) for c in controllers.values()):
-        raise ValueError("controllers: expected a mapping name -> controller (or factory); names are turned "
-                         "into controllers by envs.suite.cli.resolve_controllers")
+        raise ValueError(
+            "controllers: expected a mapping name -> controller (or factory); names are turned "
+            "into controllers by envs.suite.cli.resolve_controllers"
+        )
     missing = [n for n in REFERENCES if n not in controllers]
     if missing:
-        raise ValueError(f"controllers: the references {missing} are missing (every campaign runs "
-                         f"{list(REFERENCES)}; envs.suite.cli.resolve_controllers adds them)")
+        raise ValueError(
+            f"controllers: the references {missing} are missing (every campaign runs "
+            f"{list(REFERENCES)}; envs.suite.cli.resolve_controllers adds them)"
+        )
     roles = dict(roles or {})
     unknown = sorted(set(roles) - set(controllers))
     if unknown:
@@ -116,10 +120,18 @@ def check_controllers(controllers: Mapping[str, object], roles: Mapping[str, str
     return {n: roles.get(n, "requested") for n in controllers}
 
 
-def run_campaign(suite: Suite, controllers: Mapping[str, object], roles: Mapping[str, str] | None = None,
-                 tests: Sequence[str] | None = None, reps: int | None = None, seed: int = 0,
-                 effects: frozenset | None = None, progress: bool = False, keep_reps: Sequence[int] = (0,),
-                 max_time_s: float = DEFAULT_MAX_TIME_S) -> Campaign:
+def run_campaign(
+    suite: Suite,
+    controllers: Mapping[str, object],
+    roles: Mapping[str, str] | None = None,
+    tests: Sequence[str] | None = None,
+    reps: int | None = None,
+    seed: int = 0,
+    effects: frozenset | None = None,
+    progress: bool = False,
+    keep_reps: Sequence[int] = (0,),
+    max_time_s: float = DEFAULT_MAX_TIME_S,
+) -> Campaign:
     """Run ``tests`` (default all) x ``reps`` x ``controllers`` of ``suite`` in one batch.
 
     ``controllers``: a mapping name -> :class:`envs.model.ecu.Controller` (or a factory of
@@ -142,17 +154,32 @@ def run_campaign(suite: Suite, controllers: Mapping[str, object], roles: Mapping
     ids, added = suite.select(list(tests) if tests is not None else None)
     roles = check_controllers(controllers, roles)
     ctrls = dict(controllers)
-    block = simulate_block(suite, ctrls, ids, range(reps), seed=seed, effects=effects, progress=progress,
-                           keep_reps=keep_reps, max_time_s=max_time_s)
+    block = simulate_block(
+        suite,
+        ctrls,
+        ids,
+        range(reps),
+        seed=seed,
+        effects=effects,
+        progress=progress,
+        keep_reps=keep_reps,
+        max_time_s=max_time_s,
+    )
     camp = merge_blocks(suite, ids, added, reps, seed, effects, list(ctrls), roles, [block])
     t_sim, t_met = block.timing["simulate_s"], block.timing["metrics_s"] + camp.timing["merge_s"]
     wall = time.perf_counter() - t_start
     env_steps, cycles, n_runs = block.env_steps, block.timing["cycles"], len(block.rows)
-    camp.timing = {"wall_s": round(wall, 3), "cpu_s": round(time.process_time() - cpu_start, 3),
-                   "simulate_s": round(t_sim, 3), "metrics_s": round(t_met, 3),
-                   "env_steps": env_steps, "runs": n_runs, "cycles": cycles,
-                   "vehicle_cycles_stepped": cycles * n_runs,
-                   "env_steps_per_s": round(env_steps / t_sim, 1) if t_sim > 0 else math.nan}
+    camp.timing = {
+        "wall_s": round(wall, 3),
+        "cpu_s": round(time.process_time() - cpu_start, 3),
+        "simulate_s": round(t_sim, 3),
+        "metrics_s": round(t_met, 3),
+        "env_steps": env_steps,
+        "runs": n_runs,
+        "cycles": cycles,
+        "vehicle_cycles_stepped": cycles * n_runs,
+        "env_steps_per_s": round(env_steps / t_sim, 1) if t_sim > 0 else math.nan,
+    }
     return camp
 
 
@@ -176,9 +203,17 @@ class Block:
     timing: dict  # [s] simulate_s, metrics_s, cycles (not reproducible)
 
 
-def simulate_block(suite: Suite, ctrls: Mapping[str, object], ids: Sequence[str], ks: Sequence[int], seed: int = 0,
-                   effects: frozenset | None = None, progress: bool = False, keep_reps: Sequence[int] = (0,),
-                   max_time_s: float = DEFAULT_MAX_TIME_S) -> Block:
+def simulate_block(
+    suite: Suite,
+    ctrls: Mapping[str, object],
+    ids: Sequence[str],
+    ks: Sequence[int],
+    seed: int = 0,
+    effects: frozenset | None = None,
+    progress: bool = False,
+    keep_reps: Sequence[int] = (0,),
+    max_time_s: float = DEFAULT_MAX_TIME_S,
+) -> Block:
     """Simulate the runs ``ids x ctrls x ks`` (tests, controllers, repetition indices) in one plant.
 
     ``ctrls``: name -> controller, controller class or factory (no references
@@ -206,6 +241,7 @@ def simulate_block(suite: Suite, ctrls: Mapping[str, object], ids: Sequence[str]
     bar = None
     if progress:
         from tqdm import tqdm
+
         bar = tqdm(total=plant.n, unit="run", desc=f"suite {suite.name}", leave=False)
     state = {"done": 0, "cycles": 0}
 
@@ -220,12 +256,15 @@ def simulate_block(suite: Suite, ctrls: Mapping[str, object], ids: Sequence[str]
             o = objs[n]
             lv = np.asarray(o.act(_subset(obs, groups[n], getattr(o, "privileged", False))))
             if lv.shape != (len(groups[n]), nax):
-                raise ValueError(f"controller {n!r} returned levels of shape {lv.shape}, "
-                                 f"expected {(len(groups[n]), nax)}")
+                raise ValueError(
+                    f"controller {n!r} returned levels of shape {lv.shape}, expected {(len(groups[n]), nax)}"
+                )
             if not np.issubdtype(lv.dtype, np.integer) or (lv.size and (lv.min() < -3 or lv.max() > 3)):
-                raise ValueError(f"controller {n!r} returned levels of dtype {lv.dtype} in "
-                                 f"{lv.min() if lv.size else 0}..{lv.max() if lv.size else 0}; "
-                                 "expected integers in -3..3")
+                raise ValueError(
+                    f"controller {n!r} returned levels of dtype {lv.dtype} in "
+                    f"{lv.min() if lv.size else 0}..{lv.max() if lv.size else 0}; "
+                    "expected integers in -3..3"
+                )
             levels[groups[n]] = lv
         state["cycles"] = cycle + 1
         if bar is not None:
@@ -259,20 +298,35 @@ def simulate_block(suite: Suite, ctrls: Mapping[str, object], ids: Sequence[str]
         m["t_rest_s"] = round(cfg.recovery.t_rest, 6)
         m["noise_seed"] = int(run.contamination().seed)
         lock_speed = test.criteria.no_lock_above_kmh
-        m["_lock_above_crit_s"] = (None if lock_speed is None or abs(lock_speed - 30.0) < 1e-9
-                                   else lock_time_above(tr, lock_speed))
+        m["_lock_above_crit_s"] = (
+            None if lock_speed is None or abs(lock_speed - 30.0) < 1e-9 else lock_time_above(tr, lock_speed)
+        )
         metrics.append(m)
         if k in keep_reps:
             kept[(n, i, k)] = tr
     del traces
     t_met = time.perf_counter() - t_met
-    return Block(rows=rows, metrics=metrics, traces=kept, params=_params(objs), env_steps=env_steps,
-                 timing={"simulate_s": t_sim, "metrics_s": t_met, "cycles": state["cycles"]})
+    return Block(
+        rows=rows,
+        metrics=metrics,
+        traces=kept,
+        params=_params(objs),
+        env_steps=env_steps,
+        timing={"simulate_s": t_sim, "metrics_s": t_met, "cycles": state["cycles"]},
+    )
 
 
-def merge_blocks(suite: Suite, ids: Sequence[str], added: Sequence[str], reps: int, seed: int,
-                 effects: frozenset | None, names: Sequence[str], roles: Mapping[str, str],
-                 blocks: Sequence[Block]) -> Campaign:
+def merge_blocks(
+    suite: Suite,
+    ids: Sequence[str],
+    added: Sequence[str],
+    reps: int,
+    seed: int,
+    effects: frozenset | None,
+    names: Sequence[str],
+    roles: Mapping[str, str],
+    blocks: Sequence[Block],
+) -> Campaign:
     """The campaign of ``blocks`` that together hold every run ``ids x names x range(reps)`` once.
 
     The references (air of ``none``, distance of ``oracle``, the mean
@@ -305,8 +359,11 @@ def merge_blocks(suite: Suite, ids: Sequence[str], added: Sequence[str], reps: i
         for n in names:
             for k in range(reps):
                 raw = at[(i, n, k)]
-                m = {key: v for key, v in raw.items() if key not in ("_air", "_finished", "_stop_m", "t_rest_s",
-                                                                      "noise_seed", "_lock_above_crit_s")}
+                m = {
+                    key: v
+                    for key, v in raw.items()
+                    if key not in ("_air", "_finished", "_stop_m", "t_rest_s", "noise_seed", "_lock_above_crit_s")
+                }
                 ref_air = at[(i, REF_AIR, k)]
                 ref_eta = at[(i, REF_ETA, k)]
                 air_ref = ref_air["_air"]
@@ -333,10 +390,21 @@ def merge_blocks(suite: Suite, ids: Sequence[str], added: Sequence[str], reps: i
                 out["criteria"] = c
                 out["passed"] = bool(all(c.values()))
                 runs[n][i][k] = out
-    return Campaign(suite=suite, tests=list(ids), added=list(added), reps=int(reps), seed=int(seed),
-                    effects=cfg0.effects, controllers=names, roles=dict(roles), runs=runs, traces=kept,
-                    params={n: params[n] for n in names if n in params}, env_steps=env_steps,
-                    timing={"merge_s": time.perf_counter() - t_met})
+    return Campaign(
+        suite=suite,
+        tests=list(ids),
+        added=list(added),
+        reps=int(reps),
+        seed=int(seed),
+        effects=cfg0.effects,
+        controllers=names,
+        roles=dict(roles),
+        runs=runs,
+        traces=kept,
+        params={n: params[n] for n in names if n in params},
+        env_steps=env_steps,
+        timing={"merge_s": time.perf_counter() - t_met},
+    )
 
 
 def _params(objs: dict) -> dict[str, dict]:
@@ -350,4 +418,3 @@ def _params(objs: dict) -> dict[str, dict]:
         if is_dataclass(p) and not isinstance(p, type):
             out[n] = json.loads(json.dumps(asdict(p), default=str))
     return out
-

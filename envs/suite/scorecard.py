@@ -67,12 +67,14 @@ def scorecard(results: dict, baseline: str = "msg1", low_tests: Sequence[str] = 
                         raise ValueError(f"test {t}: repetition seeds differ between {name} and {baseline}")
                     ratios.append(r["stopping_distance_m"] / b["stopping_distance_m"])
         out[name] = {
-            "tests_passed": sum(bool(e["passed"]) for e in tests.values()), "tests_run": len(tests),
+            "tests_passed": sum(bool(e["passed"]) for e in tests.values()),
+            "tests_run": len(tests),
             "silent_dry": sum(all(r["criteria"]["silent"] for r in e["runs"]) for t, e in tests.items() if t in dry),
             "dry_tests": len(dry),
             "lock_events_above_30": int(sum(r["lock_events_above_30"] for r in runs_all)),
             "lock_above_30_s": float(sum(r["lock_above_30_s"] or 0.0 for r in runs_all)),
-            "slide_above_30_s": float(np.mean([sum(r["slide_speed_above_30_s"]) for r in runs_low])) if runs_low
+            "slide_above_30_s": float(np.mean([sum(r["slide_speed_above_30_s"]) for r in runs_low]))
+            if runs_low
             else float("nan"),
             "s_low_m": float(np.mean([r["stopping_distance_m"] for r in runs_low])) if runs_low else float("nan"),
             "ratio": float(np.mean(ratios)) if ratios else float("nan"),
@@ -85,14 +87,19 @@ def scorecard(results: dict, baseline: str = "msg1", low_tests: Sequence[str] = 
 
 def table(card: dict[str, dict], baseline: str = "msg1") -> str:
     """The scorecard as a Markdown table."""
-    lines = [f"| controller | tests | silent (dry) | lock>30 events / axle-s | slide>30 [axle-s/run] | s_low [m] | "
-             f"s / s_{baseline} [95 % CI] | air (low) | failed |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"| controller | tests | silent (dry) | lock>30 events / axle-s | slide>30 [axle-s/run] | s_low [m] | "
+        f"s / s_{baseline} [95 % CI] | air (low) | failed |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for name, c in card.items():
-        lines.append(f"| `{name}` | {c['tests_passed']}/{c['tests_run']} | {c['silent_dry']}/{c['dry_tests']} | "
-                     f"{c['lock_events_above_30']} / {c['lock_above_30_s']:.1f} | {c['slide_above_30_s']:.2f} | "
-                     f"{c['s_low_m']:.1f} | {c['ratio']:.3f} [{c['ratio_ci'][0]:.3f}, {c['ratio_ci'][1]:.3f}] | "
-                     f"{c['air_rel_low']:.2f} | "
-                     f"{', '.join(c['failed']) or '–'} |")
+        lines.append(
+            f"| `{name}` | {c['tests_passed']}/{c['tests_run']} | {c['silent_dry']}/{c['dry_tests']} | "
+            f"{c['lock_events_above_30']} / {c['lock_above_30_s']:.1f} | {c['slide_above_30_s']:.2f} | "
+            f"{c['s_low_m']:.1f} | {c['ratio']:.3f} [{c['ratio_ci'][0]:.3f}, {c['ratio_ci'][1]:.3f}] | "
+            f"{c['air_rel_low']:.2f} | "
+            f"{', '.join(c['failed']) or '–'} |"
+        )
     return "\n".join(lines)
 
 
@@ -109,8 +116,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         except (OSError, ValueError, KeyError, TypeError) as e:
             print(f"error: {path}: not a results.json of evaluate.py ({type(e).__name__}: {e})", file=sys.stderr)
             return 2
-        print(f"{path} (campaign seed {res.get('seed')}, {res.get('reps')} repetitions, "
-              f"effects {', '.join(res.get('effects') or [])}):\n")
+        print(
+            f"{path} (campaign seed {res.get('seed')}, {res.get('reps')} repetitions, "
+            f"effects {', '.join(res.get('effects') or [])}):\n"
+        )
         print(table(card, a.baseline) + "\n")
     return 0
 

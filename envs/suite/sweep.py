@@ -55,21 +55,34 @@ def load_sweep(path: str | Path) -> dict:
     if not isinstance(pol, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in pol.items()):
         raise ValueError(f"--sweep {path}: 'policies' must map names to paths (NAME: PATH)")
     effects = data.get("effects", [NOMINAL])
-    if isinstance(effects, str) or not isinstance(effects, list) or not effects \
-            or not all(isinstance(e, str) for e in effects):
+    if (
+        isinstance(effects, str)
+        or not isinstance(effects, list)
+        or not effects
+        or not all(isinstance(e, str) for e in effects)
+    ):
         raise ValueError(f"--sweep {path}: 'effects' must be a list of --effects values (or 'nominal')")
     seeds = data.get("seeds", [0])
-    if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and not isinstance(s, bool)
-                                                           for s in seeds):
+    if (
+        not isinstance(seeds, list)
+        or not seeds
+        or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds)
+    ):
         raise ValueError(f"--sweep {path}: 'seeds' must be a list of integers")
     if len(set(effects)) != len(effects) or len(set(seeds)) != len(seeds):
         raise ValueError(f"--sweep {path}: an effects value or a seed is listed twice")
     reps = data.get("reps")
     if reps is not None and (not isinstance(reps, int) or isinstance(reps, bool) or reps < 1):
         raise ValueError(f"--sweep {path}: 'reps' = {reps!r}: expected a positive integer")
-    return {"name": str(data.get("name") or p.stem), "controllers": str(data.get("controllers", "msg1")),
-            "policies": dict(pol), "effects": effects, "seeds": seeds,
-            "tests": None if data.get("tests") is None else str(data["tests"]), "reps": reps}
+    return {
+        "name": str(data.get("name") or p.stem),
+        "controllers": str(data.get("controllers", "msg1")),
+        "policies": dict(pol),
+        "effects": effects,
+        "seeds": seeds,
+        "tests": None if data.get("tests") is None else str(data["tests"]),
+        "reps": reps,
+    }
 
 
 def cell_name(effects: str, seed: int) -> str:
@@ -80,8 +93,7 @@ def cell_name(effects: str, seed: int) -> str:
 
 def cell_argv(sweep: dict, effects: str, seed: int, out: Path, ray: str | None, trust_pickle: bool) -> list[str]:
     """The ``evaluate.py`` arguments of one cell."""
-    argv = ["--controllers", sweep["controllers"], "--seed", str(seed), "--out", str(out), "--no-figures",
-            "--quiet"]
+    argv = ["--controllers", sweep["controllers"], "--seed", str(seed), "--out", str(out), "--no-figures", "--quiet"]
     for name, path in sweep["policies"].items():
         argv += ["--policy", f"{name}={path}"]
     if effects != NOMINAL:
