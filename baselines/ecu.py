@@ -94,7 +94,7 @@ class SlideActivation:
 
     The thresholds sit well above what the speed sensor's noise makes of a
     rolling wheel (0.05 km/h per 10 ms sample: about 0.1 km/h of slide and
-    0.2 m/s^2 of acceleration; ``tests/test_fuzzy.py`` checks both sides).
+    0.2 m/s^2 of acceleration; ``tests/baselines/test_fuzzy.py`` checks both sides).
     :meth:`update` returns the mask of axles that are active this cycle and
     the mask of those that have just become so (a controller resets its
     memory there).

@@ -41,7 +41,7 @@ How we read the sources (controllers.md §3):
 
 Run time: :func:`surface` evaluates that Mamdani system once on a
 ``GRID x GRID`` grid of the scaled inputs; :class:`Fuzzy` looks the nearest
-grid point up (numpy fancy indexing over the whole batch).  ``tests/test_fuzzy.py``
+grid point up (numpy fancy indexing over the whole batch).  ``tests/baselines/test_fuzzy.py``
 checks the surface against an independent slow Mamdani implementation.
 
 Constants that are ours (the sources give none): the grid, ``e_scale``,

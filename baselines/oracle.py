@@ -62,7 +62,7 @@ def polach_psi(w, v, mu, Q, c_eps, v_eps, A):
 
     The same law as the plant's :func:`envs.model.kernel.polach` (written here
     again so that the oracle does not depend on the kernel's call signature;
-    ``tests/test_oracle.py`` checks it against the plant's own ``psi``).
+    ``tests/baselines/test_oracle.py`` checks it against the plant's own ``psi``).
     """
     s = w / max(v, v_eps)
     kA = min(max(2.8 * mu - 0.54, 0.30), 1.00)

@@ -4,7 +4,7 @@
 :class:`envs.model.plant.Plant` (many rows) to the end and keeps only totals (no
 per-cycle trace), so that a whole CMA population times the tuning set fits in
 one plant.  Its totals equal those of :func:`envs.model.run.simulate`
-(``tests/test_baselines.py`` checks it).
+(``tests/baselines/test_baselines.py`` checks it).
 
 :func:`score` is the one definition of what tuning minimises (lower is
 better), per run ``k`` of the tuning set, against no WSP on the same run::

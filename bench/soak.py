@@ -17,7 +17,7 @@ It checks every observation and reward, and every 100 steps the privileged
 numba compiles and the arrays reach their size) the resident memory must not
 grow by 1 % or more. It prints the figures (``--json``: one JSON object) and
 exits with status 0 when both hold, 1 when not. Not part of CI (10^7
-env-steps take minutes); ``tests/test_soak.py`` runs a short version.
+env-steps take minutes); ``tests/envs/rl/test_soak.py`` runs a short version.
 """
 
 from __future__ import annotations

@@ -30,7 +30,10 @@ physical range where it has none; every other parameter keeps its default.
 - ``lever_hysteresis``: no parameter (the band is set by ``eta``);
 - ``sensor``: ``radius_error`` -2..+2 % (noise and quantisation are not
   fitted: they are not reproducible sample by sample);
-- ``wheel_diameter``: one diameter per bogie, 850-920 mm (worn limit to new);
+- ``wheel_diameter``: one diameter per axle, 850-920 mm (worn limit to new): wheels wear axle by
+  axle (EN 15595 §5.1.6 tests a worn axle against new ones), and with one diameter per bogie the
+  fit could not reach two axles of a bogie that differ (a campaign with 918/878 and 904/866 mm
+  closed 0.39 of its gap that way, docs/diagnosis.md);
 - ``train_coupling``: ``rest_mass`` 50-800 t, ``rest_decel`` 0.5-1.6 m/s^2,
   the mode frequency 0.8-2.5 Hz (stiffness from it, 10 % damping).
 """
@@ -86,25 +89,37 @@ class Candidate:
         if e == "pad_friction":
             d = PadFrictionParams()
             v = d.dv_kmh * np.arange(len(d.speed_factor))
-            sf = tuple(1.0 + (th["amp_low"] if vk <= PAD_PIVOT_KMH else th["amp_high"]) * (s - 1.0)
-                       for vk, s in zip(v, d.speed_factor))
+            sf = tuple(
+                1.0 + (th["amp_low"] if vk <= PAD_PIVOT_KMH else th["amp_high"]) * (s - 1.0)
+                for vk, s in zip(v, d.speed_factor)
+            )
             return {e: effect_params(e, {"speed_factor": sf, "hot_per_MJ": th["hot_per_MJ"]})}
         if e == "pneumatic_lag":
-            return {e: effect_params(e, {"dead_time_s": round(th["dead_time_s"], 3), "b_crit": th["b_crit"],
-                                         "relay_tau_s": th["relay_tau_s"]})}
+            return {
+                e: effect_params(
+                    e,
+                    {
+                        "dead_time_s": round(th["dead_time_s"], 3),
+                        "b_crit": th["b_crit"],
+                        "relay_tau_s": th["relay_tau_s"],
+                    },
+                )
+            }
         if e == "load_transfer":
             return {e: effect_params(e, {"h_gc": th["h_gc"], "h_b": th["h_b"]})}
         if e == "sensor":
             return {e: effect_params(e, {"radius_error": th["radius_error"]})}
         if e == "wheel_diameter":
-            f, r = th["d_bogie1_mm"], th["d_bogie2_mm"]
-            return {e: effect_params(e, {"diameters_mm": (f, f, r, r)})}
+            return {e: effect_params(e, {"diameters_mm": tuple(th[n] for n in self.names)})}
         if e == "train_coupling":
             M = th["rest_mass"]
             m_eff = m_vehicle * M / (m_vehicle + M)
             k = (2 * math.pi * th["freq_hz"]) ** 2 * m_eff
-            return {e: effect_params(e, {"rest_mass": M, "k": k, "c": 2 * 0.1 * math.sqrt(k * m_eff),
-                                         "rest_decel": th["rest_decel"]})}
+            return {
+                e: effect_params(
+                    e, {"rest_mass": M, "k": k, "c": 2 * 0.1 * math.sqrt(k * m_eff), "rest_decel": th["rest_decel"]}
+                )
+            }
         return {}
 
     def mu_max(self, theta) -> float | None:
@@ -116,19 +131,32 @@ class Candidate:
 
 #: effect -> its candidate (model.md §9 order)
 LIBRARY: dict[str, Candidate] = {
-    "adhesion_recovery": Candidate("adhesion_recovery", ("t_rest", "E_lim", "mu_max"),
-                                   (1.5, 3000.0, 0.12), (6.0, 15000.0, 0.35), (3.0, 7500.0, 0.20)),
+    "adhesion_recovery": Candidate(
+        "adhesion_recovery",
+        ("t_rest", "E_lim", "mu_max"),
+        (1.5, 3000.0, 0.12),
+        (6.0, 15000.0, 0.35),
+        (3.0, 7500.0, 0.20),
+    ),
     "load_transfer": Candidate("load_transfer", ("h_gc", "h_b"), (1.3, 0.6), (2.3, 1.1), (1.8, 0.8)),
-    "pad_friction": Candidate("pad_friction", ("amp_low", "amp_high", "hot_per_MJ"), (0.0, 0.0, 0.0),
-                              (2.5, 2.5, 0.03), (1.0, 1.0, 0.01)),
-    "pneumatic_lag": Candidate("pneumatic_lag", ("dead_time_s", "b_crit", "relay_tau_s"),
-                               (0.0, 0.2, 0.0), (0.06, 0.6, 0.5), (0.02, 0.45, 0.15)),
+    "pad_friction": Candidate(
+        "pad_friction", ("amp_low", "amp_high", "hot_per_MJ"), (0.0, 0.0, 0.0), (2.5, 2.5, 0.03), (1.0, 1.0, 0.01)
+    ),
+    "pneumatic_lag": Candidate(
+        "pneumatic_lag", ("dead_time_s", "b_crit", "relay_tau_s"), (0.0, 0.2, 0.0), (0.06, 0.6, 0.5), (0.02, 0.45, 0.15)
+    ),
     "lever_hysteresis": Candidate("lever_hysteresis", (), (), (), ()),
     "sensor": Candidate("sensor", ("radius_error",), (-0.02,), (0.02,), (0.0,)),
-    "wheel_diameter": Candidate("wheel_diameter", ("d_bogie1_mm", "d_bogie2_mm"), (850.0, 850.0), (920.0, 920.0),
-                                (920.0, 885.0)),
-    "train_coupling": Candidate("train_coupling", ("rest_mass", "rest_decel", "freq_hz"),
-                                (5e4, 0.5, 0.8), (8e5, 1.6, 2.5), (4e5, 1.2, 1.5)),
+    "wheel_diameter": Candidate(
+        "wheel_diameter",
+        ("d1_mm", "d2_mm", "d3_mm", "d4_mm"),
+        (850.0,) * 4,
+        (920.0,) * 4,
+        (920.0, 920.0, 885.0, 885.0),
+    ),
+    "train_coupling": Candidate(
+        "train_coupling", ("rest_mass", "rest_decel", "freq_hz"), (5e4, 0.5, 0.8), (8e5, 1.6, 2.5), (4e5, 1.2, 1.5)
+    ),
 }
 
 
@@ -158,7 +186,7 @@ def rolling_ratios(datas) -> np.ndarray | None:
 def estimate(cand: Candidate, datas) -> np.ndarray | None:
     """A data-driven starting point of ``cand`` from the recorded signals alone (no simulation), or None.
 
-    ``wheel_diameter``: each bogie's mean of ``d_nominal * v / v_i`` while rolling (a worn wheel turns
+    ``wheel_diameter``: each axle's ``d_nominal * v / v_i`` while rolling (a worn wheel turns
     faster, and the recording converts with the nominal radius); ``sensor``: ``radius_error`` from the
     mean ``v_i / v`` while rolling (the ECU, and the recording, convert with ``r (1 + radius_error)``).
     Both are :func:`rolling_ratios`; creep (0.1-0.5 % under braking) biases them slightly, so they
@@ -171,11 +199,10 @@ def estimate(cand: Candidate, datas) -> np.ndarray | None:
         return None
     if cand.effect == "sensor":
         return cand.clip([float(np.mean(1.0 / q)) - 1.0])
-    if len(q) != 4:
+    if len(q) != cand.dim:
         return None
     d_nom = 2000.0 * datas[0].run.meta.vehicle_params().r  # [mm]
-    dia = d_nom * q
-    return cand.clip([0.5 * (dia[0] + dia[1]), 0.5 * (dia[2] + dia[3])])
+    return cand.clip(d_nom * q)
 
 
 def design(cand: Candidate, n: int, seed: int) -> np.ndarray:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("envs", "baselines", "agents", "diagnosis")
 #: wing -> the wings (and packages) it may import
 ALLOWED = {

@@ -17,7 +17,7 @@ import pytest
 from envs.suite.cli import main as evaluate_main
 from envs.suite.cli import resolve_controllers
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[1]
 try:
     import ray
 except ImportError:

@@ -242,7 +242,7 @@ def test_reward_config_checks():
 
 
 def print_ranking() -> None:
-    """The table of docs/env.md: ``python -m tests.test_reward`` (a report, not a test)."""
+    """The table of docs/env.md: ``python -m tests.envs.rl.test_reward`` (a report, not a test)."""
     for name, r in sorted(ranking().items(), key=lambda kv: -kv[1]["return"]):
         print(
             f"{name:14s} return {r['return']:8.3f}  distance {r['distance_m']:7.1f} m  lock>30 {r['lock_s']:7.2f} "

@@ -60,7 +60,7 @@ from envs.model.ecu import Controller, NoWsp  # noqa: E402
 from envs.rl.observation import names  # noqa: E402
 from envs.suite.cli import main as evaluate_main  # noqa: E402
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 HP = {
     "ppo": {
         "policy": "MlpPolicy",
@@ -595,7 +595,7 @@ def test_the_shipped_policy_exports_and_matches(folder, tmp_path):
     for fmt, out in (("onnx", tmp_path / "p.onnx"), ("c", tmp_path / "c"), ("fmu", tmp_path / "p.fmu")):
         lines = export(src, fmt, out, bench=False)  # raises when a level or an output differs
         # a folder with gate.json exports whole: the artefact is also checked along the gate's trajectories
-        # (tests/test_export_gate.py checks the gated exports in the suite's closed loop)
+        # (tests/agents/test_export_gate.py checks the gated exports in the suite's closed loop)
         assert any("gate vs the Python gated policy" in x for x in lines) == (folder / "gate.json").is_file()
 
 

@@ -32,7 +32,7 @@ from envs.suite.cli import main, resolve_controllers
 from envs.suite.programme import load_suite
 from envs.suite.runner import run_campaign
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 TINY = {"policy": "MlpPolicy", "policy_kwargs": {"net_arch": [16]}}
 HP = {
     "ppo": {

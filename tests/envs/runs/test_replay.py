@@ -20,7 +20,7 @@ from envs.runs.recorded import RecordedRun, read_run, save_run, write_run
 from envs.runs.replay import cmd_schedule, main, replay
 from envs.runs.validation import as_errors, target_deceleration, theoretical_distance
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[3]
 JSON_KEYS = {
     "distance_real_m",
     "distance_sim_m",

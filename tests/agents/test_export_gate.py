@@ -48,9 +48,9 @@ from agents.policy import load_policy  # noqa: E402
 from agents.sil import CPolicy, FmuPolicy, closed_loop, identical  # noqa: E402
 from baselines.msg1 import Msg1, Msg1Params  # noqa: E402
 from envs.model.ecu import NoWsp  # noqa: E402
-from tests.test_export import Recording  # noqa: E402  (one copy of the recording controller)
+from tests.agents.test_export import Recording  # noqa: E402  (one copy of the recording controller)
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 SHIPPED = ROOT / "policies" / "distilled_refaxle_gated"
 TESTS = ("EN6", "SOAP")  # low adhesion, short; a soap patch: the gate activates and, after the patch, releases
 REPS = 2

@@ -17,7 +17,7 @@ from numba import njit
 
 from envs.model import compile_notice
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 NOTICE = "numba is compiling"
 
 # One episode prefix of the single env, digested: what a user's first script does.

@@ -232,7 +232,9 @@ def test_load_transfer_is_identified_by_the_axle_pattern(lt_diag):
     assert v["status"] == "identified" and v["effect"] == "load_transfer", v
     g = v["by_evidence"]["a"]
     assert g["significant"] and g["closed"] > 0.5, g
-    assert res["ranking"][1]["heldout_gap_closed"] < 0.5  # one diameter per bogie cannot alternate by axle
+    # worn wheels change each axle's rolling speed too, which load transfer leaves alone: they cannot
+    # mimic the pattern of the slides without a rolling gap of their own
+    assert res["ranking"][1]["heldout_gap_closed"] < 0.5
 
 
 def test_outside_vocabulary_leaves_the_pressure_gap_open(camps):

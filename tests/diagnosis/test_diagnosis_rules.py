@@ -10,7 +10,7 @@ import numpy as np
 
 from diagnosis.candidates import LIBRARY
 from diagnosis.core import Diagnosis, Options
-from tests.test_diagnosis import RECORDED_MSG1
+from tests.diagnosis.test_diagnosis import RECORDED_MSG1
 
 
 def _fake(excess_ci, closure, closure_ci, n=8, significant=True):
@@ -107,7 +107,7 @@ def test_unnamed_controller_is_diagnosed_on_the_recorded_cmd_with_its_predictabi
     (load transfer, by the per-axle pattern of the axle speeds)."""
     from diagnosis.synth import generate
     from envs.runs.recorded import read_campaign
-    from tests.test_diagnosis import SMALL
+    from tests.diagnosis.test_diagnosis import SMALL
 
     generate(tmp_path, "load_transfer", seed=3, controller_params=RECORDED_MSG1, name_controller=False, **SMALL)
     runs, _ = read_campaign(tmp_path)
@@ -172,3 +172,27 @@ def test_second_family_of_truths_and_another_wsp(tmp_path):
     with pytest.raises(ValueError, match="apply to --bench-kind suite only"):
         benchmark(tmp_path / "b", kind="classic", forms="second")
     assert main(["--benchmark", "--bench-kind", "suite", "--bench-wsp", "abs", "--out", str(tmp_path / "c")]) == 2
+
+
+def test_wheel_diameters_are_estimated_axle_by_axle(tmp_path):
+    """Two axles of a bogie with different wheels: the rolling speed ratios give each axle's diameter
+    (within 1 %: creep under braking biases them, which is why they are design points, not the
+    answer) and the difference within each bogie, and the candidate has one diameter per axle."""
+    from diagnosis.candidates import estimate
+    from diagnosis.synth import SCENARIOS_SECOND, generate_suite
+    from envs.model.effect_params import effect_params
+    from envs.runs.recorded import read_campaign
+
+    truth = SCENARIOS_SECOND["wheel_diameter"]
+    true_mm = np.array(truth.params["wheel_diameter"].diameters_mm)
+    assert len(set(true_mm)) == 4  # the two axles of each bogie differ
+    generate_suite(tmp_path, truth, seed=4, reps=1, suite_tests=("T01", "T06"))
+    runs, _ = read_campaign(tmp_path)
+    d = Diagnosis(runs, frozenset({"adhesion_recovery", "lever_hysteresis"}), ["wheel_diameter"], Options())
+    cand = LIBRARY["wheel_diameter"]
+    est = estimate(cand, d.datas)
+    assert np.max(np.abs(est / true_mm - 1.0)) < 0.01, (est, true_mm)
+    within, true_within = est[[0, 2]] - est[[1, 3]], true_mm[[0, 2]] - true_mm[[1, 3]]
+    assert np.all(np.abs(within / true_within - 1.0) < 0.2), (within, true_within)
+    params = cand.params(est, 48_000.0)["wheel_diameter"]
+    assert params == effect_params("wheel_diameter", {"diameters_mm": tuple(est)})

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 SHIPPED = (
     sorted(p for p in (ROOT / "policies").glob("*") if (p / "suite.json").is_file())
     if (ROOT / "policies").is_dir()

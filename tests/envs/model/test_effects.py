@@ -18,7 +18,7 @@ from envs.model.params import G_ACC, KMH, ModelConfig, VehicleParams
 from envs.model.plant import Plant, RunSpec
 from envs.model.rail import Contamination
 from envs.model.run import run_plant, simulate
-from tests.test_plant import random_levels, traces_equal
+from tests.envs.model.test_plant import random_levels, traces_equal
 
 VEH = VehicleParams()
 

@@ -10,7 +10,7 @@ import pytest
 from envs.suite.cli import main
 from envs.suite.report import strip_timing
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[3]
 SMALL = ["--tests", "EN6,T01", "--reps", "2", "--seed", "3", "--quiet"]
 
 

@@ -1,0 +1,1 @@
+"""Tests of envs.rl: the Gymnasium layer."""

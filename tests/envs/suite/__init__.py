@@ -1,0 +1,1 @@
+"""Tests of envs.suite: the test programme and evaluate.py."""
