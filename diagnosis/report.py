@@ -83,7 +83,7 @@ def _profiles(diag, path: Path) -> None:
         run = diag.datas[i].run
         ax.plot(run.t, run.v_ms / KMH, "k", lw=1.2, label="recorded v")
         ax.plot(run.t, run.v_axles_ms[:, 0] / KMH, color="0.6", lw=0.6, label="recorded v1")
-        fitted = best["eval"] if best else None
+        fitted = best.evaluation if best else None
         for ev, lab, col in ((diag.base_eval, "base", "tab:red"), (fitted, "fitted", "tab:blue")):
             if ev is None:
                 continue
@@ -204,7 +204,7 @@ def write_report(diag, res: dict, out: Path, refused: list, command: str = "") -
     if best is not None:
         from .core import GROUP_NAMES
 
-        name = "+".join(c.effect for c in best["cands"])
+        name = "+".join(c.effect for c in best.cands)
         L += [
             "",
             f"Evidence groups (a group holding {diag.opt.group_share:.0%} of the gap, or significant on "
@@ -213,7 +213,7 @@ def write_report(diag, res: dict, out: Path, refused: list, command: str = "") -
             f"| group | share of the gap | own gap / floor (90 % CI) | significant | closed by {name} |",
             "|---|---|---|---|---|",
         ]
-        for g, v in diag.group_closure(best["parts"]).items():
+        for g, v in diag.group_closure(best.parts).items():
             L.append(
                 f"| {GROUP_NAMES[g]} | {v['share']:.3f} | {v['gap_rel_floor']:.3f} ({_fmt(v['ci90'][0])}.."
                 f"{_fmt(v['ci90'][1])}) | {'yes' if v['significant'] else 'no'} | {_fmt(v['closed'])} |"

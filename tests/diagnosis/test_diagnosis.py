@@ -103,11 +103,11 @@ def test_injected_effect_is_identified_and_heldout_gap_shrinks(pad_diag):
     # single fit's own interval on these 4 runs (each held out alone) is marginal once the wet runs'
     # unpredictable slide phases are down-weighted
     assert v["ci90"][0] > 0 and res["ranking"][0]["heldout_gap_closed"] > 0.3
-    held = d.fits["pad_friction"]["G"]
+    held = d.fits["pad_friction"].G
     assert held.sum() < d.G_base.sum()
     assert res["gap_after"]["distance_error_pct"] < res["gap_before"]["distance_error_pct"]
     lo, hi = d.cands[0].lo, d.cands[0].hi  # fitted parameters stay inside the physical box
-    assert all(lo[k] <= x <= hi[k] for k, x in enumerate(d.fits["pad_friction"]["theta_all"]))
+    assert all(lo[k] <= x <= hi[k] for k, x in enumerate(d.fits["pad_friction"].theta_all))
 
 
 def test_where_ranks_cells_and_conditioning_is_reported(pad_diag):
@@ -244,7 +244,7 @@ def test_outside_vocabulary_leaves_the_pressure_gap_open(camps):
     res = d.run()
     v = res["verdict"]
     assert v["status"] == "unexplained", v
-    groups = d.group_closure(d.fits[d.ranked[0]]["parts"])
+    groups = d.group_closure(d.fits[d.ranked[0]].parts)
     assert groups["p"]["significant"] and "p" in d.open_groups(groups), groups
 
 

@@ -6,6 +6,8 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 
 from diagnosis.candidates import LIBRARY
@@ -24,7 +26,8 @@ def _fake(excess_ci, closure, closure_ci, n=8, significant=True):
     d.excess, d.excess_ci, d.significant = float(np.mean(excess_ci)), list(excess_ci), significant
     d.ranked = ["pad_friction"]
     d.closure = {"pad_friction": (closure, list(closure_ci))}
-    d.fits = {"pad_friction": {"cands": [LIBRARY["pad_friction"]], "parts": closed}}
+    # what the verdict reads of a fit (diagnosis.search.FitResult): its candidates and evidence groups
+    d.fits = {"pad_friction": SimpleNamespace(cands=[LIBRARY["pad_friction"]], parts=closed, closure=None)}
     d.pair = None
     d.cells = {("v1", 1, "80-120", "modulation"): 2.0, ("v", None, "80-120", "modulation"): 1.0}
     return d
@@ -38,7 +41,7 @@ def test_a_gap_at_its_floor_is_no_significant_gap_not_unexplained():
     # a partial explanation (a group left open) of a gap at its floor is not a finding either
     d = _fake((0.55, 1.55), closure=0.8, closure_ci=(0.5, 1.0))
     d.parts_base["p"], d.parts_floor["p"] = np.full(8, 0.6), np.full(8, 0.1)
-    d.fits["pad_friction"]["parts"]["p"] = np.full(8, 0.6)
+    d.fits["pad_friction"].parts["p"] = np.full(8, 0.6)
     assert d.verdict()["status"] == "no_significant_gap"
 
 
