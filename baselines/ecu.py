@@ -2,8 +2,8 @@
 
 A real WSP computes its reference speed itself; :class:`RefSpeed` is the
 default estimator of model.md §10 with its two slopes as *parameters*, so that
-a controller may tune them (controllers.md §2: "unless tuning finds a better
-one of the same kind").  With the defaults ``a_dec = 2.0``, ``a_acc = 0.5``
+a controller may tune them (a WSP's reference estimator is its own: tuning may find
+a better one of the same kind, docs/baselines.md, "Tuning").  With the defaults ``a_dec = 2.0``, ``a_acc = 0.5``
 m/s^2 it reproduces the plant's ``v_ref`` exactly.
 
 Every constant of a baseline may be a scalar or an array with one value per

@@ -1,6 +1,6 @@
-"""Fuzzy PI WSP: a Mamdani controller per axle (seeds 001 §2.5, 002 §4 and §6.3), via a control surface.
+"""Fuzzy PI WSP: a Mamdani controller per axle (WSP Simulink model §2.5, Barna §4 and §6.3), via a control surface.
 
-How we read the sources (controllers.md §3):
+How we read the sources (docs/model.md, "Sources", names them):
 
 - triggered every ECU cycle (Barna §4: a triggered subsystem every 100 ms);
   inputs per axle: the slide error ``e = sigma_target(v_ref) - sigma`` [km/h]

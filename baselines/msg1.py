@@ -1,6 +1,6 @@
 """MSG1: the knowledge-based WSP of Knorr-Bremse (Boiteux 1999), as Barna §6.3 table 1 gives it.
 
-How we read the source (controllers.md §2):
+How we read the source:
 
 - inputs per axle: the absolute slide ``sigma = v_ref - v_i`` [km/h] and the
   circumferential acceleration ``a_i`` [m/s^2] of the ECU (model.md §10);
@@ -10,7 +10,7 @@ How we read the source (controllers.md §2):
   (:data:`TABLE`, Barna table 1, verbatim);
 - the five columns are the phases of a slide cycle between the acceleration
   thresholds ``a1 < a2 < a3 < a4`` (Barna fig. 25 pictures them only);
-  our state machine per axle (controllers.md §2):
+  our state machine per axle:
 
   ======  ==========  ===========================================
   index   phase       leaves to
@@ -30,8 +30,8 @@ How we read the source (controllers.md §2):
   ``sigma < dsigma1`` for ``t_quiet`` (1.5 s) becomes passive again.  So MSG1
   is silent on dry rail.
 
-Constants that are ours (the source gives none): the initial thresholds of
-controllers.md §2, ``t_quiet``, and the reference-speed slopes (model.md §10
+Constants that are ours (the source gives none): the initial thresholds,
+``t_quiet``, and the reference-speed slopes (model.md §10
 defaults).  All of them are tuned by :mod:`baselines.tune`; the tuned values
 live in ``baselines/data/tuned.json`` and :func:`baselines.registry.load_params`
 loads them.
@@ -73,7 +73,7 @@ PASSIVE = -1  # phase value reported for a passive axle
 
 @dataclass(frozen=True)
 class Msg1Params:
-    """MSG1's free constants (controllers.md §2 initial values; every one ours, all tuned).
+    """MSG1's free constants (initial values ours, every one tuned: docs/baselines.md).
 
     Any field may also be an array with one value per vehicle of the batch.
     """

@@ -1,4 +1,4 @@
-"""No WSP (controllers.md §1): level +3 on every axle at every cycle.
+"""No WSP (docs/baselines.md, `none`): level +3 on every axle at every cycle.
 
 The lower bound; shows what the wheels do unprotected (Barna §2: locking,
 longer stops).  It reads nothing and has no constants; the class lives in

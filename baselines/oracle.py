@@ -1,4 +1,4 @@
-"""Reference (oracle) controller: regulates each axle's true slide to ``k * s_B`` (controllers.md §4).
+"""Reference (oracle) controller: regulates each axle's true slide to ``k * s_B`` (docs/baselines.md, `oracle`).
 
 How we read the source: the reference controllers of Barna §6.3
 (figs. 22-23) take two signals a real WSP never has, the true vehicle speed
@@ -163,7 +163,7 @@ class OracleParams:
     kp: float = 6.0  # [levels] per unit relative slide error
     kd: float = 6.0  # [levels] per unit change of the relative error per cycle
     c_E: float = 0.0  # [-] cleaning floor: the slide whose own dissipation conditions the wheel
-    #                   to c_E * E_min (0: off, the plain k * s_B target of controllers.md §4)
+    #                   to c_E * E_min (0: off, the plain k * s_B target of docs/baselines.md, `oracle`)
     v_cap_kmh: float = 0.0  # [km/h] cap on the slide speed v * target (tread protection; 0: off, not tuned)
     r_ref: float = 1.0  # [-] the reference axle's share of the target: the axle the ECU measures fastest
     #                     aims at r_ref * target, so the ECU's reference speed stays near the vehicle's

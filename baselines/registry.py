@@ -1,9 +1,9 @@
-"""The named baselines and their tuned constants (controllers.md §1-4).
+"""The named baselines and their tuned constants (docs/baselines.md).
 
 :data:`CONTROLLERS` maps ``"none"``, ``"msg1"``, ``"fuzzy"`` and ``"oracle"``
 to factories; each factory builds its controller with the constants that
 :mod:`baselines.tune` recorded in ``baselines/data/tuned.json`` (the initial
-constants of controllers.md where that file has none).
+constants of docs/baselines.md where that file has none).
 ``python -m envs.runs.simulate --controller msg1`` looks the name up here.
 
 >>> sorted(CONTROLLERS)

@@ -55,6 +55,7 @@ import numpy as np
 
 from envs.model.ecu import Controller, EcuObs
 from envs.model.params import KMH  # the one copy of the unit
+from envs.model.run import run_cycles
 
 W_LOCK = 1.0  # [1 / axle-s] lock above 30 km/h
 W_SLIDE = 0.03  # [1 / axle-s] slide speed above SLIDE_LIMIT_KMH
@@ -104,13 +105,13 @@ def rollout(plant, controller: Controller, max_time_s: float = MAX_TIME_S, seed:
     lock, lock30, hi, gm_hi, nvent, nwsp = z(), z(), z(), z(), z(), z()
     gm_t, air = np.zeros(n), np.zeros(n)
     Tc = plant.T_c
-    for _ in range(int(np.ceil(max_time_s / Tc))):
-        if plant.done.all():
-            break
-        active = ~plant.done
-        lv = np.asarray(controller.act(EcuObs.from_plant(plant, privileged=controller.privileged)), dtype=np.int64)
+
+    def levels(plant, cycle: int) -> np.ndarray:
+        return np.asarray(controller.act(EcuObs.from_plant(plant, privileged=controller.privileged)), dtype=np.int64)
+
+    def after(plant, cycle: int, lv: np.ndarray, active: np.ndarray, t_before: np.ndarray) -> None:
+        nonlocal lock, lock30, hi, gm_hi, nvent, nwsp, gm_t, air
         nwsp += active[:, None] & (lv < 3)
-        plant.step(lv)
         lock += plant.d_lock_time
         lock30 += plant.d_lock_time_30
         nvent += plant.d_vent_slots
@@ -121,6 +122,8 @@ def rollout(plant, controller: Controller, max_time_s: float = MAX_TIME_S, seed:
         fast = active & (plant.v > GM_SPEED_KMH * KMH)
         gm_t += Tc * fast
         gm_hi += Tc * (fast[:, None] & (plant.slide > GM_SLIDE))
+
+    run_cycles(plant, levels, int(np.ceil(max_time_s / Tc)), after)
     done = plant.done.copy()
     drag = np.array([r.kind == "drag" for r in plant.runs])
     return Totals(

@@ -1,4 +1,4 @@
-"""Tune the baselines' free constants with CMA-ES on a tuning set of randomised runs (controllers.md).
+"""Tune the baselines' free constants with CMA-ES on a tuning set of randomised runs (docs/baselines.md).
 
 ``python -m baselines.tune`` reproduces ``baselines/data/tuned.json``:
 
@@ -251,7 +251,7 @@ def evaluate_params(name: str, p, runs, configs) -> dict[str, float]:
 
 
 def tune_one(name: str, runs, configs, generations: int, seed: int = 1, log=print, start=None) -> dict:
-    """Run CMA-ES over :data:`SPACES` ``[name]`` from ``start`` (default: the controllers.md initial constants).
+    """Run CMA-ES over :data:`SPACES` ``[name]`` from ``start`` (default: the initial constants of docs/baselines.md).
 
     Returns the best candidate seen, its score and the initial constants' score.
     """

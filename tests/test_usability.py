@@ -403,3 +403,18 @@ def test_diagnosis_replay_commands_carry_the_model_and_adhesion(tmp_path, capsys
     out = _json_of(capsys, 0, replay_main, words[3:] + ["--json"])
     assert out["effects"] == ["pad_friction"]  # the full set, not the nominal model plus it
     assert out["validated"] is True and out["distance_error_pct"] < 0.01
+
+
+@pytest.mark.parametrize("old, new", [("envs.simulate", "envs.runs.simulate"), ("envs.replay", "envs.runs.replay")])
+def test_command_lines_from_before_the_wings_keep_working(old, new):
+    """``python -m envs.simulate`` and ``python -m envs.replay`` are the commands of ``envs.runs``."""
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    run = [
+        subprocess.run([sys.executable, "-m", m, "--help"], capture_output=True, text=True, cwd=root)
+        for m in (old, new)
+    ]
+    assert run[0].returncode == 0 and run[1].returncode == 0, (run[0].stderr, run[1].stderr)
+    assert run[0].stdout == run[1].stdout and "usage:" in run[0].stdout

@@ -1,4 +1,4 @@
-"""One controller interface for learned and hand-written WSP controllers (controllers.md).
+"""One controller interface for learned and hand-written WSP controllers (docs/baselines.md).
 
 It lives in ``envs`` beside the plant it reads, below every user of it (the
 vector env, the suite runner, the baselines, the learned policies);
@@ -111,7 +111,7 @@ class Controller:
 
 
 class NoWsp(Controller):
-    """No WSP: level +3 on every axle at every cycle (controllers.md §1)."""
+    """No WSP: level +3 on every axle at every cycle (docs/baselines.md, `none`)."""
 
     name = "none"
 

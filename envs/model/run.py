@@ -66,6 +66,37 @@ class RunTrace:
 
 
 LevelSource = Callable[[Plant, int], np.ndarray]
+#: ``after(plant, cycle, levels, active, t_before)``: called after each step of :func:`run_cycles`
+AfterStep = Callable[[Plant, int, np.ndarray, np.ndarray, np.ndarray], None]
+
+
+def run_cycles(
+    plant: Plant,
+    levels: LevelSource,
+    max_cycles: int,
+    after: AfterStep | None = None,
+    step: Callable[[np.ndarray], object] | None = None,
+) -> int:
+    """The one rollout loop: step ``plant`` cycle by cycle until every vehicle is done; the cycles run.
+
+    Each cycle: ``levels(plant, cycle)`` gives the ``(n, n_axles)`` levels, ``step`` applies them
+    (default :meth:`Plant.step`; the vector env steps through its own ``step``), then
+    ``after(plant, cycle, levels, active, t_before)`` reads what the cycle did (``active``: the
+    rows not done before it, ``t_before`` their time).  At most ``max_cycles`` cycles.  The plant
+    is not reset here: :func:`run_plant`, :func:`baselines.score.rollout` and the vector env's
+    :func:`envs.rl.vector_env.run_controller` reset what they run and then come here.
+    """
+    step = plant.step if step is None else step
+    for c in range(int(max_cycles)):
+        if plant.done.all():
+            return c
+        active = ~plant.done
+        t_before = plant.t.copy()
+        lv = np.asarray(levels(plant, c))
+        step(lv)
+        if after is not None:
+            after(plant, c, lv, active, t_before)
+    return int(max_cycles)
 
 
 def run_plant(plant: Plant, levels: LevelSource, max_time_s: float = DEFAULT_MAX_TIME_S) -> list[RunTrace]:
@@ -93,14 +124,9 @@ def run_plant(plant: Plant, levels: LevelSource, max_time_s: float = DEFAULT_MAX
     if plant.trace:
         for k in range(n):
             ts[k].append(np.concatenate([[0.0, plant.v[k], 0.0], plant.v_meas[k], plant.pressure[k]]))
-    for c in range(max_cycles):
-        if plant.done.all():
-            break
-        lv = np.asarray(levels(plant, c))
+
+    def after(plant: Plant, c: int, lv: np.ndarray, active: np.ndarray, t_before: np.ndarray) -> None:
         lv_rows.append(lv.copy())
-        active = ~plant.done
-        t_before = plant.t.copy()
-        plant.step(lv)
         tot["air"] += plant.d_air
         tot["esl"] += plant.d_slide_energy
         tot["ebr"] += plant.d_brake_energy
@@ -109,6 +135,7 @@ def run_plant(plant: Plant, levels: LevelSource, max_time_s: float = DEFAULT_MAX
         tot["nv"] += plant.d_vent_slots
         tot["wd"] += plant.watchdog
         tot["dv"] = np.maximum(tot["dv"], plant.slide_speed_max)
+        nonlocal eres, egrad
         eres += plant.d_resistance_energy
         egrad += plant.d_gradient_energy
         record()
@@ -119,6 +146,8 @@ def run_plant(plant: Plant, levels: LevelSource, max_time_s: float = DEFAULT_MAX
                 for j, row in enumerate(tr):
                     ts[k].append(np.concatenate([[tt[j]], row]))
         stop_cycle[(stop_cycle < 0) & plant.done] = c + 1
+
+    run_cycles(plant, levels, max_cycles, after)
     lv_rows.append(plant.level.copy())
     E1 = plant.energy()
     stacked = {key: np.stack(val) for key, val in rows.items()}

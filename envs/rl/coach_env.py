@@ -13,7 +13,6 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from envs.model.layout import SV_DONE
 from envs.rl.episodes import EpisodeBatch, to_levels
 from envs.rl.reward import PARTS
 
@@ -212,7 +211,7 @@ class CoachEnv(gym.Env):
         self.action_space = spaces.MultiDiscrete(np.full(self.n_axles, 7, dtype=np.int64))
         self.observation_space = spaces.Box(self.core.obs_low, self.core.obs_high, dtype=np.float32)
         self._levels = self.core.levels[0]
-        self._sv = self.core.plant.SV
+        self._plant = self.core.plant
         self._mask = np.ones(1, dtype=np.bool_)
         self._history: list | None = None
         self._started = False
@@ -222,7 +221,7 @@ class CoachEnv(gym.Env):
         self.__dict__.update(state)
         self.__dict__.setdefault("privileged_info", True)  # pickled before the option existed
         self._levels = self.core.levels[0]
-        self._sv = self.core.plant.SV
+        self._plant = self.core.plant
 
     @property
     def plant(self):
@@ -273,7 +272,7 @@ class CoachEnv(gym.Env):
         return (
             core.obs[0].copy(),
             float(core.reward[0]),
-            bool(self._sv[0, SV_DONE] > 0.0),
+            self._plant.is_done(0),
             False,
             core.info_row(0, self.privileged_info),
         )

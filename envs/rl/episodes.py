@@ -29,19 +29,7 @@ from envs.model import (
     jit_cache,  # noqa: F401  (before any @njit: the cache's stamp covers every source)
 )
 from envs.model.effects import model_effects
-from envs.model.layout import (
-    AX_RT,
-    OA_MU,
-    OA_PSI,
-    OA_SLIDE,
-    OA_WDON,
-    P_PMAX,
-    SA_OM,
-    SA_P,
-    SV_STEP,
-    SV_V,
-    SV_X,
-)
+from envs.model.layout import P_PMAX
 from envs.model.params import KMH, ModelConfig
 from envs.model.params import preset as get_preset
 from envs.model.plant import Plant, RunSpec
@@ -172,7 +160,6 @@ class EpisodeBatch:
         self.levels = np.full((self.n, self.n_axles), 3, dtype=np.int64)
         self._all = np.ones(self.n, dtype=np.bool_)
         self._none = np.zeros(self.n, dtype=np.bool_)
-        self._views: dict[int, tuple] = {}  # row -> views for info_row
         self.prepare()
 
     def prepare(self) -> None:
@@ -297,45 +284,14 @@ class EpisodeBatch:
     def info_row(self, k: int, privileged: bool = True) -> dict:
         """Return the privileged values and reward parts of row ``k`` as a single env's ``info``.
 
-        Fresh arrays and floats (nothing in it aliases the plant), built from
-        views of the row made once (the plant's arrays are never reallocated)
-        with as few numpy calls as the values allow (docs/env.md,
-        "Performance").  ``privileged=False`` leaves out the true values
-        (``v`` ... ``wheel_speed``) and keeps ``t``, ``watchdog`` and ``rewards``.
+        The plant's values of the row (:meth:`envs.model.plant.Plant.row_values`: fresh arrays and
+        floats, nothing in them aliases the plant) and the reward parts.  ``privileged=False``
+        leaves out the true values (``v`` ... ``wheel_speed``) and keeps ``t``, ``watchdog`` and
+        ``rewards``.
         """
-        views = self._views.get(k)
-        if views is None:
-            views = self._views[k] = self._row_views(k)
-        sv, oa, pr, om, rt, parts = views
-        s = sv.tolist()
-        q = parts.tolist()
-        rewards = dict(zip(PARTS, q))
-        t = s[SV_STEP] * self.plant.dt
-        if not privileged:
-            return {"t": t, "watchdog": oa[OA_WDON].astype(np.bool_), "rewards": rewards}
-        a = oa.copy()  # slide, psi, mu and the watchdog in one copy; the info holds rows of it
-        return {
-            "v": s[SV_V],
-            "x": s[SV_X],
-            "t": t,
-            "slide": a[OA_SLIDE],
-            "psi": a[OA_PSI],
-            "mu": a[OA_MU],
-            "pressure": pr.copy(),
-            "wheel_speed": om * rt,
-            "watchdog": a[OA_WDON].astype(np.bool_),  # the kernel's flag is 0.0 or 1.0: the same as > 0, faster
-            "rewards": rewards,
-        }
-
-    def _row_views(self, k: int) -> tuple:
-        p = self.plant
-        return (p.SV[k], p.OA[:, k], p.SA[SA_P, k], p.SA[SA_OM, k], p.AX[k, :, AX_RT], self.parts[k])
-
-    def __getstate__(self):
-        """Pickle without the row views (pickle would copy them); they are made again on use."""
-        state = self.__dict__.copy()
-        state["_views"] = {}
-        return state
+        out = self.plant.row_values(k, privileged)
+        out["rewards"] = dict(zip(PARTS, self.parts[k].tolist()))
+        return out
 
     def info_batch(self) -> dict:
         """Return the same values for all rows, batched as a Gymnasium vector env's ``info`` (with ``_key`` masks)."""

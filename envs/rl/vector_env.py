@@ -37,6 +37,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from envs import MAX_EPISODE_STEPS
+from envs.model.run import run_cycles
 from envs.rl.coach_env import check_options, dtype_fault, range_fault
 from envs.rl.episodes import EpisodeBatch, to_levels2d
 
@@ -256,15 +257,21 @@ def run_controller(controller, runs, max_steps: int = MAX_EPISODE_STEPS, **env_k
     steps = np.zeros(n, dtype=np.int64)
     plant = env.plant
     priv = bool(getattr(controller, "privileged", False))
-    for _ in range(max_steps):
-        active = ~plant.done
-        if not active.any():
-            break
-        levels = np.asarray(controller.act(EcuObs.from_plant(plant, privileged=priv)), dtype=np.int64)
-        _, rew, _, _, _ = env.step(levels + 3)
+
+    def levels(p, cycle: int) -> np.ndarray:
+        return np.asarray(controller.act(EcuObs.from_plant(p, privileged=priv)), dtype=np.int64)
+
+    def step(lv: np.ndarray) -> None:  # through the env: its reward parts are what is measured
+        nonlocal total, parts
+        _, rew, _, _, _ = env.step(lv + 3)
         total += rew
         parts += env.core.parts
+
+    def after(p, cycle: int, lv: np.ndarray, active: np.ndarray, t_before: np.ndarray) -> None:
+        nonlocal steps
         steps += active
+
+    run_cycles(plant, levels, max_steps, after, step=step)
     out = {
         "return": total,
         "parts": {k: parts[:, j] for j, k in enumerate(PARTS)},

@@ -20,7 +20,7 @@ U3 U3 U3 U3 U3
 LEVEL = {"P3": 3, "P2": 2, "P1": 1, "H": 0, "U1": -1, "U2": -2, "U3": -3}
 EXPECTED = [[LEVEL[c] for c in row.split()] for row in TABLE_TEXT.strip().splitlines()]
 
-P = Msg1Params()  # controllers.md §2 initial constants
+P = Msg1Params()  # the initial constants (ours: docs/baselines.md)
 V_REF = 100.0 * KMH  # dsigma = max(c, q * 100 km/h) = 4, 8, 15 km/h
 SIGMA_IN_ROW = [2.0, 6.0, 11.0, 20.0]  # [km/h] one slide inside each of the four ranges
 # an acceleration that keeps each phase where it is (no transition fires)
