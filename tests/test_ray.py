@@ -314,3 +314,34 @@ def test_ray_sweep_equals_local(cluster, tmp_path):
         json.loads((tmp_path / "ray" / "sweep.json").read_text())["rows"]
         == json.loads((tmp_path / "local" / "sweep.json").read_text())["rows"]
     )
+
+
+def test_a_sweep_submits_every_cell_before_collecting_any(monkeypatch):
+    """On Ray a sweep's cells run side by side: all their tasks are submitted at once, the longest first
+    over all cells (a stub stands for Ray's remote function: no cluster needed)."""
+    from envs.suite import distributed as dist
+    from envs.suite.programme import load_suite
+    from envs.suite.runner import _expected_s
+
+    suite = load_suite("coach")
+    calls = []
+
+    class Remote:
+        def __init__(self, cell):
+            self.cell = cell
+
+        def remote(self, *args):
+            calls.append((self.cell, args[3], args[4]))  # cell, test, repetitions
+            return f"ref{len(calls)}"
+
+    cells = []
+    for k, tests in enumerate((["EN6", "T07"], ["T01", "EN5"])):
+        tasks = dist.plan_tasks(tests, ["msg1"], reps=4, block_reps=2)
+        args = [(None, n, None, i, ks, 0, None, (), 0.0) for i, n, ks in tasks]
+        cells.append(dist.PendingCampaign(suite, tests, [], 4, 0, None, ["msg1"], {}, tasks, args, Remote(k),
+                                          0.0, 0.0, 2))  # fmt: skip
+    dist.submit_campaigns(cells)
+    assert len(calls) == 8 and all(len(c.refs) == 4 for c in cells)
+    lengths = [_expected_s(suite.test(test)) * len(ks) for _, test, ks in calls]
+    assert lengths == sorted(lengths, reverse=True)
+    assert {c for c, _, _ in calls[:4]} == {0, 1}  # the cells interleave: neither waits for the other

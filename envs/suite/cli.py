@@ -128,8 +128,36 @@ def _parser() -> argparse.ArgumentParser:
 _SWEEP_OWN = ("controllers", "policy", "tests", "reps", "seed", "effects")
 
 
+def _submit_cells(runs: list) -> list:
+    """A sweep on Ray: every cell's tasks submitted together, the longest first over all cells, so the
+    cells run side by side on the cluster; each cell is collected and written in turn."""
+    from .distributed import RayPlan, prepare_campaign_ray, submit_campaigns
+
+    pending = []
+    for _, cell, prep in runs:
+        pending.append(
+            prepare_campaign_ray(
+                prep["suite"],
+                _ray_specs(cell, prep),
+                prep["roles"],
+                tests=prep["tests"],
+                reps=cell.reps,
+                seed=cell.seed,
+                effects=prep["effects"],
+                keep_reps=() if cell.no_figures else (0,),
+                plan=RayPlan(block_reps=cell.block_reps),
+            )
+        )
+    submit_campaigns(pending)
+    return pending
+
+
 def _run_sweep(a) -> int:
-    """``--sweep``: check every cell's arguments, then run the cells one after another and tabulate them."""
+    """``--sweep``: check every cell's arguments, then run the cells and tabulate them.
+
+    Locally the cells run one after another (each in parallel inside); on Ray all their tasks are
+    submitted at once (:func:`_submit_cells`).
+    """
     from .sweep import cell_argv, cell_name, cells, load_sweep, summarise
 
     ap = _parser()
@@ -159,10 +187,18 @@ def _run_sweep(a) -> int:
             return 2
     done = []
     try:
+        if a.ray is not None:
+            pending = _submit_cells(runs)
         for k, ((eff, seed), (argv, cell, prep)) in enumerate(zip(todo, runs)):
             if not a.quiet:
                 print(f"sweep {sweep['name']}: cell {k + 1}/{len(todo)}: effects {eff}, seed {seed} -> {prep['out']}")
-            rc = _evaluate(cell, argv, prep)
+            if a.ray is None:
+                rc = _evaluate(cell, argv, prep)
+            else:
+                from .distributed import collect_campaign
+
+                camp = collect_campaign(pending[k], progress=not a.quiet)
+                rc = _write(cell, argv, prep, camp, pending[k].t_start)
             if rc != 0:
                 return rc
             done.append((eff, seed))
@@ -321,6 +357,17 @@ def _print_table(results: dict) -> None:
     )
 
 
+def _ray_specs(a, prep: dict) -> dict:
+    """What travels to the workers: each baseline's factory, each policy's files as bytes."""
+    from .distributed import policy_files
+
+    specs: dict = {}
+    for n, c in prep["controllers"].items():
+        path = prep["policy_paths"].get(n)
+        specs[n] = c if path is None else policy_files(path, trust_pickle=a.trust_pickle)
+    return specs
+
+
 class _NoCluster(Exception):
     """The Ray cluster of ``--ray ADDRESS`` cannot be reached."""
 
@@ -328,12 +375,9 @@ class _NoCluster(Exception):
 def _run_on_ray(a, prep: dict, keep: tuple):
     """The campaign as Ray tasks (:mod:`envs.suite.distributed`): baselines as their factories, policies as their
     files' bytes."""
-    from .distributed import RayPlan, connect, policy_files, run_campaign_ray
+    from .distributed import RayPlan, connect, run_campaign_ray
 
-    specs: dict = {}
-    for n, c in prep["controllers"].items():
-        path = prep["policy_paths"].get(n)
-        specs[n] = c if path is None else policy_files(path, trust_pickle=a.trust_pickle)
+    specs = _ray_specs(a, prep)
     t0 = time.perf_counter()
     try:
         started = connect(a.ray or None)
@@ -380,8 +424,6 @@ def _evaluate(a, argv: list[str], prep: dict) -> int:
     """Run the campaign of parsed arguments ``a`` (prepared as ``prep``) and write its results and report."""
     import numba
 
-    from .figures import write_figures
-    from .report import build_results, write_report, write_results
     from .runner import run_campaign
 
     t0 = time.perf_counter()
@@ -407,6 +449,14 @@ def _evaluate(a, argv: list[str], prep: dict) -> int:
             progress=not a.quiet,
             keep_reps=keep,
         )
+    return _write(a, argv, prep, camp, t0)
+
+
+def _write(a, argv: list[str], prep: dict, camp, t0: float) -> int:
+    """Write a finished campaign's results, figures and report (and print its table unless ``--quiet``)."""
+    from .figures import write_figures
+    from .report import build_results, write_report, write_results
+
     try:
         load = round(os.getloadavg()[0], 2)
     except OSError:

@@ -10,7 +10,7 @@ has the same conditions in any block, so ``results.json`` is byte-identical
 to the local run's apart from its ``"timing"`` key, and the figures and the
 report are the same.
 
-Controllers travel as data: a baseline by its name, a policy
+Controllers travel as data: a baseline as its factory (pickled), a policy
 (``--policy [NAME=]PATH``) as the bytes of its files, read on the driver
 (:func:`policy_files`) and put once into Ray's object store; a worker writes
 them into a temporary folder of its own and loads them there
@@ -238,6 +238,133 @@ class RayPlan:
     extra: dict = field(default_factory=dict)  # more options of the remote function
 
 
+@dataclass
+class PendingCampaign:
+    """A campaign whose tasks are planned (:func:`prepare_campaign_ray`), then submitted and collected."""
+
+    suite: Suite
+    ids: list[str]
+    added: list[str]
+    reps: int
+    seed: int
+    effects: frozenset | None
+    names: list[str]
+    roles: dict[str, str]
+    tasks: list[tuple[str, str, tuple[int, ...]]]
+    args: list[tuple]  # per task: the remote function's arguments
+    remote: object  # the Ray remote function
+    t_start: float
+    cpu_start: float
+    block_reps: int | None
+    refs: dict = field(default_factory=dict)  # task index -> ObjectRef, once submitted
+
+    def expected_s(self, j: int) -> float:
+        """[s] the braking time of task ``j``'s test times its repetitions: its order of submission."""
+        from .runner import _expected_s
+
+        i, _, ks = self.tasks[j]
+        return _expected_s(self.suite.test(i)) * len(ks)
+
+
+def prepare_campaign_ray(
+    suite: Suite,
+    controllers: Mapping[str, object],
+    roles: Mapping[str, str] | None = None,
+    tests: Sequence[str] | None = None,
+    reps: int | None = None,
+    seed: int = 0,
+    effects: frozenset | None = None,
+    keep_reps: Sequence[int] = (0,),
+    max_time_s: float = DEFAULT_MAX_TIME_S,
+    plan: RayPlan | None = None,
+) -> PendingCampaign:
+    """Check a campaign, put its suite and controllers into the object store and plan its tasks (none run yet)."""
+    ray = require_ray()
+    plan = plan or RayPlan()
+    t_start, cpu_start = time.perf_counter(), time.process_time()
+    reps = check_reps(suite, reps)
+    ids, added = suite.select(list(tests) if tests is not None else None)
+    roles = check_controllers(controllers, roles)
+    suite_ref = ray.put(suite)
+    spec_refs = {n: ray.put(s) for n, s in controllers.items()}
+    remote = ray.remote(num_cpus=plan.num_cpus, max_retries=plan.max_retries, **plan.extra)(run_task)
+    tasks = plan_tasks(ids, list(controllers), reps, plan.block_reps)
+    args = [
+        (suite_ref, n, spec_refs[n], i, ks, int(seed), effects, tuple(keep_reps), float(max_time_s))
+        for i, n, ks in tasks
+    ]
+    return PendingCampaign(
+        suite, ids, added, reps, seed, effects, list(controllers), roles, tasks, args, remote, t_start, cpu_start,
+        plan.block_reps,
+    )  # fmt: skip
+
+
+def submit_campaigns(pending: Sequence[PendingCampaign]) -> None:
+    """Submit the tasks of every campaign in ``pending``, the longest first over all of them.
+
+    The last tasks to start are then short ones whichever campaign they belong to: a sweep's cells
+    run side by side on the cluster instead of one after another.
+    """
+    order = sorted(
+        ((-p.expected_s(j), k, j) for k, p in enumerate(pending) for j in range(len(p.tasks))),
+    )
+    for _, k, j in order:
+        p = pending[k]
+        p.refs[j] = p.remote.remote(*p.args[j])
+
+
+def collect_campaign(p: PendingCampaign, progress: bool = False) -> Campaign:
+    """Wait for a submitted campaign's tasks and merge their blocks, as the local runner does."""
+    ray = require_ray()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(p.tasks), unit="task", desc=f"suite {p.suite.name} on ray", leave=False)
+    pending = {r: j for j, r in p.refs.items()}
+    results: dict[int, tuple[Block, dict]] = {}
+    while pending:
+        ready, _ = ray.wait(list(pending), num_returns=1)
+        for r in ready:
+            results[pending.pop(r)] = ray.get(r)
+            if bar is not None:
+                bar.update(1)
+    if bar is not None:
+        bar.close()
+    n_tasks = len(p.tasks)
+    blocks = [results[j][0] for j in range(n_tasks)]
+    camp = merge_blocks(p.suite, p.ids, p.added, p.reps, p.seed, p.effects, p.names, p.roles, blocks)
+    t_sim = sum(b.timing["simulate_s"] for b in blocks)
+    env_steps = sum(b.env_steps for b in blocks)
+    n_runs = sum(len(b.rows) for b in blocks)
+    cycles = sum(b.timing["cycles"] for b in blocks)
+    task_s = [results[j][1]["task_s"] for j in range(n_tasks)]
+    task_cpu_s = [results[j][1]["task_cpu_s"] for j in range(n_tasks)]
+    wall = time.perf_counter() - p.t_start
+    camp.timing = {
+        "wall_s": round(wall, 3),
+        "cpu_s": round(time.process_time() - p.cpu_start, 3),
+        "simulate_s": round(t_sim, 3),
+        "metrics_s": round(sum(b.timing["metrics_s"] for b in blocks) + camp.timing["merge_s"], 3),
+        "env_steps": env_steps,
+        "runs": n_runs,
+        "cycles": cycles,
+        "env_steps_per_s": round(env_steps / t_sim, 1) if t_sim > 0 else math.nan,
+        "ray": {
+            "tasks": n_tasks,
+            "block_reps": p.block_reps or p.reps,
+            "cluster_cpus": ray.cluster_resources().get("CPU"),
+            "workers": len({(r[1]["node"], r[1]["pid"]) for r in results.values()}),
+            "task_s_sum": round(sum(task_s), 3),
+            "task_s_max": round(max(task_s), 3),
+            "task_cpu_s_sum": round(sum(task_cpu_s), 3),
+            "task_s": [round(t, 3) for t in task_s],
+            "task_cpu_s": [round(t, 3) for t in task_cpu_s],
+        },
+    }
+    return camp
+
+
 def run_campaign_ray(
     suite: Suite,
     controllers: Mapping[str, object],
@@ -259,76 +386,12 @@ def run_campaign_ray(
     (:func:`envs.suite.cli.resolve_controllers`).  The campaign equals the local one
     except for its ``timing``, which holds the driver's wall and CPU time,
     the tasks' summed simulation time and each task's wall and CPU time
-    (``task_s``, ``task_cpu_s``).
+    (``task_s``, ``task_cpu_s``).  It is :func:`prepare_campaign_ray`, :func:`submit_campaigns`
+    and :func:`collect_campaign` of the one campaign; a sweep submits all its cells' tasks at once.
     """
-    ray = require_ray()
-    plan = plan or RayPlan()
-    t_start = time.perf_counter()
-    cpu_start = time.process_time()
-    reps = check_reps(suite, reps)
-    ids, added = suite.select(list(tests) if tests is not None else None)
-    roles = check_controllers(controllers, roles)
-    names = list(controllers)
-    suite_ref = ray.put(suite)
-    spec_refs = {n: ray.put(s) for n, s in controllers.items()}
-    remote = ray.remote(num_cpus=plan.num_cpus, max_retries=plan.max_retries, **plan.extra)(run_task)
-    tasks = plan_tasks(ids, names, reps, plan.block_reps)
-    # the longest runs first, so that the last tasks to start are short ones
-    from .runner import _expected_s
-
-    order = sorted(range(len(tasks)), key=lambda j: (-_expected_s(suite.test(tasks[j][0])) * len(tasks[j][2]), j))
-    refs = {}
-    for j in order:
-        i, n, ks = tasks[j]
-        refs[j] = remote.remote(
-            suite_ref, n, spec_refs[n], i, ks, int(seed), effects, tuple(keep_reps), float(max_time_s)
-        )
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(tasks), unit="task", desc=f"suite {suite.name} on ray", leave=False)
-    pending = {r: j for j, r in refs.items()}
-    results: dict[int, tuple[Block, dict]] = {}
-    while pending:
-        ready, _ = ray.wait(list(pending), num_returns=1)
-        for r in ready:
-            results[pending.pop(r)] = ray.get(r)
-            if bar is not None:
-                bar.update(1)
-    if bar is not None:
-        bar.close()
-    blocks = [results[j][0] for j in range(len(tasks))]
-    camp = merge_blocks(suite, ids, added, reps, seed, effects, names, roles, blocks)
-    t_sim = sum(b.timing["simulate_s"] for b in blocks)
-    env_steps = sum(b.env_steps for b in blocks)
-    n_runs = sum(len(b.rows) for b in blocks)
-    cycles = sum(b.timing["cycles"] for b in blocks)
-    task_s = [results[j][1]["task_s"] for j in range(len(tasks))]
-    task_cpu_s = [results[j][1]["task_cpu_s"] for j in range(len(tasks))]
-    wall = time.perf_counter() - t_start
-    camp.timing = {
-        "wall_s": round(wall, 3),
-        "cpu_s": round(time.process_time() - cpu_start, 3),
-        "simulate_s": round(t_sim, 3),
-        "metrics_s": round(sum(b.timing["metrics_s"] for b in blocks) + camp.timing["merge_s"], 3),
-        "env_steps": env_steps,
-        "runs": n_runs,
-        "cycles": cycles,
-        "env_steps_per_s": round(env_steps / t_sim, 1) if t_sim > 0 else math.nan,
-        "ray": {
-            "tasks": len(tasks),
-            "block_reps": plan.block_reps or reps,
-            "cluster_cpus": ray.cluster_resources().get("CPU"),
-            "workers": len({(r[1]["node"], r[1]["pid"]) for r in results.values()}),
-            "task_s_sum": round(sum(task_s), 3),
-            "task_s_max": round(max(task_s), 3),
-            "task_cpu_s_sum": round(sum(task_cpu_s), 3),
-            "task_s": [round(t, 3) for t in task_s],
-            "task_cpu_s": [round(t, 3) for t in task_cpu_s],
-        },
-    }
-    return camp
+    p = prepare_campaign_ray(suite, controllers, roles, tests, reps, seed, effects, keep_reps, max_time_s, plan)
+    submit_campaigns([p])
+    return collect_campaign(p, progress)
 
 
 def projected_wall(task_s: Sequence[float], workers: int, overhead_s: float = 0.0) -> float:
