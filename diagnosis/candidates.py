@@ -5,9 +5,12 @@ the effect's parameter object of :mod:`envs.model.effect_params`.  Bounds use or
 narrow :data:`envs.model.effect_params.RANGES` where it has them, and stay in the
 physical range where it has none; every other parameter keeps its default.
 
-- ``adhesion_recovery``: ``t_rest`` 1.5-6 s, ``E_lim`` 3-15 kJ/m, and the
-  clean-rail friction ``mu_max`` 0.12-0.35 of the runs whose condition is
-  unknown (shared by the campaign: it is the rail, not the run);
+- ``adhesion_recovery``: ``t_rest`` 1.5-6 s and ``E_lim`` 3-15 kJ/m; the
+  clean-rail friction ``mu_max`` and the restoration factor of each run of
+  unknown condition are its nuisance (:mod:`diagnosis.nuisance`), as when the
+  base model has recovery: a campaign's rails need not share one clean rail
+  (with one ``mu_max`` for the campaign the fit could not reach a run whose
+  rail cleaned to another, docs/diagnosis.md);
 - ``load_transfer``: the carbody's centre-of-gravity height ``h_gc``
   1.3-2.3 m and the carbody-bogie pivot height ``h_b`` 0.6-1.1 m, the two
   heights that set the transfer (HIL-WSP rig eq. 1): between the bogies
@@ -123,8 +126,8 @@ class Candidate:
         return {}
 
     def mu_max(self, theta) -> float | None:
-        """The clean-rail friction ``theta`` sets for runs of unknown condition (recovery only)."""
-        if self.effect != "adhesion_recovery":
+        """The clean-rail friction ``theta`` sets for runs of unknown condition, where it has one (else None)."""
+        if "mu_max" not in self.names:
             return None
         return float(self.clip(theta)[self.names.index("mu_max")])
 
@@ -132,11 +135,7 @@ class Candidate:
 #: effect -> its candidate (model.md §9 order)
 LIBRARY: dict[str, Candidate] = {
     "adhesion_recovery": Candidate(
-        "adhesion_recovery",
-        ("t_rest", "E_lim", "mu_max"),
-        (1.5, 3000.0, 0.12),
-        (6.0, 15000.0, 0.35),
-        (3.0, 7500.0, 0.20),
+        "adhesion_recovery", ("t_rest", "E_lim"), (1.5, 3000.0), (6.0, 15000.0), (3.0, 7500.0)
     ),
     "load_transfer": Candidate("load_transfer", ("h_gc", "h_b"), (1.3, 0.6), (2.3, 1.1), (1.8, 0.8)),
     "pad_friction": Candidate(

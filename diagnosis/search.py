@@ -108,14 +108,19 @@ class CandidateSearch:
         split = lambda th: self._split_thetas(cands, th)  # noqa: E731
         # 1. nuisance at the default point, 2. the design, 3. nuisance at the best point, 4. the design again
         m0 = model_of(self.base, cands, split(thetas[0]), self.m_vehicle)
+        mm0 = mu_max_of(cands, split(thetas[0]), 1)[0]
+        # a candidate that adds recovery to a base without it estimates each run's clean rail and
+        # restoration factor from scratch (the base's nuisance compensated the missing cleaning with a
+        # higher level, too far away for a warm start); otherwise the base's nuisance is the start
+        fresh = nuisance.estimates_recovery(m0, mm0) and "adhesion_recovery" not in self.base
         phi0, _ = nuisance.fit(
             D,
             m0,
-            mu_max=mu_max_of(cands, split(thetas[0]), 1)[0],
-            iters=3,
+            mu_max=mm0,
+            iters=None if fresh else 3,
             horizon=opt.horizon,
-            init=self.phi_base,
-            step0=0.15,
+            init=None if fresh else self.phi_base,
+            step0=None if fresh else 0.15,
         )
         L1, _, _ = self._archive(cands, [split(t) for t in thetas], phi0, whole=False)
         jb = int(np.argmin(L1.sum(axis=1)))
