@@ -164,8 +164,8 @@ def _bench_one_shipped(
     return row, back
 
 
-def _fit_remote(diag, cands, seed: int) -> dict:
-    """One candidate fit of a campaign's diagnosis (what a Ray worker runs); the diagnosis arrives by object store."""
+def _fit_remote(diag, cands, seed: int):
+    """One candidate fit (a FitResult) of a diagnosis: what a Ray worker runs; the diagnosis arrives by object store."""
     diag.opt = replace(diag.opt, log=lambda m: None)  # the worker's log would go nowhere useful
     return diag.fit(cands, seed=seed)
 
@@ -181,7 +181,7 @@ def ray_fit_map(address: str | None, log=print):
 
     ray = require_ray()
 
-    def fit_map(diag, tasks: list) -> list[dict]:
+    def fit_map(diag, tasks: list) -> list:
         started = connect(address or None)
         try:
             remote = ray.remote(num_cpus=1, max_retries=DEFAULT_MAX_RETRIES)(_fit_remote)

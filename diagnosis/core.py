@@ -522,7 +522,7 @@ class Diagnosis(CandidateSearch, VerdictRules):
         return params
 
 
-def _fit_here(diag: "Diagnosis", tasks: list) -> list[dict]:
+def _fit_here(diag: "Diagnosis", tasks: list) -> list[FitResult]:
     """The candidate fits of :meth:`Diagnosis.run` in this process, in turn."""
     return [diag.fit(cands, seed=seed) for cands, seed in tasks]
 

@@ -535,6 +535,11 @@ class Plant:
         state["_rows"] = {}
         return state
 
+    def __setstate__(self, state):
+        """Restore a pickled plant (one pickled before :meth:`row_values` existed gets its empty cache)."""
+        self.__dict__.update(state)
+        self.__dict__.setdefault("_rows", {})
+
     def trace_rows(self, k: int) -> np.ndarray:
         """Sensor-rate rows of vehicle ``k`` from the last cycle (needs ``trace=True``)."""
         return self.TR[k, : int(self.OV[k, OV_NTR])]
