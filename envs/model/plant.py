@@ -367,6 +367,11 @@ class Plant:
         """[-] brake demand ``p_in / p_max``."""
         return self.SV[:, SV_PIN] / self.P[:, P_PMAX]
 
+    @property
+    def p_max(self) -> np.ndarray:
+        """[Pa] each vehicle's full cylinder pressure in its brake mode."""
+        return self.P[:, P_PMAX]
+
     # --- privileged ----------------------------------------------------------------
     @property
     def t(self) -> np.ndarray:

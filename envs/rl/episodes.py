@@ -29,7 +29,6 @@ from envs.model import (
     jit_cache,  # noqa: F401  (before any @njit: the cache's stamp covers every source)
 )
 from envs.model.effects import model_effects
-from envs.model.layout import P_PMAX
 from envs.model.params import KMH, ModelConfig
 from envs.model.params import preset as get_preset
 from envs.model.plant import Plant, RunSpec
@@ -222,7 +221,7 @@ class EpisodeBatch:
             cfg = replace(cfg, effects=self.effects)
         self.plant.load_row(k, run, cfg)
         self.dref[k] = distance_ref(run.v0_kmh, run.kind)
-        self.aref[k] = air_ref(self.n_axles, cfg.vehicle.V_c, self.plant.P[k, P_PMAX])
+        self.aref[k] = air_ref(self.n_axles, cfg.vehicle.V_c, float(self.plant.p_max[k]))
 
     def reset_rows(self, mask: np.ndarray, rngs, runs=None) -> None:
         """Start new episodes in the rows of ``mask``, each drawn with ``rngs[k]`` (or given in ``runs[k]``)."""
