@@ -60,7 +60,6 @@ import time
 import numpy as np
 
 from envs.model.effects import EFFECTS
-from envs.model.rail import condition
 
 from . import nuisance
 from .candidates import LIBRARY
@@ -525,8 +524,3 @@ class Diagnosis(CandidateSearch, VerdictRules):
 def _fit_here(diag: "Diagnosis", tasks: list) -> list[FitResult]:
     """The candidate fits of :meth:`Diagnosis.run` in this process, in turn."""
     return [diag.fit(cands, seed=seed) for cands, seed in tasks]
-
-
-def known_condition_default(d: RunData):
-    """The contamination of a run with a known condition (suite.md §1)."""
-    return condition(d.run.meta.condition)
