@@ -91,7 +91,7 @@ def run_cycles(
         if plant.done.all():
             return c
         active = ~plant.done
-        t_before = plant.t.copy()
+        t_before = plant.t  # a fresh array (step count times dt)
         lv = np.asarray(levels(plant, c))
         step(lv)
         if after is not None:

@@ -131,23 +131,9 @@ _SWEEP_OWN = ("controllers", "policy", "tests", "reps", "seed", "effects")
 def _submit_cells(runs: list) -> list:
     """A sweep on Ray: every cell's tasks submitted together, the longest first over all cells, so the
     cells run side by side on the cluster; each cell is collected and written in turn."""
-    from .distributed import RayPlan, prepare_campaign_ray, submit_campaigns
+    from .distributed import submit_campaigns
 
-    pending = []
-    for _, cell, prep in runs:
-        pending.append(
-            prepare_campaign_ray(
-                prep["suite"],
-                _ray_specs(cell, prep),
-                prep["roles"],
-                tests=prep["tests"],
-                reps=cell.reps,
-                seed=cell.seed,
-                effects=prep["effects"],
-                keep_reps=() if cell.no_figures else (0,),
-                plan=RayPlan(block_reps=cell.block_reps),
-            )
-        )
+    pending = [_pending_on_ray(cell, prep) for _, cell, prep in runs]
     submit_campaigns(pending)
     return pending
 
@@ -372,12 +358,28 @@ class _NoCluster(Exception):
     """The Ray cluster of ``--ray ADDRESS`` cannot be reached."""
 
 
-def _run_on_ray(a, prep: dict, keep: tuple):
+def _pending_on_ray(a, prep: dict):
+    """The campaign of parsed arguments ``a`` planned as Ray tasks (:func:`.distributed.prepare_campaign_ray`)."""
+    from .distributed import RayPlan, prepare_campaign_ray
+
+    return prepare_campaign_ray(
+        prep["suite"],
+        _ray_specs(a, prep),
+        prep["roles"],
+        tests=prep["tests"],
+        reps=a.reps,
+        seed=a.seed,
+        effects=prep["effects"],
+        keep_reps=() if a.no_figures else (0,),
+        plan=RayPlan(block_reps=a.block_reps),
+    )
+
+
+def _run_on_ray(a, prep: dict):
     """The campaign as Ray tasks (:mod:`envs.suite.distributed`): baselines as their factories, policies as their
     files' bytes."""
-    from .distributed import RayPlan, connect, run_campaign_ray
+    from .distributed import collect_campaign, connect, submit_campaigns
 
-    specs = _ray_specs(a, prep)
     t0 = time.perf_counter()
     try:
         started = connect(a.ray or None)
@@ -385,18 +387,9 @@ def _run_on_ray(a, prep: dict, keep: tuple):
         raise _NoCluster(str(e)) from None
     connect_s = time.perf_counter() - t0
     try:
-        camp = run_campaign_ray(
-            prep["suite"],
-            specs,
-            prep["roles"],
-            tests=prep["tests"],
-            reps=a.reps,
-            seed=a.seed,
-            effects=prep["effects"],
-            progress=not a.quiet,
-            keep_reps=keep,
-            plan=RayPlan(block_reps=a.block_reps),
-        )
+        pending = _pending_on_ray(a, prep)
+        submit_campaigns([pending])
+        camp = collect_campaign(pending, progress=not a.quiet)
         camp.timing["ray"]["connect_s"] = round(connect_s, 3)
         return camp
     finally:
@@ -430,7 +423,7 @@ def _evaluate(a, argv: list[str], prep: dict) -> int:
     keep = () if a.no_figures else (0,)
     if a.ray is not None:
         try:
-            camp = _run_on_ray(a, prep, keep)
+            camp = _run_on_ray(a, prep)
         except _NoCluster as e:
             print(f"evaluate.py: error: {e}", file=sys.stderr)
             return 2
