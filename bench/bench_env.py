@@ -44,14 +44,35 @@ def _best(fn, reps: int) -> float:
     return best
 
 
+def _best_interleaved(fns: dict, reps: int) -> dict:
+    """The best time of each function over ``reps`` rounds that run every function once, in turn.
+
+    On a VM whose speed drifts within seconds, two figures that are subtracted must be measured
+    side by side, not one after the other.
+    """
+    best = dict.fromkeys(fns, float("inf"))
+    for _ in range(reps):
+        for name, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            best[name] = min(best[name], time.perf_counter() - t)
+    return best
+
+
 def single_env(n_steps: int, reps: int) -> dict:
-    """Microseconds per step of the coach env, CartPole and the bare one-vehicle kernel."""
+    """Microseconds per step of the coach env, CartPole and the bare one-vehicle kernel.
+
+    Two measures of the env's own overhead over the kernel: vehicles that brake (the env's step and
+    the bare kernel's, interleaved; each minus the other), and a vehicle that has stopped, where a
+    cycle moves nothing and both steps are the calls and the bookkeeping alone (the overhead without
+    the physics' noise on top).
+    """
     import gymnasium as gym
 
     import envs  # noqa: F401
     from envs.model.layout import SV_DONE
 
-    out = {}
+    fns = {}
     for name in ("wsp/Coach-v0", "CartPole-v1"):
         env = gym.make(name)
         rng = np.random.default_rng(0)
@@ -69,7 +90,7 @@ def single_env(n_steps: int, reps: int) -> dict:
                 if term or trunc:
                     env.reset()
 
-        out[name] = _best(run, reps) / n_steps * 1e6
+        fns[name] = run
     for name, kw in (("unwrapped", {}), ("unwrapped, privileged_info=False", {"privileged_info": False})):
         env = gym.make("wsp/Coach-v0", **kw).unwrapped
         acts = list(np.random.default_rng(0).integers(3, 7, size=(256, 4)))
@@ -81,19 +102,37 @@ def single_env(n_steps: int, reps: int) -> dict:
                 if term:
                     env.reset()
 
-        out[name] = _best(run, reps) / n_steps * 1e6
+        fns[name] = run
     env = gym.make("wsp/Coach-v0").unwrapped
     env.reset(seed=0)
     c, p = env.core, env.core.plant
-    step = c.plant._step
+    step, args = c.plant._step, c.plant.step_args(c.levels)
 
     def bare():  # a cycle's cost does not depend on the levels: the env's last ones are kept
         for _ in range(n_steps):
             if p.SV[0, SV_DONE] > 0:
                 env.reset()
-            step(p.P, p.AX, p.SEG, p.FOU, p.SV, p.SA, p.RE, p.RT, p.RC, p.RM, c.levels, p.OV, p.OA, p.TR, p.trace)
+            step(*args)
 
-    out["kernel (1 vehicle)"] = _best(bare, reps) / n_steps * 1e6
+    fns["kernel (1 vehicle)"] = bare
+    stopped = gym.make("wsp/Coach-v0", conditions="dry").unwrapped
+    stopped.reset(seed=0)
+    full = np.full(4, 6)
+    while not stopped.step(full)[2]:  # brake to a standstill: from then on a cycle moves nothing
+        pass
+    s_args = stopped.core.plant.step_args(stopped.core.levels)
+
+    def env_stopped():
+        for _ in range(n_steps):
+            stopped.step(full)
+
+    def kernel_stopped():
+        for _ in range(n_steps):
+            step(*s_args)
+
+    fns["unwrapped, stopped vehicle"] = env_stopped
+    fns["kernel, stopped vehicle"] = kernel_stopped
+    out = {k: v / n_steps * 1e6 for k, v in _best_interleaved(fns, reps).items()}
     out["bare physics (1 vehicle)"] = 1e6 / bare_physics.rate(1, max(n_steps // 10, 20))
     return out
 
@@ -196,7 +235,7 @@ def main(argv=None) -> int:
     import numba
 
     print(f"cores: {os.cpu_count()}, numba threads: {numba.get_num_threads()}")
-    steps, reps = (200, 2) if a.quick else (3000, 5)
+    steps, reps = (200, 2) if a.quick else (2000, 9)
     s = single_env(steps, reps)
     coach, cart = s["wsp/Coach-v0"], s["CartPole-v1"]
     print(
@@ -205,10 +244,12 @@ def main(argv=None) -> int:
         f"bare physics, 1 vehicle: {s['bare physics (1 vehicle)']:.1f} us"
     )
     k1 = s["kernel (1 vehicle)"]
+    k0, e0 = s["kernel, stopped vehicle"], s["unwrapped, stopped vehicle"]
     print(
-        f"single env's own overhead over the kernel step: unwrapped {s['unwrapped'] - k1:.1f} us "
-        f"(target <= 3 us; step {s['unwrapped']:.1f} us), with privileged_info=False "
-        f"{s['unwrapped, privileged_info=False'] - k1:.1f} us; Gymnasium's wrappers add {coach - s['unwrapped']:.1f} us"
+        f"single env's own overhead over the kernel step: on a stopped vehicle {e0 - k0:.1f} us (target <= 3 us; "
+        f"step {e0:.1f} us, kernel call {k0:.1f} us); braking: unwrapped {s['unwrapped'] - k1:.1f} us "
+        f"(step {s['unwrapped']:.1f} us), with privileged_info=False {s['unwrapped, privileged_info=False'] - k1:.1f} "
+        f"us; Gymnasium's wrappers add {coach - s['unwrapped']:.1f} us"
     )
     n = 64 if a.quick else a.n
     v = vector_env(n, 3 if a.quick else 15, reps)

@@ -37,6 +37,7 @@ from numba.core import event
 ESTIMATE_S = {
     "envs.model.kernel.step_cycle_one": 15.0,
     "envs.model.kernel.step_blocks": 15.0,
+    "envs.rl.episodes.env_step_one": 16.0,
     "envs.model.kernel.reset_vehicles": 1.0,
     "envs.rl.episodes.finish_step": 1.5,
     "envs.rl.observation.write_obs": 1.0,
@@ -45,7 +46,7 @@ ESTIMATE_S = {
     "baselines.oracle._peak_slide": 2.5,
 }
 FIRST_HELPERS_S = 11.0  # [s] of a first stepper's estimate that a second stepper in the same process saves
-STEPPERS = ("step_cycle_one", "step_blocks")  # the two compiled copies of the cycle
+STEPPERS = ("step_cycle_one", "step_blocks", "env_step_one")  # the compiled copies of the cycle
 OWN_PACKAGES = ("envs", "baselines", "agents", "diagnosis")  # whose compiles the listener announces
 
 _lock = threading.Lock()
@@ -62,7 +63,8 @@ def _name(disp) -> str:
     return f"{f.__module__}.{f.__qualname__}"
 
 
-def _signature(disp, args: Sequence) -> tuple:
+def signature(disp, args: Sequence) -> tuple:
+    """The numba argument types ``disp`` gives ``args`` (what it compiles, or finds compiled, for them)."""
     return tuple(disp.typeof_pyval(a) for a in args)
 
 
@@ -134,7 +136,7 @@ def prepare(items: Iterable[tuple[object, Sequence]], what: str | None = None) -
     """
     todo = []
     for disp, args in items:
-        sig = _signature(disp, args)
+        sig = signature(disp, args)
         key = (id(disp), sig)
         if key in _state["prepared"]:
             continue

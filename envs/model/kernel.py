@@ -47,9 +47,13 @@ Numba compiles each helper once and LLVM inlines its IR into the callers,
 so the vectorised loops are the same; numba's own inlining instead re-ran its
 front end on a helper at every call site and re-scanned the growing caller
 after each one, which cost 60 % of a 5-minute compile for two copies of the
-cycle.  There are two compiled copies of the cycle, each compiled on first
-use: :func:`step_cycle_one` (a block of one) and :func:`step_blocks` (blocks
-of :data:`BLOCK`), which both the serial and the threaded stepper run.
+cycle.  There are three compiled copies of the cycle, each compiled on first
+use: :func:`step_cycle_one` (a block of one), :func:`step_blocks` (blocks
+of :data:`BLOCK`), which both the serial and the threaded stepper run, and
+the single env's step :func:`envs.rl.episodes.env_step_one` (a block of one
+with the env's reward, observation and ``info`` in the same call, through
+:func:`cycle_one`), which a single env compiles instead of
+:func:`step_cycle_one`.
 """
 
 from __future__ import annotations
@@ -587,6 +591,23 @@ _SA_TO_F = ((SA_OM, F_OM), (SA_P, F_P), (SA_N, F_N), (SA_EOWN, F_EOWN), (SA_EOTH
             (SA_VALVE, F_VALVE), (SA_VS, F_VS), (SA_STATE, F_STATE), (SA_PEND, F_PEND),
             (SA_DEADN, F_DEADN), (SA_EPAD, F_EPAD), (SA_PHI, F_PHI), (SA_TPREV, F_TPREV), (SA_Q, F_Q))
 # fmt: on
+# Plain copies of _load_block (and _store_block's way back), as tables: a loop over a constant table is typed and
+# lowered once, a statement per value 50 times (the copies were half of _load_block's first compile, 2 s; the
+# values are the same).
+# fmt: off
+_SV_TO_U = ((SV_X, U_X), (SV_V, U_V), (SV_PIN, U_PIN), (SV_DVP, U_DVP), (SV_STEP, U_STEP), (SV_XT, U_XT),
+            (SV_VT, U_VT), (SV_PINR, U_PINR), (SV_FC, U_FC))
+_P_TO_U = ((P_C0, U_C0), (P_C1, U_C1), (P_C2, U_C2), (P_DRAG, U_DRAG), (P_PMAX, U_PMAX), (P_VEPS, U_VEPS),
+           (P_WDREL, U_WDREL), (P_TREST, U_TREST), (P_DXC, U_DXC), (FX_LAG, U_PL), (P_TC_K, U_TCK), (P_TC_C, U_TCC),
+           (P_TC_DEC, U_TCD), (FX_LOAD, U_LT), (P_LT_MC, U_MC), (P_LT_MB, U_MB), (P_LT_MW, U_MW),
+           (P_LT_HGC, U_HGC), (P_LT_HGB, U_HGB), (P_LT_HB, U_HB), (P_LT_HT, U_HT), (P_LT_I, U_LI), (P_LT_P, U_LP),
+           (FX_PAD, U_PF), (P_PF_NV, U_PFNV), (P_SN_SEED, U_SEED))
+_P_TO_F = ((P_AK, F_AK), (P_FF, F_FF), (P_CEPS, F_CEPS), (P_APOL, F_A), (P_EMIN, F_EMIN), (P_MUMAX, F_MUMAX),
+           (FX_RECOVERY, F_REC), (FX_HYST, F_HYST), (P_PF_FLOOR, F_HFL), (FX_LAG, F_PL), (P_PL_B, F_B),
+           (P_PL_DEAD, F_DEAD), (FX_SENSOR, F_SN), (P_SN_PITCH, F_PITCH), (P_SN_EDGE, F_EDGE))
+_U_ZERO = (U_ERES, U_EGRAD, U_DX, U_NTR)
+_F_ZERO = (F_NEDGE, F_TFIRST, F_TLAST)
+# fmt: on
 # fmt: off
 _F_TO_OA = ((F_SL, OA_SLIDE), (F_PSI, OA_PSI), (F_MU, OA_MU), (F_AIR, OA_AIR), (F_ESL, OA_ESLIDE),
             (F_EBR, OA_EBRAKE), (F_TL, OA_TLOCK), (F_TL30, OA_TLOCK30), (F_NV, OA_NVENT),
@@ -602,44 +623,31 @@ def _load_block(k0, nb, P, AX, SV, SA, levels, W, U):
         k = k0 + j
         Pk = P[k]
         dt = Pk[P_DT]
-        U[U_X + j], U[U_V + j], U[U_PIN + j] = SV[k, SV_X], SV[k, SV_V], SV[k, SV_PIN]
-        U[U_DVP + j], U[U_STEP + j] = SV[k, SV_DVP], SV[k, SV_STEP]
-        U[U_XT + j], U[U_VT + j], U[U_PINR + j], U[U_FC + j] = SV[k, SV_XT], SV[k, SV_VT], SV[k, SV_PINR], SV[k, SV_FC]
+        for f_sv, f_u in _SV_TO_U:
+            U[f_u + j] = SV[k, f_sv]
+        for f_p, f_u in _P_TO_U:
+            U[f_u + j] = Pk[f_p]
+        for f_u in _U_ZERO:
+            U[f_u + j] = 0.0
         act = 0.0 if SV[k, SV_DONE] > 0.0 else 1.0
         U[U_ACT + j] = act
         U[U_ACT0 + j] = act
         U[U_IM + j] = 1.0 / Pk[P_M]
-        U[U_C0 + j], U[U_C1 + j], U[U_C2 + j] = Pk[P_C0], Pk[P_C1], Pk[P_C2]
         U[U_FGRAD + j] = Pk[P_M] * G_ACC * Pk[P_GRAD]
         U[U_GG + j] = G_ACC * Pk[P_GRAD]
-        U[U_DRAG + j] = Pk[P_DRAG]
         U[U_DRAGN + j] = Pk[P_DRAG_T] / dt - 0.5
-        U[U_ERES + j] = U[U_EGRAD + j] = U[U_DX + j] = U[U_NTR + j] = 0.0
-        U[U_PMAX + j] = Pk[P_PMAX]
         U[U_AIN + j] = math.exp(-dt / Pk[P_TAU_IN])
         U[U_AINH + j] = math.exp(-0.5 * dt / Pk[P_TAU_IN])
-        U[U_VEPS + j] = Pk[P_VEPS]
         U[U_TWDN + j] = Pk[P_TWD] / (Pk[P_NS] * dt) + 1e-9
-        U[U_WDREL + j] = Pk[P_WDREL]
-        U[U_TREST + j], U[U_DXC + j] = Pk[P_TREST], Pk[P_DXC]
         pl = Pk[FX_LAG]
-        U[U_PL + j] = pl
         U[U_ARL + j] = math.exp(-dt / Pk[P_PL_RELAY]) if Pk[P_PL_RELAY] > 0.0 else 0.0
         U[U_TC + j] = Pk[FX_COUPLING] * (1.0 - Pk[P_DRAG])  # a hauled drag test is not coupled
         U[U_TCM + j] = 1.0 / Pk[P_TC_M] if Pk[P_TC_M] > 0.0 else 0.0
-        U[U_TCK + j], U[U_TCC + j], U[U_TCD + j] = Pk[P_TC_K], Pk[P_TC_C], Pk[P_TC_DEC]
         U[U_TCA + j] = Pk[P_TC_ADH] * G_ACC / AX.shape[1]  # times the sum of the axles' mu
-        U[U_LT + j] = Pk[FX_LOAD]
-        U[U_MC + j], U[U_MB + j], U[U_MW + j] = Pk[P_LT_MC], Pk[P_LT_MB], Pk[P_LT_MW]
-        U[U_HGC + j], U[U_HGB + j], U[U_HB + j], U[U_HT + j] = Pk[P_LT_HGC], Pk[P_LT_HGB], Pk[P_LT_HB], Pk[P_LT_HT]
-        U[U_LI + j], U[U_LP + j] = Pk[P_LT_I], Pk[P_LT_P]
         U[U_QS + j] = AX[k, 0, AX_Q]
-        U[U_PF + j] = Pk[FX_PAD]
         U[U_PFDV + j] = 1.0 / Pk[P_PF_DV]
-        U[U_PFNV + j] = Pk[P_PF_NV]
         for t in range(PF_NV * PF_NN):
             U[U_PT + t * BLOCK + j] = Pk[P_PF_TAB + t]
-        U[U_SEED + j] = Pk[P_SN_SEED]
         U[U_NOISE + j] = Pk[P_SN_NOISE] * Pk[FX_SENSOR]
         dec = math.exp(-dt / Pk[P_TREST])
         p_max = Pk[P_PMAX]
@@ -650,34 +658,32 @@ def _load_block(k0, nb, P, AX, SV, SA, levels, W, U):
                 W[f_w + e] = SA[f_sa, k, i]
             for f_w, _ in _F_TO_OA:
                 W[f_w + e] = 0.0
+            for f_p, f_w in _P_TO_F:
+                W[f_w + e] = Pk[f_p]
+            for f_w in _F_ZERO:
+                W[f_w + e] = 0.0
             W[F_NEXT + e] = (W[F_CELL + e] + 1.0) * Pk[P_DXC]
             r = AX[k, i, AX_RT]
             W[F_R + e], W[F_JDT + e], W[F_R2 + e] = r, Pk[P_J] / dt, r * r
             W[F_RS + e] = Pk[P_R] * (1.0 + Pk[P_SN_RERR] * Pk[FX_SENSOR])  # radius the speed sensor uses
             W[F_D + e] = AX[k, i, AX_D]
-            W[F_AK + e], W[F_FF + e] = Pk[P_AK], Pk[P_FF]
             W[F_NAPP + e] = Pk[P_ETA] * Pk[P_IP]
             W[F_NREL + e] = (2.0 - Pk[P_ETA]) * Pk[P_IP]
             W[F_NDRB + e] = Pk[P_ND] * Pk[P_RB]  # Barna, eq. 7 without mu_p
             W[F_AIRG + e] = Pk[P_VC] / P_ATM  # [NL/Pa]
-            W[F_CEPS + e], W[F_A + e] = Pk[P_CEPS], Pk[P_APOL]
-            W[F_EMIN + e], W[F_IDE + e] = Pk[P_EMIN], 1.0 / (Pk[P_ELIM] - Pk[P_EMIN])
-            W[F_MUMAX + e], W[F_REC + e], W[F_HYST + e] = Pk[P_MUMAX], Pk[FX_RECOVERY], Pk[FX_HYST]
+            W[F_IDE + e] = 1.0 / (Pk[P_ELIM] - Pk[P_EMIN])
             W[F_AF + e] = math.exp(-dt / Pk[P_TF])
             W[F_AV + e] = math.exp(-dt / Pk[P_TV])
             W[F_DEC + e] = dec
             W[F_OWNG + e] = Pk[P_TREST] * (1.0 - dec)  # [s] E_own's response to e held over dt
             W[F_DTDX + e] = dt / Pk[P_DXC]
             W[F_IDN + e] = 1.0 / Pk[P_PF_DN]
-            W[F_HOT + e], W[F_HFL + e] = Pk[P_PF_HOT] * Pk[FX_PAD], Pk[P_PF_FLOOR]
-            W[F_PL + e], W[F_B + e], W[F_DEAD + e] = pl, Pk[P_PL_B], Pk[P_PL_DEAD]
+            W[F_HOT + e] = Pk[P_PF_HOT] * Pk[FX_PAD]
             W[F_IB + e] = 1.0 / (1.0 - Pk[P_PL_B])
             W[F_KF + e] = p_max / (Pk[P_TF] * (p_max + P_ATM) * psi0)  # choked-flow gains (class docstring)
             W[F_KV + e] = p_max / (Pk[P_TV] * (p_max + P_ATM) * psi0)
-            W[F_SN + e], W[F_PITCH + e], W[F_EDGE + e] = Pk[FX_SENSOR], Pk[P_SN_PITCH], Pk[P_SN_EDGE]
             W[F_IPITCH + e] = 1.0 / Pk[P_SN_PITCH] if Pk[FX_SENSOR] > 0.0 else 1.0
             W[F_WDREL + e], W[F_TWDN + e] = U[U_WDREL + j], U[U_TWDN + j]
-            W[F_NEDGE + e] = W[F_TFIRST + e] = W[F_TLAST + e] = 0.0
             lv = float(levels[k, i])
             if lv != W[F_LEVEL + e] and act > 0.0:  # a new level restarts its pattern (model.md §4)
                 W[F_LEVEL + e] = lv
@@ -737,9 +743,8 @@ def _store_block(k0, nb, nax, SV, SA, OV, OA, W, U):
     """Write a block's scratch back into the state and output arrays."""
     for j in range(nb):
         k = k0 + j
-        SV[k, SV_X], SV[k, SV_V], SV[k, SV_PIN] = U[U_X + j], U[U_V + j], U[U_PIN + j]
-        SV[k, SV_DVP], SV[k, SV_STEP] = U[U_DVP + j], U[U_STEP + j]
-        SV[k, SV_XT], SV[k, SV_VT], SV[k, SV_PINR], SV[k, SV_FC] = U[U_XT + j], U[U_VT + j], U[U_PINR + j], U[U_FC + j]
+        for f_sv, f_u in _SV_TO_U:
+            SV[k, f_sv] = U[f_u + j]
         OV[k, OV_DX], OV[k, OV_ERES], OV[k, OV_EGRAD] = U[U_DX + j], U[U_ERES + j], U[U_EGRAD + j]
         OV[k, OV_NTR] = U[U_NTR + j]
         for i in range(nax):
@@ -1213,7 +1218,11 @@ def _check_end(k0, nb, dt, SV, U):
             SV[k, SV_XSTOP] = U[U_X + j]
 
 
-@njit(**_PASS)
+# Inlined by numba, not LLVM, into each stepper (its only callers, one call each): as a function of its own it
+# was one more library that LLVM optimised with every pass linked in, before the stepper's library did the same
+# again (1.5 s of LLVM in each stepper's first compile, measured).  Numba's inlining is cheap for one call site
+# (for the passes, at many sites in one caller, it was not: see the module docstring).
+@njit(inline="always", **_JIT)
 def _cycle_block(b, bs, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace):
     """One ECU cycle of the vehicles ``b * bs ..`` (one block)."""
     N, nax = AX.shape[0], AX.shape[1]
@@ -1350,14 +1359,18 @@ def step_cycle(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trac
     return bad
 
 
-@njit(**_JIT)
-def step_cycle_one(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace):
-    """:func:`step_cycle` of a batch of one vehicle (the single env), as a block of one.
+@njit(inline="always", **_JIT)
+def cycle_one(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace):
+    """The cycle of :func:`step_cycle_one`, for a stepper that does more in the same compiled call.
 
-    LLVM then drops the per-vehicle loops of length one (30 % of the single
-    env's kernel time).  A stepper of its own, so that a single env compiles
-    one copy of the cycle and a batch another, each on first use.  Its results
-    are those of the other steppers (every operation is element-wise).
+    Inlined by numba into its caller, so that a caller that adds work after
+    the cycle (the single env's step, :func:`envs.rl.episodes.env_step_one`:
+    reward, observation and ``info`` in the same numba dispatch) is compiled
+    instead of :func:`step_cycle_one`, not beside it, and steps the same
+    numbers.  Numba's inlining, not LLVM's as for the passes: a function of
+    its own would be one more library that LLVM optimises with the whole
+    cycle linked in (5 s more of each stepper's first compile, measured);
+    inlined at numba's level this small body costs nothing.
     """
     if AX.shape[0] != 1:  # so that LLVM knows N = 1 below (without it the single env's step was 7-15 % slower)
         raise ValueError("step_cycle_one steps a batch of one vehicle")
@@ -1366,3 +1379,15 @@ def step_cycle_one(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, 
         return bad
     _cycle_block(0, 1, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace)
     return -1
+
+
+@njit(**_JIT)
+def step_cycle_one(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace):
+    """:func:`step_cycle` of a batch of one vehicle, as a block of one (:func:`cycle_one`).
+
+    LLVM then drops the per-vehicle loops of length one (30 % of the single
+    env's kernel time).  A stepper of its own, so that one vehicle compiles
+    one copy of the cycle and a batch another, each on first use.  Its results
+    are those of the other steppers (every operation is element-wise).
+    """
+    return cycle_one(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace)

@@ -119,7 +119,6 @@ class Plant:
         self.OV = np.zeros((N, NOV))
         self.OA = np.zeros((NOA, N, nax))
         self.trace = bool(trace)
-        self._rows: dict[int, tuple] = {}  # vehicle -> views of its row (row_values)
         ns, nc = int(P[0, P_NS]), int(P[0, P_NC])
         if np.any(P[:, P_NC] != nc) or np.any(P[:, P_NS] != ns):
             raise ValueError("all vehicles of a batch need the same dt, T_s and T_c")
@@ -134,32 +133,35 @@ class Plant:
                 self.kernel_calls(), what="the plant kernel for " + ("one vehicle" if N == 1 else "a batch")
             )
 
+    def step_args(self, levels: np.ndarray) -> tuple:
+        """The arguments of a stepper (:mod:`envs.model.kernel`) with the level buffer ``levels``, in its order.
+
+        The plant's arrays are allocated once and never rebound, so a caller may keep the tuple.
+        """
+        return (
+            self.P,
+            self.AX,
+            self.SEG,
+            self.FOU,
+            self.SV,
+            self.SA,
+            self.RE,
+            self.RT,
+            self.RC,
+            self.RM,
+            levels,
+            self.OV,
+            self.OA,
+            self.TR,
+            self.trace,
+        )
+
     def kernel_calls(self) -> list:
         """``(dispatcher, example arguments)`` of the compiled kernel calls :meth:`step` and :meth:`reset` make."""
         one = self._step is kernel.step_cycle_one
         step, blocks = (kernel.step_cycle_one, ()) if one else (kernel.step_blocks, (0, 1, 1))
         return [
-            (
-                step,
-                (
-                    *blocks,
-                    self.P,
-                    self.AX,
-                    self.SEG,
-                    self.FOU,
-                    self.SV,
-                    self.SA,
-                    self.RE,
-                    self.RT,
-                    self.RC,
-                    self.RM,
-                    self._levels,
-                    self.OV,
-                    self.OA,
-                    self.TR,
-                    self.trace,
-                ),
-            ),
+            (step, (*blocks, *self.step_args(self._levels))),
             (
                 self._reset,
                 (
@@ -268,26 +270,11 @@ class Plant:
         """Advance one ECU cycle with an int64 level buffer of the plant's shape: the one kernel call.
 
         The kernel checks every level's range before it steps anything; a level outside -3..3 raises
-        ``ValueError`` naming it, with nothing stepped.  :meth:`step` (any integer array) and the env's
-        episode batch (its own level buffer) both come here.
+        ``ValueError`` naming it, with nothing stepped.  :meth:`step` (any integer array) and the vector
+        env's episode batch (its own level buffer) both come here; the single env steps the same cycle in
+        its own compiled call (:func:`envs.rl.episodes.env_step_one`).
         """
-        bad = self._step(
-            self.P,
-            self.AX,
-            self.SEG,
-            self.FOU,
-            self.SV,
-            self.SA,
-            self.RE,
-            self.RT,
-            self.RC,
-            self.RM,
-            levels,
-            self.OV,
-            self.OA,
-            self.TR,
-            self.trace,
-        )
+        bad = self._step(*self.step_args(levels))
         if bad >= 0:
             k, i = divmod(int(bad), self.n_axles)
             raise ValueError(f"levels[{k}, {i}] = {int(levels[k, i])}: levels must lie in -3..3")
@@ -493,57 +480,6 @@ class Plant:
     def slide_speed_max(self) -> np.ndarray:
         """[m/s] largest ``v - omega r`` per axle in the last cycle."""
         return self.OA[OA_DVMAX]
-
-    def is_done(self, k: int) -> bool:
-        """Whether vehicle ``k`` has stopped (or was ended): :attr:`done` of one row, without the array."""
-        return bool(self.SV[k, SV_DONE] > 0.0)
-
-    def row_values(self, k: int, privileged: bool = True) -> dict:
-        """Vehicle ``k``'s values under the names of the plant's views, fresh (nothing aliases the plant).
-
-        ``t`` [s], ``watchdog`` and, with ``privileged``, ``v`` [m/s], ``x`` [m], ``slide``, ``psi``,
-        ``mu``, ``pressure`` [Pa] and ``wheel_speed`` [m/s]: what :attr:`t`, :attr:`watchdog`, ... hold
-        in row ``k``.  Built from views of the row made once (the plant's arrays are never reallocated)
-        with as few numpy calls as the values allow: the single env's ``info`` is this per step
-        (docs/env.md, "Performance").
-        """
-        views = self._rows.get(k)
-        if views is None:
-            views = self._rows[k] = (
-                self.SV[k],
-                self.OA[:, k],
-                self.SA[SA_P, k],
-                self.SA[SA_OM, k],
-                self.AX[k, :, AX_RT],
-            )
-        sv, oa, pr, om, rt = views
-        s = sv.tolist()
-        t = s[SV_STEP] * self.dt
-        if not privileged:
-            return {"t": t, "watchdog": oa[OA_WDON].astype(np.bool_)}
-        a = oa.copy()  # slide, psi, mu and the watchdog in one copy; the values are rows of it
-        return {
-            "v": s[SV_V],
-            "x": s[SV_X],
-            "t": t,
-            "slide": a[OA_SLIDE],
-            "psi": a[OA_PSI],
-            "mu": a[OA_MU],
-            "pressure": pr.copy(),
-            "wheel_speed": om * rt,
-            "watchdog": a[OA_WDON].astype(np.bool_),  # the kernel's flag is 0.0 or 1.0: the same as > 0, faster
-        }
-
-    def __getstate__(self):
-        """Pickle without the row views of :meth:`row_values` (pickle would copy them); made again on use."""
-        state = self.__dict__.copy()
-        state["_rows"] = {}
-        return state
-
-    def __setstate__(self, state):
-        """Restore a pickled plant (one pickled before :meth:`row_values` existed gets its empty cache)."""
-        self.__dict__.update(state)
-        self.__dict__.setdefault("_rows", {})
 
     def trace_rows(self, k: int) -> np.ndarray:
         """Sensor-rate rows of vehicle ``k`` from the last cycle (needs ``trace=True``)."""

@@ -14,6 +14,7 @@ import numpy as np
 from gymnasium import spaces
 
 from envs.rl.episodes import EpisodeBatch, to_levels
+from envs.rl.info import LeanStepInfo, StepInfo, step_info
 from envs.rl.reward import PARTS
 
 #: The keys ``CoachEnv.reset(options=...)`` understands.
@@ -60,14 +61,25 @@ def range_fault(where: str, value) -> str:
     return f"{where} = {value} is outside 0..6 (index k + 3 of level k in -3..3)"
 
 
+_INT64 = np.dtype(np.int64)
+
+
 def check_action(action, n_axles: int) -> np.ndarray:
-    """Return ``action`` as an integer array of shape ``(n_axles,)``; raise ``ValueError`` naming what is wrong."""
+    """Return ``action`` as an int64 array of shape ``(n_axles,)``; raise ``ValueError`` naming what is wrong.
+
+    Any integer array (or sequence) is taken; one that is not a contiguous, writeable int64 array
+    is cast (an unsigned value beyond int64 becomes negative: still outside 0..6).  The env's
+    compiled step then sees one type only (:meth:`envs.rl.episodes.EpisodeBatch.compiled_step_one`):
+    numba would compile it anew, the kernel's cycle with it, for each dtype and memory layout.
+    """
     a = action if type(action) is np.ndarray else np.asarray(action)
     if a.shape != (n_axles,):
         raise ValueError(f"action has shape {a.shape}, expected ({n_axles},): one index 0..6 per axle")
+    if a.dtype is _INT64 and a.flags.carray:  # C-contiguous, aligned and writeable: the compiled type
+        return a
     if a.dtype.kind not in "iu":
         raise ValueError(dtype_fault(a, "action"))
-    return a
+    return a.astype(np.int64)
 
 
 class CoachEnv(gym.Env):
@@ -204,14 +216,14 @@ class CoachEnv(gym.Env):
             raise ValueError(f"render_mode={render_mode!r}: expected None or one of {self.metadata['render_modes']}")
         self.render_mode = render_mode
         self.privileged_info = bool(privileged_info)
+        self._info_cls = StepInfo if self.privileged_info else LeanStepInfo
         self.core = EpisodeBatch(
             1, preset=preset, conditions=conditions, obs_mode=obs_mode, history=history, reward=reward, effects=effects
         )
         self.n_axles = self.core.n_axles
         self.action_space = spaces.MultiDiscrete(np.full(self.n_axles, 7, dtype=np.int64))
         self.observation_space = spaces.Box(self.core.obs_low, self.core.obs_high, dtype=np.float32)
-        self._levels = self.core.levels[0]
-        self._plant = self.core.plant
+        self._link()
         self._mask = np.ones(1, dtype=np.bool_)
         self._history: list | None = None
         self._started = False
@@ -220,8 +232,22 @@ class CoachEnv(gym.Env):
         """Restore a pickled env and re-link the views into its core's arrays (pickle copies views)."""
         self.__dict__.update(state)
         self.__dict__.setdefault("privileged_info", True)  # pickled before the option existed
+        self._info_cls = StepInfo if self.privileged_info else LeanStepInfo
+        self._link()
+
+    def _link(self) -> None:
+        """Views into the core's arrays, and the compiled step's arguments (the core's, bound once)."""
         self._levels = self.core.levels[0]
-        self._plant = self.core.plant
+        self._obs = self.core.obs[0]
+        self._snap = self.core.snap
+        self._one_args = self.core.one_args
+        self._step_one = self.core.compiled_step_one()
+
+    def __getstate__(self):
+        """Pickle without the compiled step (made again from the core on unpickling)."""
+        state = self.__dict__.copy()
+        del state["_step_one"]
+        return state
 
     @property
     def plant(self):
@@ -260,22 +286,18 @@ class CoachEnv(gym.Env):
     def step(self, action):
         """Advance one ECU cycle with one level index (0..6) per axle."""
         a = check_action(action, self.n_axles)
-        bad = to_levels(a, self._levels)
-        if bad >= 0:
-            raise ValueError(range_fault(f"action[{bad}]", a[bad]))
         if not self._started:
+            bad = to_levels(a, self._levels)  # a bad index is named before the missing reset
+            if bad >= 0:
+                raise ValueError(range_fault(f"action[{bad}]", action[bad]))
             raise gym.error.ResetNeeded("call reset() before step()")
-        core = self.core
-        core.step()
+        # Levels, kernel, reward, observation and info: one compiled call (envs.rl.episodes.env_step_one).
+        bad, reward, done = self._step_one(a, *self._one_args)
+        if bad >= 0:
+            raise ValueError(range_fault(f"action[{bad}]", action[bad]))
         if self._history is not None:
             self._record()
-        return (
-            core.obs[0].copy(),
-            float(core.reward[0]),
-            self._plant.is_done(0),
-            False,
-            core.info_row(0, self.privileged_info),
-        )
+        return self._obs.copy(), reward, done, False, step_info(self._info_cls, self._snap.copy())
 
     # --- rendering ----------------------------------------------------------------------
     def _record(self) -> None:

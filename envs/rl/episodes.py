@@ -6,8 +6,10 @@ buffer (:mod:`envs.rl.observation`), the reward parts (:mod:`envs.rl.reward`) an
 the per-row normalisations.  Resetting rows redraws their runs with their own
 generators and rewrites their parameter rows in place; a step is one kernel
 call for all rows plus one numba call for the reward and the
-observation, so the single env (``n = 1``) and the vector env compute the
-same numbers the same way and a step allocates nothing but what it returns.
+observation (:meth:`EpisodeBatch.step`), and the single env's step
+(``n = 1``) is the same cycle, reward and observation in one compiled call
+(:func:`env_step_one`), so both compute the same numbers, bit for bit, and
+a step allocates nothing but what it returns.
 
 >>> import numpy as np
 >>> b = EpisodeBatch(2, conditions="low")
@@ -29,10 +31,12 @@ from envs.model import (
     jit_cache,  # noqa: F401  (before any @njit: the cache's stamp covers every source)
 )
 from envs.model.effects import model_effects
+from envs.model.kernel import cycle_one
 from envs.model.params import KMH, ModelConfig
 from envs.model.params import preset as get_preset
 from envs.model.plant import Plant, RunSpec
 from envs.rl.conditions import make_conditions
+from envs.rl.info import LeanStepInfo, StepInfo, snapshot_size, step_info, write_snapshot
 from envs.rl.observation import bounds, obs_size, write_obs
 from envs.rl.reward import PARTS, RewardConfig, air_ref, compute_reward, distance_ref
 
@@ -69,6 +73,85 @@ def finish_step(
     """
     compute_reward(SV, SA, OA, OV, prev, rows, dref, aref, w, lim, T_c, parts, reward)
     write_obs(P, SV, SA, OA, rows, fill, history, privileged, v_scale, p_scale, obs)
+
+
+@njit(cache=True)
+def env_step_one(
+    action,
+    P,
+    AX,
+    SEG,
+    FOU,
+    SV,
+    SA,
+    RE,
+    RT,
+    RC,
+    RM,
+    levels,
+    OV,
+    OA,
+    TR,
+    trace,
+    prev,
+    rows,
+    fill,
+    dref,
+    aref,
+    w,
+    lim,
+    T_c,
+    parts,
+    reward,
+    history,
+    privileged,
+    v_scale,
+    p_scale,
+    obs,
+    snap,
+):
+    """The single env's step as one numba call: level indices, the kernel's cycle, reward, observation, ``info``.
+
+    ``action`` holds one level index 0..6 per axle; ``levels`` ``(1, n_axles)``
+    gets ``action - 3``.  Then the cycle of :func:`envs.model.kernel.cycle_one`,
+    :func:`finish_step` and the row's ``info`` snapshot into ``snap``
+    (:func:`envs.rl.info.write_snapshot`).  Returns ``(bad, reward, done)``:
+    ``bad`` the index of the first action outside 0..6 (nothing written,
+    nothing stepped) or -1.  One dispatch instead of four (levels, kernel,
+    reward and observation, snapshot): each costs the single env about 60 ns
+    per array argument (docs/env.md, "Performance").  Compiled in place of
+    :func:`envs.model.kernel.step_cycle_one`, which the single env then never
+    calls.
+    """
+    for i in range(action.shape[0]):  # every index checked before anything is written
+        if action[i] < 0 or action[i] > 6:
+            return i, 0.0, False
+    to_levels(action, levels[0])
+    cycle_one(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace)
+    finish_step(
+        P,
+        SV,
+        SA,
+        OA,
+        OV,
+        prev,
+        rows,
+        fill,
+        dref,
+        aref,
+        w,
+        lim,
+        T_c,
+        parts,
+        reward,
+        history,
+        privileged,
+        v_scale,
+        p_scale,
+        obs,
+    )
+    done = write_snapshot(P, SV, SA, OA, AX, parts, 0, snap)
+    return -1, reward[0], done
 
 
 @njit(cache=True)
@@ -159,60 +242,68 @@ class EpisodeBatch:
         self.levels = np.full((self.n, self.n_axles), 3, dtype=np.int64)
         self._all = np.ones(self.n, dtype=np.bool_)
         self._none = np.zeros(self.n, dtype=np.bool_)
+        self.snap = np.zeros(snapshot_size(self.n_axles))  # the single env's info snapshot (env_step_one)
+        # env_step_one's arguments after the action (the single env's step), bound once: every array in it is
+        # allocated once and never rebound, and pickle keeps the tuple's arrays the batch's own.
+        self.one_args = self.plant.step_args(self.levels) + self._finish_tail() + (self.snap,)
         self.prepare()
 
     def prepare(self) -> None:
-        """Compile (or load from the cache) every numba function a reset and a step call, after one line on stderr."""
+        """Compile (or load from the cache) every numba function a reset and a step call, after one line on stderr.
+
+        A batch of one compiles :func:`env_step_one`, which holds the kernel's cycle, instead of the
+        plant's one-vehicle stepper: the single env never calls that.
+        """
         p = self.plant
-        calls = p.kernel_calls() + [
-            (
-                write_obs,
-                (
-                    p.P,
-                    p.SV,
-                    p.SA,
-                    p.OA,
-                    self._all,
-                    self._all,
-                    self.history,
-                    self.privileged,
-                    self.v_scale,
-                    self.p_scale,
-                    self.obs,
-                ),
-            ),
-            (
-                finish_step,
-                (
-                    p.P,
-                    p.SV,
-                    p.SA,
-                    p.OA,
-                    p.OV,
-                    self.prev,
-                    self._all,
-                    self._none,
-                    self.dref,
-                    self.aref,
-                    self.w,
-                    self.lim,
-                    self.T_c,
-                    self.parts,
-                    self.reward,
-                    self.history,
-                    self.privileged,
-                    self.v_scale,
-                    self.p_scale,
-                    self.obs,
-                ),
-            ),
-        ]
+        rows = (self._all, self._all, self.history, self.privileged, self.v_scale, self.p_scale, self.obs)
+        step_call, reset_call = p.kernel_calls()
+        calls = [reset_call, (write_obs, (p.P, p.SV, p.SA, p.OA, *rows))]
         if self.n == 1:
-            calls.append((to_levels, (self.levels[0], self.levels[0])))
+            calls += [
+                (env_step_one, (self.levels[0], *self.one_args)),
+                (write_snapshot, (p.P, p.SV, p.SA, p.OA, p.AX, self.parts, 0, self.snap)),
+            ]
         else:
-            calls.append((to_levels2d, (self.levels, self.levels)))
+            calls += [
+                step_call,
+                (finish_step, (p.P, p.SV, p.SA, p.OA, p.OV, *self._finish_tail())),
+                (to_levels2d, (self.levels, self.levels)),
+            ]
         which = "one vehicle" if self.n == 1 else f"{self.n} vehicles"
         compile_notice.prepare(calls, what=f"the plant kernel and the env's observation and reward for {which}")
+
+    def compiled_step_one(self):
+        """:func:`env_step_one`'s compiled function for this batch's argument types, called without dispatch.
+
+        A numba dispatcher types every argument of every call to pick the compiled function (about
+        30 ns an array, 1 us of the single env's 32 arguments); the single env's arguments are of
+        fixed types (:func:`envs.rl.coach_env.check_action` makes the action an int64 array), so it
+        calls the function that dispatch would pick.  ``Dispatcher.compile`` returns it (compiled by
+        :meth:`prepare` already); the dispatcher itself where a numba version does not.
+        """
+        sig = compile_notice.signature(env_step_one, (self.levels[0], *self.one_args))
+        fn = env_step_one.compile(sig)
+        return fn if callable(fn) else env_step_one
+
+    def _finish_tail(self) -> tuple:
+        """The env's own arguments of :func:`finish_step` (after the plant's ``P, SV, SA, OA, OV``)."""
+        return (
+            self.prev,
+            self._all,
+            self._none,
+            self.dref,
+            self.aref,
+            self.w,
+            self.lim,
+            self.T_c,
+            self.parts,
+            self.reward,
+            self.history,
+            self.privileged,
+            self.v_scale,
+            self.p_scale,
+            self.obs,
+        )
 
     # --- episodes ---------------------------------------------------------------------
     def load(self, k: int, run: RunSpec, cfg: ModelConfig) -> None:
@@ -247,28 +338,7 @@ class EpisodeBatch:
         """Advance one ECU cycle for every row not yet done (done rows stay as they are, reward 0)."""
         p = self.plant
         p.advance(self.levels)  # the one kernel call (nothing stepped when a level is out of range)
-        finish_step(
-            p.P,
-            p.SV,
-            p.SA,
-            p.OA,
-            p.OV,
-            self.prev,
-            self._all,
-            self._none,
-            self.dref,
-            self.aref,
-            self.w,
-            self.lim,
-            self.T_c,
-            self.parts,
-            self.reward,
-            self.history,
-            self.privileged,
-            self.v_scale,
-            self.p_scale,
-            self.obs,
-        )
+        finish_step(p.P, p.SV, p.SA, p.OA, p.OV, *self._finish_tail())
 
     @property
     def done(self) -> np.ndarray:
@@ -280,17 +350,17 @@ class EpisodeBatch:
         self.plant.mark_done(mask)
 
     # --- info -------------------------------------------------------------------------
-    def info_row(self, k: int, privileged: bool = True) -> dict:
-        """Return the privileged values and reward parts of row ``k`` as a single env's ``info``.
+    def info_row(self, k: int, privileged: bool = True) -> StepInfo:
+        """Return row ``k``'s values and reward parts now, as a single env's ``info`` (:mod:`envs.rl.info`).
 
-        The plant's values of the row (:meth:`envs.model.plant.Plant.row_values`: fresh arrays and
-        floats, nothing in them aliases the plant) and the reward parts.  ``privileged=False``
-        leaves out the true values (``v`` ... ``wheel_speed``) and keeps ``t``, ``watchdog`` and
-        ``rewards``.
+        ``v`` [m/s], ``x`` [m], ``t`` [s], per axle ``slide``, ``psi``, ``mu``, ``pressure`` [Pa],
+        ``wheel_speed`` [m/s] and ``watchdog``, then ``rewards``; ``privileged=False`` leaves out the
+        true values (``v`` ... ``wheel_speed``) and keeps ``t``, ``watchdog`` and ``rewards``.
         """
-        out = self.plant.row_values(k, privileged)
-        out["rewards"] = dict(zip(PARTS, self.parts[k].tolist()))
-        return out
+        p = self.plant
+        snap = np.empty(snapshot_size(self.n_axles))
+        write_snapshot(p.P, p.SV, p.SA, p.OA, p.AX, self.parts, k, snap)
+        return step_info(StepInfo if privileged else LeanStepInfo, snap)
 
     def info_batch(self) -> dict:
         """Return the same values for all rows, batched as a Gymnasium vector env's ``info`` (with ``_key`` masks)."""

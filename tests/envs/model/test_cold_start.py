@@ -1,8 +1,9 @@
 """Cold start: a compile is announced on stderr before it starts, once; a second process reuses the cache.
 
 The end-to-end test runs fresh interpreters on an empty ``NUMBA_CACHE_DIR``
-(so it pays one compile of the single env's kernel); the others check the
-two parts of :mod:`envs.model.compile_notice` on small functions of their own.
+(so it pays one compile of the single env's step and one of the plant's
+one-vehicle stepper); the others check the two parts of
+:mod:`envs.model.compile_notice` on small functions of their own.
 """
 
 from __future__ import annotations
@@ -52,7 +53,7 @@ def test_fresh_interpreter_announces_the_compile_then_a_second_one_reuses_the_ca
     notes = [i for i, s in enumerate(lines) if NOTICE in s]
     assert len(notes) == 1, first.stderr  # one line, not one per function
     note = lines[notes[0]]
-    assert "step_cycle_one" in note and "once" in note and " s " in note, note
+    assert "env_step_one" in note and "once" in note and " s " in note, note  # the env's step holds the cycle
     assert notes[0] < lines.index("made"), first.stderr  # announced and done inside gym.make, before any step
     assert any(cache.rglob("*.nbi")), "nothing was cached"
 
@@ -61,10 +62,15 @@ def test_fresh_interpreter_announces_the_compile_then_a_second_one_reuses_the_ca
     assert NOTICE not in second.stderr, second.stderr
     assert second.stdout == first.stdout  # same numbers from the cached code
 
-    # another entry point with the same kernel variant finds it too
-    sim = _run(["-m", "envs.runs.simulate", "--v0", "80", "--condition", "low", "--json"], cache)
+    # another entry point announces its own kernel variant (the plant's one-vehicle stepper), and finds it the
+    # next time
+    args = ["-m", "envs.runs.simulate", "--v0", "80", "--condition", "low", "--json"]
+    sim = _run(args, cache)
     assert sim.returncode == 0, sim.stderr
-    assert NOTICE not in sim.stderr, sim.stderr
+    assert sim.stderr.count(NOTICE) == 1 and "step_cycle_one" in sim.stderr, sim.stderr
+    again = _run(args, cache)
+    assert again.returncode == 0 and NOTICE not in again.stderr, again.stderr
+    assert again.stdout == sim.stdout
 
 
 def test_prepare_announces_only_what_is_not_compiled_and_once(capsys):

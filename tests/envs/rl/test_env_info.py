@@ -76,3 +76,79 @@ def test_lean_info_keeps_time_watchdog_and_rewards_and_the_env_pickles():
     a = env2.step(np.full(4, 5))[-1]
     b = env.unwrapped.step(np.full(4, 5))[-1]
     assert sorted(a) == sorted(b) and a["rewards"] == b["rewards"]
+
+
+def _read_every_way(make):
+    """Each way of reading an ``info`` (on a fresh, unread one each time) and what it gives, as plain data."""
+    import copy
+    import json
+
+    def plain(d):
+        return {
+            k: (plain(v) if isinstance(v, dict) else v.tolist() if isinstance(v, np.ndarray) else v)
+            for k, v in d.items()
+        }
+
+    ways = {
+        "items": lambda i: plain(dict(i.items())),
+        "iter and []": lambda i: plain({k: i[k] for k in i}),
+        "keys and values": lambda i: plain(dict(zip(i.keys(), i.values()))),
+        "dict()": lambda i: plain(dict(i)),
+        "{**}": lambda i: plain({**i}),
+        "f(**)": lambda i: plain((lambda **kw: kw)(**i)),
+        "copy": lambda i: plain(i.copy()),
+        "copy.copy": lambda i: plain(copy.copy(i)),
+        "deepcopy": lambda i: plain(copy.deepcopy(i)),
+        "pickle": lambda i: plain(pickle.loads(pickle.dumps(i))),
+        "json": lambda i: json.loads(json.dumps(i, default=lambda a: a.tolist())),
+        "json, indent": lambda i: json.loads(json.dumps(i, indent=1, default=lambda a: a.tolist())),
+        "repr": lambda i: repr(i),
+        "|": lambda i: plain(i | {}),
+    }
+    return {name: way(make()) for name, way in ways.items()}
+
+
+def test_an_info_reads_the_same_every_way_and_builds_nothing_for_other_keys():
+    """The single env's ``info`` (:class:`envs.rl.info.StepInfo`) against the plant's values, by every read path."""
+    from envs.rl.info import StepInfo
+
+    env = gym.make("wsp/Coach-v0", conditions="low").unwrapped
+    env.reset(seed=2)
+    for _ in range(30):
+        *_, info = env.step(np.full(4, 6))
+    ref = _reference(env.core)
+    snap = env.core.snap.copy()
+
+    def make():
+        from envs.rl.info import step_info
+
+        return step_info(StepInfo, snap.copy())
+
+    got = _read_every_way(make)
+    expected = _read_every_way(lambda: ref)
+    for name in got:
+        assert got[name] == expected[name], name
+    _same(info, ref)
+
+    fresh = make()  # what SB3 asks of every step's info: answered without building the values
+    assert "episode" not in fresh and fresh.get("episode") is None and len(fresh) == len(ref)
+    assert "pressure" in fresh and fresh._snap is not None, "a key's presence built the values"
+    try:
+        fresh["episode"]
+    except KeyError:
+        pass
+    else:
+        raise AssertionError("an info returned a key it does not hold")
+    assert fresh._snap is not None
+    fresh["terminal_observation"] = 1.0  # a wrapper's write keeps every value
+    assert list(fresh)[:-1] == list(ref) and fresh["terminal_observation"] == 1.0
+    assert fresh["pressure"].tolist() == ref["pressure"].tolist() and make() != {} and make() != ref.keys()
+    other = make()
+    assert other == dict(other) and other == other.copy()  # values compared as the same objects
+    assert type(make().copy()) is dict and type(pickle.loads(pickle.dumps(make()))) is dict
+    try:
+        StepInfo(snap)
+    except TypeError:
+        pass
+    else:
+        raise AssertionError("StepInfo(snap) made an info without its snapshot")
