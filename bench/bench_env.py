@@ -150,17 +150,15 @@ def vector_env(n: int, n_steps: int, reps: int) -> dict:
         for i in range(n_steps):
             vec.step(acts[i & 3])
 
-    t_env = _best(run, reps)
     c, p = vec.core, vec.core.plant
+    args = p.step_args(c.levels)
 
     def bare():
         for _ in range(n_steps):
-            c.plant._step(
-                p.P, p.AX, p.SEG, p.FOU, p.SV, p.SA, p.RE, p.RT, p.RC, p.RM, c.levels, p.OV, p.OA, p.TR, p.trace
-            )
+            c.plant._step(*args)
 
-    vec.reset(seed=0)
-    t_k = _best(bare, reps)
+    best = _best_interleaved({"env": run, "kernel": bare}, reps)  # side by side; the env restarts ended rows
+    t_env, t_k = best["env"], best["kernel"]
     return {
         "vector env": n * n_steps / t_env,
         "bare kernel": n * n_steps / t_k,
