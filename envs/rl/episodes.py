@@ -242,11 +242,23 @@ class EpisodeBatch:
         self.levels = np.full((self.n, self.n_axles), 3, dtype=np.int64)
         self._all = np.ones(self.n, dtype=np.bool_)
         self._none = np.zeros(self.n, dtype=np.bool_)
-        self.snap = np.zeros(snapshot_size(self.n_axles))  # the single env's info snapshot (env_step_one)
-        # env_step_one's arguments after the action (the single env's step), bound once: every array in it is
-        # allocated once and never rebound, and pickle keeps the tuple's arrays the batch's own.
-        self.one_args = self.plant.step_args(self.levels) + self._finish_tail() + (self.snap,)
+        self._bind_one()
         self.prepare()
+
+    def _bind_one(self) -> None:
+        """The single env's info snapshot and :func:`env_step_one`'s arguments after the action, bound once.
+
+        Every array in the tuple is allocated once and never rebound, and pickle keeps the tuple's
+        arrays the batch's own.
+        """
+        self.snap = np.zeros(snapshot_size(self.n_axles))
+        self.one_args = self.plant.step_args(self.levels) + self._finish_tail() + (self.snap,)
+
+    def __setstate__(self, state):
+        """Restore a pickled batch (one pickled before the single env's compiled step gets its arguments)."""
+        self.__dict__.update(state)
+        if "one_args" not in state:
+            self._bind_one()
 
     def prepare(self) -> None:
         """Compile (or load from the cache) every numba function a reset and a step call, after one line on stderr.

@@ -77,3 +77,27 @@ def test_every_integer_action_steps_the_one_compiled_type():
         env.step(np.array([7, 3, 3, 3], dtype=np.int16))
     with pytest.raises(ValueError, match="dtype float64"):
         env.step(np.full(4, 3.0))
+
+
+def test_an_env_pickled_before_the_compiled_step_steps_after_unpickling():
+    """A pickle of a core without the snapshot and bound arguments (as pickled before them) gets both."""
+    import pickle
+
+    env = gym.make("wsp/Coach-v0", conditions="low").unwrapped
+    env.reset(seed=0)
+    state = env.__dict__.copy()
+    del state["_step_one"]
+    core = state["core"]
+    old = core.__dict__.copy()
+    del old["snap"], old["one_args"]
+    blob = pickle.dumps((old, state))
+    old2, state2 = pickle.loads(blob)
+    core2 = object.__new__(type(core))
+    core2.__setstate__(old2)
+    state2["core"] = core2
+    env2 = object.__new__(type(env))
+    env2.__setstate__(state2)
+    a = env.step(np.full(4, 5))
+    b = env2.step(np.full(4, 5))
+    np.testing.assert_array_equal(a[0], b[0])
+    assert a[1] == b[1] and b[4]["pressure"].tolist() == a[4]["pressure"].tolist()
