@@ -156,30 +156,17 @@ class Plant:
             self.trace,
         )
 
+    def reset_args(self, mask: np.ndarray) -> tuple:
+        """The arguments of :func:`envs.model.kernel.reset_vehicles` for the vehicles of ``mask``, in its order."""
+        return (*self.step_args(mask)[:10], mask, self.OV, self.OA)  # the state arrays, then the mask
+
     def kernel_calls(self) -> list:
         """``(dispatcher, example arguments)`` of the compiled kernel calls :meth:`step` and :meth:`reset` make."""
         one = self._step is kernel.step_cycle_one
         step, blocks = (kernel.step_cycle_one, ()) if one else (kernel.step_blocks, (0, 1, 1))
         return [
             (step, (*blocks, *self.step_args(self._levels))),
-            (
-                self._reset,
-                (
-                    self.P,
-                    self.AX,
-                    self.SEG,
-                    self.FOU,
-                    self.SV,
-                    self.SA,
-                    self.RE,
-                    self.RT,
-                    self.RC,
-                    self.RM,
-                    np.ones(self.n, dtype=np.bool_),
-                    self.OV,
-                    self.OA,
-                ),
-            ),
+            (self._reset, self.reset_args(np.ones(self.n, dtype=np.bool_))),
         ]
 
     @classmethod
@@ -240,21 +227,7 @@ class Plant:
         """Put the vehicles in ``mask`` (default: all) at brake onset."""
         if mask is None:
             mask = np.ones(self.n, dtype=np.bool_)
-        self._reset(
-            self.P,
-            self.AX,
-            self.SEG,
-            self.FOU,
-            self.SV,
-            self.SA,
-            self.RE,
-            self.RT,
-            self.RC,
-            self.RM,
-            np.asarray(mask, dtype=np.bool_),
-            self.OV,
-            self.OA,
-        )
+        self._reset(*self.reset_args(np.asarray(mask, dtype=np.bool_)))
 
     def step(self, levels: np.ndarray) -> None:
         """Advance one ECU cycle with per-axle levels in -3..3, shape ``(n, n_axles)``."""
