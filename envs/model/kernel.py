@@ -1326,7 +1326,29 @@ def step_cycle_serial(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, T
     return step_blocks(0, n_blocks(AX.shape[0]), 1, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace)
 
 
+def stepper_threads(n: int) -> int:
+    """Threads :func:`step_cycle` runs a batch of ``n`` vehicles on: numba's thread count, at most one per block."""
+    import numba
+
+    return min(numba.get_num_threads(), n_blocks(n))
+
+
 _pool: list = []  # [executor, pid]: the worker threads of step_cycle, made on first use (and after a fork)
+
+
+def worker_pool(workers: int):
+    """The kernel's thread pool with at least ``workers`` threads, made on first use and again after a fork.
+
+    The threaded stepper runs its blocks there, and the vector env the rows of its reward and
+    observation pass (:meth:`envs.rl.episodes.EpisodeBatch.step_out`): functions compiled with
+    ``nogil=True``, so the threads run in parallel.
+    """
+    pid = os.getpid()
+    if not _pool or _pool[1] != pid or _pool[0]._max_workers < workers:  # a forked child has none of its threads
+        from concurrent.futures import ThreadPoolExecutor
+
+        _pool[:] = [ThreadPoolExecutor(max_workers=workers, thread_name_prefix="wsp-kernel"), pid]
+    return _pool[0]
 
 
 def step_cycle(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace):
@@ -1340,19 +1362,13 @@ def step_cycle(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trac
     needs no compile of its own (a parfor copy of the cycle cost 40 % of the
     first stepper's compile on top).
     """
-    import numba
-
     nb = n_blocks(AX.shape[0])
-    nt = min(numba.get_num_threads(), nb)
+    nt = stepper_threads(AX.shape[0])
     args = (P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, TR, trace)
     if nt <= 1:
         return step_blocks(0, nb, 1, *args)
-    pid = os.getpid()
-    if not _pool or _pool[1] != pid or _pool[0]._max_workers < nt - 1:  # a forked child has none of its threads
-        from concurrent.futures import ThreadPoolExecutor
-
-        _pool[:] = [ThreadPoolExecutor(max_workers=nt - 1, thread_name_prefix="wsp-kernel"), pid]
-    futures = [_pool[0].submit(step_blocks, t, nb, nt, *args) for t in range(1, nt)]
+    pool = worker_pool(nt - 1)
+    futures = [pool.submit(step_blocks, t, nb, nt, *args) for t in range(1, nt)]
     bad = step_blocks(0, nb, nt, *args)
     for f in futures:  # every part checks the levels before it steps: all agree on ``bad``
         f.result()

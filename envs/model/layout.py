@@ -17,6 +17,8 @@ every *value* travels in the arrays, so randomising a vehicle never recompiles.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from envs.model.effects import EFFECTS
@@ -102,15 +104,19 @@ def pack_vehicle(
     contamination: Contamination,
     drag_s: float | None = None,
 ):
-    """Flatten one vehicle's configuration into ``(P, AX, SEG, FOU)`` rows."""
-    veh, tm, ad, rc = cfg.vehicle, cfg.time, cfg.adhesion, cfg.recovery
-    veh.validate()
+    """Flatten one vehicle's configuration into ``(P, AX, SEG, FOU)`` rows.
+
+    What does not depend on the run or the recovery constants (the vehicle, the rates, the
+    adhesion and ECU constants, the effects) comes from :func:`_config_rows`, packed and checked
+    once per configuration: the vector env packs a row at every episode's start.
+    """
+    veh, tm, rc = cfg.vehicle, cfg.time, cfg.recovery
+    P0, AX0, n_s = _config_rows(cfg)
     contamination.validate()
-    n_s, n_v, n_c = tm.steps()
     v0 = float(v0_kmh) * KMH
-    if not (np.isfinite(v0) and 0 < v0 <= 250.0 * KMH):
+    if not (math.isfinite(v0) and 0 < v0 <= 250.0 * KMH):
         raise ValueError(f"v0_kmh={v0_kmh} must lie in (0, 250] km/h")
-    if not (np.isfinite(gradient_permille) and abs(gradient_permille) <= 50.0):
+    if not (math.isfinite(gradient_permille) and abs(gradient_permille) <= 50.0):
         raise ValueError(f"gradient_permille={gradient_permille} must lie within +-50")
     if v0 * 1.2 * tm.dt >= rc.dx_c:
         raise ValueError(f"dt={tm.dt} s is too long for rail cells of {rc.dx_c} m at {v0_kmh} km/h")
@@ -119,19 +125,55 @@ def pack_vehicle(
             f"vehicle {veh.name}: axles span {veh.axle_offsets[-1]} m, the rail ring holds "
             f"{(RING - n_s - 4) * rc.dx_c} m at T_s / dt = {n_s}"
         )
+    P = P0.copy()
+    P[P_PMAX] = veh.p_max(mode)
+    P[P_GRAD], P[P_V0] = gradient_permille / 1000.0, v0
+    P[P_DRAG], P[P_DRAG_T] = (1.0, float(drag_s)) if drag_s is not None else (0.0, 0.0)
+    P[P_TREST], P[P_EMIN], P[P_ELIM], P[P_DXC] = rc.t_rest, rc.E_min, rc.E_lim, rc.dx_c
+    P[P_MUDEF], P[P_MUMAX], P[P_NAMP] = contamination.mu_min, contamination.mu_max, contamination.noise_amp
+    P[P_NSEG] = len(contamination.segments)
+    SEG = np.zeros((MAX_SEGMENTS, 3))
+    for j, seg in enumerate(contamination.segments):
+        SEG[j] = seg
+    FOU = contamination.fourier() if contamination.noise_std > 0 else np.zeros((N_FOURIER, 2))
+    return P, AX0.copy(), SEG, FOU
+
+
+_CONFIG_ROWS: dict = {}  # configuration key -> (P, AX, n_s) of _config_rows; emptied when it holds 64
+_CONFIG_ROWS_MAX = 64
+_LAST_ROWS: list = [None]  # [(parameter objects, effect parameters, rows)] of the last configuration packed
+
+
+def _config_rows(cfg: ModelConfig) -> tuple[np.ndarray, np.ndarray, int]:
+    """The rows of :func:`pack_vehicle` that the configuration alone sets, checked, and ``T_s / dt``.
+
+    Kept for the last 64 configurations (keyed by everything they are packed from, so a changed
+    value packs anew); the caller copies them.  Run fields (``p_max``, gradient, speed, drag,
+    recovery constants, contamination) are left zero.
+    """
+    parts = (cfg.vehicle, cfg.time, cfg.adhesion, cfg.ecu, cfg.effects)
+    last = _LAST_ROWS[0]
+    if last is not None and all(a is b for a, b in zip(parts, last[0])) and cfg.effect_params == last[1]:
+        return last[2]  # the same (frozen) parameter objects as the last call: no hashing of their fields
+    try:
+        key = (*parts, tuple(sorted(cfg.effect_params.items())))
+        hit = _CONFIG_ROWS.get(key)
+    except TypeError:  # parameters that cannot be hashed: pack them every time
+        key = hit = None
+    if hit is not None:
+        _LAST_ROWS[0] = (parts, dict(cfg.effect_params), hit)
+        return hit
+    veh, tm, ad = cfg.vehicle, cfg.time, cfg.adhesion
+    veh.validate()
+    n_s, n_v, n_c = tm.steps()
     P = np.zeros(NP)
     P[P_M], P[P_R], P[P_J], P[P_ND], P[P_RB] = veh.m, veh.r, veh.J, veh.n_d, veh.r_b
     P[P_AK], P[P_FF], P[P_ETA], P[P_IP], P[P_MUP] = veh.A_k, veh.F_f, veh.eta, veh.i_p, veh.mu_p
-    P[P_PMAX], P[P_TAU_IN], P[P_TF], P[P_TV] = veh.p_max(mode), veh.tau_in, veh.T_F, veh.T_V
+    P[P_TAU_IN], P[P_TF], P[P_TV] = veh.tau_in, veh.T_F, veh.T_V
     P[P_VC], P[P_C0], P[P_C1], P[P_C2] = veh.V_c, veh.c0, veh.c1, veh.c2
     P[P_TWD], P[P_WDREL] = veh.T_wd, veh.wd_release
-    P[P_GRAD], P[P_V0] = gradient_permille / 1000.0, v0
-    P[P_DRAG], P[P_DRAG_T] = (1.0, float(drag_s)) if drag_s is not None else (0.0, 0.0)
     P[P_CEPS], P[P_VEPS], P[P_APOL] = ad.c_eps, ad.v_eps, ad.A
-    P[P_TREST], P[P_EMIN], P[P_ELIM], P[P_DXC] = rc.t_rest, rc.E_min, rc.E_lim, rc.dx_c
     P[P_ADEC], P[P_AACC] = cfg.ecu.a_dec, cfg.ecu.a_acc
-    P[P_MUDEF], P[P_MUMAX], P[P_NAMP] = contamination.mu_min, contamination.mu_max, contamination.noise_amp
-    P[P_NSEG] = len(contamination.segments)
     P[P_DT], P[P_NS], P[P_NV], P[P_NC] = tm.dt, n_s, n_v, n_c
     for name in cfg.effects:
         P[FX[name]] = 1.0
@@ -143,11 +185,13 @@ def pack_vehicle(
     AX[:, AX_Q] = veh.m * G_ACC / n  # static loads, model.md §8
     AX[:, AX_RT] = veh.r
     _pack_effects(cfg, P, AX)
-    SEG = np.zeros((MAX_SEGMENTS, 3))
-    for j, seg in enumerate(contamination.segments):
-        SEG[j] = seg
-    FOU = contamination.fourier() if contamination.noise_std > 0 else np.zeros((N_FOURIER, 2))
-    return P, AX, SEG, FOU
+    P.flags.writeable = AX.flags.writeable = False  # shared by every row of this configuration
+    if key is not None:
+        if len(_CONFIG_ROWS) >= _CONFIG_ROWS_MAX:
+            _CONFIG_ROWS.clear()
+        _CONFIG_ROWS[key] = (P, AX, n_s)
+        _LAST_ROWS[0] = (parts, dict(cfg.effect_params), (P, AX, n_s))
+    return P, AX, n_s
 
 
 def _pack_effects(cfg: ModelConfig, P: np.ndarray, AX: np.ndarray) -> None:

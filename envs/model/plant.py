@@ -160,6 +160,10 @@ class Plant:
         """The arguments of :func:`envs.model.kernel.reset_vehicles` for the vehicles of ``mask``, in its order."""
         return (*self.step_args(mask)[:10], mask, self.OV, self.OA)  # the state arrays, then the mask
 
+    def threads(self) -> int:
+        """Threads a step of this plant runs on (one up to :data:`SERIAL_MAX` vehicles)."""
+        return kernel.stepper_threads(self.n) if self.n > SERIAL_MAX else 1  # the rule of steppers()
+
     def kernel_calls(self) -> list:
         """``(dispatcher, example arguments)`` of the compiled kernel calls :meth:`step` and :meth:`reset` make."""
         one = self._step is kernel.step_cycle_one

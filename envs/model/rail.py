@@ -62,10 +62,15 @@ class Contamination:
 
     def fourier(self) -> np.ndarray:
         """``(N_FOURIER, 2)`` wavenumbers [rad/m] and phases [rad] of the noise."""
-        rng = np.random.default_rng(np.random.SeedSequence([0x5A11, int(self.seed)]))
-        k = rng.normal(0.0, 1.0 / self.noise_corr_m, N_FOURIER)
-        phi = rng.uniform(0.0, 2.0 * math.pi, N_FOURIER)
-        return np.stack([k, phi], axis=1)
+        # The entropy [0x5A11, seed]; as a uint32 array where the seed fits one word: the same stream as the
+        # list, without the list's slow coercion (the vector env draws a rail at every episode's start).
+        seed = int(self.seed)
+        entropy = np.array([0x5A11, seed], dtype=np.uint32) if 0 <= seed < 2**32 else [0x5A11, seed]
+        rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence(entropy)))
+        out = np.empty((N_FOURIER, 2))
+        out[:, 0] = rng.normal(0.0, 1.0 / self.noise_corr_m, N_FOURIER)  # wavenumbers [rad/m]
+        out[:, 1] = rng.uniform(0.0, 2.0 * math.pi, N_FOURIER)  # phases [rad]
+        return out
 
     @property
     def noise_amp(self) -> float:

@@ -160,6 +160,9 @@ def _estimated_stop_m(v0_kmh: float, decel: float = 0.7) -> float:
     return v0 * v0 / (2.0 * decel) + 1.5 * v0
 
 
+_DEFAULT = ModelConfig()  # the default rates, adhesion, recovery and ECU constants
+
+
 def draw_run(
     rng: np.random.Generator, ranges: Ranges = DEFAULT_RANGES, preset: str = "coach"
 ) -> tuple[RunSpec, ModelConfig]:
@@ -217,11 +220,13 @@ def draw_run(
         seed=int(rng.integers(2**31)),
     )
     # --- the model ---
-    rc = RecoveryParams()
+    rc = _DEFAULT.recovery
     e_min = rc.E_min * _u(rng, ranges.E_min_rel)
     e_lim = max(rc.E_lim * _u(rng, ranges.E_lim_rel), 1.5 * e_min)
-    rec = replace(rc, t_rest=rc.t_rest * _u(rng, ranges.t_rest_rel), E_min=e_min, E_lim=e_lim)
-    cfg = ModelConfig(vehicle=veh, recovery=rec, effects=NOMINAL)
+    rec = RecoveryParams(t_rest=rc.t_rest * _u(rng, ranges.t_rest_rel), E_min=e_min, E_lim=e_lim, dx_c=rc.dx_c)
+    # the default sub-models' (frozen) instances shared, not built anew: the vector env draws a run per episode
+    d = _DEFAULT
+    cfg = ModelConfig(vehicle=veh, time=d.time, adhesion=d.adhesion, recovery=rec, ecu=d.ecu, effects=NOMINAL)
     if ranges.effects:  # domain randomisation: only drawn when asked, so the nominal stream stays as it was
         on = [e for e in ranges.effects if rng.random() < ranges.p_effect]
         cfg = replace(cfg, effects=NOMINAL | frozenset(on)).with_effect_params(draw_effect_params(rng, on, veh.n_axles))

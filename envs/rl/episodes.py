@@ -21,6 +21,7 @@ a step allocates nothing but what it returns.
 
 from __future__ import annotations
 
+import sys
 from dataclasses import replace
 
 import numpy as np
@@ -31,16 +32,29 @@ from envs.model import (
     jit_cache,  # noqa: F401  (before any @njit: the cache's stamp covers every source)
 )
 from envs.model.effects import model_effects
-from envs.model.kernel import cycle_one
+from envs.model.kernel import BLOCK, cycle_one, worker_pool
+from envs.model.layout import SA_LEVEL, SA_PHASE
 from envs.model.params import KMH, ModelConfig
 from envs.model.params import preset as get_preset
 from envs.model.plant import Plant, RunSpec
 from envs.rl.conditions import make_conditions
-from envs.rl.info import LeanStepInfo, StepInfo, snapshot_size, step_info, write_snapshot
-from envs.rl.observation import bounds, obs_size, write_obs
-from envs.rl.reward import PARTS, RewardConfig, air_ref, compute_reward, distance_ref
+from envs.rl.info import (
+    LeanStepInfo,
+    StepInfo,
+    batch_info,
+    info_arrays,
+    info_row,
+    snapshot_size,
+    step_info,
+    write_info,
+    write_snapshot,
+)
+from envs.rl.observation import bounds, obs_row, obs_size, write_obs
+from envs.rl.reward import PARTS, RewardConfig, air_ref, compute_reward, distance_ref, reward_row
 
 OBS_MODES = ("ecu", "privileged")
+# sys.getrefcount of an array that only its set in EpisodeBatch._outputs holds: the tuple, the loop's name, the call
+_HELD_REFS = 3
 
 
 @njit(cache=True)
@@ -73,6 +87,60 @@ def finish_step(
     """
     compute_reward(SV, SA, OA, OV, prev, rows, dref, aref, w, lim, T_c, parts, reward)
     write_obs(P, SV, SA, OA, rows, fill, history, privileged, v_scale, p_scale, obs)
+
+
+@njit(cache=True, nogil=True)
+def finish_rows(
+    t,
+    nt,
+    P,
+    SV,
+    SA,
+    OA,
+    OV,
+    AX,
+    prev,
+    dref,
+    aref,
+    w,
+    lim,
+    T_c,
+    parts,
+    reward,
+    history,
+    privileged,
+    v_scale,
+    p_scale,
+    obs,
+    obs_out,
+    reward_out,
+    G,
+    A,
+    Wd,
+    R,
+):
+    """The vector env's :func:`finish_step` of the rows of kernel blocks ``t, t + nt, ...``, with what the step returns.
+
+    Per row: the reward (:func:`envs.rl.reward.reward_row`), the observation
+    (:func:`envs.rl.observation.obs_row`, history shifted), then copies of
+    both into the fresh ``obs_out`` and ``reward_out`` and the row's ``info``
+    values (:func:`envs.rl.info.info_row`).  One pass over the plant's rows
+    instead of four (reward, observation, copies, ``info``), each of which
+    read the whole batch's state again after the kernel had left it in the
+    other core's cache.  The numbers are those of :func:`finish_step` and
+    :func:`envs.rl.info.write_info`.  Releases the GIL: thread ``t`` of ``nt``
+    takes the blocks of :data:`envs.model.kernel.BLOCK` rows that thread ``t``
+    of the threaded stepper stepped, whose state is still in its core's cache.
+    """
+    n = SV.shape[0]
+    for b in range(t, (n + BLOCK - 1) // BLOCK, nt):
+        for k in range(b * BLOCK, min((b + 1) * BLOCK, n)):
+            reward_row(k, SV, SA, OA, OV, prev, dref, aref, w, lim, T_c, parts, reward)
+            obs_row(k, P, SV, SA, OA, False, history, privileged, v_scale, p_scale, obs[k])
+            for q in range(obs.shape[1]):
+                obs_out[k, q] = obs[k, q]
+            reward_out[k] = reward[k]
+            info_row(k, P, SV, SA, OA, AX, parts, G, A, Wd, R)
 
 
 @njit(cache=True)
@@ -242,6 +310,8 @@ class EpisodeBatch:
         self.levels = np.full((self.n, self.n_axles), 3, dtype=np.int64)
         self._all = np.ones(self.n, dtype=np.bool_)
         self._none = np.zeros(self.n, dtype=np.bool_)
+        self._row_index = np.arange(self.n)
+        self._outputs: list[tuple] = []  # sets of arrays step_out returned, reused once nothing else holds them
         self._bind_one()
         self.prepare()
 
@@ -254,9 +324,18 @@ class EpisodeBatch:
         self.snap = np.zeros(snapshot_size(self.n_axles))
         self.one_args = self.plant.step_args(self.levels) + self._finish_tail() + (self.snap,)
 
+    def __getstate__(self):
+        """The batch's state for pickle, without the sets of arrays :meth:`step_out` returned earlier."""
+        state = self.__dict__.copy()
+        state["_outputs"] = []
+        return state
+
     def __setstate__(self, state):
         """Restore a pickled batch (one pickled before the single env's compiled step gets its arguments)."""
         self.__dict__.update(state)
+        if "_row_index" not in state:
+            self._row_index = np.arange(self.n)
+        self._outputs = []
         if "one_args" not in state:
             self._bind_one()
 
@@ -276,10 +355,13 @@ class EpisodeBatch:
                 (write_snapshot, (p.P, p.SV, p.SA, p.OA, p.AX, self.parts, 0, self.snap)),
             ]
         else:
+            arrays = info_arrays(self.n, self.n_axles, len(PARTS))
             calls += [
                 step_call,
+                (write_info, (p.P, p.SV, p.SA, p.OA, p.AX, self.parts, self._row_index, *arrays)),
                 (finish_step, (p.P, p.SV, p.SA, p.OA, p.OV, *self._finish_tail())),
                 (to_levels2d, (self.levels, self.levels)),
+                (finish_rows, (0, 1, *self._rows_args(), self.obs, self.reward, *arrays)),
             ]
         which = "one vehicle" if self.n == 1 else f"{self.n} vehicles"
         compile_notice.prepare(calls, what=f"the plant kernel and the env's observation and reward for {which}")
@@ -335,10 +417,11 @@ class EpisodeBatch:
         m = np.asarray(mask, dtype=np.bool_)
         p = self.plant
         p.reset(m)
-        self.prev[0, m] = p.level[m]  # the reward's memory of the last level and phase
-        self.prev[1, m] = p.phase[m]
-        self.parts[m] = 0.0
-        self.reward[m] = 0.0
+        # the reward's memory of the last level and phase (whole numbers in float: as p.level and p.phase give them)
+        self.prev[0, idx] = p.SA[SA_LEVEL, idx]
+        self.prev[1, idx] = p.SA[SA_PHASE, idx]
+        self.parts[idx] = 0.0
+        self.reward[idx] = 0.0
         write_obs(p.P, p.SV, p.SA, p.OA, m, m, self.history, self.privileged, self.v_scale, self.p_scale, self.obs)
 
     # --- stepping ---------------------------------------------------------------------
@@ -351,6 +434,80 @@ class EpisodeBatch:
         p = self.plant
         p.advance(self.levels)  # the one kernel call (nothing stepped when a level is out of range)
         finish_step(p.P, p.SV, p.SA, p.OA, p.OV, *self._finish_tail())
+
+    def step_out(self) -> tuple[np.ndarray, np.ndarray, tuple]:
+        """:meth:`step`, returning fresh copies of the observation and the reward and the ``info`` arrays.
+
+        The arrays are :func:`envs.rl.info.info_arrays`'s (``batch_info`` makes the ``info`` dict);
+        everything after the kernel is one pass over the rows (:func:`finish_rows`).  After a reset
+        of some rows, :meth:`refresh_rows` writes their new values into what this returned.
+        """
+        p = self.plant
+        p.advance(self.levels)
+        out = self._free_outputs()
+        args = (*self._rows_args(), *out)
+        nt = p.threads()  # as many threads as the kernel's stepper, each on its own blocks (the rows are independent)
+        if nt <= 1:
+            finish_rows(0, 1, *args)
+        else:
+            futures = [worker_pool(nt - 1).submit(finish_rows, t, nt, *args) for t in range(1, nt)]
+            finish_rows(0, nt, *args)
+            for f in futures:
+                f.result()
+        return out[0], out[1], out[2:]
+
+    def _free_outputs(self) -> tuple:
+        """Arrays for :meth:`step_out` to return: a set returned before that nothing references any more, or new ones.
+
+        Fresh arrays of a large batch cost the step its page faults (about 1 ms at 4096 rows, a
+        few per cent of the step).  A set is reused only when the batch holds the sole reference to
+        each of its arrays: whoever keeps an observation, a reward, an ``info`` value (a view of its
+        array) or anything made from them without a copy keeps its set from being reused.
+        """
+        for out in self._outputs:
+            if all(sys.getrefcount(a) == _HELD_REFS for a in out):
+                return out
+        out = (np.empty_like(self.obs), np.empty(self.n), *info_arrays(self.n, self.n_axles, len(PARTS)))
+        if len(self._outputs) < 4:
+            self._outputs.append(out)
+        return out
+
+    def refresh_rows(self, mask: np.ndarray, obs: np.ndarray, reward: np.ndarray | None, arrays: tuple) -> None:
+        """Write the rows of ``mask`` (just reset) into what :meth:`step_out` returned: observation, reward, ``info``.
+
+        ``reward=None`` keeps the step's rewards (Gymnasium's same-step autoreset returns them).
+        """
+        rows = np.flatnonzero(mask)
+        obs[rows] = self.obs[rows]
+        if reward is not None:
+            reward[rows] = self.reward[rows]
+        p = self.plant
+        write_info(p.P, p.SV, p.SA, p.OA, p.AX, self.parts, rows, *arrays)
+
+    def _rows_args(self) -> tuple:
+        """:func:`finish_rows`'s arguments after the row range and before the returned arrays."""
+        p = self.plant
+        return (
+            p.P,
+            p.SV,
+            p.SA,
+            p.OA,
+            p.OV,
+            p.AX,
+            self.prev,
+            self.dref,
+            self.aref,
+            self.w,
+            self.lim,
+            self.T_c,
+            self.parts,
+            self.reward,
+            self.history,
+            self.privileged,
+            self.v_scale,
+            self.p_scale,
+            self.obs,
+        )
 
     @property
     def done(self) -> np.ndarray:
@@ -377,24 +534,6 @@ class EpisodeBatch:
     def info_batch(self) -> dict:
         """Return the same values for all rows, batched as a Gymnasium vector env's ``info`` (with ``_key`` masks)."""
         p = self.plant
-        n = self.n
-        parts = self.parts
-        rewards = {}
-        for j, name in enumerate(PARTS):
-            rewards[name] = parts[:, j].copy()
-            rewards["_" + name] = np.ones(n, dtype=np.bool_)
-        info = {
-            "v": p.v.copy(),
-            "x": p.x.copy(),
-            "t": p.t,
-            "slide": p.slide.copy(),
-            "psi": p.psi.copy(),
-            "mu": p.mu.copy(),
-            "pressure": p.pressure.copy(),
-            "wheel_speed": p.wheel_speed,
-            "watchdog": p.watchdog,
-            "rewards": rewards,
-        }
-        for key in list(info):
-            info["_" + key] = np.ones(n, dtype=np.bool_)
-        return info
+        arrays = info_arrays(self.n, self.n_axles, len(PARTS))
+        write_info(p.P, p.SV, p.SA, p.OA, p.AX, self.parts, self._row_index, *arrays)
+        return batch_info(*arrays)

@@ -59,6 +59,68 @@ def write_snapshot(P, SV, SA, OA, AX, parts, k, out):
     return SV[k, SV_DONE] > 0.0
 
 
+#: The per-axle float values of the vector env's ``info``, in the order of :func:`write_info`'s ``A``.
+BATCH_AXLE_KEYS = ("slide", "psi", "mu", "pressure", "wheel_speed")
+
+
+@njit(cache=True, forceinline=True)
+def info_row(k, P, SV, SA, OA, AX, parts, G, A, Wd, R):
+    """Vehicle ``k``'s ``info`` values into the vector env's arrays (the same numbers as :func:`write_snapshot`).
+
+    ``G`` ``(3, n)``: ``v``, ``x``, ``t``; ``A`` ``(5, n, n_axles)``: :data:`BATCH_AXLE_KEYS`;
+    ``Wd`` ``(n, n_axles)`` bool: ``watchdog``; ``R`` ``(n_parts, n)``: the reward parts.
+    """
+    G[0, k] = SV[k, SV_V]
+    G[1, k] = SV[k, SV_X]
+    G[2, k] = SV[k, SV_STEP] * P[k, P_DT]
+    for i in range(SA.shape[2]):
+        A[0, k, i] = OA[OA_SLIDE, k, i]
+        A[1, k, i] = OA[OA_PSI, k, i]
+        A[2, k, i] = OA[OA_MU, k, i]
+        A[3, k, i] = SA[SA_P, k, i]
+        A[4, k, i] = SA[SA_OM, k, i] * AX[k, i, AX_RT]
+        Wd[k, i] = OA[OA_WDON, k, i] > 0.0
+    for j in range(parts.shape[1]):
+        R[j, k] = parts[k, j]
+
+
+@njit(cache=True)
+def write_info(P, SV, SA, OA, AX, parts, rows, G, A, Wd, R):
+    """:func:`info_row` of every vehicle ``k`` in the index array ``rows``."""
+    for k in rows:
+        info_row(k, P, SV, SA, OA, AX, parts, G, A, Wd, R)
+
+
+def info_arrays(n: int, n_axles: int, n_parts: int) -> tuple:
+    """Fresh ``(G, A, Wd, R)`` for :func:`write_info` (uninitialised: every row gets written)."""
+    return (
+        np.empty((3, n)),
+        np.empty((len(BATCH_AXLE_KEYS), n, n_axles)),
+        np.empty((n, n_axles), dtype=np.bool_),
+        np.empty((n_parts, n)),
+    )
+
+
+def batch_info(G: np.ndarray, A: np.ndarray, Wd: np.ndarray, R: np.ndarray) -> dict:
+    """The vector env's ``info`` of :func:`write_info`'s arrays: each value a view of its own part, every key masked.
+
+    The views do not overlap and the arrays are fresh each step, so a value is the caller's own.
+    """
+    n = G.shape[1]
+    rewards = {}
+    for j, name in enumerate(PARTS):
+        rewards[name] = R[j]
+        rewards["_" + name] = np.ones(n, dtype=np.bool_)
+    info = {"v": G[0], "x": G[1], "t": G[2]}
+    for j, name in enumerate(BATCH_AXLE_KEYS):
+        info[name] = A[j]
+    info["watchdog"] = Wd
+    info["rewards"] = rewards
+    for key in INFO_KEYS:
+        info["_" + key] = np.ones(n, dtype=np.bool_)
+    return info
+
+
 def snapshot_values(snap: np.ndarray, keys: tuple[str, ...]) -> dict:
     """The ``info`` values of ``keys`` from a snapshot: floats, per-axle arrays (``watchdog`` bool), ``rewards``."""
     nax = (snap.shape[0] - 3 - len(PARTS)) // len(_AXLE_KEYS)
@@ -203,12 +265,17 @@ for _name in (
 del _name
 
 __all__ = [
+    "BATCH_AXLE_KEYS",
     "INFO_KEYS",
     "LEAN_KEYS",
     "LeanStepInfo",
     "StepInfo",
+    "batch_info",
+    "info_arrays",
+    "info_row",
     "snapshot_size",
     "snapshot_values",
     "step_info",
+    "write_info",
     "write_snapshot",
 ]

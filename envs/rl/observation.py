@@ -174,35 +174,39 @@ def write_obs(P, SV, SA, OA, rows, fill, history, privileged, v_scale, p_scale, 
     ``fill[k]`` (a reset) writes the current block into every history slot;
     otherwise the history shifts by one block first.
     """
-    N, nax = SA.shape[1], SA.shape[2]
+    for k in range(SA.shape[1]):
+        if rows[k]:
+            obs_row(k, P, SV, SA, OA, fill[k], history, privileged, v_scale, p_scale, out[k])
+
+
+@njit(cache=True, forceinline=True)
+def obs_row(k, P, SV, SA, OA, fill, history, privileged, v_scale, p_scale, o):
+    """Vehicle ``k``'s observation into ``o`` (:func:`write_obs`'s row; the vector env's step calls it too)."""
+    nax = SA.shape[2]
     B = 6 * nax + 3
-    for k in range(N):
-        if not rows[k]:
-            continue
-        o = out[k]
-        _ecu_blocks(
-            o,
-            fill[k],
-            history,
-            nax,
-            SV[k, SV_VREF],
-            SA[SA_VS, k],
-            SA[SA_ACC, k],
-            SA[SA_LEVEL, k],
-            SA[SA_PHASE, k],
-            SV[k, SV_PIN] / P[k, P_PMAX],
-            SV[k, SV_STEP] * P[k, P_DT],
-            v_scale,
-        )
-        if privileged:
-            b = history * B
-            v = SV[k, SV_V]
-            o[b] = _clip(v / v_scale, -0.1, 1.5)
-            for i in range(nax):
-                o[b + 1 + i] = _clip(OA[OA_SLIDE, k, i], -1.0, 1.0)
-                o[b + 1 + nax + i] = _clip(OA[OA_PSI, k, i] / 0.4, -2.5, 2.5)
-                o[b + 1 + 2 * nax + i] = _clip(OA[OA_MU, k, i] / 0.4, 0.0, 2.5)
-                o[b + 1 + 3 * nax + i] = _clip(SA[SA_P, k, i] / p_scale, 0.0, 1.5)
+    _ecu_blocks(
+        o,
+        fill,
+        history,
+        nax,
+        SV[k, SV_VREF],
+        SA[SA_VS, k],
+        SA[SA_ACC, k],
+        SA[SA_LEVEL, k],
+        SA[SA_PHASE, k],
+        SV[k, SV_PIN] / P[k, P_PMAX],
+        SV[k, SV_STEP] * P[k, P_DT],
+        v_scale,
+    )
+    if privileged:
+        b = history * B
+        v = SV[k, SV_V]
+        o[b] = _clip(v / v_scale, -0.1, 1.5)
+        for i in range(nax):
+            o[b + 1 + i] = _clip(OA[OA_SLIDE, k, i], -1.0, 1.0)
+            o[b + 1 + nax + i] = _clip(OA[OA_PSI, k, i] / 0.4, -2.5, 2.5)
+            o[b + 1 + 2 * nax + i] = _clip(OA[OA_MU, k, i] / 0.4, 0.0, 2.5)
+            o[b + 1 + 3 * nax + i] = _clip(SA[SA_P, k, i] / p_scale, 0.0, 1.5)
 
 
 @njit(cache=True)

@@ -147,33 +147,39 @@ def compute_reward(SV, SA, OA, OV, prev, rows, dref, aref, w, lim, T_c, parts, r
     ``prev[0]``/``prev[1]`` hold the level and phase before the cycle; they are
     updated to the current ones.
     """
-    N, nax = SA.shape[1], SA.shape[2]
-    s_lim, dv_floor, dv_cap = lim[0], lim[1], lim[2]
-    for k in range(N):
-        if not rows[k]:
+    for k in range(SA.shape[1]):
+        if rows[k]:
+            reward_row(k, SV, SA, OA, OV, prev, dref, aref, w, lim, T_c, parts, reward)
+        else:
             for j in range(parts.shape[1]):
                 parts[k, j] = 0.0
             reward[k] = 0.0
-            continue
-        dv_lim = min(max(s_lim * SV[k, SV_V], dv_floor), dv_cap)
-        r_slide = 0.0
-        r_air = 0.0
-        r_lock = 0.0
-        r_switch = 0.0
-        for i in range(nax):
-            dv = OA[OA_DVMAX, k, i]
-            if dv > dv_lim:  # depth of the excursion: time and slip work beyond the limit
-                r_slide += T_c * min((dv - dv_lim) / dv_lim, 1.0) + OA[OA_ESLIDE, k, i] * (1.0 - dv_lim / dv) / E_REF
-            r_air += OA[OA_AIR, k, i]
-            r_lock += OA[OA_TLOCK30, k, i]
-            lv = SA[SA_LEVEL, k, i]
-            if lv != prev[0, k, i] and prev[1, k, i] != 0.0:
-                r_switch += 1.0
-            prev[0, k, i] = lv
-            prev[1, k, i] = SA[SA_PHASE, k, i]
-        parts[k, 0] = -w[0] * (OV[k, OV_DX] / dref[k])
-        parts[k, 1] = -w[1] * r_slide
-        parts[k, 2] = -w[2] * (r_air / aref[k])
-        parts[k, 3] = -w[3] * r_lock
-        parts[k, 4] = -w[4] * r_switch
-        reward[k] = parts[k, 0] + parts[k, 1] + parts[k, 2] + parts[k, 3] + parts[k, 4]
+
+
+@njit(cache=True, forceinline=True)
+def reward_row(k, SV, SA, OA, OV, prev, dref, aref, w, lim, T_c, parts, reward):
+    """The parts and reward of vehicle ``k`` (:func:`compute_reward`'s row; the vector env's step calls it too)."""
+    nax = SA.shape[2]
+    s_lim, dv_floor, dv_cap = lim[0], lim[1], lim[2]
+    dv_lim = min(max(s_lim * SV[k, SV_V], dv_floor), dv_cap)
+    r_slide = 0.0
+    r_air = 0.0
+    r_lock = 0.0
+    r_switch = 0.0
+    for i in range(nax):
+        dv = OA[OA_DVMAX, k, i]
+        if dv > dv_lim:  # depth of the excursion: time and slip work beyond the limit
+            r_slide += T_c * min((dv - dv_lim) / dv_lim, 1.0) + OA[OA_ESLIDE, k, i] * (1.0 - dv_lim / dv) / E_REF
+        r_air += OA[OA_AIR, k, i]
+        r_lock += OA[OA_TLOCK30, k, i]
+        lv = SA[SA_LEVEL, k, i]
+        if lv != prev[0, k, i] and prev[1, k, i] != 0.0:
+            r_switch += 1.0
+        prev[0, k, i] = lv
+        prev[1, k, i] = SA[SA_PHASE, k, i]
+    parts[k, 0] = -w[0] * (OV[k, OV_DX] / dref[k])
+    parts[k, 1] = -w[1] * r_slide
+    parts[k, 2] = -w[2] * (r_air / aref[k])
+    parts[k, 3] = -w[3] * r_lock
+    parts[k, 4] = -w[4] * r_switch
+    reward[k] = parts[k, 0] + parts[k, 1] + parts[k, 2] + parts[k, 3] + parts[k, 4]

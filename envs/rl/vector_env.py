@@ -40,6 +40,7 @@ from envs import MAX_EPISODE_STEPS
 from envs.model.run import run_cycles
 from envs.rl.coach_env import check_options, dtype_fault, range_fault
 from envs.rl.episodes import EpisodeBatch, to_levels2d
+from envs.rl.info import batch_info
 
 #: The keys ``CoachVectorEnv.reset(options=...)`` understands.
 RESET_OPTIONS = ("reset_mask", "runs")
@@ -171,11 +172,12 @@ class CoachVectorEnv(VectorEnv):
         mode = self.autoreset_mode
         if mode == AutoresetMode.NEXT_STEP:
             pd = self._prev_done
-            core.step()  # rows finished last step are done: the kernel leaves them, their reward is 0
+            obs, reward, arrays = core.step_out()  # rows finished last step are done: untouched, reward 0
             self._steps += 1
             has_reset = bool(pd.any())
             if has_reset:
                 core.reset_rows(pd, self._rngs)
+                core.refresh_rows(pd, obs, reward, arrays)
                 self._steps[pd] = 0
             term = core.done
             trunc = self._truncated(term)
@@ -184,29 +186,29 @@ class CoachVectorEnv(VectorEnv):
                 trunc &= ~pd
             core.mark_done(trunc)
             self._prev_done = term | trunc
-            return core.obs.copy(), core.reward.copy(), term, trunc, core.info_batch()
-        core.step()
+            return obs, reward, term, trunc, batch_info(*arrays)
+        obs, reward, arrays = core.step_out()
         self._steps += 1
         term = core.done
         trunc = self._truncated(term)
         if mode == AutoresetMode.DISABLED:
             core.mark_done(trunc)
-            return core.obs.copy(), core.reward.copy(), term, trunc, core.info_batch()
+            return obs, reward, term, trunc, batch_info(*arrays)
         # SAME_STEP
         finished = term | trunc
-        reward = core.reward.copy()
+        info = batch_info(*arrays)
         if not finished.any():
-            return core.obs.copy(), reward, term, trunc, core.info_batch()
+            return obs, reward, term, trunc, info
         final_obs = np.full(self.num_envs, None, dtype=object)
         for k in np.flatnonzero(finished):
-            final_obs[k] = core.obs[k].copy()
-        final_info = _masked(core.info_batch(), finished)
+            final_obs[k] = obs[k].copy()
+        final_info = _masked(info, finished)
         core.reset_rows(finished, self._rngs)
         self._steps[finished] = 0
-        info = core.info_batch()
+        core.refresh_rows(finished, obs, None, arrays)
         info["final_obs"], info["_final_obs"] = final_obs, finished.copy()
         info["final_info"], info["_final_info"] = final_info, finished.copy()
-        return core.obs.copy(), reward, term, trunc, info
+        return obs, reward, term, trunc, info
 
     def _truncated(self, term: np.ndarray) -> np.ndarray:
         if self.max_episode_steps is None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pickle
 
 import gymnasium as gym
+import numba
 import numpy as np
 import pytest
 from gymnasium.vector import AutoresetMode
@@ -125,3 +126,41 @@ def test_vector_env_rejects_bad_actions_and_pickles():
     _same(vec.step(a), clone.step(a))
     with pytest.raises(ValueError, match="autoreset_mode"):
         CoachVectorEnv(num_envs=2, autoreset_mode="sometimes")
+
+
+def test_a_batch_stepped_in_threads_equals_single_envs():
+    """More than SERIAL_MAX rows: the kernel and the reward and observation pass run on the kernel's threads."""
+    from envs.model.plant import SERIAL_MAX
+
+    n = SERIAL_MAX + 2 * 8 + 3  # past the serial stepper, a last block that is not full
+    assert CoachVectorEnv(num_envs=n).plant.threads() == min(numba.get_num_threads(), -(-n // 8))
+    assert _compare(n, AutoresetMode.NEXT_STEP, steps=120, conditions=SHORT) >= 10  # resets between threaded steps
+
+
+def test_what_a_step_returned_stays_as_it_was_while_anything_holds_it():
+    """The step's arrays are reused only once nothing references them: kept values never change under the caller."""
+    vec = CoachVectorEnv(num_envs=5, conditions=SHORT)
+    vec.reset(seed=4)
+    rng = np.random.default_rng(4)
+    acts = [rng.integers(3, 7, size=(5, 4)) for _ in range(120)]
+    kept = {}  # step -> what the caller keeps: the observation, a reward, an info value (a view), the whole info
+    copies = {}
+    for t, a in enumerate(acts):
+        obs, rew, term, trunc, info = vec.step(a)
+        if t % 10 == 0:
+            kept[t] = (obs, rew, info["slide"], info["rewards"]["distance"], info)
+            copies[t] = (obs.copy(), rew.copy(), info["slide"].copy(), info["rewards"]["distance"].copy())
+            copies[t] += (pickle.loads(pickle.dumps(info)),)
+        del obs, rew, term, trunc, info
+    for t, held in kept.items():
+        for j, (x, y) in enumerate(zip(held, copies[t])):
+            _same(x, y, f"step {t} value {j}")
+    # nothing held: the sets are reused, and their numbers are those of fresh arrays (the comparisons above)
+    assert len(vec.core._outputs) <= 4
+    kept.clear()
+    n_sets = len(vec.core._outputs)
+    for a in acts[:20]:
+        obs = vec.step(a)[0]
+        assert any(obs is out[0] for out in vec.core._outputs)  # a set of earlier steps, not a new one
+        del obs
+    assert len(vec.core._outputs) == n_sets
