@@ -40,6 +40,8 @@ ESTIMATE_S = {
     "envs.rl.episodes.env_step_one": 16.0,
     "envs.model.kernel.reset_vehicles": 1.0,
     "envs.rl.episodes.finish_step": 1.5,
+    "envs.rl.episodes.finish_rows": 2.0,  # 2026-12-22
+    "envs.rl.info.write_info": 0.7,  # 2026-12-22
     "envs.rl.observation.write_obs": 1.0,
     "envs.rl.episodes.to_levels": 0.5,
     "envs.rl.episodes.to_levels2d": 0.5,
