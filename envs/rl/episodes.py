@@ -53,8 +53,15 @@ from envs.rl.observation import bounds, obs_row, obs_size, write_obs
 from envs.rl.reward import PARTS, RewardConfig, air_ref, compute_reward, distance_ref, reward_row
 
 OBS_MODES = ("ecu", "privileged")
-# sys.getrefcount of an array that only its set in EpisodeBatch._outputs holds: the tuple, the loop's name, the call
-_HELD_REFS = 3
+
+
+def _refcounts(arrays: tuple) -> list[int]:
+    """``sys.getrefcount`` of each array of a tuple (the tuple's, the loop's and the call's references included)."""
+    return [sys.getrefcount(a) for a in arrays]
+
+
+# What _refcounts gives an array that only its tuple holds, measured here (not assumed) for this interpreter
+_HELD_REFS = _refcounts((np.empty(0),))[0]
 
 
 @njit(cache=True)
@@ -465,7 +472,7 @@ class EpisodeBatch:
         array) or anything made from them without a copy keeps its set from being reused.
         """
         for out in self._outputs:
-            if all(sys.getrefcount(a) == _HELD_REFS for a in out):
+            if all(c == _HELD_REFS for c in _refcounts(out)):
                 return out
         out = (np.empty_like(self.obs), np.empty(self.n), *info_arrays(self.n, self.n_axles, len(PARTS)))
         if len(self._outputs) < 4:
