@@ -61,6 +61,7 @@ from __future__ import annotations
 import math
 import os
 
+import numba
 import numpy as np
 from numba import njit
 
@@ -1328,8 +1329,6 @@ def step_cycle_serial(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA, T
 
 def stepper_threads(n: int) -> int:
     """Threads :func:`step_cycle` runs a batch of ``n`` vehicles on: numba's thread count, at most one per block."""
-    import numba
-
     return min(numba.get_num_threads(), n_blocks(n))
 
 

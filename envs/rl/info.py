@@ -33,6 +33,26 @@ def snapshot_size(n_axles: int) -> int:
     return 3 + len(_AXLE_KEYS) * n_axles + len(PARTS)
 
 
+@njit(cache=True, forceinline=True)
+def row_values(k, P, SV):
+    """Vehicle ``k``'s ``v`` [m/s], ``x`` [m] and ``t`` [s] (the cycle count times ``dt``): one copy for both envs."""
+    return SV[k, SV_V], SV[k, SV_X], SV[k, SV_STEP] * P[k, P_DT]
+
+
+@njit(cache=True, forceinline=True)
+def axle_values(k, i, SA, OA, AX):
+    """Axle ``i``'s ``slide``, ``psi``, ``mu``, ``pressure`` [Pa], ``wheel_speed`` [m/s] (omega times the rolling
+    radius) and ``watchdog`` flag (0.0 or 1.0), in :data:`_AXLE_KEYS`' order: one copy for both envs."""
+    return (
+        OA[OA_SLIDE, k, i],
+        OA[OA_PSI, k, i],
+        OA[OA_MU, k, i],
+        SA[SA_P, k, i],
+        SA[SA_OM, k, i] * AX[k, i, AX_RT],
+        OA[OA_WDON, k, i],
+    )
+
+
 @njit(cache=True)
 def write_snapshot(P, SV, SA, OA, AX, parts, k, out):
     """Copy vehicle ``k``'s ``info`` values into ``out`` (:func:`snapshot_size` floats); return whether its run is over.
@@ -42,17 +62,12 @@ def write_snapshot(P, SV, SA, OA, AX, parts, k, out):
     and :attr:`~envs.model.plant.Plant.wheel_speed` form.
     """
     nax = SA.shape[2]
-    out[0] = SV[k, SV_V]
-    out[1] = SV[k, SV_X]
-    out[2] = SV[k, SV_STEP] * P[k, P_DT]
+    out[0], out[1], out[2] = row_values(k, P, SV)
     b = 3
     for i in range(nax):
-        out[b + i] = OA[OA_SLIDE, k, i]
-        out[b + nax + i] = OA[OA_PSI, k, i]
-        out[b + 2 * nax + i] = OA[OA_MU, k, i]
-        out[b + 3 * nax + i] = SA[SA_P, k, i]
-        out[b + 4 * nax + i] = SA[SA_OM, k, i] * AX[k, i, AX_RT]
-        out[b + 5 * nax + i] = OA[OA_WDON, k, i]
+        vals = axle_values(k, i, SA, OA, AX)
+        for j in range(6):
+            out[b + j * nax + i] = vals[j]
     b += 6 * nax
     for j in range(parts.shape[1]):
         out[b + j] = parts[k, j]
@@ -70,16 +85,11 @@ def info_row(k, P, SV, SA, OA, AX, parts, G, A, Wd, R):
     ``G`` ``(3, n)``: ``v``, ``x``, ``t``; ``A`` ``(5, n, n_axles)``: :data:`BATCH_AXLE_KEYS`;
     ``Wd`` ``(n, n_axles)`` bool: ``watchdog``; ``R`` ``(n_parts, n)``: the reward parts.
     """
-    G[0, k] = SV[k, SV_V]
-    G[1, k] = SV[k, SV_X]
-    G[2, k] = SV[k, SV_STEP] * P[k, P_DT]
+    G[0, k], G[1, k], G[2, k] = row_values(k, P, SV)
     for i in range(SA.shape[2]):
-        A[0, k, i] = OA[OA_SLIDE, k, i]
-        A[1, k, i] = OA[OA_PSI, k, i]
-        A[2, k, i] = OA[OA_MU, k, i]
-        A[3, k, i] = SA[SA_P, k, i]
-        A[4, k, i] = SA[SA_OM, k, i] * AX[k, i, AX_RT]
-        Wd[k, i] = OA[OA_WDON, k, i] > 0.0
+        slide, psi, mu, p, ws, wd = axle_values(k, i, SA, OA, AX)
+        A[0, k, i], A[1, k, i], A[2, k, i], A[3, k, i], A[4, k, i] = slide, psi, mu, p, ws
+        Wd[k, i] = wd > 0.0
     for j in range(parts.shape[1]):
         R[j, k] = parts[k, j]
 
