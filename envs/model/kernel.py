@@ -956,7 +956,9 @@ def _vehicles(nb, nax, dt, W, U, coupled, lag, load):
 
     Only blocks with a vehicle that has an effect run its loop (``coupled``,
     ``lag``, ``load``); the translation itself is one branch-free loop over
-    the block's vehicles.
+    the block's vehicles.  Returns how many runs end in this step (standstill,
+    or a drag test's time over: :func:`_check_end`'s test), so that the
+    stepper runs :func:`_check_end`'s scalar loop only then.
     """
     for j in range(nb):
         U[U_SUMF + j] = 0.0
@@ -986,6 +988,7 @@ def _vehicles(nb, nax, dt, W, U, coupled, lag, load):
             pin_mid = p_max - (p_max - U[U_PIN + j]) * U[U_AINH + j]
             relay = pin_mid + (U[U_PINR + j] - pin_mid) * U[U_ARL + j]
             U[U_PINR + j] = relay if (U[U_PL + j] > 0.0 and U[U_ACT + j] > 0.0) else U[U_PINR + j]
+    ending = 0  # vehicles whose run ends in this step (the test of _check_end, branch-free here)
     for j in range(nb):  # branch-free: vectorises over the block
         act = U[U_ACT + j]
         v = U[U_V + j]
@@ -1002,7 +1005,10 @@ def _vehicles(nb, nax, dt, W, U, coupled, lag, load):
         p_max = U[U_PMAX + j]
         p_in = p_max - (p_max - U[U_PIN + j]) * U[U_AIN + j]  # Barna, eq. 1, exact
         U[U_PIN + j] = p_in if act > 0.0 else U[U_PIN + j]
-        U[U_STEP + j] += act
+        step = U[U_STEP + j] + act
+        U[U_STEP + j] = step
+        over = step >= U[U_DRAGN + j] if U[U_DRAG + j] > 0.0 else v_new < STOP_SPEED
+        ending += 1 if (over and act > 0.0) else 0
     if load:
         for j in range(nb):  # branch-free over the block (vectorises); other vehicles keep their loads
             on = U[U_LT + j] > 0.0 and U[U_ACT + j] > 0.0
@@ -1029,6 +1035,7 @@ def _vehicles(nb, nax, dt, W, U, coupled, lag, load):
             W[F_Q + nb + j] = max(q2, q_min) if on else W[F_Q + nb + j]
             W[F_Q + 2 * nb + j] = max(q3, q_min) if on else W[F_Q + 2 * nb + j]
             W[F_Q + 3 * nb + j] = max(q4, q_min) if on else W[F_Q + 3 * nb + j]
+    return ending
 
 
 @njit(**_PASS)
@@ -1264,12 +1271,13 @@ def _cycle_block(b, bs, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, levels, OV, OA,
         _axles(nl, dt, W)
         if sensor:
             _edges(nl, dt, (st % ns) * dt, W)
-        _vehicles(nb, nax, dt, W, U, coupled, lag, load)
+        ending = _vehicles(nb, nax, dt, W, U, coupled, lag, load)
         _enter_cells(k0, nb, nax, dt, P, SEG, FOU, RE, RT, RC, RM, W, U)
         if (st + 1) % ns == 0:
             _sample_sensors(k0, nb, nax, ns, dt, TR, trace, W, U, Z, st // ns)
             _advance_slots(nl, nvs, W)
-        _check_end(k0, nb, dt, SV, U)
+        if ending > 0:  # the scalar loop only in the step a run ends (_vehicles counts them)
+            _check_end(k0, nb, dt, SV, U)
         _broadcast(nb, nax, W, U, pad)
     _store_block(k0, nb, nax, SV, SA, OV, OA, W, U)
     # --- the ECU's view at the end of the cycle (model.md §10) ---
