@@ -43,7 +43,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from numba import njit, prange
 
-import envs.model.jit_cache  # noqa: F401  (before any @njit: the cache's stamp covers every source)
+from envs.model import jit_cache  # before any @njit: the cache's stamp covers every source
 from envs.model.ecu import Controller, EcuObs
 from envs.model.params import AdhesionParams, RecoveryParams
 from envs.model.rail import MU_FLOOR
@@ -56,7 +56,7 @@ S_TARGET_MAX = 0.5  # [-] the target slide never exceeds this (ours)
 _GOLD = 0.5 * (math.sqrt(5.0) - 1.0)
 
 
-@njit(cache=True)
+@njit(**jit_cache.CALLED)
 def polach_psi(w, v, mu, Q, c_eps, v_eps, A):
     """Adhesion coefficient ``psi`` of model.md §6 (Polach 2005; HIL-bench 2020, eq. 8) at slip velocity ``w`` [m/s].
 
@@ -76,7 +76,7 @@ def polach_psi(w, v, mu, Q, c_eps, v_eps, A):
     return sgn * (2.0 / math.pi) * f * g
 
 
-@njit(cache=True)
+@njit(**jit_cache.CALLED)
 def _golden(vk, v, mu, Q, c_eps, v_eps, A, lo, hi, iters):
     """Golden-section maximum of psi over ``log s`` in ``[lo, hi]``; returns the log-slide."""
     x1 = hi - _GOLD * (hi - lo)
@@ -95,7 +95,7 @@ def _golden(vk, v, mu, Q, c_eps, v_eps, A, lo, hi, iters):
     return 0.5 * (lo + hi)
 
 
-@njit(cache=True, parallel=True)
+@njit(parallel=True, **jit_cache.CALLED)
 def _peak_slide(v, mu, Q, prev, c_eps, v_eps, A, iters):
     fv, fm, fq, fp = v.ravel(), mu.ravel(), Q.ravel(), prev.ravel()
     out = np.empty(fv.size)

@@ -7,7 +7,10 @@ timed in the same interpreter (so that a busy machine reads as a ratio):
 
 1. the single env: ``import envs`` to the end of the first
    ``gym.make("wsp/Coach-v0")`` ``env.step()`` (target 15 s on this 2-core
-   machine), then the same in a second interpreter (the cache reused);
+   machine), then the same in a second interpreter (the cache reused), then
+   again from an empty cache without the helper process that compiles part
+   of the kernel on the other core (:mod:`envs.model.compile_ahead`; its CPU
+   time is not in the figure's CPU time);
 2. the kernel's two compiled steppers and its reset, one after the other in
    one interpreter (the first pays for the helpers they share), with the
    LLVM part of each compile, then the env's own functions;
@@ -106,8 +109,8 @@ print(json.dumps(out))
 )
 
 
-def _py(code: str, cache: str) -> dict:
-    env = {**os.environ, "NUMBA_CACHE_DIR": cache, "WSP_COMPILE_NOTICE": "0"}
+def _py(code: str, cache: str, **extra) -> dict:
+    env = {**os.environ, "NUMBA_CACHE_DIR": cache, "WSP_COMPILE_NOTICE": "0", **extra}
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, check=True)
     return json.loads(r.stdout.strip().splitlines()[-1])
 
@@ -134,6 +137,13 @@ def main(argv=None) -> int:
         f"compile of the same interpreter ({cold['ref_s']:.2f} s); load {cold['load']:.2f}"
     )
     print(f"single env, second interpreter (cache reused): {warm['first_step_s']:.2f} s; load {warm['load']:.2f}")
+    with tempfile.TemporaryDirectory() as cache:
+        alone = _py(SINGLE_ENV, cache, WSP_COMPILE_AHEAD="0")
+    print(
+        f"single env, empty cache, without the helper process (WSP_COMPILE_AHEAD=0): {alone['first_step_s']:.1f} s "
+        f"wall = {alone['first_step_s'] / alone['ref_s']:.0f}x the reference ({alone['ref_s']:.2f} s); with it "
+        f"{cold['first_step_s'] / alone['first_step_s']:.2f}x this time; load {alone['load']:.2f}"
+    )
     with tempfile.TemporaryDirectory() as cache:
         st = _py(STEPPERS, cache)
     print(

@@ -19,6 +19,10 @@ and would otherwise look like a hang.  Two parts:
   other compile of the project's own code begins (a function no constructor
   prepares, such as a baseline's, or argument types not foreseen).
 
+A stepper compiled from an empty cache is compiled with a helper process on
+the second core (:mod:`envs.model.compile_ahead`), which :func:`prepare`
+starts, waits for and stops.
+
 ``WSP_COMPILE_NOTICE=0`` silences both (the compile itself still happens).
 """
 
@@ -30,6 +34,9 @@ import threading
 from collections.abc import Iterable, Sequence
 
 from numba.core import event
+
+from envs.model import compile_ahead
+from envs.model.jit_cache import is_cached
 
 #: [s] compile time of each dispatcher (its helpers included) on this project's 2-core machine with the other jobs
 #: done, from an empty cache (``python bench/bench_compile.py``, 2026-12-18; docs/model.md "Compile time"); the
@@ -48,6 +55,7 @@ ESTIMATE_S = {
     "baselines.oracle._peak_slide": 2.5,
 }
 FIRST_HELPERS_S = 11.0  # [s] of a first stepper's estimate that a second stepper in the same process saves
+AHEAD_SAVES_S = 6.0  # [s] of a first stepper's estimate that the helper process saves (2026-12-22)
 STEPPERS = ("step_cycle_one", "step_blocks", "env_step_one")  # the compiled copies of the cycle
 OWN_PACKAGES = ("envs", "baselines", "agents", "diagnosis")  # whose compiles the listener announces
 
@@ -70,25 +78,6 @@ def signature(disp, args: Sequence) -> tuple:
     return tuple(disp.typeof_pyval(a) for a in args)
 
 
-def is_cached(disp, sig: tuple) -> bool | None:
-    """Whether ``disp`` has ``sig`` compiled in this process or in a fresh cache entry (``None``: cannot tell).
-
-    Reads numba's cache index the way the dispatcher does before it compiles
-    (same key, same staleness check on the source's time stamp), without
-    loading the machine code.
-    """
-    if sig in disp.overloads:
-        return True
-    try:
-        cache = disp._cache
-        if not getattr(cache, "_enabled", False):  # cache=False: numba compiles in every process
-            return False
-        key = cache._index_key(sig, disp.targetctx.codegen())
-        return key in cache._cache_file._load_index()
-    except Exception:  # another numba's internals: say so rather than guess
-        return None
-
-
 def _load() -> str:
     try:
         load = os.getloadavg()[0]
@@ -98,7 +87,8 @@ def _load() -> str:
     return f"; longer now, the machine is busy (load {load:.1f} on {ncpu} cores)" if load > 0.8 * ncpu else ""
 
 
-def _estimate(names: Iterable[str]) -> float:
+def _estimate(names: Iterable[str], ahead: bool = False) -> float:
+    """[s] to expect for compiling ``names``; ``ahead``: with the helper process of :mod:`envs.model.compile_ahead`."""
     total = 0.0
     first = _state["steppers"] == 0
     for n in names:
@@ -106,6 +96,8 @@ def _estimate(names: Iterable[str]) -> float:
         if n.endswith(STEPPERS):
             if not first:
                 s = max(s - FIRST_HELPERS_S, 2.0)
+            elif ahead:
+                s -= AHEAD_SAVES_S
             first = False
         total += s
     return total
@@ -147,22 +139,35 @@ def prepare(items: Iterable[tuple[object, Sequence]], what: str | None = None) -
         return []
     cold = [(d, s, k) for d, s, k in todo if is_cached(d, s) is not True]
     names = [_name(d) for d, _, _ in cold]
+    # a stepper to compile: a helper process compiles part of its helpers meanwhile (envs.model.compile_ahead)
+    helper = compile_ahead.start() if any(n.endswith(STEPPERS) for n in names) else None
     if cold and enabled():
         short = ", ".join(n.rsplit(".", 1)[1] for n in names)
         label = f"{what} ({short})" if what else short
-        _say(label, _estimate(names))
+        _say(label, _estimate(names, ahead=helper is not None))
+    steppers = [t for t in todo if _name(t[0]).endswith(STEPPERS)]
     with _lock:
         _state["quiet"] += 1
     try:
-        for disp, sig, key in todo:
-            disp.compile(sig)  # loads the cache entry where there is one
-            _state["prepared"].add(key)
-            if _name(disp).endswith(STEPPERS):
-                _state["steppers"] += 1
+        for t in [t for t in todo if t not in steppers]:
+            _compile(*t)
+        if helper is not None:  # the steppers last, once the helper process has cached its part
+            compile_ahead.compile_own()
+            compile_ahead.wait(helper)
+        for t in steppers:
+            _compile(*t)
     finally:
+        compile_ahead.stop(helper)
         with _lock:
             _state["quiet"] -= 1
     return names
+
+
+def _compile(disp, sig: tuple, key: tuple) -> None:
+    disp.compile(sig)  # loads the cache entry where there is one
+    _state["prepared"].add(key)
+    if _name(disp).endswith(STEPPERS):
+        _state["steppers"] += 1
 
 
 class _Listener(event.Listener):

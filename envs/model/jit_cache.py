@@ -34,6 +34,13 @@ import numba
 import numpy as np
 from numba.core import caching
 
+#: numba options of a jitted function that Python calls: cached, and without the C-callable (``cfunc``)
+#: wrapper numba builds by default, which nothing here uses and which costs about 17 ms of compile a function
+CALLED = dict(cache=True, no_cfunc_wrapper=True)
+#: of a helper that only jitted code calls: no Python wrapper either (about 29 ms more a function), and
+#: inlined by LLVM into its callers (``forceinline``), which is where its code runs
+INLINED = dict(CALLED, forceinline=True, no_cpython_wrapper=True)
+
 #: the packages whose jitted functions get the project-wide stamp, and whose sources make it
 PACKAGES = ("envs", "baselines")
 _ROOT = Path(__file__).resolve().parents[2]  # the folder that holds envs/ and baselines/
@@ -82,6 +89,25 @@ class ProjectUserLocator(_ProjectStamp, caching.UserProvidedCacheLocator):
 
 class ProjectInTreeLocator(_ProjectStamp, caching.InTreeCacheLocator):
     """The package's ``__pycache__``, the project's stamp."""
+
+
+def is_cached(disp, sig: tuple) -> bool | None:
+    """Whether ``disp`` has ``sig`` compiled in this process or in a fresh cache entry (``None``: cannot tell).
+
+    Reads numba's cache index the way the dispatcher does before it compiles
+    (same key, same staleness check on the source's time stamp), without
+    loading the machine code.
+    """
+    if sig in disp.overloads:
+        return True
+    try:
+        cache = disp._cache
+        if not getattr(cache, "_enabled", False):  # cache=False: numba compiles in every process
+            return False
+        key = cache._index_key(sig, disp.targetctx.codegen())
+        return key in cache._cache_file._load_index()
+    except Exception:  # another numba's internals: say so rather than guess
+        return None
 
 
 def install() -> None:

@@ -53,7 +53,10 @@ of :data:`BLOCK`), which both the serial and the threaded stepper run, and
 the single env's step :func:`envs.rl.episodes.env_step_one` (a block of one
 with the env's reward, observation and ``info`` in the same call, through
 :func:`cycle_one`), which a single env compiles instead of
-:func:`step_cycle_one`.
+:func:`step_cycle_one`.  From an empty cache a helper process compiles the
+largest passes on the other core meanwhile (:mod:`envs.model.compile_ahead`,
+whose table holds their signatures: change a pass's arguments and
+``tests/envs/model/test_compile_ahead.py`` prints the new table).
 """
 
 from __future__ import annotations
@@ -65,7 +68,7 @@ import numba
 import numpy as np
 from numba import njit
 
-from envs.model import jit_cache  # noqa: F401  (before any @njit: the cache's stamp covers every source)
+from envs.model import jit_cache  # before any @njit: the cache's stamp covers every source
 from envs.model.layout import (
     AX_D,
     AX_Q,
@@ -218,10 +221,11 @@ TWO_OVER_PI = 2.0 / math.pi
 NO_CELL = -1.0e18  # ring-buffer id of a slot that holds no cell yet
 
 # Only FMA contraction as fast-math: with it the vector body and the scalar remainder agree bit for bit.
-_JIT = dict(cache=True, error_model="numpy", fastmath={"contract"})
-# The kernel's internal passes: inlined by LLVM into the steppers, never called from Python, so numba need not
-# build the wrappers that would let Python (or C) call them (their code is compile time and nothing else).
-_PASS = dict(_JIT, forceinline=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
+# No C-callable wrapper (jit_cache.CALLED); the Python one stays on what Python calls (tests, the suite's metrics).
+_JIT = dict(jit_cache.CALLED, error_model="numpy", fastmath={"contract"})
+# The kernel's internal passes and helpers: inlined by LLVM into the steppers, never called from Python, so numba
+# need not build the wrapper that would let Python call them (its code is compile time and nothing else).
+_PASS = dict(_JIT, forceinline=True, no_cpython_wrapper=True)
 
 # Polynomials of degree 10 for exp(-z) on [0, 40/64], atan(sqrt(t))/sqrt(t) on [0, tan(pi/8)^2] and
 # cos(sqrt(t)) on [0, pi^2]: Chebyshev least-squares fits on 4000 Chebyshev nodes against mpmath
@@ -284,7 +288,7 @@ def cos_poly(th):
     return _poly10(r * r, _COS)
 
 
-@njit(forceinline=True, **_JIT)
+@njit(**_PASS)
 def atan_reduce(x):
     """For ``x >= 0``: ``(num, den, base)`` with ``atan(x) = base + atan(num / den)``, ``|num/den| <= tan(pi/8)``.
 
@@ -299,7 +303,7 @@ def atan_reduce(x):
     return num, den, base
 
 
-@njit(forceinline=True, **_JIT)
+@njit(**_PASS)
 def atan_small(b):
     """``atan(b)`` for ``|b| <= tan(pi/8)``: ``b`` times a polynomial in ``b^2``."""
     return b * _poly10(b * b, _ATAN)
@@ -356,7 +360,7 @@ def polach(w, inv_vv, mu, Q, c_eps, A):
     return psi, dF
 
 
-@njit(forceinline=True, **_JIT)
+@njit(**_PASS)
 def atan_reduce_ratio(y, x):
     """:func:`atan_reduce` of ``y / x`` (``y >= 0``, ``x > 0``) without dividing.
 
@@ -440,7 +444,7 @@ def pattern_len(level):
     return 3.0 if a == 1.0 else (2.0 if a == 2.0 else 1.0)
 
 
-@njit(forceinline=True, **_JIT)
+@njit(**_PASS)
 def orifice_psi(r, b, inv_1mb):
     """ISO 6358 flow function of a pressure ratio ``r = P_down / P_up``: 1 when choked (``r <= b``).
 
@@ -481,7 +485,7 @@ def _mix64(z):
     return z ^ (z >> np.uint64(31))
 
 
-@njit(forceinline=True, **_JIT)
+@njit(**_PASS)
 def gauss_pair(seed, axle, pair):
     """Two independent standard normal numbers determined by ``(seed, axle, pair)`` (Box-Muller, both outputs)."""
     z = _mix64(

@@ -29,7 +29,7 @@ from numba import njit
 
 from envs.model import (
     compile_notice,
-    jit_cache,  # noqa: F401  (before any @njit: the cache's stamp covers every source)
+    jit_cache,  # before any @njit: the cache's stamp covers every source
 )
 from envs.model.effects import model_effects
 from envs.model.kernel import BLOCK, cycle_one, worker_pool
@@ -64,7 +64,7 @@ def _refcounts(arrays: tuple) -> list[int]:
 _HELD_REFS = _refcounts((np.empty(0),))[0]
 
 
-@njit(cache=True)
+@njit(**jit_cache.CALLED)
 def finish_step(
     P,
     SV,
@@ -96,7 +96,7 @@ def finish_step(
     write_obs(P, SV, SA, OA, rows, fill, history, privileged, v_scale, p_scale, obs)
 
 
-@njit(cache=True, nogil=True)
+@njit(nogil=True, **jit_cache.CALLED)
 def finish_rows(
     t,
     nt,
@@ -140,17 +140,19 @@ def finish_rows(
     of the threaded stepper stepped, whose state is still in its core's cache.
     """
     n = SV.shape[0]
+    shift = n < 0  # False (shift the history, never fill it) as a run-time bool: a literal False would compile
+    # a second obs_row beside write_obs's (0.8 s of a cold start)
     for b in range(t, (n + BLOCK - 1) // BLOCK, nt):
         for k in range(b * BLOCK, min((b + 1) * BLOCK, n)):
             reward_row(k, SV, SA, OA, OV, prev, dref, aref, w, lim, T_c, parts, reward)
-            obs_row(k, P, SV, SA, OA, False, history, privileged, v_scale, p_scale, obs[k])
+            obs_row(k, P, SV, SA, OA, shift, history, privileged, v_scale, p_scale, obs[k])
             for q in range(obs.shape[1]):
                 obs_out[k, q] = obs[k, q]
             reward_out[k] = reward[k]
             info_row(k, P, SV, SA, OA, AX, parts, G, A, Wd, R)
 
 
-@njit(cache=True)
+@njit(**jit_cache.CALLED)
 def env_step_one(
     action,
     P,
@@ -225,11 +227,14 @@ def env_step_one(
         p_scale,
         obs,
     )
-    done = write_snapshot(P, SV, SA, OA, AX, parts, 0, snap)
-    return -1, reward[0], done
+    # Row 0 as a run-time int: a literal 0 would compile a second copy of write_snapshot (0.5 s of a cold start)
+    # beside the one the env's reset calls with an int64.
+    row = reward.shape[0] - 1
+    done = write_snapshot(P, SV, SA, OA, AX, parts, row, snap)
+    return -1, reward[row], done
 
 
-@njit(cache=True)
+@njit(**jit_cache.CALLED)
 def to_levels(action, out):
     """Write ``action - 3`` into ``out``; return the index of the first value outside 0..6, or -1."""
     for i in range(action.shape[0]):
@@ -240,7 +245,7 @@ def to_levels(action, out):
     return -1
 
 
-@njit(cache=True)
+@njit(**jit_cache.CALLED)
 def to_levels2d(actions, out):
     """Write ``actions - 3`` into ``out``; return the flat index of the first value outside 0..6, or -1."""
     n, m = actions.shape
@@ -355,9 +360,16 @@ class EpisodeBatch:
         p = self.plant
         rows = (self._all, self._all, self.history, self.privileged, self.v_scale, self.p_scale, self.obs)
         step_call, reset_call = p.kernel_calls()
-        calls = [reset_call, (write_obs, (p.P, p.SV, p.SA, p.OA, *rows))]
+        calls = [
+            reset_call,
+            (write_obs, (p.P, p.SV, p.SA, p.OA, *rows)),
+            (finish_step, (p.P, p.SV, p.SA, p.OA, p.OV, *self._finish_tail())),
+        ]
         if self.n == 1:
+            # finish_step and to_levels too, although env_step_one holds them: compile_notice.prepare compiles
+            # them while the helper process compiles the kernel's helpers, not after it, in env_step_one's compile
             calls += [
+                (to_levels, (self.levels[0], self.levels[0])),
                 (env_step_one, (self.levels[0], *self.one_args)),
                 (write_snapshot, (p.P, p.SV, p.SA, p.OA, p.AX, self.parts, 0, self.snap)),
             ]
@@ -366,7 +378,6 @@ class EpisodeBatch:
             calls += [
                 step_call,
                 (write_info, (p.P, p.SV, p.SA, p.OA, p.AX, self.parts, self._row_index, *arrays)),
-                (finish_step, (p.P, p.SV, p.SA, p.OA, p.OV, *self._finish_tail())),
                 (to_levels2d, (self.levels, self.levels)),
                 (finish_rows, (0, 1, *self._rows_args(), self.obs, self.reward, *arrays)),
             ]

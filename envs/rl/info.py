@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from envs.model import jit_cache  # noqa: F401  (before any @njit: the cache's stamp covers every source)
+from envs.model import jit_cache  # before any @njit: the cache's stamp covers every source
 from envs.model.layout import AX_RT, OA_MU, OA_PSI, OA_SLIDE, OA_WDON, P_DT, SA_OM, SA_P, SV_DONE, SV_STEP, SV_V, SV_X
 from envs.rl.reward import PARTS
 
@@ -33,13 +33,13 @@ def snapshot_size(n_axles: int) -> int:
     return 3 + len(_AXLE_KEYS) * n_axles + len(PARTS)
 
 
-@njit(cache=True, forceinline=True)
+@njit(**jit_cache.INLINED)
 def row_values(k, P, SV):
     """Vehicle ``k``'s ``v`` [m/s], ``x`` [m] and ``t`` [s] (the cycle count times ``dt``): one copy for both envs."""
     return SV[k, SV_V], SV[k, SV_X], SV[k, SV_STEP] * P[k, P_DT]
 
 
-@njit(cache=True, forceinline=True)
+@njit(**jit_cache.INLINED)
 def axle_values(k, i, SA, OA, AX):
     """Axle ``i``'s ``slide``, ``psi``, ``mu``, ``pressure`` [Pa], ``wheel_speed`` [m/s] (omega times the rolling
     radius) and ``watchdog`` flag (0.0 or 1.0), in :data:`_AXLE_KEYS`' order: one copy for both envs."""
@@ -53,7 +53,7 @@ def axle_values(k, i, SA, OA, AX):
     )
 
 
-@njit(cache=True)
+@njit(**jit_cache.CALLED)
 def write_snapshot(P, SV, SA, OA, AX, parts, k, out):
     """Copy vehicle ``k``'s ``info`` values into ``out`` (:func:`snapshot_size` floats); return whether its run is over.
 
@@ -78,7 +78,7 @@ def write_snapshot(P, SV, SA, OA, AX, parts, k, out):
 BATCH_AXLE_KEYS = ("slide", "psi", "mu", "pressure", "wheel_speed")
 
 
-@njit(cache=True, forceinline=True)
+@njit(**jit_cache.INLINED)
 def info_row(k, P, SV, SA, OA, AX, parts, G, A, Wd, R):
     """Vehicle ``k``'s ``info`` values into the vector env's arrays (the same numbers as :func:`write_snapshot`).
 
@@ -94,7 +94,7 @@ def info_row(k, P, SV, SA, OA, AX, parts, G, A, Wd, R):
         R[j, k] = parts[k, j]
 
 
-@njit(cache=True)
+@njit(**jit_cache.CALLED)
 def write_info(P, SV, SA, OA, AX, parts, rows, G, A, Wd, R):
     """:func:`info_row` of every vehicle ``k`` in the index array ``rows``."""
     for k in rows:

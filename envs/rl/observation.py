@@ -53,7 +53,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from envs.model import jit_cache  # noqa: F401  (before any @njit: the cache's stamp covers every source)
+from envs.model import jit_cache  # before any @njit: the cache's stamp covers every source
 from envs.model.layout import (
     OA_MU,
     OA_PSI,
@@ -135,7 +135,7 @@ def _clip(x, lo, hi):
     return min(max(x, lo), hi)
 
 
-@njit(cache=True, forceinline=True)
+@njit(**jit_cache.INLINED)
 def _ecu_blocks(o, fill, history, nax, vref, vs, acc, level, phase, demand, t, v_scale):
     """One vehicle's ECU blocks in ``o``: shift the history (or, at ``fill``, copy the new block into every slot).
 
@@ -167,7 +167,7 @@ def _ecu_blocks(o, fill, history, nax, vref, vs, acc, level, phase, demand, t, v
                 o[j * B + q] = o[q]
 
 
-@njit(cache=True)
+@njit(**jit_cache.CALLED)
 def write_obs(P, SV, SA, OA, rows, fill, history, privileged, v_scale, p_scale, out):
     """Write the observation of every vehicle ``k`` with ``rows[k]`` into ``out[k]``.
 
@@ -179,7 +179,7 @@ def write_obs(P, SV, SA, OA, rows, fill, history, privileged, v_scale, p_scale, 
             obs_row(k, P, SV, SA, OA, fill[k], history, privileged, v_scale, p_scale, out[k])
 
 
-@njit(cache=True, forceinline=True)
+@njit(**jit_cache.INLINED)
 def obs_row(k, P, SV, SA, OA, fill, history, privileged, v_scale, p_scale, o):
     """Vehicle ``k``'s observation into ``o`` (:func:`write_obs`'s row; the vector env's step calls it too)."""
     nax = SA.shape[2]
@@ -209,7 +209,7 @@ def obs_row(k, P, SV, SA, OA, fill, history, privileged, v_scale, p_scale, o):
             o[b + 1 + 3 * nax + i] = _clip(SA[SA_P, k, i] / p_scale, 0.0, 1.5)
 
 
-@njit(cache=True)
+@njit(**jit_cache.CALLED)
 def write_obs_ecu(v_ref, v_meas, acc, level, phase, demand, t, fill, history, v_scale, out):
     """The ``ecu`` observation of every vehicle from what its ECU sees (:class:`envs.model.ecu.EcuObs`).
 

@@ -64,7 +64,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numba import njit
 
-from envs.model import jit_cache  # noqa: F401  (before any @njit: the cache's stamp covers every source)
+from envs.model import jit_cache  # before any @njit: the cache's stamp covers every source
 from envs.model.layout import (
     OA_AIR,
     OA_DVMAX,
@@ -140,7 +140,7 @@ def air_ref(n_axles: int, V_c: float, p_max: float) -> float:
     return n_axles * V_c * p_max / P_ATM
 
 
-@njit(cache=True)
+@njit(**jit_cache.INLINED)
 def compute_reward(SV, SA, OA, OV, prev, rows, dref, aref, w, lim, T_c, parts, reward):
     """Write the weighted parts ``parts[k]`` and ``reward[k]`` of every vehicle (zero where not ``rows[k]``).
 
@@ -156,7 +156,7 @@ def compute_reward(SV, SA, OA, OV, prev, rows, dref, aref, w, lim, T_c, parts, r
             reward[k] = 0.0
 
 
-@njit(cache=True, forceinline=True)
+@njit(**jit_cache.INLINED)
 def reward_row(k, SV, SA, OA, OV, prev, dref, aref, w, lim, T_c, parts, reward):
     """The parts and reward of vehicle ``k`` (:func:`compute_reward`'s row; the vector env's step calls it too)."""
     nax = SA.shape[2]

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from envs.model import compile_notice
+from envs.model import compile_ahead, compile_notice
 
 ROOT = Path(__file__).resolve().parents[3]
 NOTICE = "numba is compiling"
@@ -26,6 +26,12 @@ SCRIPT = r"""
 import hashlib, sys
 import numpy as np
 import gymnasium as gym
+from numba.core import event
+compiled = []  # the functions this process compiles (not those it loads from the cache)
+class Compiled(event.Listener):
+    def on_start(self, ev): compiled.append(ev.data["dispatcher"].py_func.__name__)
+    def on_end(self, ev): pass
+event.register("numba:compile", Compiled())
 import envs
 env = gym.make("wsp/Coach-v0", conditions="low")
 print("made", file=sys.stderr, flush=True)
@@ -36,6 +42,7 @@ for _ in range(40):
     obs, r, term, trunc, info = env.step(rng.integers(2, 7, size=4))
     h.update(obs.tobytes()); h.update(np.float64(r).tobytes()); h.update(info["pressure"].tobytes())
 print(h.hexdigest())
+print("compiled here:", *compiled, file=sys.stderr)
 """
 
 
@@ -56,6 +63,10 @@ def test_fresh_interpreter_announces_the_compile_then_a_second_one_reuses_the_ca
     assert "env_step_one" in note and "once" in note and " s " in note, note  # the env's step holds the cycle
     assert notes[0] < lines.index("made"), first.stderr  # announced and done inside gym.make, before any step
     assert any(cache.rglob("*.nbi")), "nothing was cached"
+    here = set(lines[-1].split()[2:])
+    assert "env_step_one" in here and "reset_vehicles" in here, lines[-1]
+    if compile_ahead._free_cores() >= 2:  # the helper process compiled its share, which this one then loaded
+        assert not here & {"_axles", "_vehicles", "_load_block", "_sensor_noise"}, lines[-1]
 
     second = _run(["-c", SCRIPT], cache)
     assert second.returncode == 0, second.stderr
