@@ -85,7 +85,7 @@ SIGNATURES = (
     ("_check_end", "i8 i8 f8 f8[2] f8[1]"),
     ("_store_block", "i8 i8 i8 f8[2] f8[3] f8[2] f8[3] f8[1] f8[1]"),
     ("cos_poly", "f8"),
-    ("mu_profile", "f8 f8[1] f8[2] f8[2]"),
+    ("mu_profile", "f8 f8[2] f8[3] f8[3] i8"),
     ("_fill_cells", "i8 i8 i8 i8 f8[2] f8[3] f8[3] f8[2] f8[2] f8[2] f8[2] f8[1] f8[1]"),
     ("_first_bad_level", "i8[2]"),
     ("_reset_vehicle", "i8 f8[2] f8[3] f8[3] f8[3] f8[2] f8[3] f8[2] f8[2] f8[2] f8[2] f8[2] f8[3]"),

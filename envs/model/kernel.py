@@ -375,19 +375,23 @@ def atan_reduce_ratio(y, x):
 
 
 @njit(**_JIT)
-def mu_profile(x, Pk, SEGk, FOUk):
-    """``mu_min`` of the contamination description at rail position ``x`` [m] (envs.model.rail)."""
-    mu = Pk[P_MUDEF]
-    for j in range(int(Pk[P_NSEG])):
-        if x >= SEGk[j, 0] and x < SEGk[j, 1]:
-            mu = SEGk[j, 2]
-    amp = Pk[P_NAMP]
+def mu_profile(x, P, SEG, FOU, k):
+    """``mu_min`` of vehicle ``k``'s contamination description at rail position ``x`` [m] (envs.model.rail).
+
+    Indexed, not handed row views (``P[k]``): a view costs two atomic reference counts on the array,
+    shared by the threads that step other blocks of it, for every cell described.
+    """
+    mu = P[k, P_MUDEF]
+    for j in range(int(P[k, P_NSEG])):
+        if x >= SEG[k, j, 0] and x < SEG[k, j, 1]:
+            mu = SEG[k, j, 2]
+    amp = P[k, P_NAMP]
     if amp > 0.0:
         acc = 0.0
         for j in range(N_FOURIER):
-            acc += cos_poly(FOUk[j, 0] * x + FOUk[j, 1])
+            acc += cos_poly(FOU[k, j, 0] * x + FOU[k, j, 1])
         mu *= 1.0 + amp * acc
-    hi = max(Pk[P_MUMAX], mu)
+    hi = max(P[k, P_MUMAX], mu)
     return min(max(mu, MU_FLOOR), hi)
 
 
@@ -530,7 +534,7 @@ def _reset_vehicle(k, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, OV, OA):
         SA[SA_Q, k, i] = AX[k, i, AX_Q]
         c = math.floor(-AX[k, i, AX_D] / dxc)
         SA[SA_CELL, k, i] = c
-        SA[SA_MUC, k, i] = mu_profile((c + 0.5) * dxc, P[k], SEG[k], FOU[k])
+        SA[SA_MUC, k, i] = mu_profile((c + 0.5) * dxc, P, SEG, FOU, k)
         OA[OA_MU, k, i] = SA[SA_MUC, k, i]
     for j in range(RE.shape[1]):
         RE[k, j] = 0.0
@@ -548,9 +552,15 @@ def reset_vehicles(P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, mask, OV, OA):
     calling thread for every batch size: a reset costs about a microsecond per
     vehicle, less than waking threads for any batch the suite or an env resets.
     """
+    # the rows first, then the resets: a loop that tests the mask and resets in its body costs 18 ns a row
+    # skipped (75 us of a vector env's 4096 rows, for one reset), one that only tests it 0.4 ns
+    rows = np.empty(AX.shape[0], dtype=np.int64)
+    m = 0
     for k in range(AX.shape[0]):
-        if mask[k]:
-            _reset_vehicle(k, P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, OV, OA)
+        rows[m] = k
+        m += mask[k]
+    for j in range(m):
+        _reset_vehicle(rows[j], P, AX, SEG, FOU, SV, SA, RE, RT, RC, RM, OV, OA)
 
 
 # Scratch of one block of up to BLOCK vehicles, flat so that every access in a
@@ -1130,7 +1140,7 @@ def _fill_cells(k0, nb, nax, ahead, P, SEG, FOU, RE, RT, RC, RM, W, U):
         while c <= top:
             slot = int(c) & (RING - 1)
             if RC[k, slot] != c:
-                RM[k, slot] = mu_profile((c + 0.5) * dxc, P[k], SEG[k], FOU[k])
+                RM[k, slot] = mu_profile((c + 0.5) * dxc, P, SEG, FOU, k)
                 RC[k, slot] = c
                 RE[k, slot] = 0.0
                 RT[k, slot] = 0.0

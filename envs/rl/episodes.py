@@ -145,7 +145,7 @@ def finish_rows(
     for b in range(t, (n + BLOCK - 1) // BLOCK, nt):
         for k in range(b * BLOCK, min((b + 1) * BLOCK, n)):
             reward_row(k, SV, SA, OA, OV, prev, dref, aref, w, lim, T_c, parts, reward)
-            obs_row(k, P, SV, SA, OA, shift, history, privileged, v_scale, p_scale, obs[k])
+            obs_row(k, P, SV, SA, OA, shift, history, privileged, v_scale, p_scale, obs)
             for q in range(obs.shape[1]):
                 obs_out[k, q] = obs[k, q]
             reward_out[k] = reward[k]

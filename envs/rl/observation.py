@@ -136,35 +136,38 @@ def _clip(x, lo, hi):
 
 
 @njit(**jit_cache.INLINED)
-def _ecu_blocks(o, fill, history, nax, vref, vs, acc, level, phase, demand, t, v_scale):
-    """One vehicle's ECU blocks in ``o``: shift the history (or, at ``fill``, copy the new block into every slot).
+def _ecu_blocks(out, r, fill, history, nax, vref, X, k, f_vs, f_acc, f_level, f_phase, demand, t, v_scale):
+    """One vehicle's ECU blocks in ``out[r]``: shift the history (or, at ``fill``, copy the new block into every slot).
 
-    ``vs``, ``acc``, ``level``, ``phase``: the axles' values; ``demand`` = p_in / p_max; ``t`` [s].  The
-    one copy of the ECU part of the observation: :func:`write_obs` (the env, from the plant's state) and
-    :func:`write_obs_ecu` (a policy, from the ECU's view) both come here.
+    The axles' speeds, accelerations, levels and phases are ``X[f_vs, k]``, ``X[f_acc, k]``, ... (the
+    plant's ``SA`` for the env); ``demand`` = p_in / p_max; ``t`` [s].  The one copy of the ECU part of
+    the observation: :func:`write_obs` (the env, from the plant's state) and :func:`write_obs_ecu` (a
+    policy, from the ECU's view) both come here.  Everything is indexed, nothing sliced: a row's view
+    (``out[r]``, ``X[f, k]``) costs two atomic reference counts, together five times the block's own
+    work (0.48 against 0.09 ms for 4096 rows) and, in the vector env's two threads, on one shared count.
     """
     B = 6 * nax + 3
     if not fill:
         for j in range((history - 1) * B - 1, -1, -1):  # shift, newest block first
-            o[j + B] = o[j]
+            out[r, j + B] = out[r, j]
     inv_ref = 1.0 / max(vref, 0.5)
     for i in range(nax):
-        vi = vs[i]
+        vi = X[f_vs, k, i]
         sig = vref - vi
-        o[i] = _clip(vi / v_scale, -0.1, 1.5)
-        o[nax + i] = _clip(acc[i] / 10.0, -5.0, 5.0)
-        o[2 * nax + i] = _clip(sig * inv_ref, -1.0, 1.0)
-        o[3 * nax + i] = _clip(sig * (3.6 / 30.0), -6.0, 6.0)
-        o[4 * nax + i] = level[i] / 3.0
-        o[5 * nax + i] = phase[i] / 2.0
+        out[r, i] = _clip(vi / v_scale, -0.1, 1.5)
+        out[r, nax + i] = _clip(X[f_acc, k, i] / 10.0, -5.0, 5.0)
+        out[r, 2 * nax + i] = _clip(sig * inv_ref, -1.0, 1.0)
+        out[r, 3 * nax + i] = _clip(sig * (3.6 / 30.0), -6.0, 6.0)
+        out[r, 4 * nax + i] = X[f_level, k, i] / 3.0
+        out[r, 5 * nax + i] = X[f_phase, k, i] / 2.0
     g = 6 * nax
-    o[g] = _clip(vref / v_scale, -0.1, 1.5)
-    o[g + 1] = _clip(demand, 0.0, 1.0)
-    o[g + 2] = _clip(t / 100.0, 0.0, 10.0)
+    out[r, g] = _clip(vref / v_scale, -0.1, 1.5)
+    out[r, g + 1] = _clip(demand, 0.0, 1.0)
+    out[r, g + 2] = _clip(t / 100.0, 0.0, 10.0)
     if fill:
         for j in range(1, history):
             for q in range(B):
-                o[j * B + q] = o[q]
+                out[r, j * B + q] = out[r, q]
 
 
 @njit(**jit_cache.CALLED)
@@ -176,24 +179,27 @@ def write_obs(P, SV, SA, OA, rows, fill, history, privileged, v_scale, p_scale, 
     """
     for k in range(SA.shape[1]):
         if rows[k]:
-            obs_row(k, P, SV, SA, OA, fill[k], history, privileged, v_scale, p_scale, out[k])
+            obs_row(k, P, SV, SA, OA, fill[k], history, privileged, v_scale, p_scale, out)
 
 
 @njit(**jit_cache.INLINED)
-def obs_row(k, P, SV, SA, OA, fill, history, privileged, v_scale, p_scale, o):
-    """Vehicle ``k``'s observation into ``o`` (:func:`write_obs`'s row; the vector env's step calls it too)."""
+def obs_row(k, P, SV, SA, OA, fill, history, privileged, v_scale, p_scale, out):
+    """Vehicle ``k``'s observation into ``out[k]`` (:func:`write_obs`'s row; the vector env's step calls it too)."""
     nax = SA.shape[2]
     B = 6 * nax + 3
     _ecu_blocks(
-        o,
+        out,
+        k,
         fill,
         history,
         nax,
         SV[k, SV_VREF],
-        SA[SA_VS, k],
-        SA[SA_ACC, k],
-        SA[SA_LEVEL, k],
-        SA[SA_PHASE, k],
+        SA,
+        k,
+        SA_VS,
+        SA_ACC,
+        SA_LEVEL,
+        SA_PHASE,
         SV[k, SV_PIN] / P[k, P_PMAX],
         SV[k, SV_STEP] * P[k, P_DT],
         v_scale,
@@ -201,12 +207,12 @@ def obs_row(k, P, SV, SA, OA, fill, history, privileged, v_scale, p_scale, o):
     if privileged:
         b = history * B
         v = SV[k, SV_V]
-        o[b] = _clip(v / v_scale, -0.1, 1.5)
+        out[k, b] = _clip(v / v_scale, -0.1, 1.5)
         for i in range(nax):
-            o[b + 1 + i] = _clip(OA[OA_SLIDE, k, i], -1.0, 1.0)
-            o[b + 1 + nax + i] = _clip(OA[OA_PSI, k, i] / 0.4, -2.5, 2.5)
-            o[b + 1 + 2 * nax + i] = _clip(OA[OA_MU, k, i] / 0.4, 0.0, 2.5)
-            o[b + 1 + 3 * nax + i] = _clip(SA[SA_P, k, i] / p_scale, 0.0, 1.5)
+            out[k, b + 1 + i] = _clip(OA[OA_SLIDE, k, i], -1.0, 1.0)
+            out[k, b + 1 + nax + i] = _clip(OA[OA_PSI, k, i] / 0.4, -2.5, 2.5)
+            out[k, b + 1 + 2 * nax + i] = _clip(OA[OA_MU, k, i] / 0.4, 0.0, 2.5)
+            out[k, b + 1 + 3 * nax + i] = _clip(SA[SA_P, k, i] / p_scale, 0.0, 1.5)
 
 
 @njit(**jit_cache.CALLED)
@@ -219,7 +225,7 @@ def write_obs_ecu(v_ref, v_meas, acc, level, phase, demand, t, fill, history, v_
     loader of :mod:`agents.policy`, builds its input here).
     """
     n, nax = v_meas.shape
+    X = np.empty((4, n, nax))  # the axles' values as the plant's SA holds them: fields 0..3
+    X[0], X[1], X[2], X[3] = v_meas, acc, level, phase
     for k in range(n):
-        _ecu_blocks(
-            out[k], fill[k], history, nax, v_ref[k], v_meas[k], acc[k], level[k], phase[k], demand[k], t[k], v_scale
-        )
+        _ecu_blocks(out, k, fill[k], history, nax, v_ref[k], X, k, 0, 1, 2, 3, demand[k], t[k], v_scale)

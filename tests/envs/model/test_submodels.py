@@ -268,7 +268,7 @@ def test_kernel_profile_matches_the_description():
 
     P, AX, SEG, FOU = pack_vehicle(ModelConfig(), 100.0, "R", 0.0, cond)
     xs = np.linspace(-30, 200, 777)
-    got = np.array([kernel.mu_profile(x, P, SEG, FOU) for x in xs])
+    got = np.array([kernel.mu_profile(x, P[None], SEG[None], FOU[None], 0) for x in xs])
     np.testing.assert_allclose(got, cond.mu_min_at(xs), rtol=1e-12)
     assert np.std(cond.mu_min_at(np.linspace(1000, 5000, 4000)) / 0.08 - 1) == pytest.approx(0.1, rel=0.25)
 
