@@ -19,13 +19,9 @@ contaminated one, so a noisy dry rail is not biased downwards).
 from __future__ import annotations
 
 import math
-import threading
 from dataclasses import dataclass, replace
 
 import numpy as np
-from numba import njit
-
-from envs.model import jit_cache  # before any @njit: the cache's stamp covers every source
 
 MAX_SEGMENTS = 8  # segments per description the kernel holds
 N_FOURIER = 16  # cosines of the smooth noise
@@ -69,10 +65,8 @@ class Contamination:
         # The entropy [0x5A11, seed]; as a uint32 array where the seed fits one word: the same stream as the
         # list, without the list's slow coercion (the vector env draws a rail at every episode's start).
         seed = int(self.seed)
-        if 0 <= seed < 2**32:
-            rng = noise_generator(seed)
-        else:
-            rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([0x5A11, seed])))
+        entropy = np.array([0x5A11, seed], dtype=np.uint32) if 0 <= seed < 2**32 else [0x5A11, seed]
+        rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence(entropy)))
         out = np.empty((N_FOURIER, 2))
         out[:, 0] = rng.normal(0.0, 1.0 / self.noise_corr_m, N_FOURIER)  # wavenumbers [rad/m]
         out[:, 1] = rng.uniform(0.0, 2.0 * math.pi, N_FOURIER)  # phases [rad]
@@ -98,71 +92,6 @@ class Contamination:
     def with_noise(self, std: float, corr_m: float, seed: int) -> "Contamination":
         """A copy with smooth noise of relative ``std`` and correlation ``corr_m``."""
         return replace(self, noise_std=std, noise_corr_m=corr_m, seed=seed)
-
-
-@njit(**jit_cache.CALLED)
-def _seed_words(seed):
-    """``np.random.SeedSequence([0x5A11, seed]).generate_state(4, np.uint64)`` for ``0 <= seed < 2**32``.
-
-    NumPy's algorithm (O'Neill's ``seed_seq`` hash as ``numpy.random.SeedSequence`` implements it,
-    pool of four 32-bit words), in 0.35 us instead of the 8 us of building the SeedSequence and
-    drawing from it, which is most of a rail's noise draw (the vector env draws one per episode).
-    """
-    m = np.uint64(0xFFFFFFFF)
-    hc = np.uint64(0x43B0D7E5)
-    pool = np.zeros(4, dtype=np.uint64)
-    for i in range(4):  # the entropy [0x5A11, seed], padded with zeros to the pool
-        v = np.uint64(0x5A11) if i == 0 else (np.uint64(seed) if i == 1 else np.uint64(0))
-        v = (v ^ hc) & m
-        hc = (hc * np.uint64(0x931E8875)) & m
-        v = (v * hc) & m
-        pool[i] = v ^ (v >> np.uint64(16))
-    for src in range(4):
-        for dst in range(4):
-            if src != dst:
-                v = (pool[src] ^ hc) & m
-                hc = (hc * np.uint64(0x931E8875)) & m
-                v = (v * hc) & m
-                v ^= v >> np.uint64(16)
-                r = (np.uint64(0xCA01F9DD) * pool[dst] - np.uint64(0x4973F715) * v) & m
-                pool[dst] = r ^ (r >> np.uint64(16))
-    hb = np.uint64(0x8B51F9DD)
-    w = np.zeros(4, dtype=np.uint64)
-    for i in range(8):  # eight 32-bit words, little end first in each 64-bit word
-        v = (pool[i % 4] ^ hb) & m
-        hb = (hb * np.uint64(0x58F38DED)) & m
-        v = (v * hb) & m
-        v ^= v >> np.uint64(16)
-        w[i // 2] |= v << np.uint64(32 * (i % 2))
-    return w[0], w[1], w[2], w[3]
-
-
-_PCG_MULT = (2549297995355413924 << 64) + 4865540595714422341  # PCG64's 128-bit LCG multiplier
-_M128 = (1 << 128) - 1
-_NOISE_GEN = threading.local()  # one reusable Generator per thread
-
-
-def noise_generator(seed: int) -> np.random.Generator:
-    """The stream of ``np.random.Generator(np.random.PCG64(np.random.SeedSequence([0x5A11, seed])))``.
-
-    For ``0 <= seed < 2**32``: NumPy's seeding of PCG64 from the SeedSequence's four words
-    (``pcg64_set_seed``: state and increment from two 128-bit words, two LCG steps) set into a
-    Generator this thread keeps, instead of three objects built anew (17 us against 5 us a rail).
-    The returned Generator is this thread's: draw from it before the next call.
-    """
-    w0, w1, w2, w3 = _seed_words(seed)
-    inc = ((((int(w2) << 64) | int(w3)) << 1) | 1) & _M128
-    state = ((inc + ((int(w0) << 64) | int(w1))) * _PCG_MULT + inc) & _M128
-    gen = getattr(_NOISE_GEN, "gen", None)
-    if gen is None:
-        gen = _NOISE_GEN.gen = np.random.Generator(np.random.PCG64(0))
-    gen.bit_generator.state = {
-        "bit_generator": "PCG64",
-        "state": {"state": state, "inc": inc},
-        "has_uint32": 0,
-        "uinteger": 0,
-    }
-    return gen
 
 
 _LOW = dict(mu_min=0.08, mu_max=0.20)
