@@ -176,6 +176,30 @@ def test_a_large_parallel_batch_equals_the_serial_path():
         traces_equal(big[k], simulate([runs[k]], max_time_s=8.0)[0])
 
 
+def test_a_masked_reset_puts_its_rows_at_onset_and_leaves_the_others_alone():
+    # rows at the start, inside and at the end of a batch of more than SERIAL_MAX: each reset row's state is
+    # that of a fresh plant of its run, bit for bit, and every other row keeps its state
+    runs = [replace(RUNS[k % len(RUNS)], v0_kmh=60.0 + k) for k in range(130)]
+    plant = Plant.build(runs)
+    plant.reset()
+    lv = np.full((plant.n, plant.n_axles), 2, dtype=np.int64)
+    for _ in range(15):
+        plant.step(lv)
+    mask = np.zeros(plant.n, dtype=np.bool_)
+    mask[[0, 1, 64, 77, 129]] = True
+    arrays = ("SV", "SA", "OA", "OV", "RE", "RT", "RC", "RM")
+    before = {a: getattr(plant, a).copy() for a in arrays}
+    plant.reset(mask)
+    fresh = Plant.build([runs[k] for k in np.flatnonzero(mask)])
+    fresh.reset()
+    for a in arrays:
+        now, then, onset = getattr(plant, a), before[a], getattr(fresh, a)
+        axis = 1 if a in ("SA", "OA") else 0  # SA and OA are (field, vehicle, axle)
+        np.testing.assert_array_equal(np.compress(~mask, now, axis), np.compress(~mask, then, axis), err_msg=a)
+        np.testing.assert_array_equal(np.compress(mask, now, axis), onset, err_msg=a)
+    assert not np.array_equal(np.compress(mask, before["SV"], 0), fresh.SV)  # the reset rows had moved
+
+
 def test_bad_input_is_refused_with_a_clear_message():
     plant = Plant.build([RunSpec()])
     plant.reset()
