@@ -89,6 +89,7 @@ SIGNATURES = (
     ("_fill_cells", "i8 i8 i8 i8 f8[2] f8[3] f8[3] f8[2] f8[2] f8[2] f8[2] f8[1] f8[1]"),
     ("_first_bad_level", "i8[2]"),
     ("_reset_vehicle", "i8 f8[2] f8[3] f8[3] f8[3] f8[2] f8[3] f8[2] f8[2] f8[2] f8[2] f8[2] f8[3]"),
+    ("nn", "i8"),
 )
 # fmt: on
 #: the helpers the helper process compiles: the largest passes of the cycle with the helpers only they call,

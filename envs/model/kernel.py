@@ -593,11 +593,16 @@ NF = 88
  U_FILL) = (f * BLOCK for f in range(59))
 # fmt: on
 U_PT = 59 * BLOCK  # the pad-friction table: U[U_PT + (a * PF_NN + b) * BLOCK + j]
-U_MUB = U_PT + PF_NV * PF_NN * BLOCK  # its column at the vehicle speed: U[U_MUB + b * BLOCK + j]
+# The two table columns around the vehicle speed (_broadcast): their index (-1: none yet), the lower column and
+# the difference to the upper one, U[U_PFLO + b * BLOCK + j]; then the speed's fraction between them
+U_PFIA = U_PT + PF_NV * PF_NN * BLOCK
+U_PFLO = U_PFIA + BLOCK
+U_PFDF = U_PFLO + PF_NN * BLOCK
+U_PFT = U_PFDF + PF_NN * BLOCK
 # U_FILL: the last rail cell described (_fill_cells); U_XNX: where the next axle enters a cell;
 # U_TWDN: the safety timer in sensor samples; U_AINH: exp(-dt / (2 tau_in)); U_ARL: relay decay over
 # dt; U_GG: g * gradient; U_QS: static axle load
-NUF = 59 + (PF_NV + 1) * PF_NN
+NUF = 59 + (PF_NV + 2) * PF_NN + 2
 
 # fmt: off
 _SA_TO_F = ((SA_OM, F_OM), (SA_P, F_P), (SA_N, F_N), (SA_EOWN, F_EOWN), (SA_EOTH, F_EOTH),
@@ -661,6 +666,7 @@ def _load_block(k0, nb, P, AX, SV, SA, levels, W, U):
         U[U_TCA + j] = Pk[P_TC_ADH] * G_ACC / AX.shape[1]  # times the sum of the axles' mu
         U[U_QS + j] = AX[k, 0, AX_Q]
         U[U_PFDV + j] = 1.0 / Pk[P_PF_DV]
+        U[U_PFIA + j] = -1.0
         for t in range(PF_NV * PF_NN):
             U[U_PT + t * BLOCK + j] = Pk[P_PF_TAB + t]
         U[U_NOISE + j] = Pk[P_SN_NOISE] * Pk[FX_SENSOR]
@@ -670,49 +676,60 @@ def _load_block(k0, nb, P, AX, SV, SA, levels, W, U):
         for i in range(nax):
             e = i * nb + j
             for f_sa, f_w in _SA_TO_F:
-                W[f_w + e] = SA[f_sa, k, i]
+                W[nn(f_w + e)] = SA[f_sa, k, i]
             for f_w, _ in _F_TO_OA:
-                W[f_w + e] = 0.0
+                W[nn(f_w + e)] = 0.0
             for f_p, f_w in _P_TO_F:
-                W[f_w + e] = Pk[f_p]
+                W[nn(f_w + e)] = Pk[f_p]
             for f_w in _F_ZERO:
-                W[f_w + e] = 0.0
-            W[F_NEXT + e] = (W[F_CELL + e] + 1.0) * Pk[P_DXC]
+                W[nn(f_w + e)] = 0.0
+            W[nn(F_NEXT + e)] = (W[nn(F_CELL + e)] + 1.0) * Pk[P_DXC]
             r = AX[k, i, AX_RT]
-            W[F_R + e], W[F_JDT + e], W[F_R2 + e] = r, Pk[P_J] / dt, r * r
-            W[F_RS + e] = Pk[P_R] * (1.0 + Pk[P_SN_RERR] * Pk[FX_SENSOR])  # radius the speed sensor uses
-            W[F_D + e] = AX[k, i, AX_D]
-            W[F_NAPP + e] = Pk[P_ETA] * Pk[P_IP]
-            W[F_NREL + e] = (2.0 - Pk[P_ETA]) * Pk[P_IP]
-            W[F_NDRB + e] = Pk[P_ND] * Pk[P_RB]  # Barna, eq. 7 without mu_p
-            W[F_AIRG + e] = Pk[P_VC] / P_ATM  # [NL/Pa]
-            W[F_IDE + e] = 1.0 / (Pk[P_ELIM] - Pk[P_EMIN])
-            W[F_AF + e] = math.exp(-dt / Pk[P_TF])
-            W[F_AV + e] = math.exp(-dt / Pk[P_TV])
-            W[F_DEC + e] = dec
-            W[F_OWNG + e] = Pk[P_TREST] * (1.0 - dec)  # [s] E_own's response to e held over dt
-            W[F_DTDX + e] = dt / Pk[P_DXC]
-            W[F_IDN + e] = 1.0 / Pk[P_PF_DN]
-            W[F_HOT + e] = Pk[P_PF_HOT] * Pk[FX_PAD]
-            W[F_IB + e] = 1.0 / (1.0 - Pk[P_PL_B])
-            W[F_KF + e] = p_max / (Pk[P_TF] * (p_max + P_ATM) * psi0)  # choked-flow gains (class docstring)
-            W[F_KV + e] = p_max / (Pk[P_TV] * (p_max + P_ATM) * psi0)
-            W[F_IPITCH + e] = 1.0 / Pk[P_SN_PITCH] if Pk[FX_SENSOR] > 0.0 else 1.0
-            W[F_WDREL + e], W[F_TWDN + e] = U[U_WDREL + j], U[U_TWDN + j]
+            W[nn(F_R + e)], W[nn(F_JDT + e)], W[nn(F_R2 + e)] = r, Pk[P_J] / dt, r * r
+            W[nn(F_RS + e)] = Pk[P_R] * (1.0 + Pk[P_SN_RERR] * Pk[FX_SENSOR])  # radius the speed sensor uses
+            W[nn(F_D + e)] = AX[k, i, AX_D]
+            W[nn(F_NAPP + e)] = Pk[P_ETA] * Pk[P_IP]
+            W[nn(F_NREL + e)] = (2.0 - Pk[P_ETA]) * Pk[P_IP]
+            W[nn(F_NDRB + e)] = Pk[P_ND] * Pk[P_RB]  # Barna, eq. 7 without mu_p
+            W[nn(F_AIRG + e)] = Pk[P_VC] / P_ATM  # [NL/Pa]
+            W[nn(F_IDE + e)] = 1.0 / (Pk[P_ELIM] - Pk[P_EMIN])
+            W[nn(F_AF + e)] = math.exp(-dt / Pk[P_TF])
+            W[nn(F_AV + e)] = math.exp(-dt / Pk[P_TV])
+            W[nn(F_DEC + e)] = dec
+            W[nn(F_OWNG + e)] = Pk[P_TREST] * (1.0 - dec)  # [s] E_own's response to e held over dt
+            W[nn(F_DTDX + e)] = dt / Pk[P_DXC]
+            W[nn(F_IDN + e)] = 1.0 / Pk[P_PF_DN]
+            W[nn(F_HOT + e)] = Pk[P_PF_HOT] * Pk[FX_PAD]
+            W[nn(F_IB + e)] = 1.0 / (1.0 - Pk[P_PL_B])
+            W[nn(F_KF + e)] = p_max / (Pk[P_TF] * (p_max + P_ATM) * psi0)  # choked-flow gains (class docstring)
+            W[nn(F_KV + e)] = p_max / (Pk[P_TV] * (p_max + P_ATM) * psi0)
+            W[nn(F_IPITCH + e)] = 1.0 / Pk[P_SN_PITCH] if Pk[FX_SENSOR] > 0.0 else 1.0
+            W[nn(F_WDREL + e)], W[nn(F_TWDN + e)] = U[U_WDREL + j], U[U_TWDN + j]
             lv = float(levels[k, i])
-            if lv != W[F_LEVEL + e] and act > 0.0:  # a new level restarts its pattern (model.md §4)
-                W[F_LEVEL + e] = lv
-                W[F_PHASE + e] = 0.0
-                W[F_SLOT + e] = 0.0
+            if lv != W[nn(F_LEVEL + e)] and act > 0.0:  # a new level restarts its pattern (model.md §4)
+                W[nn(F_LEVEL + e)] = lv
+                W[nn(F_PHASE + e)] = 0.0
+                W[nn(F_SLOT + e)] = 0.0
     for j in range(nb):
         _next_entry(j, nb, nax, W, U)
         # the cells described so far: every cell up to one past the leading axle's (the last window's
         # fill reached further); at onset none, so the first fill covers all the axles from the last one
         lo = hi = W[F_CELL + j]
         for i in range(1, nax):
-            lo, hi = min(lo, W[F_CELL + i * nb + j]), max(hi, W[F_CELL + i * nb + j])
+            lo, hi = min(lo, W[nn(F_CELL + i * nb + j)]), max(hi, W[nn(F_CELL + i * nb + j)])
         U[U_FILL + j] = lo if U[U_STEP + j] == 0.0 else hi
     _broadcast(nb, nax, W, U, nb > 0)  # pad: always (a bool, not the literal True: one compiled _broadcast)
+
+
+@njit(forceinline=True, **_JIT)
+def nn(k):
+    """Index ``k`` (an int64 that is never negative) as unsigned: numba then leaves out its wraparound.
+
+    Numba adds the array's length to a negative signed index; where LLVM cannot prove ``k >= 0``
+    (``i * nb + j`` with a run-time ``nb``), every access pays a compare and a select, and a loop of
+    them does not vectorise: the broadcast of :func:`_broadcast` took 2.3 times as long (measured).
+    """
+    return np.uint64(k)
 
 
 @njit(**_PASS)
@@ -724,33 +741,60 @@ def _broadcast(nb, nax, W, U, pad):
     the constant ``mu_p`` of the base model comes through unchanged) and in
     the clamping force per lane in :func:`_axles`.  Without ``pad`` (no vehicle
     of the block has the effect, so every table is flat) the columns written
-    when the block was loaded stay valid and are not rewritten.
+    when the block was loaded stay valid and are not rewritten.  The two table
+    columns around each vehicle's speed (``a`` and ``b - a``) are kept in ``U``
+    and copied again only when the speed crosses a table point, so that the
+    interpolation runs in the vectorised copy loop instead of reading the
+    table vehicle by vehicle (with the unsigned lane indices of :func:`nn`,
+    the whole pass went from 15 % to 7 % of a cycle with every effect on,
+    sampled with ``perf``).
     """
     for j in range(nb):
         U[U_SUMF + j] = 1.0 / max(U[U_V + j], U[U_VEPS + j])  # (scratch use: 1 / max(v, v_eps))
         pin_mid = U[U_PMAX + j] - (U[U_PMAX + j] - U[U_PIN + j]) * U[U_AINH + j]  # mid-step p_in
         U[U_PINB + j] = U[U_PINR + j] if U[U_PL + j] > 0.0 else pin_mid  # after the relay valve (pneumatic_lag)
     if pad:
+        # Columns ia and ia + 1 of the table are copied only when ia changes (a few times in a run), so
+        # that the interpolation, a + (b - a) t, vectorises instead of reading the table row by row.
+        moved = 0
         for j in range(nb):
             a = min(U[U_V + j] * U[U_PFDV + j], U[U_PFNV + j] - 1.0)
-            ia = min(int(a), int(U[U_PFNV + j]) - 2)
-            t = a - ia
-            for b in range(PF_NN):
-                lo = U[U_PT + (ia * PF_NN + b) * BLOCK + j]
-                hi = U[U_PT + ((ia + 1) * PF_NN + b) * BLOCK + j]
-                U[U_MUB + b * BLOCK + j] = lo + (hi - lo) * t
-        for b in range(PF_NN):
-            for i in range(nax):
-                for j in range(nb):
-                    W[F_PF0 + b * LS + i * nb + j] = U[U_MUB + b * BLOCK + j]
+            ia = float(min(int(a), int(U[U_PFNV + j]) - 2))
+            U[U_PFT + j] = a - ia
+            moved += 1 if ia != U[U_PFIA + j] else 0
+        if moved > 0:
+            for j in range(nb):
+                a = min(U[U_V + j] * U[U_PFDV + j], U[U_PFNV + j] - 1.0)
+                ia = min(int(a), int(U[U_PFNV + j]) - 2)
+                if ia == U[U_PFIA + j]:
+                    continue
+                U[U_PFIA + j] = ia
+                for b in range(PF_NN):
+                    lo = U[U_PT + (ia * PF_NN + b) * BLOCK + j]
+                    U[U_PFLO + b * BLOCK + j] = lo
+                    U[U_PFDF + b * BLOCK + j] = U[U_PT + ((ia + 1) * PF_NN + b) * BLOCK + j] - lo
+        for i in range(nax):  # the column interpolated per lane, in the same pass as the vehicle values below
+            for j in range(nb):
+                e = i * nb + j
+                W[nn(F_V + e)] = U[U_V + j]
+                W[nn(F_IVV + e)] = U[U_SUMF + j]
+                W[nn(F_DVP + e)] = U[U_DVP + j]
+                W[nn(F_PINM + e)] = U[U_PINB + j]
+                W[nn(F_ACT + e)] = U[U_ACT + j]
+                t = U[U_PFT + j]
+                W[nn(F_PF0 + e)] = U[U_PFLO + j] + U[U_PFDF + j] * t
+                W[nn(F_PF1 + e)] = U[U_PFLO + BLOCK + j] + U[U_PFDF + BLOCK + j] * t
+                W[nn(F_PF2 + e)] = U[U_PFLO + 2 * BLOCK + j] + U[U_PFDF + 2 * BLOCK + j] * t
+                W[nn(F_PF3 + e)] = U[U_PFLO + 3 * BLOCK + j] + U[U_PFDF + 3 * BLOCK + j] * t
+        return
     for i in range(nax):  # axle-major, so that each copy is one contiguous run of lanes
         for j in range(nb):
             e = i * nb + j
-            W[F_V + e] = U[U_V + j]
-            W[F_IVV + e] = U[U_SUMF + j]
-            W[F_DVP + e] = U[U_DVP + j]
-            W[F_PINM + e] = U[U_PINB + j]
-            W[F_ACT + e] = U[U_ACT + j]
+            W[nn(F_V + e)] = U[U_V + j]
+            W[nn(F_IVV + e)] = U[U_SUMF + j]
+            W[nn(F_DVP + e)] = U[U_DVP + j]
+            W[nn(F_PINM + e)] = U[U_PINB + j]
+            W[nn(F_ACT + e)] = U[U_ACT + j]
 
 
 @njit(**_PASS)
@@ -978,13 +1022,13 @@ def _vehicles(nb, nax, dt, W, U, coupled, lag, load):
         U[U_SUMF + j] = 0.0
     for i in range(nax):
         for j in range(nb):
-            U[U_SUMF + j] += W[F_F0 + i * nb + j]
+            U[U_SUMF + j] += W[nn(F_F0 + i * nb + j)]
     if coupled:  # branch-free over the block; uncoupled vehicles keep F_c = 0 and the train's state
         for j in range(nb):
             U[U_FC + j] = 0.0  # (scratch use: the sum of the axles' mu)
         for i in range(nax):
             for j in range(nb):
-                U[U_FC + j] += W[F_MU + i * nb + j]
+                U[U_FC + j] += W[nn(F_MU + i * nb + j)]
         for j in range(nb):
             on = U[U_TC + j] > 0.0 and U[U_ACT + j] > 0.0
             v = U[U_V + j]
@@ -1027,8 +1071,8 @@ def _vehicles(nb, nax, dt, W, U, coupled, lag, load):
         for j in range(nb):  # branch-free over the block (vectorises); other vehicles keep their loads
             on = U[U_LT + j] > 0.0 and U[U_ACT + j] > 0.0
             vdot = U[U_DVP + j] / dt
-            Twa = -0.5 * (W[F_F0 + j] + W[F_F0 + nb + j])  # rail force on each front wheelset, along motion
-            Twp = -0.5 * (W[F_F0 + 2 * nb + j] + W[F_F0 + 3 * nb + j])
+            Twa = -0.5 * (W[F_F0 + j] + W[nn(F_F0 + nb + j)])  # rail force on each front wheelset, along motion
+            Twp = -0.5 * (W[nn(F_F0 + 2 * nb + j)] + W[nn(F_F0 + 3 * nb + j)])
             q1, q2, q3, q4 = axle_loads(
                 U[U_MC + j],
                 U[U_MB + j],
@@ -1046,9 +1090,9 @@ def _vehicles(nb, nax, dt, W, U, coupled, lag, load):
             )
             q_min = 0.01 * U[U_QS + j]  # a wheel never lifts off in this quasi-static model
             W[F_Q + j] = max(q1, q_min) if on else W[F_Q + j]
-            W[F_Q + nb + j] = max(q2, q_min) if on else W[F_Q + nb + j]
-            W[F_Q + 2 * nb + j] = max(q3, q_min) if on else W[F_Q + 2 * nb + j]
-            W[F_Q + 3 * nb + j] = max(q4, q_min) if on else W[F_Q + 3 * nb + j]
+            W[nn(F_Q + nb + j)] = max(q2, q_min) if on else W[nn(F_Q + nb + j)]
+            W[nn(F_Q + 2 * nb + j)] = max(q3, q_min) if on else W[nn(F_Q + 2 * nb + j)]
+            W[nn(F_Q + 3 * nb + j)] = max(q4, q_min) if on else W[nn(F_Q + 3 * nb + j)]
     return ending
 
 
@@ -1067,33 +1111,33 @@ def _enter_cells(k0, nb, nax, dt, P, SEG, FOU, RE, RT, RC, RM, W, U):
             continue
         for i in range(nax):
             e = i * nb + j
-            if x - W[F_D + e] < W[F_NEXT + e]:
+            if x - W[nn(F_D + e)] < W[nn(F_NEXT + e)]:
                 continue
-            k = k0 + j
+            k = nn(k0 + j)
             dxc = U[U_DXC + j]
             t_now = U[U_STEP + j] * dt
             t_rest = U[U_TREST + j]
-            old = W[F_CELL + e]
+            old = W[nn(F_CELL + e)]
             c = old + 1.0
-            mu_old = W[F_MUC + e]
-            W[F_MUC + e] = RM[k, int(c) & (RING - 1)]  # written by _fill_cells
-            if W[F_REC + e] > 0.0:  # decay by exp_neg: past 40 t_rest a deposit keeps exp(-40) of itself
+            mu_old = W[nn(F_MUC + e)]
+            W[nn(F_MUC + e)] = RM[k, int(c) & (RING - 1)]  # written by _fill_cells
+            if W[nn(F_REC + e)] > 0.0:  # decay by exp_neg: past 40 t_rest a deposit keeps exp(-40) of itself
                 slot = int(old) & (RING - 1)
                 if RC[k, slot] == old:
-                    RE[k, slot] = RE[k, slot] * exp_neg((t_now - RT[k, slot]) / t_rest) + W[F_DEP + e]
+                    RE[k, slot] = RE[k, slot] * exp_neg((t_now - RT[k, slot]) / t_rest) + W[nn(F_DEP + e)]
                 else:  # the cell the axle stood in at onset: nobody entered it in the run
-                    RE[k, slot] = W[F_DEP + e]
+                    RE[k, slot] = W[nn(F_DEP + e)]
                     RC[k, slot] = old
                     RM[k, slot] = mu_old
                 RT[k, slot] = t_now
                 slot = int(c) & (RING - 1)
                 if RC[k, slot] == c:
-                    W[F_EOTH + e] = RE[k, slot] * exp_neg((t_now - RT[k, slot]) / t_rest)
+                    W[nn(F_EOTH + e)] = RE[k, slot] * exp_neg((t_now - RT[k, slot]) / t_rest)
                 else:
-                    W[F_EOTH + e] = 0.0
-                W[F_DEP + e] = 0.0
-            W[F_CELL + e] = c
-            W[F_NEXT + e] = (c + 1.0) * dxc
+                    W[nn(F_EOTH + e)] = 0.0
+                W[nn(F_DEP + e)] = 0.0
+            W[nn(F_CELL + e)] = c
+            W[nn(F_NEXT + e)] = (c + 1.0) * dxc
         _next_entry(j, nb, nax, W, U)
 
 
@@ -1106,7 +1150,7 @@ def _next_entry(j, nb, nax, W, U):
     """
     xn = W[F_NEXT + j] + W[F_D + j]
     for i in range(1, nax):
-        xn = min(xn, W[F_NEXT + i * nb + j] + W[F_D + i * nb + j])
+        xn = min(xn, W[nn(F_NEXT + i * nb + j)] + W[nn(F_D + i * nb + j)])
     U[U_XNX + j] = xn - 1e-6
 
 
@@ -1134,7 +1178,7 @@ def _fill_cells(k0, nb, nax, ahead, P, SEG, FOU, RE, RT, RC, RM, W, U):
         dxc = U[U_DXC + j]
         top = W[F_CELL + j]
         for i in range(1, nax):
-            top = max(top, W[F_CELL + i * nb + j])
+            top = max(top, W[nn(F_CELL + i * nb + j)])
         top += ahead
         c = U[U_FILL + j] + 1.0
         while c <= top:
