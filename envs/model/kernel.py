@@ -773,20 +773,6 @@ def _broadcast(nb, nax, W, U, pad):
                     lo = U[U_PT + (ia * PF_NN + b) * BLOCK + j]
                     U[U_PFLO + b * BLOCK + j] = lo
                     U[U_PFDF + b * BLOCK + j] = U[U_PT + ((ia + 1) * PF_NN + b) * BLOCK + j] - lo
-        for i in range(nax):  # the column interpolated per lane, in the same pass as the vehicle values below
-            for j in range(nb):
-                e = i * nb + j
-                W[nn(F_V + e)] = U[U_V + j]
-                W[nn(F_IVV + e)] = U[U_SUMF + j]
-                W[nn(F_DVP + e)] = U[U_DVP + j]
-                W[nn(F_PINM + e)] = U[U_PINB + j]
-                W[nn(F_ACT + e)] = U[U_ACT + j]
-                t = U[U_PFT + j]
-                W[nn(F_PF0 + e)] = U[U_PFLO + j] + U[U_PFDF + j] * t
-                W[nn(F_PF1 + e)] = U[U_PFLO + BLOCK + j] + U[U_PFDF + BLOCK + j] * t
-                W[nn(F_PF2 + e)] = U[U_PFLO + 2 * BLOCK + j] + U[U_PFDF + 2 * BLOCK + j] * t
-                W[nn(F_PF3 + e)] = U[U_PFLO + 3 * BLOCK + j] + U[U_PFDF + 3 * BLOCK + j] * t
-        return
     for i in range(nax):  # axle-major, so that each copy is one contiguous run of lanes
         for j in range(nb):
             e = i * nb + j
@@ -795,6 +781,12 @@ def _broadcast(nb, nax, W, U, pad):
             W[nn(F_DVP + e)] = U[U_DVP + j]
             W[nn(F_PINM + e)] = U[U_PINB + j]
             W[nn(F_ACT + e)] = U[U_ACT + j]
+            if pad:  # the column interpolated per lane, in the same pass (LLVM takes the test out of the loop)
+                t = U[U_PFT + j]
+                W[nn(F_PF0 + e)] = U[U_PFLO + j] + U[U_PFDF + j] * t
+                W[nn(F_PF1 + e)] = U[U_PFLO + BLOCK + j] + U[U_PFDF + BLOCK + j] * t
+                W[nn(F_PF2 + e)] = U[U_PFLO + 2 * BLOCK + j] + U[U_PFDF + 2 * BLOCK + j] * t
+                W[nn(F_PF3 + e)] = U[U_PFLO + 3 * BLOCK + j] + U[U_PFDF + 3 * BLOCK + j] * t
 
 
 @njit(**_PASS)
