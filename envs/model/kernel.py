@@ -746,7 +746,7 @@ def _broadcast(nb, nax, W, U, pad):
     and copied again only when the speed crosses a table point, so that the
     interpolation runs in the vectorised copy loop instead of reading the
     table vehicle by vehicle (with the unsigned lane indices of :func:`nn`,
-    the whole pass went from 15 % to 7 % of a cycle with every effect on,
+    the whole pass went from 15 % to 4 % of a cycle with every effect on,
     sampled with ``perf``).
     """
     for j in range(nb):
