@@ -22,6 +22,7 @@ a step allocates nothing but what it returns.
 from __future__ import annotations
 
 import sys
+import threading
 from dataclasses import replace
 
 import numpy as np
@@ -32,7 +33,7 @@ from envs.model import (
     jit_cache,  # before any @njit: the cache's stamp covers every source
 )
 from envs.model.effects import model_effects
-from envs.model.kernel import BLOCK, cycle_one, worker_pool
+from envs.model.kernel import cycle_one, worker_pool
 from envs.model.layout import SA_LEVEL, SA_PHASE
 from envs.model.params import KMH, ModelConfig
 from envs.model.params import preset as get_preset
@@ -100,6 +101,7 @@ def finish_step(
 def finish_rows(
     t,
     nt,
+    skip,
     P,
     SV,
     SA,
@@ -126,30 +128,35 @@ def finish_rows(
     Wd,
     R,
 ):
-    """The vector env's :func:`finish_step` of the rows of kernel blocks ``t, t + nt, ...``, with what the step returns.
+    """The vector env's :func:`finish_step` of part ``t`` of ``nt`` of the rows, with what the step returns.
 
     Per row: the reward (:func:`envs.rl.reward.reward_row`), the observation
     (:func:`envs.rl.observation.obs_row`, history shifted), then copies of
     both into the fresh ``obs_out`` and ``reward_out`` and the row's ``info``
     values (:func:`envs.rl.info.info_row`).  One pass over the plant's rows
     instead of four (reward, observation, copies, ``info``), each of which
-    read the whole batch's state again after the kernel had left it in the
-    other core's cache.  The numbers are those of :func:`finish_step` and
-    :func:`envs.rl.info.write_info`.  Releases the GIL: thread ``t`` of ``nt``
-    takes the blocks of :data:`envs.model.kernel.BLOCK` rows that thread ``t``
-    of the threaded stepper stepped, whose state is still in its core's cache.
+    read the whole batch's state again.  The numbers are those of
+    :func:`finish_step` and :func:`envs.rl.info.write_info`.  Releases the
+    GIL: thread ``t`` of ``nt`` takes the ``t``-th of ``nt`` contiguous runs
+    of rows.  Not the kernel's interleaved blocks: the rows' outputs are a
+    few bytes each (a reward, a watchdog flag), so two threads writing
+    alternate blocks of eight rows shared nearly every cache line they
+    wrote, and two threads took longer than one (1.0 ms against 0.75 ms at
+    4096 rows; 0.5 ms in contiguous halves).  Rows with ``skip[k]`` are
+    left as they are: they restart meanwhile (:meth:`EpisodeBatch.step_out`).
     """
     n = SV.shape[0]
     shift = n < 0  # False (shift the history, never fill it) as a run-time bool: a literal False would compile
     # a second obs_row beside write_obs's (0.8 s of a cold start)
-    for b in range(t, (n + BLOCK - 1) // BLOCK, nt):
-        for k in range(b * BLOCK, min((b + 1) * BLOCK, n)):
-            reward_row(k, SV, SA, OA, OV, prev, dref, aref, w, lim, T_c, parts, reward)
-            obs_row(k, P, SV, SA, OA, shift, history, privileged, v_scale, p_scale, obs)
-            for q in range(obs.shape[1]):
-                obs_out[k, q] = obs[k, q]
-            reward_out[k] = reward[k]
-            info_row(k, P, SV, SA, OA, AX, parts, G, A, Wd, R)
+    for k in range(n * t // nt, n * (t + 1) // nt):
+        if skip[k]:
+            continue
+        reward_row(k, SV, SA, OA, OV, prev, dref, aref, w, lim, T_c, parts, reward)
+        obs_row(k, P, SV, SA, OA, shift, history, privileged, v_scale, p_scale, obs)
+        for q in range(obs.shape[1]):
+            obs_out[k, q] = obs[k, q]
+        reward_out[k] = reward[k]
+        info_row(k, P, SV, SA, OA, AX, parts, G, A, Wd, R)
 
 
 @njit(**jit_cache.CALLED)
@@ -379,7 +386,7 @@ class EpisodeBatch:
                 step_call,
                 (write_info, (p.P, p.SV, p.SA, p.OA, p.AX, self.parts, self._row_index, *arrays)),
                 (to_levels2d, (self.levels, self.levels)),
-                (finish_rows, (0, 1, *self._rows_args(), self.obs, self.reward, *arrays)),
+                (finish_rows, (0, 1, self._none, *self._rows_args(), self.obs, self.reward, *arrays)),
             ]
         which = "one vehicle" if self.n == 1 else f"{self.n} vehicles"
         compile_notice.prepare(calls, what=f"the plant kernel and the env's observation and reward for {which}")
@@ -453,25 +460,54 @@ class EpisodeBatch:
         p.advance(self.levels)  # the one kernel call (nothing stepped when a level is out of range)
         finish_step(p.P, p.SV, p.SA, p.OA, p.OV, *self._finish_tail())
 
-    def step_out(self) -> tuple[np.ndarray, np.ndarray, tuple]:
+    def step_out(self, restart: np.ndarray | None = None, rngs=None) -> tuple[np.ndarray, np.ndarray, tuple]:
         """:meth:`step`, returning fresh copies of the observation and the reward and the ``info`` arrays.
 
         The arrays are :func:`envs.rl.info.info_arrays`'s (``batch_info`` makes the ``info`` dict);
         everything after the kernel is one pass over the rows (:func:`finish_rows`).  After a reset
         of some rows, :meth:`refresh_rows` writes their new values into what this returned.
+
+        ``restart`` (bool per row, with their generators ``rngs``): rows that were done before the
+        step (the kernel left them as they are) and start new episodes instead of being finished,
+        with the numbers of :meth:`reset_rows` and then :meth:`refresh_rows` after the step.  With
+        two threads or more the restarts (Python, holding the GIL) run in this thread while the
+        workers finish the other rows (compiled, without the GIL): the restarts took most of what
+        a step adds to the kernel in the steady state of a large batch, and the finishing pass
+        gains less from a second thread than it gives the restarts.
         """
         p = self.plant
         p.advance(self.levels)
         out = self._free_outputs()
-        args = (*self._rows_args(), *out)
-        nt = p.threads()  # as many threads as the kernel's stepper, each on its own blocks (the rows are independent)
+        has_restart = restart is not None and bool(restart.any())
+        args = (restart if has_restart else self._none, *self._rows_args(), *out)
+        nt = p.threads()  # as many threads as the kernel's stepper, each on its own rows (the rows are independent)
         if nt <= 1:
             finish_rows(0, 1, *args)
+            if has_restart:
+                self.reset_rows(restart, rngs)
+        elif has_restart:
+            workers = nt - 1
+            started = [threading.Event() for _ in range(workers)]
+
+            def finish(t):
+                started[t].set()  # a worker waits for the GIL to start; this thread gives it up until then
+                finish_rows(t, workers, *args)  # which releases it
+
+            futures = [worker_pool(workers).submit(finish, t) for t in range(workers)]
+            for e in started:
+                e.wait()
+            try:
+                self.reset_rows(restart, rngs)
+            finally:  # the workers write into the batch's arrays: never return before they are done
+                for f in futures:
+                    f.result()
         else:
             futures = [worker_pool(nt - 1).submit(finish_rows, t, nt, *args) for t in range(1, nt)]
             finish_rows(0, nt, *args)
             for f in futures:
                 f.result()
+        if has_restart:
+            self.refresh_rows(restart, out[0], out[1], out[2:])
         return out[0], out[1], out[2:]
 
     def _free_outputs(self) -> tuple:

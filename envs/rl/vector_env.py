@@ -172,12 +172,11 @@ class CoachVectorEnv(VectorEnv):
         mode = self.autoreset_mode
         if mode == AutoresetMode.NEXT_STEP:
             pd = self._prev_done
-            obs, reward, arrays = core.step_out()  # rows finished last step are done: untouched, reward 0
+            # rows finished last step are done (the kernel leaves them as they are) and restart in this step
+            obs, reward, arrays = core.step_out(pd, self._rngs)
             self._steps += 1
             has_reset = bool(pd.any())
             if has_reset:
-                core.reset_rows(pd, self._rngs)
-                core.refresh_rows(pd, obs, reward, arrays)
                 self._steps[pd] = 0
             term = core.done
             trunc = self._truncated(term)
