@@ -472,8 +472,8 @@ class EpisodeBatch:
         with the numbers of :meth:`reset_rows` and then :meth:`refresh_rows` after the step.  With
         two threads or more the restarts (Python, holding the GIL) run in this thread while the
         workers finish the other rows (compiled, without the GIL): the restarts took most of what
-        a step adds to the kernel in the steady state of a large batch, and the finishing pass
-        gains less from a second thread than it gives the restarts.
+        a step adds to the kernel in the steady state of a large batch, and a second thread on the
+        finishing pass saved less than running the restarts beside it does.
         """
         p = self.plant
         p.advance(self.levels)
